@@ -1,0 +1,21 @@
+//! Fleet policies: one decision for every active aircraft of a fleet at once.
+
+pub mod random;
+pub mod rule;
+
+use crate::sim::{Action, Env};
+
+pub use random::RandomPolicy;
+pub use rule::{RuleParams, RulePolicy};
+
+/// A fleet's policy, shared by all its aircraft and asked for all of them in one batch.
+pub trait Policy: Send {
+    /// Short name, e.g. `rule-based`.
+    fn name(&self) -> &str;
+
+    /// Prepares for a new episode; stochastic policies reseed from `seed`.
+    fn reset(&mut self, seed: u64);
+
+    /// Chooses `out[k]` for aircraft `ids[k]` from the current state of `env`.
+    fn act(&mut self, env: &Env, ids: &[usize], out: &mut [Action]);
+}

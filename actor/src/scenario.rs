@@ -1,0 +1,829 @@
+//! The scenario as data: waypoints, routes, bottlenecks, aircraft configurations, fleets,
+//! spawn rule, episode timing and reward constants, loaded from TOML and validated.
+//!
+//! The Frisco layout of the paper is the built-in default ([`Scenario::frisco`]); any other
+//! layout with any number of routes and fleets is a file in the same format
+//! (documented in `docs/scenario.md`).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::sim::geometry::{RouteGeom, Vec2};
+
+/// The Frisco scenario file that ships inside the binary.
+pub const FRISCO_TOML: &str = include_str!("frisco.toml");
+
+/// Why a scenario could not be loaded. Every variant names where the problem is.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    /// The file could not be read.
+    #[error("cannot read scenario file {path}: {source}")]
+    Io {
+        /// The path given.
+        path: String,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// The text is not valid TOML of the scenario format (the message names the key and line).
+    #[error("scenario {origin}: {message}")]
+    Parse {
+        /// Where the text came from.
+        origin: String,
+        /// The parser's message.
+        message: String,
+    },
+    /// The file parsed but a field's value is not usable.
+    #[error("scenario field `{field}`: {message}")]
+    Invalid {
+        /// Dotted path of the field, e.g. `routes[1].waypoints[2]`.
+        field: String,
+        /// What is wrong with it.
+        message: String,
+    },
+}
+
+fn invalid(field: impl Into<String>, message: impl Into<String>) -> ScenarioError {
+    ScenarioError::Invalid {
+        field: field.into(),
+        message: message.into(),
+    }
+}
+
+/// Geographic reference of the local frame's origin (for map plots and exports).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Geo {
+    /// Latitude of the origin, degrees.
+    pub lat: f64,
+    /// Longitude of the origin, degrees.
+    pub lon: f64,
+}
+
+/// Episode timing.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Timing {
+    /// Decision step Δt, seconds.
+    pub dt_s: f64,
+    /// Horizon T, seconds from episode start; aircraft still flying then are truncated.
+    pub horizon_s: f64,
+}
+
+/// Separation and arrival thresholds.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Separation {
+    /// d_NMAC: a true closest approach strictly below this is a near mid-air collision.
+    pub nmac_m: f64,
+    /// d_LoWC: loss of well clear, where the separation penalty starts.
+    pub lowc_m: f64,
+    /// η_m: an aircraft within this distance of its final waypoint has arrived.
+    pub arrival_m: f64,
+}
+
+/// Spawn rule: aircraft n of a route spawns at `base_s + interval_s * k`, with k drawn without
+/// replacement per route from `0..slots`.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SpawnRule {
+    /// Earliest spawn time, seconds.
+    pub base_s: f64,
+    /// Spacing between spawn slots, seconds.
+    pub interval_s: f64,
+    /// Number of slots per route (must be at least the aircraft per route).
+    pub slots: u32,
+    /// Speed of every aircraft at spawn, m/s.
+    pub initial_speed_mps: f64,
+}
+
+/// An aircraft configuration (performance and sensing).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AircraftConfig {
+    /// Lowest speed, m/s.
+    pub speed_min_mps: f64,
+    /// Highest speed, m/s.
+    pub speed_max_mps: f64,
+    /// Magnitude a_f of the accelerate/decelerate actions, m/s².
+    pub accel_mps2: f64,
+    /// Radius within which intruders are observed, metres.
+    pub sensing_m: f64,
+}
+
+/// The reward constants of SPEC §4 (the paper's values are the defaults).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardParams {
+    /// α, weight of the loss-of-well-clear ramp.
+    pub alpha: f64,
+    /// η1v: penalise speeds below v_min + this.
+    pub speed_low_margin_mps: f64,
+    /// η2v: penalise speeds above v_max − this.
+    pub speed_high_margin_mps: f64,
+    /// ψ1v.
+    pub psi_speed_low: f64,
+    /// ψ2v.
+    pub psi_speed_high: f64,
+    /// ψ1a: penalty for changing action.
+    pub psi_action_change: f64,
+    /// ψ2a: penalty for any action but hold.
+    pub psi_action_nonhold: f64,
+    /// ψm: bonus on arrival.
+    pub psi_mission: f64,
+    /// ψt: per-step time penalty.
+    pub psi_time: f64,
+    /// Penalty on truncation at the horizon (1 in the paper).
+    pub truncation_penalty: f64,
+}
+
+impl Default for RewardParams {
+    fn default() -> Self {
+        Self {
+            alpha: 0.1,
+            speed_low_margin_mps: 5.14,
+            speed_high_margin_mps: 2.57,
+            psi_speed_low: 1e-3,
+            psi_speed_high: 1e-4,
+            psi_action_change: 1e-5,
+            psi_action_nonhold: 1e-4,
+            psi_mission: 0.1,
+            psi_time: 1e-4,
+            truncation_penalty: 1.0,
+        }
+    }
+}
+
+/// Observation settings. Every scale left out is derived from the scenario (docs/scenario.md).
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObservationFile {
+    /// An intruder that has passed the ownship's next bottleneck stays "in front" while it is
+    /// within this distance past it (default d_LoWC); 0 gives the literal SPEC rule.
+    pub clearance_m: Option<f64>,
+    /// Scale of the ownship's distance to its next waypoint (default: longest leg).
+    pub waypoint_distance_scale_m: Option<f64>,
+    /// Scale of the ownship–intruder distance (default: largest sensing range).
+    pub intruder_distance_scale_m: Option<f64>,
+    /// Scale of speeds (default: largest v_max).
+    pub speed_scale_mps: Option<f64>,
+    /// Scale of accelerations (default: largest a_f).
+    pub accel_scale_mps2: Option<f64>,
+}
+
+/// Resolved observation settings.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct ObservationParams {
+    /// See [`ObservationFile::clearance_m`].
+    pub clearance_m: f64,
+    /// Divides the distance to the next waypoint.
+    pub waypoint_distance_scale_m: f64,
+    /// Divides the ownship–intruder distance.
+    pub intruder_distance_scale_m: f64,
+    /// Divides speeds.
+    pub speed_scale_mps: f64,
+    /// Divides accelerations.
+    pub accel_scale_mps2: f64,
+    /// Headings (degrees, in (-180, 180]) are divided by 180.
+    pub heading_scale_deg: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct WaypointFile {
+    name: String,
+    x: f64,
+    y: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BottleneckFile {
+    name: String,
+    waypoint: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RouteFile {
+    name: String,
+    waypoints: Vec<String>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FleetFile {
+    name: String,
+    routes: Vec<String>,
+    aircraft_per_route: u32,
+    config: String,
+}
+
+/// The scenario file's layout (see docs/scenario.md).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ScenarioFile {
+    name: String,
+    geo: Geo,
+    timing: Timing,
+    separation: Separation,
+    spawn: SpawnRule,
+    waypoints: Vec<WaypointFile>,
+    #[serde(default)]
+    bottlenecks: Vec<BottleneckFile>,
+    routes: Vec<RouteFile>,
+    configs: BTreeMap<String, AircraftConfig>,
+    fleets: Vec<FleetFile>,
+    #[serde(default)]
+    reward: RewardParams,
+    #[serde(default)]
+    observation: ObservationFile,
+}
+
+/// A named waypoint.
+#[derive(Debug, Clone)]
+pub struct Waypoint {
+    /// Its name, e.g. `WP9`.
+    pub name: String,
+    /// Its position.
+    pub pos: Vec2,
+}
+
+/// A named bottleneck (merge or intersection) at a waypoint.
+#[derive(Debug, Clone)]
+pub struct Bottleneck {
+    /// Its name, e.g. `IN`.
+    pub name: String,
+    /// Index of its waypoint.
+    pub waypoint: usize,
+}
+
+/// A compiled route.
+#[derive(Debug, Clone)]
+pub struct Route {
+    /// Its name, e.g. `III`.
+    pub name: String,
+    /// Its geometry.
+    pub geom: RouteGeom,
+    /// Along-route distance of each scenario bottleneck on this route (NaN where absent).
+    pub bottleneck_s: Vec<f64>,
+    /// Along-route distance at which each scenario leg starts on this route (NaN where absent).
+    pub leg_start_s: Vec<f64>,
+}
+
+/// A fleet (company).
+#[derive(Debug, Clone)]
+pub struct Fleet {
+    /// Its name, e.g. `A`.
+    pub name: String,
+    /// The routes it flies.
+    pub routes: Vec<usize>,
+    /// Aircraft per route.
+    pub aircraft_per_route: u32,
+    /// Name of its default aircraft configuration.
+    pub config: String,
+}
+
+/// A validated scenario, ready to simulate.
+#[derive(Debug, Clone)]
+pub struct Scenario {
+    /// Scenario name.
+    pub name: String,
+    /// Geo reference.
+    pub geo: Geo,
+    /// Timing.
+    pub timing: Timing,
+    /// Number of decision steps in the horizon.
+    pub horizon_steps: u32,
+    /// Thresholds.
+    pub separation: Separation,
+    /// Spawn rule.
+    pub spawn: SpawnRule,
+    /// Waypoints.
+    pub waypoints: Vec<Waypoint>,
+    /// Bottlenecks.
+    pub bottlenecks: Vec<Bottleneck>,
+    /// Directed legs `(from waypoint, to waypoint)` that some route flies.
+    pub legs: Vec<(usize, usize)>,
+    /// Routes.
+    pub routes: Vec<Route>,
+    /// Aircraft configurations by name.
+    pub configs: BTreeMap<String, AircraftConfig>,
+    /// Fleets.
+    pub fleets: Vec<Fleet>,
+    /// Reward constants.
+    pub reward: RewardParams,
+    /// Observation settings.
+    pub observation: ObservationParams,
+    source: ScenarioFile,
+}
+
+fn finite(field: &str, v: f64) -> Result<f64, ScenarioError> {
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(invalid(field, format!("must be a finite number, got {v}")))
+    }
+}
+
+fn positive(field: &str, v: f64) -> Result<f64, ScenarioError> {
+    if finite(field, v)? > 0.0 {
+        Ok(v)
+    } else {
+        Err(invalid(field, format!("must be > 0, got {v}")))
+    }
+}
+
+fn non_negative(field: &str, v: f64) -> Result<f64, ScenarioError> {
+    if finite(field, v)? >= 0.0 {
+        Ok(v)
+    } else {
+        Err(invalid(field, format!("must be >= 0, got {v}")))
+    }
+}
+
+fn unique_names<'a>(
+    section: &str,
+    names: impl Iterator<Item = &'a str>,
+) -> Result<HashMap<&'a str, usize>, ScenarioError> {
+    let mut map = HashMap::new();
+    for (i, n) in names.enumerate() {
+        if n.is_empty() {
+            return Err(invalid(format!("{section}[{i}].name"), "must not be empty"));
+        }
+        if map.insert(n, i).is_some() {
+            return Err(invalid(
+                format!("{section}[{i}].name"),
+                format!("duplicate name \"{n}\""),
+            ));
+        }
+    }
+    Ok(map)
+}
+
+impl Scenario {
+    /// The built-in Frisco scenario (SPEC §1).
+    pub fn frisco() -> Self {
+        // The built-in file is covered by tests; failing here is a build defect, not input.
+        #[allow(clippy::expect_used)]
+        Self::from_toml_str(FRISCO_TOML, "built-in frisco").expect("built-in scenario is valid")
+    }
+
+    /// Loads and validates a scenario file.
+    pub fn from_path(path: &Path) -> Result<Self, ScenarioError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates scenario TOML; `origin` names the source in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ScenarioError> {
+        let file: ScenarioFile = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        Self::compile(file)
+    }
+
+    /// The scenario as TOML text (what a run directory records).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(&self.source).unwrap_or_default()
+    }
+
+    fn compile(f: ScenarioFile) -> Result<Self, ScenarioError> {
+        if f.name.trim().is_empty() {
+            return Err(invalid("name", "must not be empty"));
+        }
+        finite("geo.lat", f.geo.lat)?;
+        finite("geo.lon", f.geo.lon)?;
+        positive("timing.dt_s", f.timing.dt_s)?;
+        positive("timing.horizon_s", f.timing.horizon_s)?;
+        let nmac = positive("separation.nmac_m", f.separation.nmac_m)?;
+        let lowc = positive("separation.lowc_m", f.separation.lowc_m)?;
+        if lowc <= nmac {
+            return Err(invalid(
+                "separation.lowc_m",
+                format!("must be greater than separation.nmac_m ({nmac}), got {lowc}"),
+            ));
+        }
+        non_negative("separation.arrival_m", f.separation.arrival_m)?;
+        non_negative("spawn.base_s", f.spawn.base_s)?;
+        positive("spawn.interval_s", f.spawn.interval_s)?;
+        if f.spawn.slots == 0 {
+            return Err(invalid("spawn.slots", "must be at least 1"));
+        }
+        non_negative("spawn.initial_speed_mps", f.spawn.initial_speed_mps)?;
+
+        let wp_index = unique_names("waypoints", f.waypoints.iter().map(|w| w.name.as_str()))?;
+        for (i, w) in f.waypoints.iter().enumerate() {
+            finite(&format!("waypoints[{i}].x"), w.x)?;
+            finite(&format!("waypoints[{i}].y"), w.y)?;
+        }
+        let waypoints: Vec<Waypoint> = f
+            .waypoints
+            .iter()
+            .map(|w| Waypoint {
+                name: w.name.clone(),
+                pos: Vec2::new(w.x, w.y),
+            })
+            .collect();
+
+        unique_names("bottlenecks", f.bottlenecks.iter().map(|b| b.name.as_str()))?;
+        let mut bottlenecks = Vec::new();
+        for (i, b) in f.bottlenecks.iter().enumerate() {
+            let wp = *wp_index.get(b.waypoint.as_str()).ok_or_else(|| {
+                invalid(
+                    format!("bottlenecks[{i}].waypoint"),
+                    format!("unknown waypoint \"{}\"", b.waypoint),
+                )
+            })?;
+            if bottlenecks.iter().any(|x: &Bottleneck| x.waypoint == wp) {
+                return Err(invalid(
+                    format!("bottlenecks[{i}].waypoint"),
+                    format!("waypoint \"{}\" is already a bottleneck", b.waypoint),
+                ));
+            }
+            bottlenecks.push(Bottleneck {
+                name: b.name.clone(),
+                waypoint: wp,
+            });
+        }
+
+        if f.routes.is_empty() {
+            return Err(invalid("routes", "at least one route is needed"));
+        }
+        let route_index = unique_names("routes", f.routes.iter().map(|r| r.name.as_str()))?;
+        let mut legs: Vec<(usize, usize)> = Vec::new();
+        let mut geoms = Vec::new();
+        for (i, r) in f.routes.iter().enumerate() {
+            if r.waypoints.len() < 2 {
+                return Err(invalid(
+                    format!("routes[{i}].waypoints"),
+                    "a route needs at least two waypoints",
+                ));
+            }
+            let mut ids = Vec::new();
+            for (j, name) in r.waypoints.iter().enumerate() {
+                let id = *wp_index.get(name.as_str()).ok_or_else(|| {
+                    invalid(
+                        format!("routes[{i}].waypoints[{j}]"),
+                        format!("unknown waypoint \"{name}\""),
+                    )
+                })?;
+                if ids.contains(&id) {
+                    return Err(invalid(
+                        format!("routes[{i}].waypoints[{j}]"),
+                        format!("waypoint \"{name}\" appears twice in the route"),
+                    ));
+                }
+                ids.push(id);
+            }
+            let mut leg_ids = Vec::new();
+            for (j, w) in ids.windows(2).enumerate() {
+                if (waypoints[w[1]].pos - waypoints[w[0]].pos).norm() < 1e-6 {
+                    return Err(invalid(
+                        format!("routes[{i}].waypoints[{}]", j + 1),
+                        "zero-length leg (two waypoints at the same position)",
+                    ));
+                }
+                let key = (w[0], w[1]);
+                let id = match legs.iter().position(|l| *l == key) {
+                    Some(id) => id,
+                    None => {
+                        legs.push(key);
+                        legs.len() - 1
+                    }
+                };
+                leg_ids.push(id);
+            }
+            let points = ids.iter().map(|&w| waypoints[w].pos).collect();
+            geoms.push(RouteGeom::new(ids, points, leg_ids));
+        }
+        let routes: Vec<Route> = f
+            .routes
+            .iter()
+            .zip(geoms)
+            .map(|(r, geom)| {
+                let bottleneck_s = bottlenecks
+                    .iter()
+                    .map(|b| {
+                        geom.waypoints
+                            .iter()
+                            .position(|&w| w == b.waypoint)
+                            .map_or(f64::NAN, |k| geom.cum[k])
+                    })
+                    .collect();
+                let leg_start_s = (0..legs.len())
+                    .map(|l| {
+                        geom.legs
+                            .iter()
+                            .position(|&x| x == l)
+                            .map_or(f64::NAN, |k| geom.cum[k])
+                    })
+                    .collect();
+                Route {
+                    name: r.name.clone(),
+                    geom,
+                    bottleneck_s,
+                    leg_start_s,
+                }
+            })
+            .collect();
+        let arrival = f.separation.arrival_m;
+        for (i, r) in routes.iter().enumerate() {
+            if r.geom.length <= arrival {
+                return Err(invalid(
+                    format!("routes[{i}]"),
+                    format!(
+                        "route length {:.1} m must exceed separation.arrival_m ({arrival} m)",
+                        r.geom.length
+                    ),
+                ));
+            }
+        }
+
+        if f.configs.is_empty() {
+            return Err(invalid(
+                "configs",
+                "at least one aircraft configuration is needed",
+            ));
+        }
+        for (name, c) in &f.configs {
+            let p = |k: &str| format!("configs.{name}.{k}");
+            let lo = non_negative(&p("speed_min_mps"), c.speed_min_mps)?;
+            let hi = positive(&p("speed_max_mps"), c.speed_max_mps)?;
+            if hi <= lo {
+                return Err(invalid(
+                    p("speed_max_mps"),
+                    format!("must be greater than speed_min_mps ({lo}), got {hi}"),
+                ));
+            }
+            positive(&p("accel_mps2"), c.accel_mps2)?;
+            positive(&p("sensing_m"), c.sensing_m)?;
+        }
+
+        if f.fleets.is_empty() {
+            return Err(invalid("fleets", "at least one fleet is needed"));
+        }
+        unique_names("fleets", f.fleets.iter().map(|x| x.name.as_str()))?;
+        let mut fleets = Vec::new();
+        let mut used_routes = vec![false; routes.len()];
+        for (i, fl) in f.fleets.iter().enumerate() {
+            if fl.routes.is_empty() {
+                return Err(invalid(
+                    format!("fleets[{i}].routes"),
+                    "must name at least one route",
+                ));
+            }
+            let mut rs = Vec::new();
+            for (j, name) in fl.routes.iter().enumerate() {
+                let r = *route_index.get(name.as_str()).ok_or_else(|| {
+                    invalid(
+                        format!("fleets[{i}].routes[{j}]"),
+                        format!("unknown route \"{name}\""),
+                    )
+                })?;
+                if used_routes[r] {
+                    return Err(invalid(
+                        format!("fleets[{i}].routes[{j}]"),
+                        format!("route \"{name}\" is already flown by a fleet"),
+                    ));
+                }
+                used_routes[r] = true;
+                rs.push(r);
+            }
+            if fl.aircraft_per_route == 0 {
+                return Err(invalid(
+                    format!("fleets[{i}].aircraft_per_route"),
+                    "must be at least 1",
+                ));
+            }
+            if fl.aircraft_per_route > f.spawn.slots {
+                return Err(invalid(
+                    format!("fleets[{i}].aircraft_per_route"),
+                    format!(
+                        "{} aircraft cannot draw distinct spawn slots from spawn.slots = {}",
+                        fl.aircraft_per_route, f.spawn.slots
+                    ),
+                ));
+            }
+            if !f.configs.contains_key(&fl.config) {
+                return Err(invalid(
+                    format!("fleets[{i}].config"),
+                    format!("unknown configuration \"{}\"", fl.config),
+                ));
+            }
+            fleets.push(Fleet {
+                name: fl.name.clone(),
+                routes: rs,
+                aircraft_per_route: fl.aircraft_per_route,
+                config: fl.config.clone(),
+            });
+        }
+
+        let o = f.observation;
+        let max_leg = routes
+            .iter()
+            .flat_map(|r| r.geom.cum.windows(2).map(|w| w[1] - w[0]))
+            .fold(0.0, f64::max);
+        let cfgs = || f.configs.values();
+        let scale = |field: &str, v: Option<f64>, default: f64| match v {
+            Some(v) => positive(&format!("observation.{field}"), v),
+            None => Ok(default),
+        };
+        let observation = ObservationParams {
+            clearance_m: match o.clearance_m {
+                Some(v) => non_negative("observation.clearance_m", v)?,
+                None => lowc,
+            },
+            waypoint_distance_scale_m: scale(
+                "waypoint_distance_scale_m",
+                o.waypoint_distance_scale_m,
+                max_leg,
+            )?,
+            intruder_distance_scale_m: scale(
+                "intruder_distance_scale_m",
+                o.intruder_distance_scale_m,
+                cfgs().map(|c| c.sensing_m).fold(0.0, f64::max),
+            )?,
+            speed_scale_mps: scale(
+                "speed_scale_mps",
+                o.speed_scale_mps,
+                cfgs().map(|c| c.speed_max_mps).fold(0.0, f64::max),
+            )?,
+            accel_scale_mps2: scale(
+                "accel_scale_mps2",
+                o.accel_scale_mps2,
+                cfgs().map(|c| c.accel_mps2).fold(0.0, f64::max),
+            )?,
+            heading_scale_deg: 180.0,
+        };
+        let r = f.reward;
+        for (k, v) in [
+            ("alpha", r.alpha),
+            ("speed_low_margin_mps", r.speed_low_margin_mps),
+            ("speed_high_margin_mps", r.speed_high_margin_mps),
+            ("psi_speed_low", r.psi_speed_low),
+            ("psi_speed_high", r.psi_speed_high),
+            ("psi_action_change", r.psi_action_change),
+            ("psi_action_nonhold", r.psi_action_nonhold),
+            ("psi_mission", r.psi_mission),
+            ("psi_time", r.psi_time),
+            ("truncation_penalty", r.truncation_penalty),
+        ] {
+            finite(&format!("reward.{k}"), v)?;
+        }
+
+        Ok(Self {
+            name: f.name.clone(),
+            geo: f.geo,
+            timing: f.timing,
+            horizon_steps: (f.timing.horizon_s / f.timing.dt_s - 1e-9).ceil() as u32,
+            separation: f.separation,
+            spawn: f.spawn,
+            waypoints,
+            bottlenecks,
+            legs,
+            routes,
+            configs: f.configs.clone(),
+            fleets,
+            reward: f.reward,
+            observation,
+            source: f,
+        })
+    }
+
+    /// Total number of aircraft in an episode.
+    pub fn aircraft_count(&self) -> usize {
+        self.fleets
+            .iter()
+            .map(|f| f.routes.len() * f.aircraft_per_route as usize)
+            .sum()
+    }
+
+    /// Index of the fleet with this name.
+    pub fn fleet_index(&self, name: &str) -> Option<usize> {
+        self.fleets.iter().position(|f| f.name == name)
+    }
+
+    /// The named aircraft configuration.
+    pub fn config(&self, name: &str) -> Option<AircraftConfig> {
+        self.configs.get(name).copied()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with(edit: impl FnOnce(&mut String)) -> Result<Scenario, ScenarioError> {
+        let mut text = FRISCO_TOML.to_string();
+        edit(&mut text);
+        Scenario::from_toml_str(&text, "test")
+    }
+
+    fn field_of(e: ScenarioError) -> String {
+        match e {
+            ScenarioError::Invalid { field, .. } => field,
+            other => panic!("expected an invalid-field error, got {other}"),
+        }
+    }
+
+    #[test]
+    fn frisco_routes_are_10_33_km() {
+        let sc = Scenario::frisco();
+        assert_eq!(sc.routes.len(), 4);
+        for r in &sc.routes {
+            let rel = (r.geom.length - 10_330.0).abs() / 10_330.0;
+            assert!(rel < 0.005, "route {} is {:.1} m", r.name, r.geom.length);
+        }
+        assert_eq!(sc.aircraft_count(), 20);
+        assert_eq!(sc.horizon_steps, 360);
+    }
+
+    #[test]
+    fn frisco_bottlenecks_sit_on_the_right_routes() {
+        let sc = Scenario::frisco();
+        let on = |route: usize, b: usize| !sc.routes[route].bottleneck_s[b].is_nan();
+        // M1 on I, II; M2 on III, IV; IN on all four.
+        assert!(on(0, 0) && on(1, 0) && !on(2, 0) && !on(3, 0));
+        assert!(!on(0, 1) && !on(1, 1) && on(2, 1) && on(3, 1));
+        assert!((0..4).all(|r| on(r, 2)));
+        // Routes I and II share the legs after WP3.
+        assert_eq!(sc.routes[0].geom.legs[1..], sc.routes[1].geom.legs[1..]);
+        assert_ne!(sc.routes[0].geom.legs[0], sc.routes[1].geom.legs[0]);
+    }
+
+    #[test]
+    fn derived_observation_scales() {
+        let o = Scenario::frisco().observation;
+        assert!((o.waypoint_distance_scale_m - 3500.0).abs() < 0.5);
+        assert_eq!(o.intruder_distance_scale_m, 1000.0);
+        assert_eq!(o.speed_scale_mps, 44.88);
+        assert_eq!(o.accel_scale_mps2, 1.71);
+        assert_eq!(o.clearance_m, 500.0);
+    }
+
+    #[test]
+    fn unknown_waypoint_is_named() {
+        let e = with(|t| *t = t.replace("\"WP1\", \"WP3\"", "\"WP1\", \"WP10\"")).unwrap_err();
+        assert!(e.to_string().contains("WP10"), "{e}");
+        assert_eq!(field_of(e), "routes[0].waypoints[1]");
+    }
+
+    #[test]
+    fn bad_values_are_named() {
+        let e =
+            with(|t| *t = t.replace("speed_max_mps = 30.12", "speed_max_mps = -1.0")).unwrap_err();
+        assert_eq!(field_of(e), "configs.Y.speed_max_mps");
+        let e = with(|t| {
+            *t = t.replace(
+                "aircraft_per_route = 5\nconfig = \"Y\"",
+                "aircraft_per_route = 12\nconfig = \"Y\"",
+            )
+        })
+        .unwrap_err();
+        assert_eq!(field_of(e), "fleets[1].aircraft_per_route");
+        let e = with(|t| *t = t.replace("lowc_m = 500.0", "lowc_m = 50.0")).unwrap_err();
+        assert_eq!(field_of(e), "separation.lowc_m");
+        let e = with(|t| *t = t.replace("config = \"Y\"", "config = \"Z\"")).unwrap_err();
+        assert_eq!(field_of(e), "fleets[1].config");
+        let e = with(|t| *t = t.replace("routes = [\"II\", \"IV\"]", "routes = [\"II\", \"I\"]"))
+            .unwrap_err();
+        assert_eq!(field_of(e), "fleets[1].routes[1]");
+    }
+
+    #[test]
+    fn parse_errors_name_the_key() {
+        let e = with(|t| *t = t.replace("dt_s = 3.0", "dt_s = \"three\"")).unwrap_err();
+        let msg = e.to_string();
+        assert!(matches!(e, ScenarioError::Parse { .. }));
+        assert!(msg.contains("dt_s"), "{msg}");
+        let e = with(|t| *t = t.replace("dt_s = 3.0", "dt_s = 3.0\ndt = 1.0")).unwrap_err();
+        assert!(e.to_string().contains("dt"), "{e}");
+    }
+
+    #[test]
+    fn three_fleets_need_no_code_change() {
+        let sc = with(|t| {
+            *t = t.replace(
+                "[[fleets]]\nname = \"B\"\nroutes = [\"II\", \"IV\"]",
+                "[[fleets]]\nname = \"C\"\nroutes = [\"IV\"]\naircraft_per_route = 3\nconfig = \"X\"\n\n[[fleets]]\nname = \"B\"\nroutes = [\"II\"]",
+            )
+        })
+        .unwrap();
+        assert_eq!(sc.fleets.len(), 3);
+        assert_eq!(sc.aircraft_count(), 10 + 3 + 5);
+    }
+
+    #[test]
+    fn round_trips_through_toml() {
+        let sc = Scenario::frisco();
+        let again = Scenario::from_toml_str(&sc.to_toml(), "round trip").unwrap();
+        assert_eq!(again.routes.len(), sc.routes.len());
+        assert_eq!(again.aircraft_count(), sc.aircraft_count());
+    }
+}

@@ -1,0 +1,648 @@
+//! One episode of the shared airspace: spawning, stepping, NMACs, arrivals, truncation,
+//! rewards and observations.
+//!
+//! [`Env::step`] takes one action per aircraft and advances Δt. Results of the step (rewards of
+//! the aircraft that acted, NMAC events, who ended) and the observations for the next decision
+//! are left in the environment for the caller to read; nothing is allocated per step.
+
+use std::sync::Arc;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::scenario::{AircraftConfig, Scenario};
+use crate::sim::Action;
+use crate::sim::dynamics::{MotionInput, StepMotion, integrate};
+use crate::sim::geometry::Vec2;
+use crate::sim::observation::{FEATURES, Front, Kin, Normaliser, front_of};
+use crate::sim::reward::{RewardTerms, StepFacts, terms};
+use crate::sim::separation::first_breach;
+
+/// How an aircraft's flight ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Outcome {
+    /// Arrived within η_m of its final waypoint.
+    Success,
+    /// Removed by a near mid-air collision.
+    Nmac,
+    /// Still flying at the horizon.
+    Truncated,
+}
+
+/// Where an aircraft is in its life.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Status {
+    /// Not spawned yet.
+    Pending,
+    /// Flying.
+    Active,
+    /// Removed, with how.
+    Done(Outcome),
+}
+
+/// One aircraft: fixed facts and its current state.
+#[derive(Debug, Clone, Copy)]
+pub struct AircraftState {
+    /// Fleet index.
+    pub fleet: usize,
+    /// Route index.
+    pub route: usize,
+    /// Episode time of spawn, seconds.
+    pub spawn_s: f64,
+    /// Life status.
+    pub status: Status,
+    /// Along-route distance, metres.
+    pub s: f64,
+    /// Speed, m/s.
+    pub v: f64,
+    /// Commanded acceleration in force, m/s².
+    pub accel: f64,
+    /// Last action taken (hold before the first decision).
+    pub last_action: Action,
+    /// Position.
+    pub pos: Vec2,
+    /// Leg index within its route.
+    pub leg: usize,
+    /// Episode time it was removed, seconds (NaN while not removed).
+    pub end_s: f64,
+}
+
+/// One near mid-air collision.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct NmacEvent {
+    /// Episode time the pair first came closer than d_NMAC.
+    pub t_s: f64,
+    /// The two aircraft (lower index first).
+    pub aircraft: (usize, usize),
+    /// Their fleets, in the same order.
+    pub fleets: (usize, usize),
+    /// Closest approach distance within the step.
+    pub d_min_m: f64,
+    /// Bottleneck nearest to the pair's midpoint at the closest approach (None if the
+    /// scenario has none).
+    pub bottleneck: Option<usize>,
+    /// The midpoint at the closest approach.
+    pub midpoint: Vec2,
+}
+
+/// An intruder in front of an ownship (or its follower), as the rule-based policy reads it.
+#[derive(Debug, Clone, Copy)]
+pub struct FrontEntry {
+    /// The other aircraft.
+    pub id: usize,
+    /// Euclidean distance, metres.
+    pub dist: f64,
+    /// Why it is in front and the along-path gap.
+    pub front: Front,
+}
+
+/// The simulator state of one episode, with reusable per-step buffers.
+#[derive(Debug, Clone)]
+pub struct Env {
+    sc: Arc<Scenario>,
+    cfg: Vec<AircraftConfig>,
+    norm: Normaliser,
+    ac: Vec<AircraftState>,
+    step: u32,
+    t: f64,
+    k: usize,
+    // results of the last step
+    acted: Vec<bool>,
+    reward: Vec<RewardTerms>,
+    step_events: std::ops::Range<usize>,
+    events: Vec<NmacEvent>,
+    // observations for the next decision
+    own: Vec<[f32; FEATURES]>,
+    intr: Vec<[f32; FEATURES]>,
+    front: Vec<FrontEntry>,
+    n_front: Vec<usize>,
+    follower: Vec<Option<FrontEntry>>,
+    fleet_active: Vec<Vec<usize>>,
+    // scratch
+    motion: Vec<StepMotion>,
+    present: Vec<usize>,
+    breaches: Vec<(f64, usize, usize, crate::sim::separation::Breach)>,
+    nmac_now: Vec<bool>,
+    prev: Vec<Action>,
+    alive: Vec<usize>,
+    d2: Vec<f64>,
+}
+
+/// Derives an independent seed from a base seed and a stream index (SplitMix64 finaliser).
+pub fn derive_seed(base: u64, stream: u64) -> u64 {
+    let mut z = base ^ stream.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+impl Env {
+    /// An environment for `sc` where fleet `f` flies configuration `configs[f]`.
+    ///
+    /// # Panics
+    /// If `configs` does not have one entry per fleet (a caller bug, not input).
+    pub fn new(sc: Arc<Scenario>, configs: Vec<AircraftConfig>) -> Self {
+        assert_eq!(
+            configs.len(),
+            sc.fleets.len(),
+            "one configuration per fleet"
+        );
+        let mut ac = Vec::new();
+        for (f, fleet) in sc.fleets.iter().enumerate() {
+            for &r in &fleet.routes {
+                for _ in 0..fleet.aircraft_per_route {
+                    ac.push(AircraftState {
+                        fleet: f,
+                        route: r,
+                        spawn_s: f64::INFINITY,
+                        status: Status::Pending,
+                        s: 0.0,
+                        v: 0.0,
+                        accel: 0.0,
+                        last_action: Action::Hold,
+                        pos: sc.routes[r].geom.points[0],
+                        leg: 0,
+                        end_s: f64::NAN,
+                    });
+                }
+            }
+        }
+        let n = ac.len();
+        let k = n.saturating_sub(1).max(1);
+        let norm = Normaliser::new(&sc.observation);
+        let nf = sc.fleets.len();
+        Self {
+            sc,
+            cfg: configs,
+            norm,
+            ac,
+            step: 0,
+            t: 0.0,
+            k,
+            acted: vec![false; n],
+            reward: vec![RewardTerms::default(); n],
+            step_events: 0..0,
+            events: Vec::new(),
+            own: vec![[0.0; FEATURES]; n],
+            intr: vec![[0.0; FEATURES]; n * k],
+            front: vec![
+                FrontEntry {
+                    id: 0,
+                    dist: 0.0,
+                    front: Front {
+                        kind: crate::sim::observation::FrontKind::SharedLeg,
+                        gap: 0.0
+                    }
+                };
+                n * k
+            ],
+            n_front: vec![0; n],
+            follower: vec![None; n],
+            fleet_active: vec![Vec::new(); nf],
+            motion: vec![StepMotion::default(); n],
+            present: Vec::with_capacity(n),
+            breaches: Vec::new(),
+            nmac_now: vec![false; n],
+            prev: vec![Action::Hold; n],
+            alive: Vec::with_capacity(n),
+            d2: vec![0.0; n * n],
+        }
+    }
+
+    /// Starts a new episode whose spawn times are drawn from `seed`.
+    pub fn reset(&mut self, seed: u64) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let spawn = self.sc.spawn;
+        let mut i = 0;
+        for fleet in &self.sc.fleets {
+            for _ in &fleet.routes {
+                let n = fleet.aircraft_per_route as usize;
+                let mut ks: Vec<usize> =
+                    rand::seq::index::sample(&mut rng, spawn.slots as usize, n).into_vec();
+                // Aircraft indices along a route follow spawn order.
+                ks.sort_unstable();
+                for k in ks {
+                    self.ac[i].spawn_s = spawn.base_s + spawn.interval_s * k as f64;
+                    i += 1;
+                }
+            }
+        }
+        for a in &mut self.ac {
+            a.status = Status::Pending;
+            a.s = 0.0;
+            a.v = spawn.initial_speed_mps;
+            a.accel = 0.0;
+            a.last_action = Action::Hold;
+            a.pos = self.sc.routes[a.route].geom.points[0];
+            a.leg = 0;
+            a.end_s = f64::NAN;
+            if a.spawn_s <= 0.0 {
+                a.status = Status::Active;
+            }
+        }
+        self.step = 0;
+        self.t = 0.0;
+        self.events.clear();
+        self.step_events = 0..0;
+        self.acted.fill(false);
+        self.observe(false);
+    }
+
+    /// Puts the listed aircraft `(id, s, v)` in flight and parks every other one (never
+    /// spawns): for hand-made situations in tests and tools.
+    pub fn stage(&mut self, flying: &[(usize, f64, f64)]) {
+        for a in &mut self.ac {
+            a.status = Status::Pending;
+            a.spawn_s = f64::INFINITY;
+        }
+        for &(id, s, v) in flying {
+            let geom = &self.sc.routes[self.ac[id].route].geom;
+            let a = &mut self.ac[id];
+            a.status = Status::Active;
+            a.spawn_s = 0.0;
+            a.s = s;
+            a.v = v;
+            a.leg = geom.leg_at(s);
+            a.pos = geom.pos_on_leg(a.leg, s);
+            a.accel = 0.0;
+            a.last_action = Action::Hold;
+        }
+        self.observe(false);
+    }
+
+    /// Advances one decision step. `actions[i]` is used for every active aircraft `i`.
+    ///
+    /// # Panics
+    /// If `actions` is shorter than the number of aircraft (a caller bug).
+    pub fn step(&mut self, actions: &[Action]) {
+        assert!(actions.len() >= self.ac.len(), "one action per aircraft");
+        let sc = Arc::clone(&self.sc);
+        let dt = sc.timing.dt_s;
+        let t0 = self.t;
+        let nmac_m = sc.separation.nmac_m;
+
+        // 1. Motion of everyone present during the step.
+        self.present.clear();
+        self.acted.fill(false);
+        for (i, (a, &action)) in self.ac.iter_mut().zip(actions).enumerate() {
+            let t_on = match a.status {
+                Status::Active => 0.0,
+                Status::Pending if a.spawn_s <= t0 + dt => {
+                    a.s = 0.0;
+                    a.v = sc.spawn.initial_speed_mps;
+                    a.pos = sc.routes[a.route].geom.points[0];
+                    a.leg = 0;
+                    a.spawn_s - t0
+                }
+                _ => continue,
+            };
+            let cfg = &self.cfg[a.fleet];
+            let accel = if t_on == 0.0 {
+                self.acted[i] = true;
+                action.accel(cfg.accel_mps2)
+            } else {
+                0.0
+            };
+            let route = &sc.routes[a.route].geom;
+            self.motion[i] = integrate(
+                route,
+                MotionInput {
+                    s: a.s,
+                    v: a.v,
+                    a: accel,
+                    vmin: cfg.speed_min_mps,
+                    vmax: cfg.speed_max_mps,
+                    t_on,
+                    dt,
+                    s_arrive: route.length - sc.separation.arrival_m,
+                },
+            );
+            self.present.push(i);
+        }
+
+        // 2. Exact separation over the step, for pairs that could come close at all.
+        self.breaches.clear();
+        for (pi, &i) in self.present.iter().enumerate() {
+            let mi = &self.motion[i];
+            if mi.len == 0 {
+                continue;
+            }
+            let reach_i = nmac_m + mi.travel(self.ac[i].s);
+            for &j in &self.present[pi + 1..] {
+                let mj = &self.motion[j];
+                if mj.len == 0 {
+                    continue;
+                }
+                let reach = reach_i + mj.travel(self.ac[j].s);
+                if (self.ac[i].pos - self.ac[j].pos).norm2() >= reach * reach {
+                    continue;
+                }
+                if let Some(b) = first_breach(mi.segments(), mj.segments(), nmac_m) {
+                    self.breaches.push((b.t_entry, i, j, b));
+                }
+            }
+        }
+        self.breaches
+            .sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+        self.nmac_now.fill(false);
+        let first_event = self.events.len();
+        for &(t_entry, i, j, b) in &self.breaches {
+            if self.nmac_now[i] || self.nmac_now[j] {
+                continue;
+            }
+            self.nmac_now[i] = true;
+            self.nmac_now[j] = true;
+            let bottleneck = sc
+                .bottlenecks
+                .iter()
+                .enumerate()
+                .min_by(|x, y| {
+                    let dx = (sc.waypoints[x.1.waypoint].pos - b.midpoint).norm2();
+                    let dy = (sc.waypoints[y.1.waypoint].pos - b.midpoint).norm2();
+                    dx.total_cmp(&dy)
+                })
+                .map(|(k, _)| k);
+            self.events.push(NmacEvent {
+                t_s: t0 + t_entry,
+                aircraft: (i, j),
+                fleets: (self.ac[i].fleet, self.ac[j].fleet),
+                d_min_m: b.d_min,
+                bottleneck,
+                midpoint: b.midpoint,
+            });
+        }
+        self.step_events = first_event..self.events.len();
+
+        // 3. Apply the motion; remove NMACs and arrivals.
+        self.step += 1;
+        self.t = t0 + dt;
+        let truncate = self.step >= sc.horizon_steps;
+        for &i in &self.present {
+            let m = &self.motion[i];
+            let a = &mut self.ac[i];
+            if self.acted[i] {
+                self.prev[i] = a.last_action;
+                a.last_action = actions[i];
+                a.accel = actions[i].accel(self.cfg[a.fleet].accel_mps2);
+            }
+            a.status = Status::Active;
+            a.s = m.s_end;
+            a.v = m.v_end;
+            let geom = &sc.routes[a.route].geom;
+            a.leg = geom.leg_at(a.s);
+            a.pos = geom.pos_on_leg(a.leg, a.s);
+            if self.nmac_now[i] {
+                a.status = Status::Done(Outcome::Nmac);
+                a.end_s = self.events[self.step_events.clone()]
+                    .iter()
+                    .find(|e| e.aircraft.0 == i || e.aircraft.1 == i)
+                    .map_or(self.t, |e| e.t_s);
+            } else if m.arrived {
+                a.status = Status::Done(Outcome::Success);
+                a.end_s = t0 + m.t_off;
+            }
+        }
+
+        // 4. Distances at the end of the step among those still flying, then rewards.
+        self.refresh_distances();
+        let n = self.ac.len();
+        for &i in &self.present {
+            if !self.acted[i] {
+                continue;
+            }
+            let a = &self.ac[i];
+            let own_alive = a.status == Status::Active;
+            let mut closest2 = f64::INFINITY;
+            for &j in &self.alive {
+                if j != i {
+                    let d2 = if own_alive {
+                        self.d2[i * n + j]
+                    } else {
+                        (a.pos - self.ac[j].pos).norm2()
+                    };
+                    closest2 = closest2.min(d2);
+                }
+            }
+            let facts = StepFacts {
+                nmac: self.nmac_now[i],
+                closest_m: closest2.sqrt(),
+                speed_mps: a.v,
+                action: actions[i],
+                prev_action: self.prev[i],
+                arrived: a.status == Status::Done(Outcome::Success),
+                truncated: truncate && own_alive,
+            };
+            self.reward[i] = terms(&sc.reward, &sc.separation, &self.cfg[a.fleet], &facts);
+        }
+
+        // 5. Truncation at the horizon.
+        let fresh = !truncate;
+        if truncate {
+            for a in &mut self.ac {
+                if matches!(a.status, Status::Active | Status::Pending) {
+                    a.status = Status::Done(Outcome::Truncated);
+                    a.end_s = self.t;
+                }
+            }
+        }
+        self.observe(fresh);
+    }
+
+    /// Lists the active aircraft and their pairwise squared distances.
+    fn refresh_distances(&mut self) {
+        let n = self.ac.len();
+        self.alive.clear();
+        self.alive
+            .extend((0..n).filter(|&i| self.ac[i].status == Status::Active));
+        for (ai, &i) in self.alive.iter().enumerate() {
+            for &j in &self.alive[ai + 1..] {
+                let d2 = (self.ac[i].pos - self.ac[j].pos).norm2();
+                self.d2[i * n + j] = d2;
+                self.d2[j * n + i] = d2;
+            }
+        }
+    }
+
+    /// Recomputes every active aircraft's observation, front list and follower.
+    /// `distances_fresh`: [`Env::refresh_distances`] already ran for the current states.
+    fn observe(&mut self, distances_fresh: bool) {
+        if !distances_fresh {
+            self.refresh_distances();
+        }
+        let sc = &*self.sc;
+        let n = self.ac.len();
+        let k = self.k;
+        for list in &mut self.fleet_active {
+            list.clear();
+        }
+        for (i, a) in self.ac.iter().enumerate() {
+            if a.status == Status::Active {
+                self.fleet_active[a.fleet].push(i);
+            }
+        }
+        let clearance = sc.observation.clearance_m;
+        for &o in &self.alive {
+            let a = &self.ac[o];
+            let geom = &sc.routes[a.route].geom;
+            let d_wp = geom.cum[a.leg + 1] - a.s;
+            self.own[o] = self.norm.ownship(d_wp, a.v, geom.heading[a.leg], a.accel);
+            let ko = Kin {
+                id: o,
+                route: a.route,
+                leg: a.leg,
+                s: a.s,
+            };
+            let r2 = self.cfg[a.fleet].sensing_m.powi(2);
+            let base = o * k;
+            let mut count = 0;
+            let mut follower: Option<FrontEntry> = None;
+            for &j in &self.alive {
+                if j == o {
+                    continue;
+                }
+                let d2 = self.d2[o * n + j];
+                if d2 > r2 {
+                    continue;
+                }
+                let b = &self.ac[j];
+                let kj = Kin {
+                    id: j,
+                    route: b.route,
+                    leg: b.leg,
+                    s: b.s,
+                };
+                if let Some(front) = front_of(sc, &ko, &kj, clearance) {
+                    if count < k {
+                        self.front[base + count] = FrontEntry {
+                            id: j,
+                            dist: d2.sqrt(),
+                            front,
+                        };
+                        count += 1;
+                    }
+                } else if let Some(front) = front_of(sc, &kj, &ko, clearance) {
+                    if follower.is_none_or(|f| front.gap < f.front.gap) {
+                        follower = Some(FrontEntry {
+                            id: j,
+                            dist: d2.sqrt(),
+                            front,
+                        });
+                    }
+                }
+            }
+            let list = &mut self.front[base..base + count];
+            // Closest first; ties by id keep the order deterministic.
+            list.sort_unstable_by(|x, y| x.dist.total_cmp(&y.dist).then(x.id.cmp(&y.id)));
+            for (slot, e) in list.iter().enumerate() {
+                let b = &self.ac[e.id];
+                let hdg = sc.routes[b.route].geom.heading[b.leg];
+                self.intr[base + slot] = self.norm.intruder(e.dist, b.v, hdg, b.accel);
+            }
+            // Masked slots are zero, so stale values never leak into a batch.
+            for slot in count..k {
+                self.intr[base + slot] = [0.0; FEATURES];
+            }
+            self.n_front[o] = count;
+            self.follower[o] = follower;
+        }
+        for (i, a) in self.ac.iter().enumerate() {
+            if a.status != Status::Active {
+                self.n_front[i] = 0;
+                self.follower[i] = None;
+            }
+        }
+    }
+
+    /// The scenario.
+    pub fn scenario(&self) -> &Arc<Scenario> {
+        &self.sc
+    }
+
+    /// Configuration of fleet `f`.
+    pub fn config(&self, f: usize) -> &AircraftConfig {
+        &self.cfg[f]
+    }
+
+    /// Every aircraft, indexed by id.
+    pub fn aircraft(&self) -> &[AircraftState] {
+        &self.ac
+    }
+
+    /// Decision steps taken so far.
+    pub fn steps(&self) -> u32 {
+        self.step
+    }
+
+    /// Episode time, seconds.
+    pub fn time_s(&self) -> f64 {
+        self.t
+    }
+
+    /// Whether every aircraft has spawned and been removed.
+    pub fn is_over(&self) -> bool {
+        self.ac.iter().all(|a| matches!(a.status, Status::Done(_)))
+    }
+
+    /// Active aircraft of fleet `f` (those that decide next), in id order.
+    pub fn fleet_active(&self, f: usize) -> &[usize] {
+        &self.fleet_active[f]
+    }
+
+    /// Intruder slots per aircraft (N − 1): observations are padded to this and masked.
+    pub fn max_intruders(&self) -> usize {
+        self.k
+    }
+
+    /// Normalised ownship features of aircraft `i`.
+    pub fn ownship_features(&self, i: usize) -> &[f32; FEATURES] {
+        &self.own[i]
+    }
+
+    /// Normalised intruder features of aircraft `i`, closest first, padded with zeros to
+    /// [`Env::max_intruders`]; the first [`Env::intruder_count`] slots are real.
+    pub fn intruder_features(&self, i: usize) -> &[[f32; FEATURES]] {
+        &self.intr[i * self.k..(i + 1) * self.k]
+    }
+
+    /// How many intruder slots of aircraft `i` are real.
+    pub fn intruder_count(&self, i: usize) -> usize {
+        self.n_front[i]
+    }
+
+    /// Front intruders of aircraft `i`, closest first.
+    pub fn front_intruders(&self, i: usize) -> &[FrontEntry] {
+        &self.front[i * self.k..i * self.k + self.n_front[i]]
+    }
+
+    /// Nearest follower of aircraft `i` within its sensing range (the aircraft behind it with
+    /// the smallest along-path gap).
+    pub fn nearest_follower(&self, i: usize) -> Option<FrontEntry> {
+        self.follower[i]
+    }
+
+    /// Whether aircraft `i` acted in the last step (and so has a reward for it).
+    pub fn acted(&self, i: usize) -> bool {
+        self.acted[i]
+    }
+
+    /// Reward terms of aircraft `i` for the last step (meaningful where [`Env::acted`]).
+    pub fn reward_terms(&self, i: usize) -> &RewardTerms {
+        &self.reward[i]
+    }
+
+    /// Whether aircraft `i`'s flight ended in the last step.
+    pub fn ended_last_step(&self, i: usize) -> bool {
+        self.acted[i] && matches!(self.ac[i].status, Status::Done(_))
+    }
+
+    /// NMACs of the last step.
+    pub fn step_nmacs(&self) -> &[NmacEvent] {
+        &self.events[self.step_events.clone()]
+    }
+
+    /// Every NMAC of the episode so far.
+    pub fn nmacs(&self) -> &[NmacEvent] {
+        &self.events
+    }
+}

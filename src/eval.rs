@@ -1,0 +1,243 @@
+//! `skysep eval`: run fixed-policy episodes on all cores and write the Table I column.
+
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, mpsc};
+use std::time::Instant;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use skysep_actor::metrics::{EpisodeRecord, Summary, pair_names};
+use skysep_actor::policy::RuleParams;
+use skysep_actor::rollout::{Runner, eval_seed};
+use skysep_actor::scenario::AircraftConfig;
+use skysep_actor::{Env, Scenario};
+
+use crate::policy_spec::PolicySpec;
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct EvalPlan {
+    /// The scenario.
+    pub scenario: Arc<Scenario>,
+    /// Policy of each fleet, in scenario order.
+    pub policies: Vec<PolicySpec>,
+    /// Resolved configuration of each fleet.
+    pub configs: Vec<AircraftConfig>,
+    /// Rule-based thresholds.
+    pub rule: RuleParams,
+    /// Number of episodes.
+    pub episodes: u64,
+    /// Base seed; episode i uses `eval_seed(seed, i)`.
+    pub seed: u64,
+    /// Worker threads.
+    pub threads: usize,
+}
+
+/// Runs the plan's episodes on `threads` workers. Records come back in episode order, so
+/// the result does not depend on the thread count.
+pub fn run(plan: &EvalPlan, progress: &Progress) -> Vec<EpisodeRecord> {
+    let next = AtomicU64::new(0);
+    let (tx, rx) = mpsc::channel::<EpisodeRecord>();
+    let mut records: Vec<Option<EpisodeRecord>> = vec![None; plan.episodes as usize];
+    std::thread::scope(|s| {
+        for _ in 0..plan.threads.max(1) {
+            let tx = tx.clone();
+            let next = &next;
+            s.spawn(move || {
+                let mut env = Env::new(Arc::clone(&plan.scenario), plan.configs.clone());
+                let mut policies: Vec<_> =
+                    plan.policies.iter().map(|p| p.build(plan.rule)).collect();
+                let mut runner = Runner::default();
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= plan.episodes {
+                        break;
+                    }
+                    let rec = runner.run(&mut env, &mut policies, i, eval_seed(plan.seed, i));
+                    if tx.send(rec).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        for rec in rx {
+            progress.inc();
+            let i = rec.episode as usize;
+            records[i] = Some(rec);
+        }
+    });
+    progress.finish();
+    records.into_iter().flatten().collect()
+}
+
+/// A progress bar on a terminal, periodic log lines otherwise.
+pub struct Progress {
+    bar: Option<ProgressBar>,
+    total: u64,
+    done: AtomicU64,
+    start: Instant,
+    label: String,
+}
+
+impl Progress {
+    /// Progress over `total` units of work.
+    pub fn new(label: &str, total: u64) -> Self {
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let b = ProgressBar::new(total);
+            b.set_style(
+                ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {per_sec} ETA {eta}")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+            );
+            b.set_message(label.to_string());
+            b
+        });
+        Self {
+            bar,
+            total,
+            done: AtomicU64::new(0),
+            start: Instant::now(),
+            label: label.to_string(),
+        }
+    }
+
+    /// One more unit done.
+    pub fn inc(&self) {
+        let done = self.done.fetch_add(1, Ordering::Relaxed) + 1;
+        if let Some(b) = &self.bar {
+            b.inc(1);
+        } else if self.total >= 10 && done % (self.total / 10) == 0 {
+            let el = self.start.elapsed().as_secs_f64();
+            let eta = el / done as f64 * (self.total - done) as f64;
+            tracing::info!(
+                "{}: {done}/{} ({:.0}%), {el:.1} s elapsed, ETA {eta:.1} s",
+                self.label,
+                self.total,
+                100.0 * done as f64 / self.total as f64
+            );
+        }
+    }
+
+    /// All done.
+    pub fn finish(&self) {
+        if let Some(b) = &self.bar {
+            b.finish_and_clear();
+        }
+    }
+}
+
+/// Writes `episodes.csv`, `episodes.json`, `summary.json`, `summary.csv`, `table.md`.
+pub fn write_outputs(
+    dir: &Path,
+    plan: &EvalPlan,
+    records: &[EpisodeRecord],
+    summary: &Summary,
+) -> anyhow::Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("creating output directory {}", dir.display()))?;
+    let sc = &plan.scenario;
+    let mut written = Vec::new();
+
+    let path = dir.join("episodes.csv");
+    let mut w =
+        csv::Writer::from_path(&path).with_context(|| format!("writing {}", path.display()))?;
+    let mut header: Vec<String> = ["episode", "seed", "steps", "nmac_total"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    header.extend(pair_names(sc).iter().map(|p| format!("nmac_{p}")));
+    header.extend(sc.bottlenecks.iter().map(|b| format!("nmac_{}", b.name)));
+    header.extend(["successes".to_string(), "reward_per_step".to_string()]);
+    for f in &sc.fleets {
+        for col in [
+            "successes",
+            "nmac_losses",
+            "truncated",
+            "reward_sum",
+            "aircraft_steps",
+            "mission_time_mean_min",
+        ] {
+            header.push(format!("{}_{col}", f.name));
+        }
+    }
+    w.write_record(&header)?;
+    for r in records {
+        let mut row = vec![
+            r.episode.to_string(),
+            r.seed.to_string(),
+            r.steps.to_string(),
+            r.nmac_total.to_string(),
+        ];
+        row.extend(r.nmac_pairs.iter().map(u32::to_string));
+        row.extend(r.nmac_bottlenecks.iter().map(u32::to_string));
+        row.push(r.successes().to_string());
+        row.push(format!("{:.6e}", r.reward_per_step()));
+        for f in &r.fleets {
+            row.push(f.successes.to_string());
+            row.push(f.nmac_losses.to_string());
+            row.push(f.truncated.to_string());
+            row.push(format!("{:.6}", f.reward_sum));
+            row.push(f.aircraft_steps.to_string());
+            row.push(if f.successes > 0 {
+                format!("{:.4}", f.mission_time_sum_s / f.successes as f64 / 60.0)
+            } else {
+                String::new()
+            });
+        }
+        w.write_record(&row)?;
+    }
+    w.flush()?;
+    written.push(path);
+
+    let path = dir.join("episodes.json");
+    std::fs::write(&path, serde_json::to_vec_pretty(records)?)?;
+    written.push(path);
+
+    let meta = serde_json::json!({
+        "scenario": sc.name,
+        "policies": sc.fleets.iter().zip(&plan.policies).map(|(f, p)| (f.name.clone(), p.to_string())).collect::<std::collections::BTreeMap<_, _>>(),
+        "episodes": plan.episodes,
+        "seed": plan.seed,
+        "rule_params": plan.rule,
+        "skysep_version": env!("CARGO_PKG_VERSION"),
+        "summary": summary,
+    });
+    let path = dir.join("summary.json");
+    std::fs::write(&path, serde_json::to_vec_pretty(&meta)?)?;
+    written.push(path);
+
+    let rows = summary.table_rows();
+    let path = dir.join("summary.csv");
+    let mut w = csv::Writer::from_path(&path)?;
+    w.write_record(["metric", "value"])?;
+    for (k, v) in &rows {
+        w.write_record([k, v])?;
+    }
+    w.flush()?;
+    written.push(path);
+
+    let path = dir.join("table.md");
+    let mut f = std::fs::File::create(&path)?;
+    f.write_all(markdown_table(plan, &rows).as_bytes())?;
+    written.push(path);
+    Ok(written)
+}
+
+/// The summary as a two-column Markdown table headed by the policy combination.
+pub fn markdown_table(plan: &EvalPlan, rows: &[(String, String)]) -> String {
+    let combo: Vec<String> = plan
+        .scenario
+        .fleets
+        .iter()
+        .zip(&plan.policies)
+        .map(|(f, p)| format!("{}: {p}", f.name))
+        .collect();
+    let mut s = format!("| metric | {} |\n|---|---:|\n", combo.join(" + "));
+    for (k, v) in rows {
+        s.push_str(&format!("| {k} | {v} |\n"));
+    }
+    s
+}
