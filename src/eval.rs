@@ -241,3 +241,34 @@ pub fn markdown_table(plan: &EvalPlan, rows: &[(String, String)]) -> String {
     }
     s
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy_spec::PolicySpec;
+
+    fn plan(threads: usize, spec_a: &str, spec_b: &str) -> EvalPlan {
+        let sc = Arc::new(Scenario::frisco());
+        let policies: Vec<PolicySpec> = vec![spec_a.parse().unwrap(), spec_b.parse().unwrap()];
+        let configs = policies.iter().map(|p| p.resolve_config(&sc, "t").unwrap()).collect();
+        EvalPlan { scenario: sc, policies, configs, rule: RuleParams::default(), episodes: 24, seed: 5, threads }
+    }
+
+    #[test]
+    fn same_seed_same_metrics_whatever_the_thread_count() {
+        for (a, b) in [("random:X", "random:Y"), ("rule-based:X", "rule-based:Y")] {
+            let quiet = Progress { bar: None, total: 0, done: AtomicU64::new(0), start: Instant::now(), label: String::new() };
+            let one = run(&plan(1, a, b), &quiet);
+            let three = run(&plan(3, a, b), &quiet);
+            assert_eq!(one.len(), 24);
+            assert_eq!(one, three, "{a} + {b}");
+            assert!(one.iter().enumerate().all(|(i, r)| r.episode == i as u64));
+            let s1 = Summary::of(&Scenario::frisco(), &one);
+            assert_eq!(s1, Summary::of(&Scenario::frisco(), &three));
+            // Different seeds do give different episodes.
+            let mut other = plan(2, a, b);
+            other.seed = 6;
+            assert_ne!(run(&other, &quiet), one);
+        }
+    }
+}

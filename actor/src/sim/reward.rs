@@ -84,10 +84,12 @@ pub fn terms(
     cfg: &AircraftConfig,
     f: &StepFacts,
 ) -> RewardTerms {
+    // −1 exactly when the continuous check found an NMAC; otherwise the ramp, clamped at
+    // d_NMAC so float noise at exactly 100 m cannot turn into a phantom collision.
     let los = if f.nmac {
         -1.0
     } else {
-        los_term(p, sep, f.closest_m)
+        los_term(p, sep, f.closest_m.max(sep.nmac_m))
     };
     let mut speed = 0.0;
     if f.speed_mps < cfg.speed_min_mps + p.speed_low_margin_mps {
@@ -167,7 +169,9 @@ mod tests {
         assert_eq!(close(500.0), 0.0);
         assert!((close(300.0) - 0.1 * (-1.0 + 0.5)).abs() < 1e-12);
         assert!((close(100.0) + 0.1).abs() < 1e-12);
-        assert_eq!(close(99.0), -1.0);
+        assert!((close(99.0) + 0.1).abs() < 1e-12, "no NMAC flagged: clamped ramp");
+        let sc = Scenario::frisco();
+        assert_eq!(los_term(&sc.reward, &sc.separation, 99.0), -1.0);
         assert_eq!(
             eval(StepFacts {
                 nmac: true,
