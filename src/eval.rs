@@ -250,14 +250,31 @@ mod tests {
     fn plan(threads: usize, spec_a: &str, spec_b: &str) -> EvalPlan {
         let sc = Arc::new(Scenario::frisco());
         let policies: Vec<PolicySpec> = vec![spec_a.parse().unwrap(), spec_b.parse().unwrap()];
-        let configs = policies.iter().map(|p| p.resolve_config(&sc, "t").unwrap()).collect();
-        EvalPlan { scenario: sc, policies, configs, rule: RuleParams::default(), episodes: 24, seed: 5, threads }
+        let configs = policies
+            .iter()
+            .map(|p| p.resolve_config(&sc, "t").unwrap())
+            .collect();
+        EvalPlan {
+            scenario: sc,
+            policies,
+            configs,
+            rule: RuleParams::default(),
+            episodes: 24,
+            seed: 5,
+            threads,
+        }
     }
 
     #[test]
     fn same_seed_same_metrics_whatever_the_thread_count() {
         for (a, b) in [("random:X", "random:Y"), ("rule-based:X", "rule-based:Y")] {
-            let quiet = Progress { bar: None, total: 0, done: AtomicU64::new(0), start: Instant::now(), label: String::new() };
+            let quiet = Progress {
+                bar: None,
+                total: 0,
+                done: AtomicU64::new(0),
+                start: Instant::now(),
+                label: String::new(),
+            };
             let one = run(&plan(1, a, b), &quiet);
             let three = run(&plan(3, a, b), &quiet);
             assert_eq!(one.len(), 24);

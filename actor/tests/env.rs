@@ -37,7 +37,10 @@ fn wp9_crossing_between_samples_is_an_nmac() {
     let r = &e.scenario().routes;
     let d0 = (r[0].geom.pos(s_in - v) - r[2].geom.pos(s_in - 2.0 * v)).norm();
     let d3 = (r[0].geom.pos(s_in + 2.0 * v) - r[2].geom.pos(s_in + v)).norm();
-    assert!(d0 > 100.0 && d3 > 100.0, "samples {d0:.2} and {d3:.2} m must both miss");
+    assert!(
+        d0 > 100.0 && d3 > 100.0,
+        "samples {d0:.2} and {d3:.2} m must both miss"
+    );
     hold(&mut e);
     let ev = e.step_nmacs();
     assert_eq!(ev.len(), 1, "the true closest approach is 31.7 m");
@@ -71,7 +74,10 @@ fn nmac_is_strictly_below_100_m() {
         hold(&mut e);
         assert!(e.step_nmacs().is_empty());
     }
-    assert!((e.reward_terms(0).los + 0.1).abs() < 1e-9, "at 100 m the ramp is −α");
+    assert!(
+        (e.reward_terms(0).los + 0.1).abs() < 1e-9,
+        "at 100 m the ramp is −α"
+    );
     let mut e = env("X", "Y");
     e.stage(&[(0, 1000.0, 20.0), (1, 1099.9, 20.0)]);
     hold(&mut e);
@@ -87,20 +93,32 @@ fn spawn_rule() {
     for seed in 0..40 {
         e.reset(seed);
         for r in 0..4 {
-            let times: Vec<f64> = e.aircraft().iter().filter(|a| a.route == r).map(|a| a.spawn_s).collect();
+            let times: Vec<f64> = e
+                .aircraft()
+                .iter()
+                .filter(|a| a.route == r)
+                .map(|a| a.spawn_s)
+                .collect();
             assert_eq!(times.len(), 5);
             for w in times.windows(2) {
                 assert!(w[1] > w[0], "distinct slots, in id order: {times:?}");
             }
             for t in &times {
                 let k = (t - 35.0) / 5.0;
-                assert!(k.fract() == 0.0 && (0.0..=10.0).contains(&k), "spawn {t} is not 35 + 5k");
+                assert!(
+                    k.fract() == 0.0 && (0.0..=10.0).contains(&k),
+                    "spawn {t} is not 35 + 5k"
+                );
             }
             draws.insert(format!("{times:?}"));
         }
         assert!(e.aircraft().iter().all(|a| a.status == Status::Pending));
     }
-    assert!(draws.len() > 100, "seeds must vary the draw ({} distinct)", draws.len());
+    assert!(
+        draws.len() > 100,
+        "seeds must vary the draw ({} distinct)",
+        draws.len()
+    );
     // Same seed, same draw.
     e.reset(7);
     let a: Vec<f64> = e.aircraft().iter().map(|a| a.spawn_s).collect();
@@ -113,7 +131,11 @@ fn spawn_rule() {
 fn aircraft_appear_at_their_spawn_time_at_initial_speed() {
     let mut e = env("X", "Y");
     e.reset(3);
-    let first = e.aircraft().iter().map(|a| a.spawn_s).fold(f64::INFINITY, f64::min);
+    let first = e
+        .aircraft()
+        .iter()
+        .map(|a| a.spawn_s)
+        .fold(f64::INFINITY, f64::min);
     while e.time_s() < first {
         assert!(e.aircraft().iter().all(|a| a.status == Status::Pending));
         hold(&mut e);
@@ -121,7 +143,10 @@ fn aircraft_appear_at_their_spawn_time_at_initial_speed() {
     for a in e.aircraft() {
         if a.spawn_s <= e.time_s() {
             assert_eq!(a.status, Status::Active);
-            assert!((a.s - 20.0 * (e.time_s() - a.spawn_s)).abs() < 1e-9, "flies from s = 0 at 20 m/s");
+            assert!(
+                (a.s - 20.0 * (e.time_s() - a.spawn_s)).abs() < 1e-9,
+                "flies from s = 0 at 20 m/s"
+            );
         } else {
             assert_eq!(a.status, Status::Pending);
         }
@@ -157,8 +182,14 @@ fn arrival_gives_the_mission_bonus_and_mission_time() {
     hold(&mut e);
     let a = e.aircraft()[0];
     assert_eq!(a.status, Status::Done(Outcome::Success));
-    assert!((a.end_s - 0.5).abs() < 1e-9, "arrives 10 m / 20 m/s into the step");
-    assert!((a.s - (len - 50.0)).abs() < 1e-9, "cannot overshoot the arrival point");
+    assert!(
+        (a.end_s - 0.5).abs() < 1e-9,
+        "arrives 10 m / 20 m/s into the step"
+    );
+    assert!(
+        (a.s - (len - 50.0)).abs() < 1e-9,
+        "cannot overshoot the arrival point"
+    );
     let r = e.reward_terms(0);
     assert_eq!(r.mission, 0.1);
     assert!((r.total() - (0.1 - 1e-4)).abs() < 1e-12);
@@ -217,7 +248,12 @@ fn intruders_are_sorted_closest_first() {
     let m1 = e.scenario().routes[0].geom.cum[1];
     // Ownship 0 on route I, 600 m before M1; route II aircraft 500 and 200 m before M1, and
     // one on route I 300 m ahead.
-    e.stage(&[(0, m1 - 600.0, 20.0), (10, m1 - 500.0, 20.0), (11, m1 - 200.0, 20.0), (1, m1 - 300.0, 20.0)]);
+    e.stage(&[
+        (0, m1 - 600.0, 20.0),
+        (10, m1 - 500.0, 20.0),
+        (11, m1 - 200.0, 20.0),
+        (1, m1 - 300.0, 20.0),
+    ]);
     let ids: Vec<usize> = e.front_intruders(0).iter().map(|f| f.id).collect();
     assert_eq!(ids.len(), 3);
     let d: Vec<f64> = e.front_intruders(0).iter().map(|f| f.dist).collect();

@@ -17,7 +17,12 @@ fn env(cfg_a: &str, cfg_b: &str) -> Env {
 }
 
 fn configs() -> impl Strategy<Value = (&'static str, &'static str)> {
-    prop_oneof![Just(("X", "Y")), Just(("X", "X")), Just(("Y", "Y")), Just(("Y", "X"))]
+    prop_oneof![
+        Just(("X", "Y")),
+        Just(("X", "X")),
+        Just(("Y", "Y")),
+        Just(("Y", "X"))
+    ]
 }
 
 proptest! {

@@ -169,7 +169,10 @@ mod tests {
         assert_eq!(close(500.0), 0.0);
         assert!((close(300.0) - 0.1 * (-1.0 + 0.5)).abs() < 1e-12);
         assert!((close(100.0) + 0.1).abs() < 1e-12);
-        assert!((close(99.0) + 0.1).abs() < 1e-12, "no NMAC flagged: clamped ramp");
+        assert!(
+            (close(99.0) + 0.1).abs() < 1e-12,
+            "no NMAC flagged: clamped ramp"
+        );
         let sc = Scenario::frisco();
         assert_eq!(los_term(&sc.reward, &sc.separation, 99.0), -1.0);
         assert_eq!(
