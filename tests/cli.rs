@@ -14,7 +14,7 @@ fn skysep(args: &[&str]) -> Output {
 fn tmpdir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("skysep-cli-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
+    std::fs::create_dir_all(&d).expect("create temp dir");
     d
 }
 
