@@ -1,5 +1,7 @@
 //! The `skysep` binary as a user runs it: outputs, and clear errors on bad input.
 
+#![allow(clippy::unwrap_used)]
+
 use std::path::PathBuf;
 use std::process::{Command, Output};
 

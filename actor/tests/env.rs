@@ -3,6 +3,8 @@
 //! Aircraft ids in Frisco: fleet A flies route I (ids 0–4) and III (5–9); fleet B route II
 //! (10–14) and IV (15–19).
 
+#![allow(clippy::unwrap_used)]
+
 use std::sync::Arc;
 
 use skysep_actor::sim::{Outcome, Status};

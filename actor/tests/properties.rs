@@ -1,5 +1,7 @@
 //! Simulator invariants over random seeds, configurations and action sequences.
 
+#![allow(clippy::unwrap_used)]
+
 use std::sync::Arc;
 
 use proptest::prelude::*;
