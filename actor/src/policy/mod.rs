@@ -1,10 +1,12 @@
 //! Fleet policies: one decision for every active aircraft of a fleet at once.
 
+pub mod ppoa2c;
 pub mod random;
 pub mod rule;
 
 use crate::sim::{Action, Env};
 
+pub use ppoa2c::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights};
 pub use random::RandomPolicy;
 pub use rule::{RuleParams, RulePolicy};
 
