@@ -44,6 +44,8 @@ pub struct EpisodeRecord {
     pub nmac_bottlenecks: Vec<u32>,
     /// All NMACs (events; each removes two aircraft).
     pub nmac_total: u32,
+    /// Each NMAC: time, pair, fleets, closest approach, bottleneck and where it happened.
+    pub nmac_events: Vec<crate::sim::NmacEvent>,
 }
 
 /// Names of the unordered fleet pairs, e.g. `AA`, `AB`, `BB`.
@@ -111,6 +113,7 @@ impl EpisodeRecord {
             nmac_pairs,
             nmac_bottlenecks,
             nmac_total: env.nmacs().len() as u32,
+            nmac_events: env.nmacs().to_vec(),
         }
     }
 

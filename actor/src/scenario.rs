@@ -170,6 +170,9 @@ pub struct ObservationFile {
     pub speed_scale_mps: Option<f64>,
     /// Scale of accelerations (default: largest a_f).
     pub accel_scale_mps2: Option<f64>,
+    /// Also observe the nearest follower, as one more intruder slot whose distance feature
+    /// is negative (behind). Default false (SPEC: front intruders only).
+    pub include_follower: Option<bool>,
 }
 
 /// Resolved observation settings.
@@ -187,6 +190,8 @@ pub struct ObservationParams {
     pub accel_scale_mps2: f64,
     /// Headings (degrees, in (-180, 180]) are divided by 180.
     pub heading_scale_deg: f64,
+    /// See [`ObservationFile::include_follower`].
+    pub include_follower: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -660,6 +665,7 @@ impl Scenario {
                 cfgs().map(|c| c.accel_mps2).fold(0.0, f64::max),
             )?,
             heading_scale_deg: 180.0,
+            include_follower: o.include_follower.unwrap_or(false),
         };
         let r = f.reward;
         for (k, v) in [

@@ -262,3 +262,24 @@ fn intruders_are_sorted_closest_first() {
     assert!(d.windows(2).all(|w| w[0] <= w[1]), "{d:?}");
     assert_eq!(e.intruder_count(0), 3);
 }
+
+#[test]
+fn follower_slot_is_optional_and_negative() {
+    let text = skysep_actor::scenario::FRISCO_TOML.to_string()
+        + "\n[observation]\ninclude_follower = true\n";
+    let sc = Arc::new(Scenario::from_toml_str(&text, "test").unwrap());
+    let cfg = vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];
+    let mut e = Env::new(sc, cfg);
+    e.stage(&[(0, 1000.0, 20.0), (1, 1300.0, 20.0)]);
+    // Aircraft 1 sees nobody ahead but its follower 300 m behind, as distance −0.3.
+    assert!(e.front_intruders(1).is_empty());
+    assert_eq!(e.intruder_count(1), 1);
+    assert!((e.intruder_features(1)[0][0] + 0.3).abs() < 1e-6);
+    // Aircraft 0 sees aircraft 1 ahead and no follower.
+    assert_eq!(e.intruder_count(0), 1);
+    assert!((e.intruder_features(0)[0][0] - 0.3).abs() < 1e-6);
+    // Off by default.
+    let mut e = env("X", "Y");
+    e.stage(&[(0, 1000.0, 20.0), (1, 1300.0, 20.0)]);
+    assert_eq!(e.intruder_count(1), 0);
+}

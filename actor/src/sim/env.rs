@@ -69,7 +69,7 @@ pub struct AircraftState {
 }
 
 /// One near mid-air collision.
-#[derive(Debug, Clone, Copy, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct NmacEvent {
     /// Episode time the pair first came closer than d_NMAC.
     pub t_s: f64,
@@ -117,6 +117,7 @@ pub struct Env {
     intr: Vec<[f32; FEATURES]>,
     front: Vec<FrontEntry>,
     n_front: Vec<usize>,
+    n_intr: Vec<usize>,
     follower: Vec<Option<FrontEntry>>,
     fleet_active: Vec<Vec<usize>>,
     // scratch
@@ -198,6 +199,7 @@ impl Env {
                 n * k
             ],
             n_front: vec![0; n],
+            n_intr: vec![0; n],
             follower: vec![None; n],
             fleet_active: vec![Vec::new(); nf],
             motion: vec![StepMotion::default(); n],
@@ -539,16 +541,26 @@ impl Env {
                 let hdg = sc.routes[b.route].geom.heading[b.leg];
                 self.intr[base + slot] = self.norm.intruder(e.dist, b.v, hdg, b.accel);
             }
+            let mut slots = count;
+            if let (true, Some(f), true) = (sc.observation.include_follower, follower, count < k) {
+                let b = &self.ac[f.id];
+                let hdg = sc.routes[b.route].geom.heading[b.leg];
+                // Negative distance: behind the ownship.
+                self.intr[base + slots] = self.norm.intruder(-f.dist, b.v, hdg, b.accel);
+                slots += 1;
+            }
             // Masked slots are zero, so stale values never leak into a batch.
-            for slot in count..k {
+            for slot in slots..k {
                 self.intr[base + slot] = [0.0; FEATURES];
             }
             self.n_front[o] = count;
+            self.n_intr[o] = slots;
             self.follower[o] = follower;
         }
         for (i, a) in self.ac.iter().enumerate() {
             if a.status != Status::Active {
                 self.n_front[i] = 0;
+                self.n_intr[i] = 0;
                 self.follower[i] = None;
             }
         }
@@ -605,9 +617,10 @@ impl Env {
         &self.intr[i * self.k..(i + 1) * self.k]
     }
 
-    /// How many intruder slots of aircraft `i` are real.
+    /// How many intruder slots of aircraft `i` are real (front intruders, then the nearest
+    /// follower when the scenario's `observation.include_follower` is on).
     pub fn intruder_count(&self, i: usize) -> usize {
-        self.n_front[i]
+        self.n_intr[i]
     }
 
     /// Front intruders of aircraft `i`, closest first.
