@@ -72,3 +72,150 @@ pub fn sim(sc: Arc<Scenario>, configs: Vec<AircraftConfig>, episodes: u64, seed:
     }
     r
 }
+
+/// Rule-based rollouts until `samples` real observations are collected (what a learner
+/// sees), with uniform-policy log-probabilities and small rewards.
+fn real_flights(samples: usize) -> Vec<Vec<skysep_learner::Step>> {
+    use skysep_actor::policy::RulePolicy;
+    let sc = Arc::new(Scenario::frisco());
+    let configs = vec![
+        sc.config("X").unwrap_or(sc.configs["X"]),
+        sc.config("Y").unwrap_or(sc.configs["Y"]),
+    ];
+    let mut env = Env::new(sc, configs);
+    let mut rule = RulePolicy::default();
+    let n = env.aircraft().len();
+    let mut actions = vec![Action::Hold; n];
+    let mut flights: Vec<Vec<skysep_learner::Step>> = Vec::new();
+    let mut total = 0;
+    let mut ep = 0;
+    while total < samples {
+        env.reset(eval_seed(99, ep));
+        ep += 1;
+        let mut cur: Vec<Vec<skysep_learner::Step>> = vec![Vec::new(); n];
+        while !env.is_over() && total < samples {
+            for f in 0..2 {
+                let ids = env.fleet_active(f).to_vec();
+                let mut out = vec![Action::Hold; ids.len()];
+                rule.act(&env, &ids, &mut out);
+                for (&i, &a) in ids.iter().zip(&out) {
+                    actions[i] = a;
+                    cur[i].push(skysep_learner::Step {
+                        own: *env.ownship_features(i),
+                        intr: env.intruder_features(i)[..env.intruder_count(i)].to_vec(),
+                        action: a.index() as u8,
+                        logp: -(3f32.ln()),
+                        value: 0.0,
+                        reward: -1e-3,
+                    });
+                    total += 1;
+                }
+            }
+            env.step(&actions);
+        }
+        flights.extend(cur.into_iter().filter(|c| !c.is_empty()));
+    }
+    flights
+}
+
+/// `skysep bench learner`: ms per PPO update on CPU with 1 and 2 threads, and on CUDA.
+pub fn learner(
+    updates: usize,
+    samples: usize,
+    device: skysep_learner::device::DeviceChoice,
+) -> anyhow::Result<()> {
+    use skysep_actor::policy::ppoa2c::NetSpec;
+    use skysep_learner::{Batch, PpoConfig, Trainer};
+    let cfg = PpoConfig::default();
+    let batch = Batch::from_trajectories(&real_flights(samples), &cfg);
+    println!(
+        "PPO update: {} samples (real rule-based observations, up to {} intruders), {} epochs of {}-sample minibatches",
+        batch.n, batch.k, cfg.epochs, cfg.minibatch
+    );
+    let mut settings: Vec<(String, tch::Device, i32)> = Vec::new();
+    if device != skysep_learner::device::DeviceChoice::Cuda {
+        settings.push(("cpu, 1 thread".into(), tch::Device::Cpu, 1));
+        settings.push(("cpu, 2 threads".into(), tch::Device::Cpu, 2));
+    }
+    if device != skysep_learner::device::DeviceChoice::Cpu && tch::Cuda::is_available() {
+        settings.push(("cuda:0".into(), tch::Device::Cuda(0), 1));
+    } else if device == skysep_learner::device::DeviceChoice::Cuda {
+        anyhow::bail!("--device cuda: no CUDA device is available to libtorch");
+    }
+    for (label, dev, threads) in settings {
+        tch::set_num_threads(threads);
+        let mut t = Trainer::new(NetSpec::default(), cfg, 1, dev);
+        t.update(&batch); // warm-up: allocator, kernels, caches
+        let mut ms: Vec<f64> = (0..updates.max(1)).map(|_| t.update(&batch).ms).collect();
+        ms.sort_by(f64::total_cmp);
+        let med = ms[ms.len() / 2];
+        println!(
+            "{label}: median {med:.1} ms per update (min {:.1}, max {:.1}, {} updates)",
+            ms[0],
+            ms[ms.len() - 1],
+            ms.len()
+        );
+    }
+    Ok(())
+}
+
+/// `skysep bench policy`: µs per pure-Rust PPOA2C forward of one fleet-size batch of real
+/// observations (a mid-episode state with all 20 aircraft flying).
+pub fn policy(iters: usize) -> anyhow::Result<()> {
+    use skysep_actor::policy::RulePolicy;
+    use skysep_actor::policy::ppoa2c::{
+        NetSpec, Ppoa2cWeights, Workspace, random_weights, to_safetensors,
+    };
+    let sc = Arc::new(Scenario::frisco());
+    let configs = vec![sc.configs["X"], sc.configs["Y"]];
+    let mut env = Env::new(Arc::clone(&sc), configs);
+    let mut rule = RulePolicy::default();
+    let n = env.aircraft().len();
+    let mut actions = vec![Action::Hold; n];
+    env.reset(eval_seed(0, 0));
+    type Snapshot = (Vec<[f32; 4]>, Vec<Vec<[f32; 4]>>);
+    let mut best: Option<Snapshot> = None;
+    while !env.is_over() {
+        let active: Vec<usize> = (0..2).flat_map(|f| env.fleet_active(f).to_vec()).collect();
+        if best.as_ref().is_none_or(|b| active.len() > b.0.len()) {
+            let own = active.iter().map(|&i| *env.ownship_features(i)).collect();
+            let intr = active
+                .iter()
+                .map(|&i| env.intruder_features(i)[..env.intruder_count(i)].to_vec())
+                .collect();
+            best = Some((own, intr));
+        }
+        for f in 0..2 {
+            let ids = env.fleet_active(f).to_vec();
+            let mut out = vec![Action::Hold; ids.len()];
+            rule.act(&env, &ids, &mut out);
+            for (&i, &a) in ids.iter().zip(&out) {
+                actions[i] = a;
+            }
+        }
+        env.step(&actions);
+    }
+    let (own, intr) = best.unwrap_or_default();
+    let lists: Vec<&[[f32; 4]]> = intr.iter().map(Vec::as_slice).collect();
+    let w = Ppoa2cWeights::from_safetensors(&to_safetensors(
+        &random_weights(NetSpec::default(), 1),
+        0,
+    )?)?;
+    let mut ws = Workspace::default();
+    let (mut l, mut v) = (Vec::new(), Vec::new());
+    for _ in 0..100 {
+        w.forward(&own, &lists, &mut ws, &mut l, &mut v);
+    }
+    let t = Instant::now();
+    for _ in 0..iters.max(1) {
+        w.forward(std::hint::black_box(&own), &lists, &mut ws, &mut l, &mut v);
+    }
+    let us = t.elapsed().as_secs_f64() * 1e6 / iters.max(1) as f64;
+    let real: usize = intr.iter().map(Vec::len).sum();
+    println!(
+        "PPOA2C forward (pure Rust, 1 thread): {} aircraft, {real} real intruders in all",
+        own.len()
+    );
+    println!("policy: {us:.2} µs per forward of {} aircraft", own.len());
+    Ok(())
+}

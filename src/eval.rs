@@ -9,7 +9,7 @@ use std::time::Instant;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use skysep_actor::metrics::{EpisodeRecord, Summary, pair_names};
-use skysep_actor::policy::RuleParams;
+use skysep_actor::policy::{ActionMode, Ppoa2cWeights, RuleParams};
 use skysep_actor::rollout::{Runner, eval_seed};
 use skysep_actor::scenario::AircraftConfig;
 use skysep_actor::{Env, Scenario};
@@ -27,6 +27,10 @@ pub struct EvalPlan {
     pub configs: Vec<AircraftConfig>,
     /// Rule-based thresholds.
     pub rule: RuleParams,
+    /// Loaded weights of each ppoa2c fleet (None for fixed policies).
+    pub weights: Vec<Option<Arc<Ppoa2cWeights>>>,
+    /// How ppoa2c policies pick actions.
+    pub mode: ActionMode,
     /// Number of episodes.
     pub episodes: u64,
     /// Base seed; episode i uses `eval_seed(seed, i)`.
@@ -35,7 +39,17 @@ pub struct EvalPlan {
     pub threads: usize,
 }
 
-/// Runs the plan's episodes on `threads` workers. Records come back in episode order, so
+impl EvalPlan {
+    /// Whether every fleet's policy can be built.
+    pub fn check(&self) -> anyhow::Result<()> {
+        for (p, w) in self.policies.iter().zip(&self.weights) {
+            p.build(self.rule, w.as_ref(), self.mode)?;
+        }
+        Ok(())
+    }
+}
+
+/// Runs the plan's episodes on `threads` workers (policies must build: see [`EvalPlan::check`]). Records come back in episode order, so
 /// the result does not depend on the thread count.
 pub fn run(plan: &EvalPlan, progress: &Progress) -> Vec<EpisodeRecord> {
     let next = AtomicU64::new(0);
@@ -47,8 +61,15 @@ pub fn run(plan: &EvalPlan, progress: &Progress) -> Vec<EpisodeRecord> {
             let next = &next;
             s.spawn(move || {
                 let mut env = Env::new(Arc::clone(&plan.scenario), plan.configs.clone());
-                let mut policies: Vec<_> =
-                    plan.policies.iter().map(|p| p.build(plan.rule)).collect();
+                let Ok(mut policies) = plan
+                    .policies
+                    .iter()
+                    .zip(&plan.weights)
+                    .map(|(p, w)| p.build(plan.rule, w.as_ref(), plan.mode))
+                    .collect::<anyhow::Result<Vec<_>>>()
+                else {
+                    return; // validated by EvalPlan::check
+                };
                 let mut runner = Runner::default();
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
@@ -199,6 +220,7 @@ pub fn write_outputs(
     let meta = serde_json::json!({
         "scenario": sc.name,
         "policies": sc.fleets.iter().zip(&plan.policies).map(|(f, p)| (f.name.clone(), p.to_string())).collect::<std::collections::BTreeMap<_, _>>(),
+        "ppoa2c_actions": format!("{:?}", plan.mode).to_lowercase(),
         "episodes": plan.episodes,
         "seed": plan.seed,
         "rule_params": plan.rule,
@@ -259,6 +281,8 @@ mod tests {
             policies,
             configs,
             rule: RuleParams::default(),
+            weights: vec![None, None],
+            mode: ActionMode::Greedy,
             episodes: 24,
             seed: 5,
             threads,

@@ -4,7 +4,9 @@
 
 mod bench;
 mod eval;
+mod plot;
 mod policy_spec;
+mod train;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -13,7 +15,10 @@ use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use skysep_actor::Scenario;
 use skysep_actor::metrics::Summary;
-use skysep_actor::policy::RuleParams;
+use skysep_actor::policy::ppoa2c::NetSpec;
+use skysep_actor::policy::{ActionMode, RuleParams};
+use skysep_learner::PpoConfig;
+use skysep_learner::device::DeviceChoice;
 
 use crate::policy_spec::PolicySpec;
 
@@ -41,6 +46,8 @@ enum LogFormat {
 enum Command {
     /// Run evaluation episodes and print the paper's Table I column for one combination.
     Eval(EvalArgs),
+    /// Train learnable fleets (ppoa2c) against each other or fixed policies, then evaluate.
+    Train(TrainArgs),
     /// Measure speed.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -50,6 +57,30 @@ enum Command {
 enum BenchCommand {
     /// Simulator ns per decision step (observation, mask and reward included; policy excluded).
     Sim(BenchSimArgs),
+    /// Learner ms per PPO update (2,400 samples × 8 epochs) on 1 and 2 CPU threads (and CUDA).
+    Learner(BenchLearnerArgs),
+    /// Actor µs per pure-Rust PPOA2C forward of 20 aircraft.
+    Policy(BenchPolicyArgs),
+}
+
+#[derive(Args, Debug)]
+struct BenchLearnerArgs {
+    /// Updates to time per setting (after one warm-up).
+    #[arg(long, default_value_t = 10)]
+    updates: usize,
+    /// Samples per update.
+    #[arg(long, default_value_t = 2400)]
+    samples: usize,
+    /// Device(s) to time: cpu, cuda or auto (auto adds CUDA when there is one).
+    #[arg(long, default_value = "auto")]
+    device: DeviceChoice,
+}
+
+#[derive(Args, Debug)]
+struct BenchPolicyArgs {
+    /// Forward passes to time.
+    #[arg(long, default_value_t = 20000)]
+    iters: usize,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -70,7 +101,7 @@ impl ScenarioArgs {
 
 #[derive(Args, Debug, Clone)]
 struct FleetArgs {
-    /// Policy of fleet A as KIND:CONFIG (random, rule-based; config X or Y).
+    /// Policy of fleet A as KIND:CONFIG (random, rule-based, ppoa2c[@CHECKPOINT]; config X or Y).
     #[arg(long = "a", value_name = "SPEC")]
     a: Option<PolicySpec>,
     /// Policy of fleet B as KIND:CONFIG.
@@ -89,8 +120,12 @@ fn parse_fleet_spec(s: &str) -> Result<(String, PolicySpec), String> {
 }
 
 impl FleetArgs {
-    /// One spec per scenario fleet: given ones, else rule-based on the fleet's own config.
-    fn resolve(&self, sc: &Scenario) -> anyhow::Result<Vec<PolicySpec>> {
+    /// One spec per scenario fleet: given ones, else `default` on the fleet's own config.
+    fn resolve(
+        &self,
+        sc: &Scenario,
+        default: policy_spec::PolicyKind,
+    ) -> anyhow::Result<Vec<PolicySpec>> {
         let mut given: Vec<(String, PolicySpec, String)> = Vec::new();
         if let Some(a) = &self.a {
             given.push(("A".into(), a.clone(), "--a".into()));
@@ -122,8 +157,9 @@ impl FleetArgs {
                     .find(|g| g.0 == f.name)
                     .map(|g| g.1.clone())
                     .unwrap_or(PolicySpec {
-                        kind: policy_spec::PolicyKind::RuleBased,
+                        kind: default,
                         config: f.config.clone(),
+                        checkpoint: None,
                     })
             })
             .collect())
@@ -151,6 +187,95 @@ struct EvalArgs {
     /// Output directory (default: runs/eval/<policies>-s<seed>).
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
+    /// How ppoa2c policies pick actions when evaluated.
+    #[arg(long, value_enum, default_value_t = ActionArg::Greedy)]
+    ppo_actions: ActionArg,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum ActionArg {
+    /// The most likely action.
+    Greedy,
+    /// Sampled from the policy.
+    Sample,
+}
+
+impl From<ActionArg> for ActionMode {
+    fn from(a: ActionArg) -> Self {
+        match a {
+            ActionArg::Greedy => ActionMode::Greedy,
+            ActionArg::Sample => ActionMode::Sample,
+        }
+    }
+}
+
+#[derive(Args, Debug, Clone)]
+struct TrainArgs {
+    #[command(flatten)]
+    scenario: ScenarioArgs,
+    #[command(flatten)]
+    fleets: FleetArgs,
+    /// Training episodes.
+    #[arg(long, default_value_t = 2500)]
+    episodes: u64,
+    /// Base seed (training and evaluation episodes use disjoint seeds derived from it).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Held-out evaluation episodes after training (0 skips).
+    #[arg(long, default_value_t = 300)]
+    eval_episodes: u64,
+    /// Learner device.
+    #[arg(long, default_value = "auto")]
+    device: DeviceChoice,
+    /// PPO hyperparameters as a TOML file (fields of PpoConfig; see docs/learning.md).
+    #[arg(long, value_name = "FILE")]
+    ppo: Option<PathBuf>,
+    /// Embedding width of fresh networks.
+    #[arg(long, default_value_t = 64)]
+    embed: usize,
+    /// Hidden width of fresh networks.
+    #[arg(long, default_value_t = 128)]
+    hidden: usize,
+    /// Checkpoint every this many episodes.
+    #[arg(long, default_value_t = 250)]
+    checkpoint_every: u64,
+    /// Rule-based thresholds for fixed rule-based fleets (TOML).
+    #[arg(long, value_name = "FILE")]
+    rule_params: Option<PathBuf>,
+    /// Run directory (default: runs/train/<policies>-s<seed>).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+}
+
+impl Default for TrainArgs {
+    fn default() -> Self {
+        Self {
+            scenario: ScenarioArgs { scenario: None },
+            fleets: FleetArgs {
+                a: Some(PolicySpec {
+                    kind: policy_spec::PolicyKind::Ppoa2c,
+                    config: "X".into(),
+                    checkpoint: None,
+                }),
+                b: Some(PolicySpec {
+                    kind: policy_spec::PolicyKind::Ppoa2c,
+                    config: "Y".into(),
+                    checkpoint: None,
+                }),
+                fleet: Vec::new(),
+            },
+            episodes: 2500,
+            seed: 0,
+            eval_episodes: 300,
+            device: DeviceChoice::Auto,
+            ppo: None,
+            embed: 64,
+            hidden: 128,
+            checkpoint_every: 250,
+            rule_params: None,
+            out: None,
+        }
+    }
 }
 
 impl Default for EvalArgs {
@@ -167,6 +292,7 @@ impl Default for EvalArgs {
             threads: None,
             rule_params: None,
             out: None,
+            ppo_actions: ActionArg::Greedy,
         }
     }
 }
@@ -198,9 +324,14 @@ fn init_tracing(format: LogFormat) {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     init_tracing(cli.log_format);
-    match cli.command.unwrap_or(Command::Eval(EvalArgs::default())) {
+    match cli.command.unwrap_or(Command::Train(TrainArgs::default())) {
         Command::Eval(args) => run_eval(args),
+        Command::Train(args) => run_train(args),
         Command::Bench(BenchCommand::Sim(args)) => run_bench_sim(args),
+        Command::Bench(BenchCommand::Learner(args)) => {
+            bench::learner(args.updates, args.samples, args.device)
+        }
+        Command::Bench(BenchCommand::Policy(args)) => bench::policy(args.iters),
     }
 }
 
@@ -215,7 +346,9 @@ fn load_rule_params(path: &Option<PathBuf>) -> anyhow::Result<RuleParams> {
 
 fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let sc = args.scenario.load()?;
-    let policies = args.fleets.resolve(&sc)?;
+    let policies = args
+        .fleets
+        .resolve(&sc, policy_spec::PolicyKind::RuleBased)?;
     let configs = policies
         .iter()
         .map(|p| p.resolve_config(&sc, "policy"))
@@ -228,18 +361,25 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         Some(t) => t,
         None => std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
+    let weights = policies
+        .iter()
+        .map(|p| p.load_weights("policy"))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let plan = eval::EvalPlan {
         scenario: Arc::clone(&sc),
         policies: policies.clone(),
         configs,
         rule: load_rule_params(&args.rule_params)?,
+        weights,
+        mode: args.ppo_actions.into(),
         episodes: args.episodes,
         seed: args.seed,
         threads,
     };
+    plan.check()?;
     let combo: Vec<String> = policies
         .iter()
-        .map(|p| p.to_string().replace(':', ""))
+        .map(|p| p.label().replace(':', ""))
         .collect();
     let out = args.out.unwrap_or_else(|| {
         PathBuf::from("runs/eval").join(format!("{}-s{}", combo.join("+"), args.seed))
@@ -297,5 +437,111 @@ fn run_bench_sim(args: BenchSimArgs) -> anyhow::Result<()> {
         sc.timing.dt_s,
         r.episodes_per_s()
     );
+    Ok(())
+}
+
+fn load_ppo(path: &Option<PathBuf>) -> anyhow::Result<PpoConfig> {
+    let Some(p) = path else {
+        return Ok(PpoConfig::default());
+    };
+    let text = std::fs::read_to_string(p)
+        .with_context(|| format!("--ppo: cannot read {}", p.display()))?;
+    toml::from_str(&text).map_err(|e| anyhow::anyhow!("--ppo {}: {e}", p.display()))
+}
+
+fn run_train(args: TrainArgs) -> anyhow::Result<()> {
+    let sc = args.scenario.load()?;
+    let policies = args.fleets.resolve(&sc, policy_spec::PolicyKind::Ppoa2c)?;
+    let configs = policies
+        .iter()
+        .map(|p| p.resolve_config(&sc, "policy"))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    if args.episodes == 0 {
+        bail!("--episodes: must be at least 1");
+    }
+    if args.embed == 0 || args.hidden == 0 {
+        bail!("--embed/--hidden: must be at least 1");
+    }
+    let device = args.device.resolve().map_err(|e| anyhow::anyhow!(e))?;
+    let combo: Vec<String> = policies
+        .iter()
+        .map(|p| p.label().replace(':', ""))
+        .collect();
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from("runs/train").join(format!("{}-s{}", combo.join("+"), args.seed))
+    });
+    let plan = train::TrainPlan {
+        scenario: Arc::clone(&sc),
+        policies: policies.clone(),
+        configs: configs.clone(),
+        rule: load_rule_params(&args.rule_params)?,
+        episodes: args.episodes,
+        seed: args.seed,
+        ppo: load_ppo(&args.ppo)?,
+        net: NetSpec {
+            embed: args.embed,
+            hidden: args.hidden,
+        },
+        device,
+        checkpoint_every: args.checkpoint_every,
+        out: out.clone(),
+    };
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let config = serde_json::json!({
+        "scenario": sc.name,
+        "policies": sc.fleets.iter().zip(&policies).map(|(f, p)| (f.name.clone(), p.to_string())).collect::<std::collections::BTreeMap<_, _>>(),
+        "episodes": args.episodes, "seed": args.seed, "eval_episodes": args.eval_episodes,
+        "device": format!("{device:?}"), "ppo": plan.ppo, "net": plan.net, "rule_params": plan.rule,
+        "skysep_version": env!("CARGO_PKG_VERSION"),
+    });
+    std::fs::write(out.join("config.json"), serde_json::to_vec_pretty(&config)?)?;
+    std::fs::write(out.join("scenario.toml"), sc.to_toml())?;
+    tracing::info!(device = ?device, "{}", skysep_learner::device::describe());
+    tracing::info!(episodes = args.episodes, out = %out.display(), "training {}", policies.iter().map(|p| p.to_string()).collect::<Vec<_>>().join(" + "));
+    let progress = eval::Progress::new("train", args.episodes);
+    let outcome = train::run(&plan, &progress)?;
+    let last = train::trailing_summary(&sc, &outcome.records, 100);
+    println!(
+        "trained {} episodes in {:.1} s; last 100 episodes: NMAC {:.3}, N_s {:.2}",
+        args.episodes, outcome.wall_s, last.nmac_total.mean, last.successes.mean
+    );
+    let png = out.join("learning_curve.png");
+    match plot::learning_curve(&sc, &outcome.records, &png) {
+        Ok(()) => println!("learning curve: {}", png.display()),
+        Err(e) => tracing::warn!("learning curve not drawn: {e}"),
+    }
+    if args.eval_episodes == 0 {
+        return Ok(());
+    }
+    let eval_policies: Vec<PolicySpec> = policies
+        .iter()
+        .zip(&outcome.checkpoints)
+        .map(|(p, c)| PolicySpec {
+            checkpoint: c.clone().or_else(|| p.checkpoint.clone()),
+            ..p.clone()
+        })
+        .collect();
+    let weights = eval_policies
+        .iter()
+        .map(|p| p.load_weights("checkpoint"))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let plan = eval::EvalPlan {
+        scenario: Arc::clone(&sc),
+        policies: eval_policies,
+        configs,
+        rule: plan.rule,
+        weights,
+        mode: ActionMode::Greedy,
+        episodes: args.eval_episodes,
+        seed: args.seed,
+        threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    plan.check()?;
+    let progress = eval::Progress::new("eval", args.eval_episodes);
+    let records = eval::run(&plan, &progress);
+    let summary = Summary::of(&sc, &records);
+    eval::write_outputs(&out.join("eval"), &plan, &records, &summary)?;
+    println!("{}", eval::markdown_table(&plan, &summary.table_rows()));
+    println!("run directory: {}", out.display());
     Ok(())
 }

@@ -1,0 +1,10 @@
+//! Links the umbrella binary against libtorch through the learner (see learner/build_link.rs).
+include!("learner/build_link.rs");
+
+fn main() {
+    if let Ok(lib) = std::env::var("DEP_SKYSEP_LEARNER_LIBTORCH_LIB") {
+        if !lib.is_empty() {
+            link_libtorch(&lib);
+        }
+    }
+}

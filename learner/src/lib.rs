@@ -1,0 +1,16 @@
+//! skysep's learner: one fleet's PPOA2C policy (attention actor–critic) trained with PPO on
+//! libtorch through tch, on CPU or CUDA. It is the only crate that links libtorch; weights
+//! leave it as safetensors bytes with a version, which the actors' pure-Rust inference
+//! (`skysep_actor::policy::ppoa2c`) and PyTorch's `safetensors.torch.load` both read.
+
+pub mod adam;
+pub mod checkpoint;
+pub mod device;
+pub mod net;
+pub mod ppo;
+
+pub use checkpoint::{
+    Checkpoint, CheckpointError, load as load_checkpoint, save as save_checkpoint,
+};
+pub use net::Ppoa2cNet;
+pub use ppo::{Batch, PpoConfig, Step, Trainer, UpdateStats};

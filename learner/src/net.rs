@@ -1,0 +1,150 @@
+//! The PPOA2C network in libtorch, as functional ops over one flat parameter tensor.
+//!
+//! Keeping every parameter in one leaf tensor makes the optimizer a handful of whole-tensor
+//! ops (instead of a dozen small ones per layer) and its state two tensors that checkpoint
+//! exactly. Layers are views into it, in the tensor order and PyTorch layout of
+//! [`NetSpec::tensor_shapes`], so exported weights load into `nn.Linear` modules unchanged.
+
+use skysep_actor::policy::ppoa2c::{NetSpec, WeightsError, random_weights, to_safetensors};
+use tch::{Device, Kind, Tensor};
+
+/// The network: sizes, flat parameters and their layout.
+#[derive(Debug)]
+pub struct Ppoa2cNet {
+    /// Sizes.
+    pub spec: NetSpec,
+    /// All parameters, concatenated in layout order (a leaf that requires grad).
+    pub flat: Tensor,
+    layout: Vec<(String, Vec<i64>, i64, i64)>,
+}
+
+/// Parameter views, in layout order (see [`Ppoa2cNet::params`]).
+#[derive(Debug)]
+pub struct Params(Vec<Tensor>);
+
+/// A batch of observations on the network's device: ownship `[B, 4]`, intruders
+/// `[B, K, 4]`, mask `[B, K]` (1 for real intruders).
+#[derive(Debug)]
+pub struct ObsBatch {
+    /// Ownship features.
+    pub own: Tensor,
+    /// Intruder features (padding may hold anything finite).
+    pub intr: Tensor,
+    /// Real-intruder mask, float.
+    pub mask: Tensor,
+}
+
+impl Ppoa2cNet {
+    /// A freshly initialised network (PyTorch-style uniform init from `seed`).
+    pub fn new(spec: NetSpec, seed: u64, device: Device) -> Self {
+        Self::from_tensors(spec, &random_weights(spec, seed), device)
+    }
+
+    /// A network holding these `(name, shape, data)` tensors (in [`NetSpec::tensor_shapes`]
+    /// order, already validated).
+    pub fn from_tensors(
+        spec: NetSpec,
+        tensors: &[(String, Vec<usize>, Vec<f32>)],
+        device: Device,
+    ) -> Self {
+        let mut flat = Vec::new();
+        let mut layout = Vec::new();
+        for (name, shape, data) in tensors {
+            layout.push((
+                name.clone(),
+                shape.iter().map(|&d| d as i64).collect(),
+                flat.len() as i64,
+                data.len() as i64,
+            ));
+            flat.extend_from_slice(data);
+        }
+        let flat = Tensor::from_slice(&flat)
+            .to_device(device)
+            .set_requires_grad(true);
+        Self { spec, flat, layout }
+    }
+
+    /// Number of parameters.
+    pub fn numel(&self) -> i64 {
+        self.layout.iter().map(|l| l.3).sum()
+    }
+
+    /// Device of the parameters.
+    pub fn device(&self) -> Device {
+        self.flat.device()
+    }
+
+    /// Views of every layer's parameters into the flat tensor. They stay valid across
+    /// optimizer steps (which update `flat` in place), so an update builds them once.
+    pub fn params(&self) -> Params {
+        Params(
+            self.layout
+                .iter()
+                .map(|(_, shape, off, n)| self.flat.narrow(0, *off, *n).view(shape.as_slice()))
+                .collect(),
+        )
+    }
+
+    /// Logits `[B, 3]` and values `[B]`.
+    pub fn forward(&self, obs: &ObsBatch) -> (Tensor, Tensor) {
+        self.forward_with(&self.params(), obs)
+    }
+
+    /// [`Ppoa2cNet::forward`] with prebuilt parameter views.
+    pub fn forward_with(&self, params: &Params, obs: &ObsBatch) -> (Tensor, Tensor) {
+        let p = |i: usize| &params.0[i];
+        let mask = &obs.mask;
+        let own = obs.own.linear(p(0), Some(p(1))).relu();
+        // Zeroing padded slots first keeps garbage (even huge values) out of the graph.
+        let x = &obs.intr * mask.unsqueeze(-1);
+        let intr = x.linear(p(2), Some(p(3))).relu();
+        let q = own.linear::<&Tensor>(p(4), None);
+        let scores = intr.bmm(&q.unsqueeze(-1)).squeeze_dim(-1) + (mask - 1.0) * 1e9;
+        // Softmax over real intruders only; with none, the product with the mask zeroes the
+        // (uniform) weights and the context is zero.
+        let w = scores.softmax(-1, Kind::Float) * mask;
+        let ctx = w.unsqueeze(1).bmm(&intr).squeeze_dim(1);
+        let h = Tensor::cat(&[own, ctx], 1)
+            .linear(p(5), Some(p(6)))
+            .relu()
+            .linear(p(7), Some(p(8)))
+            .relu();
+        let logits = h.linear(p(9), Some(p(10)));
+        let value = h.linear(p(11), Some(p(12))).squeeze_dim(-1);
+        (logits, value)
+    }
+
+    /// The parameters as `(name, shape, data)` on the CPU.
+    pub fn export(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        let flat = tensor_to_vec(&self.flat);
+        self.layout
+            .iter()
+            .map(|(name, shape, off, n)| {
+                (
+                    name.clone(),
+                    shape.iter().map(|&d| d as usize).collect(),
+                    flat[*off as usize..(*off + *n) as usize].to_vec(),
+                )
+            })
+            .collect()
+    }
+
+    /// The weights as safetensors bytes tagged with `version`.
+    pub fn to_safetensors(&self, version: u64) -> Result<Vec<u8>, WeightsError> {
+        to_safetensors(&self.export(), version)
+    }
+}
+
+/// Copies a float tensor to a `Vec<f32>` (any device).
+pub fn tensor_to_vec(t: &Tensor) -> Vec<f32> {
+    let t = t
+        .detach()
+        .to_device(Device::Cpu)
+        .to_kind(Kind::Float)
+        .contiguous()
+        .view(-1);
+    let n = t.numel();
+    let mut out = vec![0.0f32; n];
+    t.copy_data(&mut out, n);
+    out
+}

@@ -1,0 +1,90 @@
+//! The actors' pure-Rust inference computes what the learner's libtorch network computes.
+
+#![allow(clippy::unwrap_used)]
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use skysep_actor::policy::ppoa2c::{NetSpec, Ppoa2cWeights, Workspace};
+use skysep_learner::Ppoa2cNet;
+use skysep_learner::net::{ObsBatch, tensor_to_vec};
+use tch::{Device, Tensor};
+
+const K: usize = 19;
+
+fn check(spec: NetSpec, seed: u64) {
+    let net = Ppoa2cNet::new(spec, seed, Device::Cpu);
+    let weights = Ppoa2cWeights::from_safetensors(&net.to_safetensors(3).unwrap()).unwrap();
+    assert_eq!(weights.version, 3);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    // Batches mixing 0, 1 and 19 real intruders, with garbage in the padded slots.
+    let counts: Vec<usize> = (0..24)
+        .map(|i| [0, 1, K, rng.random_range(0..K)][i % 4])
+        .collect();
+    let b = counts.len();
+    let mut own = vec![[0f32; 4]; b];
+    let mut intr = vec![[0f32; 4]; b * K];
+    let mut mask = vec![0f32; b * K];
+    for r in 0..b {
+        own[r] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+        for j in 0..K {
+            intr[r * K + j] = std::array::from_fn(|_| {
+                if j < counts[r] {
+                    rng.random_range(-1.0..1.0)
+                } else {
+                    rng.random_range(-1e6..1e6)
+                }
+            });
+            mask[r * K + j] = if j < counts[r] { 1.0 } else { 0.0 };
+        }
+    }
+    let flat_own: Vec<f32> = own.iter().flatten().copied().collect();
+    let flat_intr: Vec<f32> = intr.iter().flatten().copied().collect();
+    let obs = ObsBatch {
+        own: Tensor::from_slice(&flat_own).view([b as i64, 4]),
+        intr: Tensor::from_slice(&flat_intr).view([b as i64, K as i64, 4]),
+        mask: Tensor::from_slice(&mask).view([b as i64, K as i64]),
+    };
+    let (logits, values) = tch::no_grad(|| net.forward(&obs));
+    let (want_l, want_v) = (tensor_to_vec(&logits), tensor_to_vec(&values));
+    let lists: Vec<&[[f32; 4]]> = (0..b).map(|r| &intr[r * K..r * K + counts[r]]).collect();
+    let (mut got_l, mut got_v) = (Vec::new(), Vec::new());
+    weights.forward(
+        &own,
+        &lists,
+        &mut Workspace::default(),
+        &mut got_l,
+        &mut got_v,
+    );
+    let max_l = got_l
+        .iter()
+        .zip(&want_l)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    let max_v = got_v
+        .iter()
+        .zip(&want_v)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(
+        max_l <= 1e-5 && max_v <= 1e-5,
+        "{spec:?}: max |Δlogit| {max_l:e}, max |Δvalue| {max_v:e}"
+    );
+}
+
+#[test]
+fn pure_rust_inference_matches_libtorch() {
+    for seed in 0..5 {
+        check(NetSpec::default(), seed);
+    }
+}
+
+#[test]
+fn other_network_sizes_match_too() {
+    check(
+        NetSpec {
+            embed: 32,
+            hidden: 96,
+        },
+        9,
+    );
+}

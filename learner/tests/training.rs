@@ -1,0 +1,136 @@
+//! Updates, checkpoints and resume.
+
+#![allow(clippy::unwrap_used)]
+
+use std::collections::HashMap;
+
+use skysep_actor::policy::ppoa2c::NetSpec;
+use skysep_learner::net::tensor_to_vec;
+use skysep_learner::{Batch, PpoConfig, Step, Trainer, load_checkpoint, save_checkpoint};
+use tch::Device;
+
+fn batch(seed: u64) -> Batch {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let flights: Vec<Vec<Step>> = (0..12)
+        .map(|_| {
+            (0..rng.random_range(20..80))
+                .map(|_| Step {
+                    own: std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
+                    intr: (0..rng.random_range(0..4))
+                        .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+                        .collect(),
+                    action: rng.random_range(0..3),
+                    logp: -(3f32.ln()),
+                    value: rng.random_range(-0.1..0.1),
+                    reward: rng.random_range(-0.1..0.0),
+                })
+                .collect()
+        })
+        .collect();
+    Batch::from_trajectories(&flights, &PpoConfig::default())
+}
+
+fn cfg() -> PpoConfig {
+    PpoConfig {
+        minibatch: 128,
+        epochs: 2,
+        lr: 1e-3,
+        ..PpoConfig::default()
+    }
+}
+
+#[test]
+fn an_update_changes_weights_and_bumps_the_version() {
+    tch::set_num_threads(1);
+    let mut t = Trainer::new(NetSpec::default(), cfg(), 1, Device::Cpu);
+    let before = tensor_to_vec(&t.net.flat);
+    let s = t.update(&batch(1));
+    assert_eq!(t.version, 1);
+    assert!(
+        s.samples > 0 && s.entropy > 1.0 && s.entropy <= 3f64.ln() + 1e-6,
+        "{s:?}"
+    );
+    assert!(s.value_loss.is_finite() && s.policy_loss.is_finite());
+    assert_ne!(before, tensor_to_vec(&t.net.flat));
+}
+
+#[test]
+fn resumed_training_continues_bit_for_bit() {
+    tch::set_num_threads(1);
+    let dir = std::env::temp_dir().join(format!("skysep-ckpt-{}", std::process::id()));
+    let path = dir.join("A.safetensors");
+    let mut straight = Trainer::new(NetSpec::default(), cfg(), 7, Device::Cpu);
+    straight.update(&batch(1));
+    let labels = HashMap::from([("fleet".to_string(), "A".to_string())]);
+    save_checkpoint(&straight, &labels, &path).unwrap();
+    straight.update(&batch(2));
+
+    let (mut resumed, meta) = load_checkpoint(&path, Device::Cpu).unwrap();
+    assert_eq!(meta.version, 1);
+    assert_eq!(meta.labels.get("fleet").map(String::as_str), Some("A"));
+    assert!(
+        !path.with_extension("tmp").exists(),
+        "the temp file was renamed away"
+    );
+    resumed.update(&batch(2));
+    assert_eq!(resumed.version, 2);
+    assert_eq!(
+        tensor_to_vec(&straight.net.flat),
+        tensor_to_vec(&resumed.net.flat)
+    );
+    assert_eq!(
+        tensor_to_vec(&straight.adam.m),
+        tensor_to_vec(&resumed.adam.m)
+    );
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn corrupt_checkpoints_are_refused() {
+    let dir = std::env::temp_dir().join(format!("skysep-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("junk.safetensors");
+    std::fs::write(&p, b"junk").unwrap();
+    assert!(
+        load_checkpoint(&p, Device::Cpu)
+            .unwrap_err()
+            .to_string()
+            .contains("junk.safetensors")
+    );
+    // Weights alone are not a checkpoint.
+    let t = Trainer::new(NetSpec::default(), cfg(), 1, Device::Cpu);
+    std::fs::write(&p, t.net.to_safetensors(0).unwrap()).unwrap();
+    assert!(
+        load_checkpoint(&p, Device::Cpu)
+            .unwrap_err()
+            .to_string()
+            .contains("not a skysep learner checkpoint")
+    );
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn binaries_link_libtorch_cuda_when_libtorch_has_it() {
+    let lib = std::path::PathBuf::from(env!("SKYSEP_LIBTORCH_LIB"));
+    if !lib.join("libtorch_cuda.so").exists() {
+        return; // a CPU-only libtorch has nothing to link
+    }
+    let exe = std::env::current_exe().unwrap();
+    let out = std::process::Command::new("readelf")
+        .arg("-d")
+        .arg(&exe)
+        .output()
+        .unwrap();
+    let dynamic = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        dynamic.contains("libtorch_cuda.so"),
+        "libtorch_cuda.so is not a NEEDED entry of {}:\n{dynamic}",
+        exe.display()
+    );
+    assert!(
+        dynamic.contains(lib.to_str().unwrap()),
+        "no rpath to {}",
+        lib.display()
+    );
+}

@@ -1,0 +1,125 @@
+//! PNG figures (plotters; the font ships in the binary, so no system fonts are needed).
+
+use std::path::Path;
+use std::sync::Once;
+
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+use skysep_actor::Scenario;
+use skysep_actor::metrics::EpisodeRecord;
+
+const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+const COLORS: [RGBColor; 4] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+];
+
+fn register_font() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    });
+}
+
+/// Trailing mean over `w` points.
+pub fn moving_average(xs: &[f64], w: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(xs.len());
+    let mut acc = 0.0;
+    for (i, x) in xs.iter().enumerate() {
+        acc += x;
+        if i >= w {
+            acc -= xs[i - w];
+        }
+        out.push(acc / (i + 1).min(w) as f64);
+    }
+    out
+}
+
+/// Three panels: per-fleet return per aircraft, successes, and NMAC losses per episode
+/// (faint: raw; solid: 50-episode moving average).
+pub fn learning_curve(sc: &Scenario, records: &[EpisodeRecord], path: &Path) -> anyhow::Result<()> {
+    register_font();
+    let root = BitMapBackend::new(path, (1500, 480)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let panels = root.split_evenly((1, 3));
+    let n = records.len() as f64;
+    type Getter = fn(&skysep_actor::metrics::FleetEpisode) -> f64;
+    let series: [(&str, Getter); 3] = [
+        ("return per aircraft", |f| {
+            f.reward_sum / f.aircraft.max(1) as f64
+        }),
+        ("successes per fleet", |f| f.successes as f64),
+        ("aircraft lost to NMACs", |f| f.nmac_losses as f64),
+    ];
+    for (panel, (title, get)) in panels.iter().zip(series) {
+        let per_fleet: Vec<Vec<f64>> = (0..sc.fleets.len())
+            .map(|f| records.iter().map(|r| get(&r.fleets[f])).collect())
+            .collect();
+        let lo = per_fleet
+            .iter()
+            .flatten()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
+            .min(0.0);
+        let hi = per_fleet
+            .iter()
+            .flatten()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max)
+            .max(lo + 1e-3);
+        let mut chart = ChartBuilder::on(panel)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0f64..n.max(1.0), lo..hi)?;
+        chart
+            .configure_mesh()
+            .x_desc("training episode")
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        for (f, ys) in per_fleet.iter().enumerate() {
+            let c = COLORS[f % COLORS.len()];
+            chart.draw_series(LineSeries::new(
+                ys.iter().enumerate().map(|(i, &y)| (i as f64, y)),
+                c.mix(0.2),
+            ))?;
+            let name = format!("{} ({})", sc.fleets[f].name, "50-episode mean");
+            chart
+                .draw_series(LineSeries::new(
+                    moving_average(ys, 50)
+                        .into_iter()
+                        .enumerate()
+                        .map(|(i, y)| (i as f64, y)),
+                    c.stroke_width(2),
+                ))?
+                .label(name)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn moving_average_is_trailing() {
+        assert_eq!(
+            moving_average(&[1.0, 3.0, 5.0, 7.0], 2),
+            vec![1.0, 2.0, 4.0, 6.0]
+        );
+    }
+}

@@ -1,0 +1,349 @@
+//! `skysep train`: in one process, episodes run, each learnable fleet's learner updates on its
+//! own fleet's transitions only, and new weights go back to the acting policies as
+//! safetensors bytes (the same path they take between processes).
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use skysep_actor::metrics::{EpisodeRecord, Summary};
+use skysep_actor::policy::ppoa2c::NetSpec;
+use skysep_actor::policy::{ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RuleParams};
+use skysep_actor::rollout::train_seed;
+use skysep_actor::scenario::AircraftConfig;
+use skysep_actor::sim::env::derive_seed;
+use skysep_actor::sim::reward::RewardTerms;
+use skysep_actor::{Action, Env, Scenario};
+use skysep_learner::{
+    Batch, PpoConfig, Step, Trainer, UpdateStats, load_checkpoint, save_checkpoint,
+};
+use tch::Device;
+
+use crate::eval::Progress;
+use crate::policy_spec::{PolicyKind, PolicySpec};
+
+/// What to train.
+#[derive(Debug, Clone)]
+pub struct TrainPlan {
+    /// The scenario.
+    pub scenario: Arc<Scenario>,
+    /// Policy of each fleet.
+    pub policies: Vec<PolicySpec>,
+    /// Configuration of each fleet.
+    pub configs: Vec<AircraftConfig>,
+    /// Rule-based thresholds for fixed rule-based fleets.
+    pub rule: RuleParams,
+    /// Training episodes.
+    pub episodes: u64,
+    /// Base seed.
+    pub seed: u64,
+    /// PPO hyperparameters.
+    pub ppo: PpoConfig,
+    /// Network sizes of fresh learners.
+    pub net: NetSpec,
+    /// Learner device.
+    pub device: Device,
+    /// Checkpoint every this many episodes (and at the end).
+    pub checkpoint_every: u64,
+    /// Run directory.
+    pub out: PathBuf,
+}
+
+/// One fleet's side of training.
+enum FleetSide {
+    Fixed(Box<dyn Policy>),
+    Learned {
+        trainer: Box<Trainer>,
+        actor: Box<Ppoa2cPolicy>,
+    },
+}
+
+/// Per-fleet numbers of one training episode.
+#[derive(Debug, Clone, Default)]
+pub struct FleetRow {
+    /// Policy version that acted this episode.
+    pub version: u64,
+    /// Update statistics (None for fixed policies).
+    pub update: Option<UpdateStats>,
+}
+
+/// Result of a training run.
+pub struct TrainOutcome {
+    /// Per-episode records.
+    pub records: Vec<EpisodeRecord>,
+    /// Checkpoint of each learnable fleet.
+    pub checkpoints: Vec<Option<PathBuf>>,
+    /// Wall time, seconds.
+    pub wall_s: f64,
+}
+
+fn labels(plan: &TrainPlan, f: usize) -> HashMap<String, String> {
+    HashMap::from([
+        ("fleet".to_string(), plan.scenario.fleets[f].name.clone()),
+        ("config".to_string(), plan.policies[f].config.clone()),
+        ("scenario".to_string(), plan.scenario.name.clone()),
+    ])
+}
+
+fn publish(trainer: &Trainer) -> anyhow::Result<Arc<Ppoa2cWeights>> {
+    let bytes = trainer.net.to_safetensors(trainer.version)?;
+    Ok(Arc::new(Ppoa2cWeights::from_safetensors(&bytes)?))
+}
+
+/// Checkpoint path of fleet `name` in run directory `out`.
+pub fn checkpoint_path(out: &Path, name: &str) -> PathBuf {
+    out.join("checkpoints").join(format!("{name}.safetensors"))
+}
+
+/// Runs the training loop; writes `episodes.csv` and checkpoints into `plan.out`.
+pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome> {
+    let start = Instant::now();
+    let sc = &plan.scenario;
+    let nf = sc.fleets.len();
+    let mut sides = Vec::new();
+    for (f, spec) in plan.policies.iter().enumerate() {
+        sides.push(if spec.kind == PolicyKind::Ppoa2c {
+            let trainer = match &spec.checkpoint {
+                Some(p) => {
+                    load_checkpoint(p, plan.device)
+                        .with_context(|| format!("fleet {}", sc.fleets[f].name))?
+                        .0
+                }
+                None => Trainer::new(
+                    plan.net,
+                    plan.ppo,
+                    derive_seed(plan.seed, 100 + f as u64),
+                    plan.device,
+                ),
+            };
+            let actor = Box::new(Ppoa2cPolicy::new(publish(&trainer)?, ActionMode::Sample));
+            FleetSide::Learned {
+                trainer: Box::new(trainer),
+                actor,
+            }
+        } else {
+            FleetSide::Fixed(spec.build(plan.rule, None, ActionMode::Greedy)?)
+        });
+    }
+    let learnable = sides
+        .iter()
+        .filter(|s| matches!(s, FleetSide::Learned { .. }))
+        .count();
+    // Learnable fleets update in parallel, one libtorch thread each; a single one gets all.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    tch::set_num_threads((cores / learnable.max(1)).max(1) as i32);
+
+    std::fs::create_dir_all(&plan.out)?;
+    let mut csv = std::io::BufWriter::new(std::fs::File::create(plan.out.join("episodes.csv"))?);
+    let mut header = vec![
+        "episode".to_string(),
+        "seed".into(),
+        "steps".into(),
+        "nmac_total".into(),
+        "successes".into(),
+    ];
+    for fl in &sc.fleets {
+        for c in [
+            "return",
+            "nmacs",
+            "successes",
+            "mission_time_min",
+            "policy_version",
+            "policy_loss",
+            "value_loss",
+            "entropy",
+            "approx_kl",
+            "clip_frac",
+            "update_ms",
+        ] {
+            header.push(format!("{}_{c}", fl.name));
+        }
+    }
+    writeln!(csv, "{}", header.join(","))?;
+
+    let mut env = Env::new(Arc::clone(sc), plan.configs.clone());
+    let n = env.aircraft().len();
+    let mut actions = vec![Action::Hold; n];
+    let mut out_buf = Vec::new();
+    let mut pending: Vec<Option<Step>> = vec![None; n];
+    let mut flights: Vec<Vec<Vec<Step>>> = vec![Vec::new(); nf];
+    let mut current: Vec<Vec<Step>> = vec![Vec::new(); n];
+    let mut records = Vec::new();
+    for ep in 0..plan.episodes {
+        let seed = train_seed(plan.seed, ep);
+        env.reset(seed);
+        let mut rewards = vec![RewardTerms::default(); nf];
+        let mut steps = vec![0u64; nf];
+        let mut versions = vec![0u64; nf];
+        for (f, side) in sides.iter_mut().enumerate() {
+            let s = derive_seed(seed, 1 + f as u64);
+            match side {
+                FleetSide::Fixed(p) => p.reset(s),
+                FleetSide::Learned { actor, .. } => {
+                    actor.reset(s);
+                    versions[f] = actor.weights().version;
+                }
+            }
+            flights[f].clear();
+        }
+        for c in &mut current {
+            c.clear();
+        }
+        while !env.is_over() {
+            for (f, side) in sides.iter_mut().enumerate() {
+                let ids = env.fleet_active(f);
+                out_buf.clear();
+                out_buf.resize(ids.len(), Action::Hold);
+                match side {
+                    FleetSide::Fixed(p) => p.act(&env, ids, &mut out_buf),
+                    FleetSide::Learned { actor, .. } => {
+                        actor.act(&env, ids, &mut out_buf);
+                        let (logp, value) = actor.last_outputs();
+                        for (k, &i) in ids.iter().enumerate() {
+                            pending[i] = Some(Step {
+                                own: *env.ownship_features(i),
+                                intr: env.intruder_features(i)[..env.intruder_count(i)].to_vec(),
+                                action: out_buf[k].index() as u8,
+                                logp: logp[k],
+                                value: value[k],
+                                reward: 0.0,
+                            });
+                        }
+                    }
+                }
+                for (&i, &a) in ids.iter().zip(&out_buf) {
+                    actions[i] = a;
+                }
+            }
+            env.step(&actions);
+            for i in 0..n {
+                if !env.acted(i) {
+                    continue;
+                }
+                let f = env.aircraft()[i].fleet;
+                let r = env.reward_terms(i);
+                rewards[f] = rewards[f].add(r);
+                steps[f] += 1;
+                if let Some(mut s) = pending[i].take() {
+                    s.reward = r.total() as f32;
+                    current[i].push(s);
+                    if env.ended_last_step(i) {
+                        flights[f].push(std::mem::take(&mut current[i]));
+                    }
+                }
+            }
+        }
+        let rec = EpisodeRecord::from_env(&env, ep, seed, &rewards, &steps);
+
+        // Each learner trains on its own fleet's flights only.
+        let mut rows = vec![FleetRow::default(); nf];
+        let cfgs: Vec<(usize, Batch)> = sides
+            .iter()
+            .enumerate()
+            .filter_map(|(f, s)| match s {
+                FleetSide::Learned { trainer, .. } => {
+                    Some((f, Batch::from_trajectories(&flights[f], &trainer.cfg)))
+                }
+                FleetSide::Fixed(_) => None,
+            })
+            .collect();
+        let stats: Vec<(usize, UpdateStats)> = std::thread::scope(|scope| {
+            let mut handles = Vec::new();
+            let mut batches = cfgs.iter();
+            for (f, side) in sides.iter_mut().enumerate() {
+                if let FleetSide::Learned { trainer, .. } = side {
+                    let Some((bf, batch)) = batches.next() else {
+                        break;
+                    };
+                    debug_assert_eq!(*bf, f);
+                    handles.push((f, scope.spawn(move || trainer.update(batch))));
+                }
+            }
+            handles
+                .into_iter()
+                .filter_map(|(f, h)| h.join().ok().map(|s| (f, s)))
+                .collect()
+        });
+        for (f, s) in stats {
+            rows[f].update = Some(s);
+        }
+        for (f, side) in sides.iter_mut().enumerate() {
+            rows[f].version = versions[f];
+            if let FleetSide::Learned { trainer, actor } = side {
+                actor.set_weights(publish(trainer)?);
+                if (ep + 1) % plan.checkpoint_every.max(1) == 0 || ep + 1 == plan.episodes {
+                    save_checkpoint(
+                        trainer,
+                        &labels(plan, f),
+                        &checkpoint_path(&plan.out, &sc.fleets[f].name),
+                    )?;
+                }
+            }
+        }
+        write_row(&mut csv, &rec, &rows)?;
+        records.push(rec);
+        progress.inc();
+    }
+    progress.finish();
+    csv.flush()?;
+    let checkpoints = sides
+        .iter()
+        .enumerate()
+        .map(|(f, s)| {
+            matches!(s, FleetSide::Learned { .. })
+                .then(|| checkpoint_path(&plan.out, &sc.fleets[f].name))
+        })
+        .collect();
+    Ok(TrainOutcome {
+        records,
+        checkpoints,
+        wall_s: start.elapsed().as_secs_f64(),
+    })
+}
+
+fn write_row(csv: &mut impl Write, rec: &EpisodeRecord, rows: &[FleetRow]) -> anyhow::Result<()> {
+    let mut cols = vec![
+        rec.episode.to_string(),
+        rec.seed.to_string(),
+        rec.steps.to_string(),
+        rec.nmac_total.to_string(),
+        rec.successes().to_string(),
+    ];
+    for (fl, row) in rec.fleets.iter().zip(rows) {
+        cols.push(format!("{:.6}", fl.reward_sum / fl.aircraft.max(1) as f64));
+        cols.push(fl.nmac_losses.to_string());
+        cols.push(fl.successes.to_string());
+        cols.push(if fl.successes > 0 {
+            format!("{:.4}", fl.mission_time_sum_s / fl.successes as f64 / 60.0)
+        } else {
+            String::new()
+        });
+        cols.push(row.version.to_string());
+        match &row.update {
+            Some(u) => {
+                for v in [
+                    u.policy_loss,
+                    u.value_loss,
+                    u.entropy,
+                    u.approx_kl,
+                    u.clip_frac,
+                ] {
+                    cols.push(format!("{v:.6e}"));
+                }
+                cols.push(format!("{:.2}", u.ms));
+            }
+            None => cols.extend(std::iter::repeat_n(String::new(), 6)),
+        }
+    }
+    writeln!(csv, "{}", cols.join(","))?;
+    Ok(())
+}
+
+/// Mean over a trailing window, for progress lines and plots.
+pub fn trailing_summary(sc: &Scenario, records: &[EpisodeRecord], window: usize) -> Summary {
+    let lo = records.len().saturating_sub(window);
+    Summary::of(sc, &records[lo..])
+}
