@@ -2,9 +2,9 @@
 include!("learner/build_link.rs");
 
 fn main() {
-    if let Ok(lib) = std::env::var("DEP_SKYSEP_LEARNER_LIBTORCH_LIB") {
-        if !lib.is_empty() {
-            link_libtorch(&lib);
-        }
+    if let Ok(lib) = std::env::var("DEP_SKYSEP_LEARNER_LIBTORCH_LIB")
+        && !lib.is_empty()
+    {
+        link_libtorch(&lib);
     }
 }

@@ -130,7 +130,7 @@ impl Progress {
         let done = self.done.fetch_add(1, Ordering::Relaxed) + 1;
         if let Some(b) = &self.bar {
             b.inc(1);
-        } else if self.total >= 10 && done % (self.total / 10) == 0 {
+        } else if self.total >= 10 && done.is_multiple_of(self.total / 10) {
             let el = self.start.elapsed().as_secs_f64();
             let eta = el / done as f64 * (self.total - done) as f64;
             tracing::info!(

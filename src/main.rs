@@ -335,13 +335,17 @@ fn main() -> anyhow::Result<()> {
     }
 }
 
-fn load_rule_params(path: &Option<PathBuf>) -> anyhow::Result<RuleParams> {
+/// Reads an optional TOML file given by `flag` (defaults when absent); errors name the flag.
+fn load_toml<T: serde::de::DeserializeOwned + Default>(
+    path: &Option<PathBuf>,
+    flag: &str,
+) -> anyhow::Result<T> {
     let Some(p) = path else {
-        return Ok(RuleParams::default());
+        return Ok(T::default());
     };
     let text = std::fs::read_to_string(p)
-        .with_context(|| format!("--rule-params: cannot read {}", p.display()))?;
-    toml::from_str(&text).map_err(|e| anyhow::anyhow!("--rule-params {}: {e}", p.display()))
+        .with_context(|| format!("{flag}: cannot read {}", p.display()))?;
+    toml::from_str(&text).map_err(|e| anyhow::anyhow!("{flag} {}: {e}", p.display()))
 }
 
 fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
@@ -369,7 +373,7 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         scenario: Arc::clone(&sc),
         policies: policies.clone(),
         configs,
-        rule: load_rule_params(&args.rule_params)?,
+        rule: load_toml::<RuleParams>(&args.rule_params, "--rule-params")?,
         weights,
         mode: args.ppo_actions.into(),
         episodes: args.episodes,
@@ -440,15 +444,6 @@ fn run_bench_sim(args: BenchSimArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn load_ppo(path: &Option<PathBuf>) -> anyhow::Result<PpoConfig> {
-    let Some(p) = path else {
-        return Ok(PpoConfig::default());
-    };
-    let text = std::fs::read_to_string(p)
-        .with_context(|| format!("--ppo: cannot read {}", p.display()))?;
-    toml::from_str(&text).map_err(|e| anyhow::anyhow!("--ppo {}: {e}", p.display()))
-}
-
 fn run_train(args: TrainArgs) -> anyhow::Result<()> {
     let sc = args.scenario.load()?;
     let policies = args.fleets.resolve(&sc, policy_spec::PolicyKind::Ppoa2c)?;
@@ -474,10 +469,10 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         scenario: Arc::clone(&sc),
         policies: policies.clone(),
         configs: configs.clone(),
-        rule: load_rule_params(&args.rule_params)?,
+        rule: load_toml::<RuleParams>(&args.rule_params, "--rule-params")?,
         episodes: args.episodes,
         seed: args.seed,
-        ppo: load_ppo(&args.ppo)?,
+        ppo: load_toml::<PpoConfig>(&args.ppo, "--ppo")?,
         net: NetSpec {
             embed: args.embed,
             hidden: args.hidden,

@@ -274,7 +274,8 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
             rows[f].version = versions[f];
             if let FleetSide::Learned { trainer, actor } = side {
                 actor.set_weights(publish(trainer)?);
-                if (ep + 1) % plan.checkpoint_every.max(1) == 0 || ep + 1 == plan.episodes {
+                if (ep + 1).is_multiple_of(plan.checkpoint_every.max(1)) || ep + 1 == plan.episodes
+                {
                     save_checkpoint(
                         trainer,
                         &labels(plan, f),

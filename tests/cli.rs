@@ -149,3 +149,141 @@ fn bench_sim_ends_with_the_figure_line() {
         "{last}"
     );
 }
+
+#[test]
+fn train_writes_a_run_directory_and_resumes_from_its_checkpoint() {
+    let dir = tmpdir("train");
+    let out = dir.join("run");
+    let o = skysep(&[
+        "train",
+        "--a",
+        "ppoa2c:X",
+        "--b",
+        "rule-based:Y",
+        "--episodes",
+        "3",
+        "--eval-episodes",
+        "4",
+        "--device",
+        "cpu",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let csv = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    for col in [
+        "A_return",
+        "A_policy_version",
+        "A_policy_loss",
+        "A_value_loss",
+        "A_entropy",
+        "A_approx_kl",
+        "A_clip_frac",
+        "A_update_ms",
+        "B_successes",
+    ] {
+        assert!(header.contains(&col), "missing column {col}");
+    }
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 3);
+    let version = header
+        .iter()
+        .position(|c| *c == "A_policy_version")
+        .unwrap();
+    let versions: Vec<&str> = rows.iter().map(|r| r[version]).collect();
+    assert_eq!(
+        versions,
+        ["0", "1", "2"],
+        "one update per episode, rollouts tagged with the acting version"
+    );
+    let b_loss = header.iter().position(|c| *c == "B_policy_loss").unwrap();
+    assert!(
+        rows.iter().all(|r| r[b_loss].is_empty()),
+        "a fixed fleet is never updated"
+    );
+    let ckpt = out.join("checkpoints/A.safetensors");
+    assert!(ckpt.exists() && !out.join("checkpoints/B.safetensors").exists());
+    assert!(out.join("learning_curve.png").exists() && out.join("config.json").exists());
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval/summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["episodes"], 4);
+
+    // Continue from the checkpoint: versions go on from 3.
+    let out2 = dir.join("resumed");
+    let spec = format!("ppoa2c:X@{}", ckpt.display());
+    let o = skysep(&[
+        "train",
+        "--a",
+        &spec,
+        "--b",
+        "rule-based:Y",
+        "--episodes",
+        "1",
+        "--eval-episodes",
+        "0",
+        "--device",
+        "cpu",
+        "--out",
+        out2.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let csv = std::fs::read_to_string(out2.join("episodes.csv")).unwrap();
+    assert_eq!(
+        csv.lines().nth(1).unwrap().split(',').nth(version).unwrap(),
+        "3"
+    );
+    // And evaluation reads the checkpoint as weights.
+    let o = skysep(&[
+        "eval",
+        "--a",
+        &spec,
+        "--episodes",
+        "2",
+        "--out",
+        dir.join("ev").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+#[test]
+fn bad_ppo_config_names_the_field() {
+    let dir = tmpdir("bad-ppo");
+    let p = dir.join("ppo.toml");
+    std::fs::write(&p, "entropy = 0.01\nlearning_rate = 1.0\n").unwrap();
+    let o = skysep(&[
+        "train",
+        "--ppo",
+        p.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--out",
+        dir.join("o").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--ppo") && stderr(&o).contains("learning_rate"),
+        "{}",
+        stderr(&o)
+    );
+    let o = skysep(&["eval", "--a", "ppoa2c:X", "--episodes", "1"]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("needs weights"),
+        "{}",
+        stderr(&o)
+    );
+    let o = skysep(&[
+        "eval",
+        "--a",
+        "ppoa2c:X@/nonexistent.safetensors",
+        "--episodes",
+        "1",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("cannot read"),
+        "{}",
+        stderr(&o)
+    );
+}

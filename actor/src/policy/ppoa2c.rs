@@ -99,9 +99,11 @@ pub enum WeightsError {
     Unexpected(String),
 }
 
-/// A dense layer stored transposed (`[in, out]`, row-major) for the batched product.
+/// A dense layer stored transposed (`[in, out]`, row-major) for the batched product, and
+/// as given (`[out, in]`) for narrow layers, which are dot products instead.
 #[derive(Debug, Clone)]
 struct Dense {
+    w: Vec<f32>,
     w_t: Vec<f32>,
     b: Vec<f32>,
     fan_in: usize,
@@ -117,6 +119,7 @@ impl Dense {
             }
         }
         Self {
+            w: w.to_vec(),
             w_t,
             b: b.map_or_else(|| vec![0.0; fan_out], <[f32]>::to_vec),
             fan_in,
@@ -130,7 +133,17 @@ impl Dense {
         for row in y[..m * n].chunks_exact_mut(n) {
             row.copy_from_slice(&self.b);
         }
-        gemm(m, self.fan_in, n, x, x_stride, &self.w_t, y);
+        if n < 8 {
+            // The heads: a handful of long dot products per row.
+            for (r, row) in y[..m * n].chunks_exact_mut(n).enumerate() {
+                let xr = &x[r * x_stride..r * x_stride + self.fan_in];
+                for (o, v) in row.iter_mut().enumerate() {
+                    *v += dot(xr, &self.w[o * self.fan_in..(o + 1) * self.fan_in]);
+                }
+            }
+        } else {
+            gemm(m, self.fan_in, n, x, x_stride, &self.w_t, y);
+        }
         if relu {
             for v in &mut y[..m * n] {
                 *v = v.max(0.0);
@@ -165,16 +178,169 @@ fn gemm(m: usize, k: usize, n: usize, a: &[f32], lda: usize, b: &[f32], c: &mut 
     gemm_kernel::<false>(m, k, n, a, lda, b, c);
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-fn gemm_avx512(m: usize, k: usize, n: usize, a: &[f32], lda: usize, b: &[f32], c: &mut [f32]) {
-    gemm_kernel::<true>(m, k, n, a, lda, b, c);
+/// Dot product with 16 independent partial sums, so it vectorises without reassociating.
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for q in 0..16 {
+            acc[q] += x[q] * y[q];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
+/// Checks the slice lengths every SIMD kernel relies on (so their unchecked loads stay in
+/// bounds); false for shapes they must not touch.
+fn gemm_shapes_ok(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    c: &[f32],
+) -> bool {
+    m == 0
+        || k == 0
+        || (lda >= k && a.len() >= (m - 1) * lda + k && b.len() >= k * n && c.len() >= m * n)
+}
+
+/// The AVX-512 kernel: a 4 × 64 tile of `c` in sixteen zmm accumulators across the `k`
+/// loop (four loads of `b` and four broadcasts feed sixteen FMAs), then 4 × 32 and
+/// scalar remainders.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(unsafe_code)]
+fn gemm_avx512(m: usize, k: usize, n: usize, a: &[f32], lda: usize, b: &[f32], c: &mut [f32]) {
+    use std::arch::x86_64::*;
+    if !gemm_shapes_ok(m, k, n, a, lda, b, c) {
+        return gemm_kernel::<false>(m, k, n, a, lda, b, c);
+    }
+    let (ap, bp, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+    let mut i = 0;
+    while i + 4 <= m {
+        let mut j = 0;
+        while j + 64 <= n {
+            let mut acc = [_mm512_setzero_ps(); 16];
+            for p in 0..k {
+                // SAFETY: p < k and j + 64 <= n, so p*n + j + 64 <= k*n <= b.len(); rows
+                // i..i+4 < m and p < k <= lda keep a's index below (m-1)*lda + k <= a.len().
+                unsafe {
+                    let bv = [
+                        _mm512_loadu_ps(bp.add(p * n + j)),
+                        _mm512_loadu_ps(bp.add(p * n + j + 16)),
+                        _mm512_loadu_ps(bp.add(p * n + j + 32)),
+                        _mm512_loadu_ps(bp.add(p * n + j + 48)),
+                    ];
+                    for r in 0..4 {
+                        let x = _mm512_set1_ps(*ap.add((i + r) * lda + p));
+                        for q in 0..4 {
+                            acc[4 * r + q] = _mm512_fmadd_ps(x, bv[q], acc[4 * r + q]);
+                        }
+                    }
+                }
+            }
+            for r in 0..4 {
+                for q in 0..4 {
+                    // SAFETY: (i+r)*n + j + 64 <= m*n <= c.len().
+                    unsafe {
+                        let o = cp.add((i + r) * n + j + 16 * q);
+                        _mm512_storeu_ps(o, _mm512_add_ps(_mm512_loadu_ps(o), acc[4 * r + q]));
+                    }
+                }
+            }
+            j += 64;
+        }
+        if j < n {
+            columns::<true>(i, 4, j, k, n, a, lda, b, c);
+        }
+        i += 4;
+    }
+    for r in i..m {
+        columns::<true>(r, 1, 0, k, n, a, lda, b, c);
+    }
+}
+
+/// The AVX2 kernel: a 4 × 16 tile of `c` in eight ymm accumulators across the `k` loop.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
+#[allow(unsafe_code)]
 fn gemm_avx2(m: usize, k: usize, n: usize, a: &[f32], lda: usize, b: &[f32], c: &mut [f32]) {
-    gemm_kernel::<true>(m, k, n, a, lda, b, c);
+    use std::arch::x86_64::*;
+    if !gemm_shapes_ok(m, k, n, a, lda, b, c) {
+        return gemm_kernel::<false>(m, k, n, a, lda, b, c);
+    }
+    let (ap, bp, cp) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+    let mut i = 0;
+    while i + 4 <= m {
+        let mut j = 0;
+        while j + 16 <= n {
+            let mut acc = [_mm256_setzero_ps(); 8];
+            for p in 0..k {
+                // SAFETY: as in gemm_avx512, with a 16-wide tile.
+                unsafe {
+                    let b0 = _mm256_loadu_ps(bp.add(p * n + j));
+                    let b1 = _mm256_loadu_ps(bp.add(p * n + j + 8));
+                    for r in 0..4 {
+                        let x = _mm256_set1_ps(*ap.add((i + r) * lda + p));
+                        acc[2 * r] = _mm256_fmadd_ps(x, b0, acc[2 * r]);
+                        acc[2 * r + 1] = _mm256_fmadd_ps(x, b1, acc[2 * r + 1]);
+                    }
+                }
+            }
+            for r in 0..4 {
+                // SAFETY: (i+r)*n + j + 16 <= m*n <= c.len().
+                unsafe {
+                    let o = cp.add((i + r) * n + j);
+                    _mm256_storeu_ps(o, _mm256_add_ps(_mm256_loadu_ps(o), acc[2 * r]));
+                    _mm256_storeu_ps(
+                        o.add(8),
+                        _mm256_add_ps(_mm256_loadu_ps(o.add(8)), acc[2 * r + 1]),
+                    );
+                }
+            }
+            j += 16;
+        }
+        if j < n {
+            columns::<true>(i, 4, j, k, n, a, lda, b, c);
+        }
+        i += 4;
+    }
+    for r in i..m {
+        columns::<true>(r, 1, 0, k, n, a, lda, b, c);
+    }
+}
+
+/// Rows `i..i + rows`, columns `j0..n` of `c`, one output row at a time.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn columns<const FMA: bool>(
+    i: usize,
+    rows: usize,
+    j0: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    c: &mut [f32],
+) {
+    for r in i..i + rows {
+        let crow = &mut c[r * n + j0..(r + 1) * n];
+        for p in 0..k {
+            let ar = a[r * lda + p];
+            for (cq, bq) in crow.iter_mut().zip(&b[p * n + j0..(p + 1) * n]) {
+                *cq = madd::<FMA>(*cq, ar, *bq);
+            }
+        }
+    }
 }
 
 /// Register-blocked kernel: an `MR` × 32 tile of `c` stays in registers over the whole `k`

@@ -81,11 +81,11 @@ impl RulePolicy {
             critical |= e.front.gap < p.critical_gap_m && own.v >= vj;
         }
         // Do not brake into the nearest follower: it sets a floor unless the way ahead is critical.
-        if let (false, Some(f)) = (critical, env.nearest_follower(o)) {
-            if f.front.gap < p.follower_gap_m {
-                let vf = env.aircraft()[f.id].v;
-                target = target.max(vf + (p.follower_gap_m - f.front.gap) / p.time_constant_s);
-            }
+        if let (false, Some(f)) = (critical, env.nearest_follower(o))
+            && f.front.gap < p.follower_gap_m
+        {
+            let vf = env.aircraft()[f.id].v;
+            target = target.max(vf + (p.follower_gap_m - f.front.gap) / p.time_constant_s);
         }
         let want = if critical || target < own.v - 0.5 * step_dv {
             Action::Decelerate

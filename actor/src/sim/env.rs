@@ -523,14 +523,14 @@ impl Env {
                         };
                         count += 1;
                     }
-                } else if let Some(front) = front_of(sc, &kj, &ko, clearance) {
-                    if follower.is_none_or(|f| front.gap < f.front.gap) {
-                        follower = Some(FrontEntry {
-                            id: j,
-                            dist: d2.sqrt(),
-                            front,
-                        });
-                    }
+                } else if let Some(front) = front_of(sc, &kj, &ko, clearance)
+                    && follower.is_none_or(|f| front.gap < f.front.gap)
+                {
+                    follower = Some(FrontEntry {
+                        id: j,
+                        dist: d2.sqrt(),
+                        front,
+                    });
                 }
             }
             let list = &mut self.front[base..base + count];
