@@ -17,6 +17,7 @@ use skysep_actor::Scenario;
 use skysep_actor::metrics::Summary;
 use skysep_actor::policy::ppoa2c::NetSpec;
 use skysep_actor::policy::{ActionMode, RuleParams};
+use skysep_actor::scenario::AircraftConfig;
 use skysep_learner::PpoConfig;
 use skysep_learner::device::DeviceChoice;
 
@@ -121,6 +122,20 @@ fn parse_fleet_spec(s: &str) -> Result<(String, PolicySpec), String> {
 
 impl FleetArgs {
     /// One spec per scenario fleet: given ones, else `default` on the fleet's own config.
+    /// [`FleetArgs::resolve`] plus each fleet's resolved aircraft configuration.
+    fn resolve_with_configs(
+        &self,
+        sc: &Scenario,
+        default: policy_spec::PolicyKind,
+    ) -> anyhow::Result<(Vec<PolicySpec>, Vec<AircraftConfig>)> {
+        let policies = self.resolve(sc, default)?;
+        let configs = policies
+            .iter()
+            .map(|p| p.resolve_config(sc, "policy"))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        Ok((policies, configs))
+    }
+
     fn resolve(
         &self,
         sc: &Scenario,
@@ -350,13 +365,9 @@ fn load_toml<T: serde::de::DeserializeOwned + Default>(
 
 fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let sc = args.scenario.load()?;
-    let policies = args
+    let (policies, configs) = args
         .fleets
-        .resolve(&sc, policy_spec::PolicyKind::RuleBased)?;
-    let configs = policies
-        .iter()
-        .map(|p| p.resolve_config(&sc, "policy"))
-        .collect::<anyhow::Result<Vec<_>>>()?;
+        .resolve_with_configs(&sc, policy_spec::PolicyKind::RuleBased)?;
     if args.episodes == 0 {
         bail!("--episodes: must be at least 1");
     }
@@ -446,11 +457,9 @@ fn run_bench_sim(args: BenchSimArgs) -> anyhow::Result<()> {
 
 fn run_train(args: TrainArgs) -> anyhow::Result<()> {
     let sc = args.scenario.load()?;
-    let policies = args.fleets.resolve(&sc, policy_spec::PolicyKind::Ppoa2c)?;
-    let configs = policies
-        .iter()
-        .map(|p| p.resolve_config(&sc, "policy"))
-        .collect::<anyhow::Result<Vec<_>>>()?;
+    let (policies, configs) = args
+        .fleets
+        .resolve_with_configs(&sc, policy_spec::PolicyKind::Ppoa2c)?;
     if args.episodes == 0 {
         bail!("--episodes: must be at least 1");
     }

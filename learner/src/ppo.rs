@@ -5,7 +5,7 @@ use std::time::Instant;
 use rand::{SeedableRng, seq::SliceRandom};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use skysep_actor::policy::ppoa2c::{ACTIONS, NetSpec};
+use skysep_actor::policy::ppoa2c::NetSpec;
 use skysep_actor::sim::env::derive_seed;
 use skysep_actor::sim::observation::FEATURES;
 use tch::{Device, Kind, Tensor};
@@ -315,9 +315,6 @@ impl Trainer {
         }
     }
 }
-
-/// Actions in the network's logit order.
-pub const N_ACTIONS: usize = ACTIONS;
 
 #[cfg(test)]
 mod tests {
