@@ -12,14 +12,11 @@ use anyhow::Context;
 use skysep_actor::metrics::{EpisodeRecord, Summary};
 use skysep_actor::policy::ppoa2c::NetSpec;
 use skysep_actor::policy::{ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RuleParams};
-use skysep_actor::rollout::train_seed;
+use skysep_actor::rollout::{Runner, train_seed};
 use skysep_actor::scenario::AircraftConfig;
 use skysep_actor::sim::env::derive_seed;
-use skysep_actor::sim::reward::RewardTerms;
-use skysep_actor::{Action, Env, Scenario};
-use skysep_learner::{
-    Batch, PpoConfig, Step, Trainer, UpdateStats, load_checkpoint, save_checkpoint,
-};
+use skysep_actor::{Env, Scenario};
+use skysep_learner::{Batch, PpoConfig, Trainer, UpdateStats, load_checkpoint, save_checkpoint};
 use tch::Device;
 
 use crate::eval::Progress;
@@ -50,15 +47,6 @@ pub struct TrainPlan {
     pub checkpoint_every: u64,
     /// Run directory.
     pub out: PathBuf,
-}
-
-/// One fleet's side of training.
-enum FleetSide {
-    Fixed(Box<dyn Policy>),
-    Learned {
-        trainer: Box<Trainer>,
-        actor: Box<Ppoa2cPolicy>,
-    },
 }
 
 /// Per-fleet numbers of one training episode.
@@ -103,9 +91,10 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     let start = Instant::now();
     let sc = &plan.scenario;
     let nf = sc.fleets.len();
-    let mut sides = Vec::new();
+    let mut policies: Vec<Box<dyn Policy>> = Vec::new();
+    let mut trainers: Vec<Option<Box<Trainer>>> = Vec::new();
     for (f, spec) in plan.policies.iter().enumerate() {
-        sides.push(if spec.kind == PolicyKind::Ppoa2c {
+        if spec.kind == PolicyKind::Ppoa2c {
             let trainer = match &spec.checkpoint {
                 Some(p) => {
                     load_checkpoint(p, plan.device)
@@ -119,19 +108,18 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
                     plan.device,
                 ),
             };
-            let actor = Box::new(Ppoa2cPolicy::new(publish(&trainer)?, ActionMode::Sample));
-            FleetSide::Learned {
-                trainer: Box::new(trainer),
-                actor,
-            }
+            policies.push(Box::new(Ppoa2cPolicy::new(
+                publish(&trainer)?,
+                ActionMode::Sample,
+            )));
+            trainers.push(Some(Box::new(trainer)));
         } else {
-            FleetSide::Fixed(spec.build(plan.rule, None, ActionMode::Greedy)?)
-        });
+            policies.push(spec.build(plan.rule, None, ActionMode::Greedy)?);
+            trainers.push(None);
+        }
     }
-    let learnable = sides
-        .iter()
-        .filter(|s| matches!(s, FleetSide::Learned { .. }))
-        .count();
+    let record: Vec<bool> = trainers.iter().map(Option::is_some).collect();
+    let learnable = record.iter().filter(|&&r| r).count();
     // Learnable fleets update in parallel, one libtorch thread each; a single one gets all.
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     tch::set_num_threads((cores / learnable.max(1)).max(1) as i32);
@@ -165,103 +153,31 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     writeln!(csv, "{}", header.join(","))?;
 
     let mut env = Env::new(Arc::clone(sc), plan.configs.clone());
-    let n = env.aircraft().len();
-    let mut actions = vec![Action::Hold; n];
-    let mut out_buf = Vec::new();
-    let mut pending: Vec<Option<Step>> = vec![None; n];
-    let mut flights: Vec<Vec<Vec<Step>>> = vec![Vec::new(); nf];
-    let mut current: Vec<Vec<Step>> = vec![Vec::new(); n];
+    let mut runner = Runner::default();
     let mut records = Vec::new();
     for ep in 0..plan.episodes {
         let seed = train_seed(plan.seed, ep);
-        env.reset(seed);
-        let mut rewards = vec![RewardTerms::default(); nf];
-        let mut steps = vec![0u64; nf];
-        let mut versions = vec![0u64; nf];
-        for (f, side) in sides.iter_mut().enumerate() {
-            let s = derive_seed(seed, 1 + f as u64);
-            match side {
-                FleetSide::Fixed(p) => p.reset(s),
-                FleetSide::Learned { actor, .. } => {
-                    actor.reset(s);
-                    versions[f] = actor.weights().version;
-                }
-            }
-            flights[f].clear();
-        }
-        for c in &mut current {
-            c.clear();
-        }
-        while !env.is_over() {
-            for (f, side) in sides.iter_mut().enumerate() {
-                let ids = env.fleet_active(f);
-                out_buf.clear();
-                out_buf.resize(ids.len(), Action::Hold);
-                match side {
-                    FleetSide::Fixed(p) => p.act(&env, ids, &mut out_buf),
-                    FleetSide::Learned { actor, .. } => {
-                        actor.act(&env, ids, &mut out_buf);
-                        let (logp, value) = actor.last_outputs();
-                        for (k, &i) in ids.iter().enumerate() {
-                            pending[i] = Some(Step {
-                                own: *env.ownship_features(i),
-                                intr: env.intruder_features(i)[..env.intruder_count(i)].to_vec(),
-                                action: out_buf[k].index() as u8,
-                                logp: logp[k],
-                                value: value[k],
-                                reward: 0.0,
-                            });
-                        }
-                    }
-                }
-                for (&i, &a) in ids.iter().zip(&out_buf) {
-                    actions[i] = a;
-                }
-            }
-            env.step(&actions);
-            for i in 0..n {
-                if !env.acted(i) {
-                    continue;
-                }
-                let f = env.aircraft()[i].fleet;
-                let r = env.reward_terms(i);
-                rewards[f] = rewards[f].add(r);
-                steps[f] += 1;
-                if let Some(mut s) = pending[i].take() {
-                    s.reward = r.total() as f32;
-                    current[i].push(s);
-                    if env.ended_last_step(i) {
-                        flights[f].push(std::mem::take(&mut current[i]));
-                    }
-                }
-            }
-        }
-        let rec = EpisodeRecord::from_env(&env, ep, seed, &rewards, &steps);
-
-        // Each learner trains on its own fleet's flights only.
-        let mut rows = vec![FleetRow::default(); nf];
-        let cfgs: Vec<(usize, Batch)> = sides
+        let versions: Vec<u64> = trainers
             .iter()
-            .enumerate()
-            .filter_map(|(f, s)| match s {
-                FleetSide::Learned { trainer, .. } => {
-                    Some((f, Batch::from_trajectories(&flights[f], &trainer.cfg)))
-                }
-                FleetSide::Fixed(_) => None,
-            })
+            .map(|t| t.as_ref().map_or(0, |t| t.version))
             .collect();
+        let (rec, flights) = runner.run_recording(&mut env, &mut policies, &record, ep, seed);
+
+        // Each learner trains on its own fleet's flights only, in parallel.
+        let mut rows = vec![FleetRow::default(); nf];
         let stats: Vec<(usize, UpdateStats)> = std::thread::scope(|scope| {
-            let mut handles = Vec::new();
-            let mut batches = cfgs.iter();
-            for (f, side) in sides.iter_mut().enumerate() {
-                if let FleetSide::Learned { trainer, .. } = side {
-                    let Some((bf, batch)) = batches.next() else {
-                        break;
-                    };
-                    debug_assert_eq!(*bf, f);
-                    handles.push((f, scope.spawn(move || trainer.update(batch))));
-                }
-            }
+            let handles: Vec<_> = trainers
+                .iter_mut()
+                .enumerate()
+                .filter_map(|(f, t)| t.as_mut().map(|t| (f, t)))
+                .map(|(f, t)| {
+                    let fl = &flights[f];
+                    (
+                        f,
+                        scope.spawn(move || t.update(&Batch::from_trajectories(fl, &t.cfg))),
+                    )
+                })
+                .collect();
             handles
                 .into_iter()
                 .filter_map(|(f, h)| h.join().ok().map(|s| (f, s)))
@@ -270,10 +186,10 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
         for (f, s) in stats {
             rows[f].update = Some(s);
         }
-        for (f, side) in sides.iter_mut().enumerate() {
+        for (f, t) in trainers.iter_mut().enumerate() {
             rows[f].version = versions[f];
-            if let FleetSide::Learned { trainer, actor } = side {
-                actor.set_weights(publish(trainer)?);
+            if let Some(trainer) = t {
+                policies[f] = Box::new(Ppoa2cPolicy::new(publish(trainer)?, ActionMode::Sample));
                 if (ep + 1).is_multiple_of(plan.checkpoint_every.max(1)) || ep + 1 == plan.episodes
                 {
                     save_checkpoint(
@@ -290,13 +206,10 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     }
     progress.finish();
     csv.flush()?;
-    let checkpoints = sides
+    let checkpoints = record
         .iter()
         .enumerate()
-        .map(|(f, s)| {
-            matches!(s, FleetSide::Learned { .. })
-                .then(|| checkpoint_path(&plan.out, &sc.fleets[f].name))
-        })
+        .map(|(f, &r)| r.then(|| checkpoint_path(&plan.out, &sc.fleets[f].name)))
         .collect();
     Ok(TrainOutcome {
         records,

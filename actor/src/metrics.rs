@@ -7,7 +7,7 @@ use crate::sim::reward::RewardTerms;
 use crate::sim::{Env, Outcome, Status};
 
 /// One fleet's share of an episode.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize)]
 pub struct FleetEpisode {
     /// Aircraft flown.
     pub aircraft: u32,
@@ -28,7 +28,7 @@ pub struct FleetEpisode {
 }
 
 /// What one episode produced.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct EpisodeRecord {
     /// Episode index within its run.
     pub episode: u64,

@@ -5,6 +5,7 @@ use crate::policy::Policy;
 use crate::sim::env::derive_seed;
 use crate::sim::reward::RewardTerms;
 use crate::sim::{Action, Env};
+use crate::trajectory::{Flight, Step};
 
 /// Reusable buffers for running episodes on one environment.
 #[derive(Debug, Default)]
@@ -13,6 +14,8 @@ pub struct Runner {
     out: Vec<Action>,
     rewards: Vec<RewardTerms>,
     steps: Vec<u64>,
+    pending: Vec<Option<Step>>,
+    current: Vec<Flight>,
 }
 
 impl Runner {
@@ -27,6 +30,19 @@ impl Runner {
         episode: u64,
         seed: u64,
     ) -> EpisodeRecord {
+        self.run_recording(env, policies, &[], episode, seed).0
+    }
+
+    /// [`Runner::run`], also recording the flights of every fleet `f` with `record[f]` (whose
+    /// policy must give [`Policy::learning_outputs`]): `flights[f]` in order of removal.
+    pub fn run_recording(
+        &mut self,
+        env: &mut Env,
+        policies: &mut [Box<dyn Policy>],
+        record: &[bool],
+        episode: u64,
+        seed: u64,
+    ) -> (EpisodeRecord, Vec<Vec<Flight>>) {
         let nf = env.scenario().fleets.len();
         let n = env.aircraft().len();
         self.actions.clear();
@@ -35,6 +51,11 @@ impl Runner {
         self.rewards.resize(nf, RewardTerms::default());
         self.steps.clear();
         self.steps.resize(nf, 0);
+        self.pending.clear();
+        self.pending.resize(n, None);
+        self.current.clear();
+        self.current.resize(n, Vec::new());
+        let mut flights: Vec<Vec<Flight>> = vec![Vec::new(); nf];
         env.reset(seed);
         for (f, p) in policies.iter_mut().enumerate() {
             p.reset(derive_seed(seed, 1 + f as u64));
@@ -45,19 +66,43 @@ impl Runner {
                 self.out.clear();
                 self.out.resize(ids.len(), Action::Hold);
                 p.act(env, ids, &mut self.out);
+                if record.get(f).copied().unwrap_or(false)
+                    && let Some((logp, value)) = p.learning_outputs()
+                {
+                    for (k, &i) in ids.iter().enumerate() {
+                        self.pending[i] = Some(Step {
+                            own: *env.ownship_features(i),
+                            intr: env.intruder_features(i)[..env.intruder_count(i)].to_vec(),
+                            action: self.out[k].index() as u8,
+                            logp: logp[k],
+                            value: value[k],
+                            reward: 0.0,
+                        });
+                    }
+                }
                 for (&i, &a) in ids.iter().zip(&self.out) {
                     self.actions[i] = a;
                 }
             }
             env.step(&self.actions);
             for (i, a) in env.aircraft().iter().enumerate() {
-                if env.acted(i) {
-                    self.rewards[a.fleet] = self.rewards[a.fleet].add(env.reward_terms(i));
-                    self.steps[a.fleet] += 1;
+                if !env.acted(i) {
+                    continue;
+                }
+                let r = env.reward_terms(i);
+                self.rewards[a.fleet] = self.rewards[a.fleet].add(r);
+                self.steps[a.fleet] += 1;
+                if let Some(mut s) = self.pending[i].take() {
+                    s.reward = r.total() as f32;
+                    self.current[i].push(s);
+                    if env.ended_last_step(i) {
+                        flights[a.fleet].push(std::mem::take(&mut self.current[i]));
+                    }
                 }
             }
         }
-        EpisodeRecord::from_env(env, episode, seed, &self.rewards, &self.steps)
+        let rec = EpisodeRecord::from_env(env, episode, seed, &self.rewards, &self.steps);
+        (rec, flights)
     }
 }
 

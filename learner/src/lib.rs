@@ -7,7 +7,9 @@ pub mod adam;
 pub mod checkpoint;
 pub mod device;
 pub mod net;
+pub mod node;
 pub mod ppo;
+pub mod service;
 
 pub use checkpoint::{
     Checkpoint, CheckpointError, load as load_checkpoint, save as save_checkpoint,

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use skysep_actor::policy::ppoa2c::NetSpec;
 use skysep_actor::sim::env::derive_seed;
 use skysep_actor::sim::observation::FEATURES;
+pub use skysep_actor::trajectory::Step;
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
@@ -54,23 +55,6 @@ impl Default for PpoConfig {
             normalize_advantages: true,
         }
     }
-}
-
-/// One aircraft's decision and what followed.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct Step {
-    /// Ownship features.
-    pub own: [f32; FEATURES],
-    /// Real intruders' features.
-    pub intr: Vec<[f32; FEATURES]>,
-    /// Action index.
-    pub action: u8,
-    /// Log-probability of the action under the acting policy.
-    pub logp: f32,
-    /// Value estimate of the acting policy.
-    pub value: f32,
-    /// Reward received.
-    pub reward: f32,
 }
 
 /// Advantages and returns of one aircraft's whole flight (it ends terminal: arrival, NMAC or

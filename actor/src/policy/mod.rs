@@ -20,4 +20,10 @@ pub trait Policy: Send {
 
     /// Chooses `out[k]` for aircraft `ids[k]` from the current state of `env`.
     fn act(&mut self, env: &Env, ids: &[usize], out: &mut [Action]);
+
+    /// For learnable policies: log π(action) and V(s) of each aircraft of the last
+    /// [`Policy::act`] call, which training needs; `None` for fixed policies.
+    fn learning_outputs(&self) -> Option<(&[f32], &[f32])> {
+        None
+    }
 }

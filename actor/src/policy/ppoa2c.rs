@@ -657,6 +657,10 @@ impl Policy for Ppoa2cPolicy {
         "ppoa2c"
     }
 
+    fn learning_outputs(&self) -> Option<(&[f32], &[f32])> {
+        Some(self.last_outputs())
+    }
+
     fn reset(&mut self, seed: u64) {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
     }

@@ -69,7 +69,7 @@ pub struct AircraftState {
 }
 
 /// One near mid-air collision.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct NmacEvent {
     /// Episode time the pair first came closer than d_NMAC.
     pub t_s: f64,

@@ -4,7 +4,7 @@ use crate::scenario::{AircraftConfig, RewardParams, Separation};
 use crate::sim::Action;
 
 /// The five reward terms of one aircraft's step.
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RewardTerms {
     /// Loss of separation: −1 on NMAC, a ramp from −α at d_NMAC to 0 at d_LoWC.
     pub los: f64,

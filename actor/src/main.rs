@@ -1,0 +1,111 @@
+//! `skysep-actor`: a rollout worker process. Connects to the coordinator, runs the episodes
+//! it is assigned, streams each learning fleet's transitions to that fleet's learner, and
+//! reports them. Pure Rust: no libtorch.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use clap::Parser;
+use prometheus_client::metrics::counter::ConstCounter;
+use skysep_actor::worker::{self, WorkerSettings, WorkerStats};
+use skysep_proto::telemetry::{LogFormat, init_logs};
+use tokio_util::sync::CancellationToken;
+
+/// A rollout worker.
+#[derive(Debug, Parser)]
+#[command(name = "skysep-actor", version, about)]
+struct Args {
+    /// Coordinator address.
+    #[arg(
+        long,
+        env = "SKYSEP_COORDINATOR",
+        default_value = "http://127.0.0.1:50050"
+    )]
+    coordinator: String,
+    /// Actor name (default: actor-<pid>).
+    #[arg(long, env = "SKYSEP_ACTOR_ID")]
+    id: Option<String>,
+    /// Episodes run at once (default: the machine's cores).
+    #[arg(long, env = "SKYSEP_SLOTS")]
+    slots: Option<u32>,
+    /// Stay connected after the campaign is finished.
+    #[arg(long)]
+    stay: bool,
+    /// Prometheus /metrics listen address.
+    #[arg(long, env = "SKYSEP_METRICS_LISTEN")]
+    metrics_listen: Option<SocketAddr>,
+    /// Log format.
+    #[arg(long, env = "SKYSEP_LOG_FORMAT", default_value = "text")]
+    log_format: LogFormat,
+}
+
+#[derive(Debug)]
+struct StatsCollector(Arc<WorkerStats>);
+
+impl prometheus_client::collector::Collector for StatsCollector {
+    fn encode(
+        &self,
+        mut enc: prometheus_client::encoding::DescriptorEncoder,
+    ) -> Result<(), std::fmt::Error> {
+        use prometheus_client::encoding::EncodeMetric;
+        use std::sync::atomic::Ordering;
+        for (name, help, v) in [
+            (
+                "skysep_actor_episodes",
+                "Episodes reported",
+                &self.0.episodes,
+            ),
+            (
+                "skysep_actor_transitions",
+                "Transitions learners committed",
+                &self.0.transitions,
+            ),
+            (
+                "skysep_actor_episodes_failed",
+                "Episodes that failed",
+                &self.0.failed,
+            ),
+        ] {
+            let c = ConstCounter::new(v.load(Ordering::Relaxed));
+            let m = enc.encode_descriptor(name, help, None, c.metric_type())?;
+            c.encode(m)?;
+        }
+        Ok(())
+    }
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let a = Args::parse();
+    init_logs(a.log_format);
+    let slots = a
+        .slots
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() as u32));
+    let stats = Arc::new(WorkerStats::default());
+    let shutdown = CancellationToken::new();
+    if let Some(m) = a.metrics_listen {
+        let mut r = prometheus_client::registry::Registry::default();
+        r.register_collector(Box::new(StatsCollector(Arc::clone(&stats))));
+        let bound =
+            skysep_proto::telemetry::serve_metrics(m, Arc::new(r), shutdown.clone()).await?;
+        tracing::info!(%bound, "metrics");
+    }
+    let settings = WorkerSettings {
+        coordinator: a.coordinator,
+        actor_id: a
+            .id
+            .unwrap_or_else(|| format!("actor-{}", std::process::id())),
+        slots: slots.max(1),
+        exit_when_finished: !a.stay,
+    };
+    let run = worker::run(settings, Arc::clone(&stats), shutdown.clone());
+    tokio::select! {
+        _ = run => {}
+        _ = skysep_proto::telemetry::terminated() => shutdown.cancel(),
+    }
+    tracing::info!(
+        episodes = stats.episodes.load(std::sync::atomic::Ordering::Relaxed),
+        "actor done"
+    );
+    Ok(())
+}

@@ -1,0 +1,459 @@
+//! Conversions between the simulator's types and the `skysep.v1` messages: flights to
+//! trajectory chunks and back (with the checks a learner applies to what arrives), episode
+//! records to reports and back.
+
+use skysep_proto::v1;
+
+use crate::metrics::{EpisodeRecord, FleetEpisode};
+use crate::sim::NmacEvent;
+use crate::sim::geometry::Vec2;
+use crate::sim::observation::FEATURES;
+use crate::sim::reward::RewardTerms;
+use crate::trajectory::{Flight, Step};
+
+/// Transitions per chunk: ~40 KiB of protobuf, well under any message limit.
+pub const CHUNK_TRANSITIONS: usize = 512;
+
+/// Why a trajectory chunk was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WireError {
+    /// The feature width is not this version's.
+    #[error("features: got {got}, this learner expects {want}")]
+    Features {
+        /// Sent width.
+        got: u32,
+        /// Expected width.
+        want: u32,
+    },
+    /// A column's length does not match the transition count.
+    #[error("transitions.{column}: {got} values, expected {want}")]
+    Length {
+        /// Column name.
+        column: &'static str,
+        /// Values sent.
+        got: usize,
+        /// Values expected.
+        want: usize,
+    },
+    /// A value is NaN or infinite.
+    #[error("transitions.{column}[{index}] is not finite ({value})")]
+    NotFinite {
+        /// Column name.
+        column: &'static str,
+        /// Index in the column.
+        index: usize,
+        /// The value.
+        value: f32,
+    },
+    /// An action index is out of range.
+    #[error("transitions.actions[{index}] = {value}: actions are 0, 1 or 2")]
+    Action {
+        /// Index in the column.
+        index: usize,
+        /// The value.
+        value: u32,
+    },
+    /// A transition has more intruders than the contract allows.
+    #[error("transitions.intruder_counts[{index}] = {value}: at most {max}")]
+    Intruders {
+        /// Index in the column.
+        index: usize,
+        /// The value.
+        value: u32,
+        /// The limit.
+        max: u32,
+    },
+}
+
+/// Most intruders one transition may carry (the scenario has at most 19 others plus a
+/// follower slot; this leaves room for larger layouts).
+pub const MAX_INTRUDERS: u32 = 256;
+
+/// Encodes flights as chunks of at most [`CHUNK_TRANSITIONS`] transitions; the last has
+/// `last = true` (an episode with no transitions is one empty last chunk).
+pub fn chunks(
+    fleet: &str,
+    episode_id: &str,
+    version: u64,
+    flights: &[Flight],
+) -> Vec<v1::TrajectoryChunk> {
+    let mut out = Vec::new();
+    let mut t = v1::Transitions::default();
+    let push = |t: &mut v1::Transitions, last: bool, out: &mut Vec<v1::TrajectoryChunk>| {
+        out.push(v1::TrajectoryChunk {
+            fleet: fleet.to_string(),
+            episode_id: episode_id.to_string(),
+            policy_version: version,
+            seq: out.len() as u32,
+            last,
+            features: FEATURES as u32,
+            transitions: Some(std::mem::take(t)),
+        });
+    };
+    for (fi, f) in flights.iter().enumerate() {
+        for s in f {
+            if t.actions.len() == CHUNK_TRANSITIONS {
+                push(&mut t, false, &mut out);
+            }
+            t.flight.push(fi as u32);
+            t.own.extend_from_slice(&s.own);
+            t.intruder_counts.push(s.intr.len() as u32);
+            for x in &s.intr {
+                t.intruders.extend_from_slice(x);
+            }
+            t.actions.push(s.action as u32);
+            t.logp.push(s.logp);
+            t.value.push(s.value);
+            t.reward.push(s.reward);
+        }
+    }
+    push(&mut t, true, &mut out);
+    out
+}
+
+fn check_len(column: &'static str, got: usize, want: usize) -> Result<(), WireError> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(WireError::Length { column, got, want })
+    }
+}
+
+fn check_finite(column: &'static str, v: &[f32]) -> Result<(), WireError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(index) => Err(WireError::NotFinite {
+            column,
+            index,
+            value: v[index],
+        }),
+    }
+}
+
+/// Checks one chunk's transitions and decodes them as `(flight, step)` pairs in order.
+pub fn decode(features: u32, t: &v1::Transitions) -> Result<Vec<(u32, Step)>, WireError> {
+    if features != FEATURES as u32 {
+        return Err(WireError::Features {
+            got: features,
+            want: FEATURES as u32,
+        });
+    }
+    let n = t.actions.len();
+    check_len("flight", t.flight.len(), n)?;
+    check_len("own", t.own.len(), n * FEATURES)?;
+    check_len("intruder_counts", t.intruder_counts.len(), n)?;
+    check_len("logp", t.logp.len(), n)?;
+    check_len("value", t.value.len(), n)?;
+    check_len("reward", t.reward.len(), n)?;
+    if let Some(index) = t.intruder_counts.iter().position(|&c| c > MAX_INTRUDERS) {
+        return Err(WireError::Intruders {
+            index,
+            value: t.intruder_counts[index],
+            max: MAX_INTRUDERS,
+        });
+    }
+    let total: usize = t.intruder_counts.iter().map(|&c| c as usize).sum();
+    check_len("intruders", t.intruders.len(), total * FEATURES)?;
+    if let Some(index) = t.actions.iter().position(|&a| a > 2) {
+        return Err(WireError::Action {
+            index,
+            value: t.actions[index],
+        });
+    }
+    check_finite("own", &t.own)?;
+    check_finite("intruders", &t.intruders)?;
+    check_finite("logp", &t.logp)?;
+    check_finite("value", &t.value)?;
+    check_finite("reward", &t.reward)?;
+    let mut out = Vec::with_capacity(n);
+    let mut at = 0;
+    for i in 0..n {
+        let mut own = [0.0; FEATURES];
+        own.copy_from_slice(&t.own[i * FEATURES..(i + 1) * FEATURES]);
+        let k = t.intruder_counts[i] as usize;
+        let intr = (0..k)
+            .map(|j| {
+                let mut x = [0.0; FEATURES];
+                x.copy_from_slice(&t.intruders[(at + j) * FEATURES..(at + j + 1) * FEATURES]);
+                x
+            })
+            .collect();
+        at += k;
+        out.push((
+            t.flight[i],
+            Step {
+                own,
+                intr,
+                action: t.actions[i] as u8,
+                logp: t.logp[i],
+                value: t.value[i],
+                reward: t.reward[i],
+            },
+        ));
+    }
+    Ok(out)
+}
+
+/// Groups decoded `(flight, step)` pairs back into flights (ordered by flight number).
+pub fn group(steps: Vec<(u32, Step)>) -> Vec<Flight> {
+    let mut by: std::collections::BTreeMap<u32, Flight> = Default::default();
+    for (f, s) in steps {
+        by.entry(f).or_default().push(s);
+    }
+    by.into_values().collect()
+}
+
+/// The report of an episode; `fleets[f]`/`versions[f]` name who flew slot `f` with which
+/// policy version, `committed[f]` the transitions its learner took.
+pub fn report(
+    rec: &EpisodeRecord,
+    episode_id: &str,
+    fleets: &[String],
+    versions: &[u64],
+    committed: &[u64],
+) -> v1::EpisodeReport {
+    v1::EpisodeReport {
+        episode_id: episode_id.to_string(),
+        seed: rec.seed,
+        episode: rec.episode,
+        steps: rec.steps,
+        fleets: rec
+            .fleets
+            .iter()
+            .enumerate()
+            .map(|(f, fl)| v1::FleetReport {
+                fleet: fleets.get(f).cloned().unwrap_or_default(),
+                policy_version: versions.get(f).copied().unwrap_or(0),
+                aircraft: fl.aircraft,
+                successes: fl.successes,
+                nmac_losses: fl.nmac_losses,
+                truncated: fl.truncated,
+                reward_sum: fl.reward_sum,
+                aircraft_steps: fl.aircraft_steps,
+                mission_time_sum_s: fl.mission_time_sum_s,
+                reward_terms: vec![
+                    fl.reward_terms.los,
+                    fl.reward_terms.speed,
+                    fl.reward_terms.action,
+                    fl.reward_terms.mission,
+                    fl.reward_terms.time,
+                ],
+            })
+            .collect(),
+        nmac_pairs: rec.nmac_pairs.clone(),
+        nmac_bottlenecks: rec.nmac_bottlenecks.clone(),
+        nmac_total: rec.nmac_total,
+        nmac_events: rec
+            .nmac_events
+            .iter()
+            .map(|e| v1::NmacEvent {
+                t_s: e.t_s,
+                fleet_a: e.fleets.0 as u32,
+                fleet_b: e.fleets.1 as u32,
+                distance_m: e.d_min_m,
+                bottleneck: e.bottleneck.map_or(-1, |b| b as i32),
+                x: e.midpoint.x,
+                y: e.midpoint.y,
+                aircraft_a: e.aircraft.0 as u32,
+                aircraft_b: e.aircraft.1 as u32,
+            })
+            .collect(),
+        committed: committed.to_vec(),
+    }
+}
+
+/// Why a report does not fit the scenario.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("episode report: {0}")]
+pub struct ReportError(pub String);
+
+/// The episode record a report describes, checked against a scenario with `fleets` fleets,
+/// `pairs` fleet pairs and `bottlenecks` bottlenecks.
+pub fn record(
+    r: &v1::EpisodeReport,
+    fleets: usize,
+    pairs: usize,
+    bottlenecks: usize,
+) -> Result<EpisodeRecord, ReportError> {
+    let bad = |m: String| Err(ReportError(m));
+    if r.fleets.len() != fleets {
+        return bad(format!("{} fleets, scenario has {fleets}", r.fleets.len()));
+    }
+    if r.nmac_pairs.len() != pairs || r.nmac_bottlenecks.len() != bottlenecks {
+        return bad(format!(
+            "nmac_pairs/nmac_bottlenecks have {}/{} entries, expected {pairs}/{bottlenecks}",
+            r.nmac_pairs.len(),
+            r.nmac_bottlenecks.len()
+        ));
+    }
+    let mut fl = Vec::with_capacity(fleets);
+    for f in &r.fleets {
+        if f.reward_terms.len() != 5 {
+            return bad(format!("fleet {}: reward_terms needs 5 values", f.fleet));
+        }
+        let t = &f.reward_terms;
+        if !t
+            .iter()
+            .chain([&f.reward_sum, &f.mission_time_sum_s])
+            .all(|x| x.is_finite())
+        {
+            return bad(format!("fleet {}: non-finite reward or time", f.fleet));
+        }
+        fl.push(FleetEpisode {
+            aircraft: f.aircraft,
+            successes: f.successes,
+            nmac_losses: f.nmac_losses,
+            truncated: f.truncated,
+            reward_sum: f.reward_sum,
+            reward_terms: RewardTerms {
+                los: t[0],
+                speed: t[1],
+                action: t[2],
+                mission: t[3],
+                time: t[4],
+            },
+            aircraft_steps: f.aircraft_steps,
+            mission_time_sum_s: f.mission_time_sum_s,
+        });
+    }
+    let mut events = Vec::with_capacity(r.nmac_events.len());
+    for e in &r.nmac_events {
+        if e.fleet_a as usize >= fleets || e.fleet_b as usize >= fleets {
+            return bad(format!(
+                "NMAC event names fleet {}/{}",
+                e.fleet_a, e.fleet_b
+            ));
+        }
+        events.push(NmacEvent {
+            t_s: e.t_s,
+            aircraft: (e.aircraft_a as usize, e.aircraft_b as usize),
+            fleets: (e.fleet_a as usize, e.fleet_b as usize),
+            d_min_m: e.distance_m,
+            bottleneck: usize::try_from(e.bottleneck)
+                .ok()
+                .filter(|&b| b < bottlenecks),
+            midpoint: Vec2 { x: e.x, y: e.y },
+        });
+    }
+    Ok(EpisodeRecord {
+        episode: r.episode,
+        seed: r.seed,
+        steps: r.steps,
+        fleets: fl,
+        nmac_pairs: r.nmac_pairs.clone(),
+        nmac_bottlenecks: r.nmac_bottlenecks.clone(),
+        nmac_total: r.nmac_total,
+        nmac_events: events,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn flights() -> Vec<Flight> {
+        (0..3)
+            .map(|f| {
+                (0..400)
+                    .map(|t| Step {
+                        own: [f as f32, t as f32, 0.5, -0.5],
+                        intr: vec![[t as f32; FEATURES]; t % 3],
+                        action: (t % 3) as u8,
+                        logp: -1.0,
+                        value: 0.25,
+                        reward: -0.01 * t as f32,
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn chunks_round_trip_to_the_same_flights() {
+        let fl = flights();
+        let cs = chunks("A", "e1", 7, &fl);
+        assert_eq!(cs.len(), 3); // 1,200 transitions in chunks of 512
+        assert!(cs.iter().rev().skip(1).all(|c| !c.last) && cs[2].last);
+        assert_eq!(cs.iter().map(|c| c.seq).collect::<Vec<_>>(), vec![0, 1, 2]);
+        let mut all = Vec::new();
+        for c in &cs {
+            let t = c.transitions.as_ref().unwrap();
+            all.extend(decode(c.features, t).unwrap());
+        }
+        assert_eq!(group(all), fl);
+    }
+
+    #[test]
+    fn decode_refuses_each_kind_of_bad_column() {
+        let base = chunks("A", "e", 0, &flights()[..1])[0]
+            .transitions
+            .clone()
+            .unwrap();
+        assert!(matches!(
+            decode(5, &base),
+            Err(WireError::Features { got: 5, want: 4 })
+        ));
+        let mut t = base.clone();
+        t.own.pop();
+        assert!(matches!(
+            decode(4, &t),
+            Err(WireError::Length { column: "own", .. })
+        ));
+        let mut t = base.clone();
+        t.reward[3] = f32::NAN;
+        assert!(matches!(
+            decode(4, &t),
+            Err(WireError::NotFinite {
+                column: "reward",
+                index: 3,
+                ..
+            })
+        ));
+        let mut t = base.clone();
+        t.intruders[0] = f32::INFINITY;
+        assert!(matches!(
+            decode(4, &t),
+            Err(WireError::NotFinite {
+                column: "intruders",
+                ..
+            })
+        ));
+        let mut t = base.clone();
+        t.actions[1] = 3;
+        assert!(matches!(
+            decode(4, &t),
+            Err(WireError::Action { index: 1, value: 3 })
+        ));
+        let mut t = base.clone();
+        t.intruder_counts[2] += 1;
+        assert!(matches!(
+            decode(4, &t),
+            Err(WireError::Length {
+                column: "intruders",
+                ..
+            })
+        ));
+        let mut t = base;
+        t.intruder_counts[0] = 1_000_000;
+        assert!(matches!(decode(4, &t), Err(WireError::Intruders { .. })));
+    }
+
+    #[test]
+    fn reports_round_trip_to_the_same_record() {
+        use crate::policy::{Policy, RandomPolicy};
+        let sc = std::sync::Arc::new(crate::Scenario::frisco());
+        let cfgs = vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];
+        let mut env = crate::Env::new(std::sync::Arc::clone(&sc), cfgs);
+        let mut ps: Vec<Box<dyn Policy>> = vec![
+            Box::new(RandomPolicy::new(0)),
+            Box::new(RandomPolicy::new(1)),
+        ];
+        let rec = crate::rollout::Runner::default().run(&mut env, &mut ps, 3, 42);
+        assert!(rec.nmac_total > 0);
+        let names = vec!["A".to_string(), "B".to_string()];
+        let r = report(&rec, "e", &names, &[1, 2], &[0, 0]);
+        let back = record(&r, 2, 3, 3).unwrap();
+        assert_eq!(back, rec);
+        assert!(record(&r, 3, 6, 3).is_err());
+    }
+}

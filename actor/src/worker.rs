@@ -1,0 +1,319 @@
+//! The rollout worker as a network client: holds a session with the coordinator, runs the
+//! episodes it is assigned (several at once, one per slot) with local pure-Rust inference on
+//! the weights it was sent, streams each learning fleet's transitions to that fleet's
+//! learner only, and reports every episode. Reconnects with backoff when the coordinator
+//! goes away.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use skysep_proto::client::{Backoff, channel, endpoint};
+use skysep_proto::v1::{
+    self, actor_message::Msg as Out, coordinator_client::CoordinatorClient,
+    coordinator_message::Msg as In, learner_client::LearnerClient,
+};
+use tokio::sync::{mpsc, watch};
+use tokio_util::sync::CancellationToken;
+
+use crate::policy::{
+    ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RandomPolicy, RuleParams, RulePolicy,
+};
+use crate::rollout::Runner;
+use crate::{Env, Scenario, wire};
+
+/// How an actor runs.
+#[derive(Debug, Clone)]
+pub struct WorkerSettings {
+    /// Coordinator address, `http://host:port`.
+    pub coordinator: String,
+    /// Name in logs and in the coordinator's registry.
+    pub actor_id: String,
+    /// Episodes run at once.
+    pub slots: u32,
+    /// Leave when the coordinator says the campaign is finished.
+    pub exit_when_finished: bool,
+}
+
+/// What an actor did.
+#[derive(Debug, Default)]
+pub struct WorkerStats {
+    /// Episodes reported.
+    pub episodes: AtomicU64,
+    /// Transitions learners committed.
+    pub transitions: AtomicU64,
+    /// Episodes that failed (a learner refused or was unreachable).
+    pub failed: AtomicU64,
+}
+
+type WeightsCache = Arc<Mutex<HashMap<String, Arc<Ppoa2cWeights>>>>;
+
+/// Runs the worker until the campaign is finished (if `exit_when_finished`) or `shutdown`.
+pub async fn run(settings: WorkerSettings, stats: Arc<WorkerStats>, shutdown: CancellationToken) {
+    let mut backoff = Backoff::default();
+    loop {
+        match session(&settings, &stats, &shutdown, &mut backoff).await {
+            Ok(true) => return,
+            Ok(false) => {}
+            Err(e) => {
+                tracing::warn!(actor = %settings.actor_id, error = %e, "session ended; reconnecting")
+            }
+        }
+        if shutdown.is_cancelled() {
+            return;
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(backoff.next_delay()) => {}
+            _ = shutdown.cancelled() => return,
+        }
+    }
+}
+
+/// One session; `Ok(true)` when the worker should stop.
+async fn session(
+    settings: &WorkerSettings,
+    stats: &Arc<WorkerStats>,
+    shutdown: &CancellationToken,
+    backoff: &mut Backoff,
+) -> anyhow::Result<bool> {
+    let ch = endpoint(&settings.coordinator)?.connect().await?;
+    let mut client =
+        CoordinatorClient::new(ch).max_decoding_message_size(skysep_proto::MAX_MESSAGE_BYTES);
+    let (out_tx, out_rx) = mpsc::channel::<v1::ActorMessage>(64);
+    out_tx
+        .send(v1::ActorMessage {
+            msg: Some(Out::Hello(v1::ActorHello {
+                actor_id: settings.actor_id.clone(),
+                slots: settings.slots,
+            })),
+        })
+        .await?;
+    let mut inbound = client
+        .actor_session(tokio_stream::wrappers::ReceiverStream::new(out_rx))
+        .await?
+        .into_inner();
+    backoff.reset();
+    let start = match inbound.message().await? {
+        Some(v1::CoordinatorMessage {
+            msg: Some(In::Start(s)),
+        }) => s,
+        _ => anyhow::bail!("coordinator did not start the session"),
+    };
+    let scenario = Arc::new(Scenario::from_toml_str(
+        &start.scenario_toml,
+        "coordinator",
+    )?);
+    let rule: RuleParams = if start.rule_params_toml.is_empty() {
+        RuleParams::default()
+    } else {
+        toml::from_str(&start.rule_params_toml)?
+    };
+    tracing::info!(actor = %settings.actor_id, scenario = %scenario.name, "session started");
+    let cache: WeightsCache = Arc::default();
+    let (changed_tx, changed_rx) = watch::channel(0u64);
+    let session_end = shutdown.child_token();
+    let _guard = session_end.clone().drop_guard();
+    let hb_every = Duration::from_millis((start.session_timeout_ms / 4).clamp(100, 2000));
+    let hb_tx = out_tx.clone();
+    let hb_stop = session_end.clone();
+    tokio::spawn(async move {
+        let mut t = tokio::time::interval(hb_every);
+        loop {
+            tokio::select! {
+                _ = t.tick() => {
+                    let m = v1::ActorMessage { msg: Some(Out::Heartbeat(v1::Heartbeat { unix_ms: 0 })) };
+                    if hb_tx.send(m).await.is_err() { return; }
+                }
+                _ = hb_stop.cancelled() => return,
+            }
+        }
+    });
+    let learners: Arc<Mutex<HashMap<String, LearnerClient<tonic::transport::Channel>>>> =
+        Arc::default();
+    let mut running = tokio::task::JoinSet::new();
+    let mut finished = false;
+    loop {
+        if finished && running.is_empty() {
+            return Ok(settings.exit_when_finished);
+        }
+        tokio::select! {
+            m = inbound.message() => match m? {
+                None => return Ok(false),
+                Some(v1::CoordinatorMessage { msg: Some(m) }) => match m {
+                    In::Weights(w) => match Ppoa2cWeights::from_safetensors(&w.safetensors) {
+                        Ok(p) => {
+                            if let Ok(mut c) = cache.lock() { c.insert(w.fleet.clone(), Arc::new(p)); }
+                            changed_tx.send_modify(|v| *v += 1);
+                        }
+                        Err(e) => tracing::warn!(fleet = %w.fleet, error = %e, "unreadable weights; ignored"),
+                    },
+                    In::Assignment(a) => {
+                        let job = Job {
+                            assignment: a,
+                            scenario: Arc::clone(&scenario),
+                            rule,
+                            cache: Arc::clone(&cache),
+                            changed: changed_rx.clone(),
+                            learners: Arc::clone(&learners),
+                            out: out_tx.clone(),
+                            stats: Arc::clone(stats),
+                            stop: session_end.clone(),
+                        };
+                        running.spawn(job.run());
+                    }
+                    In::Finished(_) => finished = true,
+                    In::Heartbeat(_) | In::Start(_) => {}
+                },
+                Some(_) => {}
+            },
+            Some(_) = running.join_next(), if !running.is_empty() => {}
+            _ = shutdown.cancelled() => return Ok(true),
+        }
+    }
+}
+
+struct Job {
+    assignment: v1::Assignment,
+    scenario: Arc<Scenario>,
+    rule: RuleParams,
+    cache: WeightsCache,
+    changed: watch::Receiver<u64>,
+    learners: Arc<Mutex<HashMap<String, LearnerClient<tonic::transport::Channel>>>>,
+    out: mpsc::Sender<v1::ActorMessage>,
+    stats: Arc<WorkerStats>,
+    stop: CancellationToken,
+}
+
+/// How long an assignment waits for weights it needs.
+const WEIGHTS_WAIT: Duration = Duration::from_secs(10);
+
+impl Job {
+    async fn run(mut self) {
+        let id = self.assignment.episode_id.clone();
+        let msg = match self.execute().await {
+            Ok(report) => {
+                self.stats.episodes.fetch_add(1, Ordering::Relaxed);
+                Out::Report(report)
+            }
+            Err(e) => {
+                self.stats.failed.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(episode = %id, error = %e, "episode failed");
+                Out::Failed(v1::EpisodeFailed {
+                    episode_id: id,
+                    reason: e.to_string(),
+                })
+            }
+        };
+        if !self.stop.is_cancelled() {
+            let _ = self.out.send(v1::ActorMessage { msg: Some(msg) }).await;
+        }
+    }
+
+    async fn weights_for(&mut self, fleet: &str) -> anyhow::Result<Arc<Ppoa2cWeights>> {
+        let deadline = tokio::time::Instant::now() + WEIGHTS_WAIT;
+        loop {
+            if let Some(w) = self.cache.lock().ok().and_then(|c| c.get(fleet).cloned()) {
+                return Ok(w);
+            }
+            tokio::select! {
+                r = self.changed.changed() => r?,
+                _ = tokio::time::sleep_until(deadline) => anyhow::bail!("no weights for fleet {fleet}"),
+                _ = self.stop.cancelled() => anyhow::bail!("session ended"),
+            }
+        }
+    }
+
+    async fn execute(&mut self) -> anyhow::Result<v1::EpisodeReport> {
+        let a = self.assignment.clone();
+        let sc = Arc::clone(&self.scenario);
+        if a.fleets.len() != sc.fleets.len() {
+            anyhow::bail!(
+                "assignment has {} fleets, scenario {}",
+                a.fleets.len(),
+                sc.fleets.len()
+            );
+        }
+        let mut policies: Vec<Box<dyn Policy>> = Vec::new();
+        let mut configs = Vec::new();
+        let mut names = Vec::new();
+        let mut versions = Vec::new();
+        let mut record = Vec::new();
+        for fa in &a.fleets {
+            let p = fa.policy.clone().unwrap_or_default();
+            configs.push(
+                sc.config(&p.config)
+                    .ok_or_else(|| anyhow::anyhow!("unknown configuration `{}`", p.config))?,
+            );
+            let mode = if fa.sample {
+                ActionMode::Sample
+            } else {
+                ActionMode::Greedy
+            };
+            let (pol, v): (Box<dyn Policy>, u64) = match p.kind.as_str() {
+                "ppoa2c" => {
+                    let w = self.weights_for(&p.fleet).await?;
+                    let v = w.version;
+                    (Box::new(Ppoa2cPolicy::new(w, mode)), v)
+                }
+                "rule-based" => (Box::new(RulePolicy::new(self.rule)), 0),
+                "random" => (Box::new(RandomPolicy::new(0)), 0),
+                k => anyhow::bail!("unknown policy kind `{k}`"),
+            };
+            record.push(a.train && p.kind == "ppoa2c");
+            policies.push(pol);
+            names.push(p.fleet);
+            versions.push(v);
+        }
+        let (episode, seed) = (a.episode, a.seed);
+        let rec_mask = record.clone();
+        let (rec, flights) = tokio::task::spawn_blocking(move || {
+            let mut env = Env::new(sc, configs);
+            Runner::default().run_recording(&mut env, &mut policies, &rec_mask, episode, seed)
+        })
+        .await?;
+        let mut committed = vec![0u64; a.fleets.len()];
+        for (f, fa) in a.fleets.iter().enumerate() {
+            if !record[f] {
+                continue;
+            }
+            let chunks = wire::chunks(&names[f], &a.episode_id, versions[f], &flights[f]);
+            let mut client = self.learner(&fa.learner_address)?;
+            let resp = client
+                .push_episode(tokio_stream::iter(chunks))
+                .await
+                .map_err(|s| {
+                    anyhow::anyhow!(
+                        "learner {} ({}): {:?}: {}",
+                        names[f],
+                        fa.learner_address,
+                        s.code(),
+                        s.message()
+                    )
+                })?
+                .into_inner();
+            committed[f] = resp.transitions;
+            self.stats
+                .transitions
+                .fetch_add(resp.transitions, Ordering::Relaxed);
+        }
+        Ok(wire::report(
+            &rec,
+            &a.episode_id,
+            &names,
+            &versions,
+            &committed,
+        ))
+    }
+
+    fn learner(&self, addr: &str) -> anyhow::Result<LearnerClient<tonic::transport::Channel>> {
+        let mut m = self.learners.lock().map_err(|_| anyhow::anyhow!("lock"))?;
+        if let Some(c) = m.get(addr) {
+            return Ok(c.clone());
+        }
+        let c = LearnerClient::new(channel(addr)?)
+            .max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES);
+        m.insert(addr.to_string(), c.clone());
+        Ok(c)
+    }
+}

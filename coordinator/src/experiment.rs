@@ -1,0 +1,271 @@
+//! The coordinator's experiment file: which companies fly, with which policy and aircraft
+//! configuration, how they are paired per episode, and how many episodes to run.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use skysep_actor::Scenario;
+
+/// How companies are put into the scenario's fleet slots each episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pairing {
+    /// Company i flies slot i every episode (needs as many companies as slots).
+    #[default]
+    Fixed,
+    /// Each episode draws distinct companies for the slots at random (from the episode seed).
+    RandomPairs,
+    /// Episode e puts companies e, e+1, ... (mod count) into slots 0, 1, ...
+    RoundRobin,
+}
+
+/// Policy kind of a company.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Kind {
+    /// Trained by its learner.
+    Ppoa2c,
+    /// The fixed rule-based baseline.
+    RuleBased,
+    /// Uniformly random actions.
+    Random,
+}
+
+impl Kind {
+    /// The name used on the wire.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Kind::Ppoa2c => "ppoa2c",
+            Kind::RuleBased => "rule-based",
+            Kind::Random => "random",
+        }
+    }
+}
+
+/// One company.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Company {
+    /// Name, e.g. `A`; a ppoa2c company's learner registers under it.
+    pub name: String,
+    /// Its policy.
+    pub policy: Kind,
+    /// Aircraft configuration name of the scenario, e.g. `X`.
+    pub config: String,
+}
+
+/// An experiment: train then evaluate.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    /// Scenario file (default: the built-in Frisco layout).
+    #[serde(default)]
+    pub scenario: Option<PathBuf>,
+    /// Training episodes (completed ones; lost episodes are re-run).
+    #[serde(default = "default_episodes")]
+    pub episodes: u64,
+    /// Evaluation episodes after training, greedy, on seeds disjoint from training.
+    #[serde(default)]
+    pub eval_episodes: u64,
+    /// Base seed.
+    #[serde(default)]
+    pub seed: u64,
+    /// Pairing rule.
+    #[serde(default)]
+    pub pairing: Pairing,
+    /// The companies.
+    pub fleets: Vec<Company>,
+}
+
+fn default_episodes() -> u64 {
+    2500
+}
+
+/// A problem with an experiment file, naming the field.
+#[derive(Debug, thiserror::Error)]
+pub enum ExperimentError {
+    /// The file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// TOML syntax or types.
+    #[error("{path}: {message}")]
+    Parse {
+        /// The file.
+        path: String,
+        /// What the parser said (names the field).
+        message: String,
+    },
+    /// A value that parses but cannot work.
+    #[error("{path}: {field}: {message}")]
+    Invalid {
+        /// The file.
+        path: String,
+        /// The field.
+        field: String,
+        /// Why.
+        message: String,
+    },
+    /// The scenario file is bad.
+    #[error("{path}: scenario: {message}")]
+    Scenario {
+        /// The file.
+        path: String,
+        /// Why.
+        message: String,
+    },
+}
+
+impl Experiment {
+    /// Reads and checks an experiment file; returns it with its scenario.
+    pub fn from_path(path: &Path) -> Result<(Self, Scenario), ExperimentError> {
+        let p = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ExperimentError::Io {
+            path: p.clone(),
+            source,
+        })?;
+        let mut e = Self::from_toml_str(&text, &p)?;
+        if let Some(s) = &e.scenario
+            && s.is_relative()
+            && let Some(dir) = path.parent()
+        {
+            e.scenario = Some(dir.join(s));
+        }
+        let sc = e.load_scenario(&p)?;
+        e.check(&sc, &p)?;
+        Ok((e, sc))
+    }
+
+    /// Parses an experiment (no scenario checks).
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ExperimentError> {
+        toml::from_str(text).map_err(|e| ExperimentError::Parse {
+            path: origin.to_string(),
+            message: e.to_string(),
+        })
+    }
+
+    /// Loads the experiment's scenario.
+    pub fn load_scenario(&self, origin: &str) -> Result<Scenario, ExperimentError> {
+        match &self.scenario {
+            None => Ok(Scenario::frisco()),
+            Some(s) => Scenario::from_path(s).map_err(|e| ExperimentError::Scenario {
+                path: origin.to_string(),
+                message: e.to_string(),
+            }),
+        }
+    }
+
+    /// Checks the experiment against its scenario.
+    pub fn check(&self, sc: &Scenario, origin: &str) -> Result<(), ExperimentError> {
+        let bad = |field: String, message: String| {
+            Err(ExperimentError::Invalid {
+                path: origin.to_string(),
+                field,
+                message,
+            })
+        };
+        let slots = sc.fleets.len();
+        if self.fleets.is_empty() {
+            return bad("fleets".into(), "at least one company is needed".into());
+        }
+        for (i, c) in self.fleets.iter().enumerate() {
+            if c.name.is_empty()
+                || !c
+                    .name
+                    .chars()
+                    .all(|ch| ch.is_ascii_alphanumeric() || ch == '-' || ch == '_')
+            {
+                return bad(
+                    format!("fleets[{i}].name"),
+                    format!("`{}`: use letters, digits, - and _", c.name),
+                );
+            }
+            if self.fleets[..i].iter().any(|o| o.name == c.name) {
+                return bad(
+                    format!("fleets[{i}].name"),
+                    format!("`{}` appears twice", c.name),
+                );
+            }
+            if sc.config(&c.config).is_none() {
+                let known: Vec<&str> = sc.configs.keys().map(String::as_str).collect();
+                return bad(
+                    format!("fleets[{i}].config"),
+                    format!(
+                        "unknown configuration `{}` (scenario has: {})",
+                        c.config,
+                        known.join(", ")
+                    ),
+                );
+            }
+        }
+        match self.pairing {
+            Pairing::Fixed if self.fleets.len() != slots => bad(
+                "pairing".into(),
+                format!(
+                    "fixed pairing needs one company per scenario fleet slot ({slots}), got {}",
+                    self.fleets.len()
+                ),
+            ),
+            Pairing::RandomPairs | Pairing::RoundRobin if self.fleets.len() < slots => bad(
+                "fleets".into(),
+                format!("{} companies cannot fill {slots} slots", self.fleets.len()),
+            ),
+            _ => Ok(()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TWO: &str = r#"
+episodes = 10
+eval_episodes = 4
+seed = 3
+[[fleets]]
+name = "A"
+policy = "ppoa2c"
+config = "X"
+[[fleets]]
+name = "B"
+policy = "rule-based"
+config = "Y"
+"#;
+
+    #[test]
+    fn parses_and_checks_a_two_company_experiment() {
+        let e = Experiment::from_toml_str(TWO, "t").unwrap();
+        assert_eq!(e.episodes, 10);
+        assert_eq!(e.pairing, Pairing::Fixed);
+        assert_eq!(e.fleets[1].policy, Kind::RuleBased);
+        e.check(&Scenario::frisco(), "t").unwrap();
+    }
+
+    #[test]
+    fn bad_fields_are_named() {
+        let e = Experiment::from_toml_str(&TWO.replace("\"Y\"", "\"Z\""), "t").unwrap();
+        let msg = e.check(&Scenario::frisco(), "t").unwrap_err().to_string();
+        assert!(
+            msg.contains("fleets[1].config") && msg.contains("`Z`"),
+            "{msg}"
+        );
+        let msg = Experiment::from_toml_str(&TWO.replace("rule-based", "greedy"), "t")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("policy") || msg.contains("greedy"), "{msg}");
+        let msg = Experiment::from_toml_str(&format!("{TWO}\nbogus = 1\n"), "t")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("bogus"), "{msg}");
+        let three =
+            format!("{TWO}\n[[fleets]]\nname = \"C\"\npolicy = \"random\"\nconfig = \"X\"\n");
+        let e = Experiment::from_toml_str(&three, "t").unwrap();
+        let msg = e.check(&Scenario::frisco(), "t").unwrap_err().to_string();
+        assert!(msg.contains("pairing"), "{msg}");
+    }
+}

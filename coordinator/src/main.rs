@@ -1,0 +1,91 @@
+//! `skysep-coordinator`: pairs fleets per episode, hands out assignments, relays weights and
+//! collects reports for one experiment file; exits when the campaign is done (or on
+//! Ctrl-C/SIGTERM, draining first).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Parser;
+use skysep_coordinator::{CoordinatorSettings, Experiment, node};
+use skysep_proto::telemetry::{LogFormat, init_logs};
+use tokio_util::sync::CancellationToken;
+
+/// The coordinator.
+#[derive(Debug, Parser)]
+#[command(name = "skysep-coordinator", version, about)]
+struct Args {
+    /// Experiment TOML: fleets with policy and config, pairing, episodes, evaluation.
+    #[arg(long, env = "SKYSEP_EXPERIMENT")]
+    experiment: PathBuf,
+    /// Override the experiment's training episodes.
+    #[arg(long)]
+    episodes: Option<u64>,
+    /// Override the experiment's evaluation episodes.
+    #[arg(long)]
+    eval_episodes: Option<u64>,
+    /// gRPC listen address (port 0 picks a free one).
+    #[arg(long, env = "SKYSEP_LISTEN", default_value = "0.0.0.0:50050")]
+    listen: SocketAddr,
+    /// Prometheus /metrics listen address.
+    #[arg(long, env = "SKYSEP_METRICS_LISTEN")]
+    metrics_listen: Option<SocketAddr>,
+    /// Directory for episodes.jsonl; a restarted coordinator resumes from it.
+    #[arg(long, env = "SKYSEP_OUT")]
+    out: Option<PathBuf>,
+    /// Drop actors silent for this many seconds.
+    #[arg(long, default_value_t = 10)]
+    session_timeout_s: u64,
+    /// Keep serving after the campaign is done (for status queries).
+    #[arg(long)]
+    stay: bool,
+    /// Log format.
+    #[arg(long, env = "SKYSEP_LOG_FORMAT", default_value = "text")]
+    log_format: LogFormat,
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let a = Args::parse();
+    init_logs(a.log_format);
+    let (mut e, sc) = Experiment::from_path(&a.experiment).context("--experiment")?;
+    if let Some(n) = a.episodes {
+        e.episodes = n;
+    }
+    if let Some(n) = a.eval_episodes {
+        e.eval_episodes = n;
+    }
+    let shutdown = CancellationToken::new();
+    let n = node::start(
+        CoordinatorSettings {
+            experiment: e,
+            scenario: Arc::new(sc),
+            out: a.out.clone(),
+            session_timeout: Duration::from_secs(a.session_timeout_s.max(1)),
+            heartbeat: Duration::from_secs(1),
+        },
+        a.listen,
+        a.metrics_listen,
+        shutdown.clone(),
+    )
+    .await?;
+    println!(
+        "{{\"grpc\":\"{}\",\"metrics\":\"{}\"}}",
+        n.addr,
+        n.metrics_addr.map(|m| m.to_string()).unwrap_or_default()
+    );
+    let svc = n.service.clone();
+    tokio::select! {
+        _ = skysep_proto::telemetry::terminated() => tracing::info!("shutting down"),
+        _ = async { svc.wait_finished().await; if a.stay { std::future::pending::<()>().await } } => {
+            tracing::info!("campaign finished");
+            // Give sessions a moment to deliver `finished` to actors.
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        }
+    }
+    shutdown.cancel();
+    n.done.await??;
+    Ok(())
+}

@@ -1,0 +1,60 @@
+//! A running coordinator: the service on a bound address with health, reflection and a
+//! metrics endpoint. The `skysep-coordinator` binary and the embedded run both start it here.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use prometheus_client::registry::Registry;
+use skysep_proto::v1::coordinator_server::CoordinatorServer;
+use tokio_util::sync::CancellationToken;
+
+use crate::service::{CoordinatorService, CoordinatorSettings};
+
+/// A started coordinator.
+pub struct CoordinatorNode {
+    /// gRPC address.
+    pub addr: SocketAddr,
+    /// Prometheus endpoint, if asked for.
+    pub metrics_addr: Option<SocketAddr>,
+    /// The service (for in-process callers).
+    pub service: CoordinatorService,
+    /// Finishes when the server has drained.
+    pub done: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+/// Starts a coordinator on `listen`; it runs until `shutdown`.
+pub async fn start(
+    settings: CoordinatorSettings,
+    listen: SocketAddr,
+    metrics: Option<SocketAddr>,
+    shutdown: CancellationToken,
+) -> anyhow::Result<CoordinatorNode> {
+    let mut registry = Registry::default();
+    let service = CoordinatorService::new(settings, &mut registry, shutdown.clone())?;
+    let (listener, addr) = skysep_proto::server::bind(listen).await?;
+    let metrics_addr = match metrics {
+        Some(m) => Some(
+            skysep_proto::telemetry::serve_metrics(m, Arc::new(registry), shutdown.clone()).await?,
+        ),
+        None => None,
+    };
+    let routes = tonic::service::Routes::new(
+        CoordinatorServer::new(service.clone())
+            .max_decoding_message_size(skysep_proto::MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES),
+    );
+    let done = tokio::spawn(async move {
+        skysep_proto::server::serve::<CoordinatorServer<CoordinatorService>>(
+            listener, routes, shutdown,
+        )
+        .await?;
+        Ok(())
+    });
+    tracing::info!(%addr, "coordinator serving");
+    Ok(CoordinatorNode {
+        addr,
+        metrics_addr,
+        service,
+        done,
+    })
+}

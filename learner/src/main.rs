@@ -1,0 +1,160 @@
+//! `skysep-learner`: one company's learner process. Serves gRPC (Learner, health,
+//! reflection), trains that fleet's PPOA2C policy on the episodes actors send, publishes
+//! versioned weights, checkpoints, and keeps itself registered with the coordinator.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Parser;
+use skysep_actor::policy::ppoa2c::NetSpec;
+use skysep_learner::device::DeviceChoice;
+use skysep_learner::node::{self, NodeAddrs};
+use skysep_learner::service::LearnerSettings;
+use skysep_learner::{PpoConfig, Trainer, load_checkpoint};
+use skysep_proto::telemetry::{LogFormat, init_logs};
+use tokio_util::sync::CancellationToken;
+
+/// One fleet's learner.
+#[derive(Debug, Parser)]
+#[command(name = "skysep-learner", version, about)]
+struct Args {
+    /// Fleet (company) name; only this fleet's transitions are accepted.
+    #[arg(long, env = "SKYSEP_FLEET")]
+    fleet: String,
+    /// Aircraft configuration of the fleet (label reported to the coordinator).
+    #[arg(long, env = "SKYSEP_CONFIG", default_value = "X")]
+    config: String,
+    /// gRPC listen address (port 0 picks a free one).
+    #[arg(long, env = "SKYSEP_LISTEN", default_value = "0.0.0.0:50051")]
+    listen: SocketAddr,
+    /// Address the coordinator and actors reach this learner at (default http://<listen>).
+    #[arg(long, env = "SKYSEP_ADVERTISE")]
+    advertise: Option<String>,
+    /// Coordinator to register with, e.g. http://coordinator:50050.
+    #[arg(long, env = "SKYSEP_COORDINATOR")]
+    coordinator: Option<String>,
+    /// Prometheus /metrics listen address.
+    #[arg(long, env = "SKYSEP_METRICS_LISTEN")]
+    metrics_listen: Option<SocketAddr>,
+    /// Checkpoint file: resumed from when it exists, written every --checkpoint-every
+    /// updates and at shutdown.
+    #[arg(long, env = "SKYSEP_CHECKPOINT")]
+    checkpoint: Option<PathBuf>,
+    /// Updates between checkpoints.
+    #[arg(long, default_value_t = 50)]
+    checkpoint_every: u64,
+    /// Start from these weights and optimizer state but checkpoint to --checkpoint.
+    #[arg(long)]
+    init_from: Option<PathBuf>,
+    /// PPO hyperparameters (TOML with fields of PpoConfig; see docs/learning.md).
+    #[arg(long)]
+    ppo: Option<PathBuf>,
+    /// Embedding width of a fresh network.
+    #[arg(long, default_value_t = 64)]
+    embed: usize,
+    /// Hidden width of a fresh network.
+    #[arg(long, default_value_t = 128)]
+    hidden: usize,
+    /// Seed of a fresh network and of minibatch shuffling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Device: cpu, cuda or auto.
+    #[arg(long, env = "SKYSEP_DEVICE", default_value = "auto")]
+    device: DeviceChoice,
+    /// libtorch threads (default: all cores).
+    #[arg(long)]
+    threads: Option<i32>,
+    /// Refuse episodes from versions older than current − this.
+    #[arg(long, default_value_t = 4)]
+    max_policy_lag: u64,
+    /// Log format.
+    #[arg(long, env = "SKYSEP_LOG_FORMAT", default_value = "text")]
+    log_format: LogFormat,
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let a = Args::parse();
+    init_logs(a.log_format);
+    if let Some(t) = a.threads {
+        tch::set_num_threads(t.max(1));
+    }
+    let device = a
+        .device
+        .resolve()
+        .map_err(anyhow::Error::msg)
+        .context("--device")?;
+    let ppo = match &a.ppo {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("--ppo {}", p.display()))?;
+            toml::from_str::<PpoConfig>(&text).with_context(|| format!("--ppo {}", p.display()))?
+        }
+        None => PpoConfig::default(),
+    };
+    let resume = a
+        .init_from
+        .clone()
+        .or_else(|| a.checkpoint.clone().filter(|p| p.exists()));
+    let trainer = match &resume {
+        Some(p) => {
+            let (t, c) = load_checkpoint(p, device)
+                .with_context(|| format!("checkpoint {}", p.display()))?;
+            if let Some(f) = c.labels.get("fleet").filter(|f| **f != a.fleet) {
+                anyhow::bail!(
+                    "--fleet {}: checkpoint {} belongs to fleet {f}",
+                    a.fleet,
+                    p.display()
+                );
+            }
+            tracing::info!(path = %p.display(), version = t.version, "resumed");
+            t
+        }
+        None => Trainer::new(
+            NetSpec {
+                embed: a.embed,
+                hidden: a.hidden,
+            },
+            ppo,
+            a.seed,
+            device,
+        ),
+    };
+    let settings = LearnerSettings {
+        fleet: a.fleet.clone(),
+        config: a.config.clone(),
+        max_policy_lag: a.max_policy_lag,
+        checkpoint: a.checkpoint.clone(),
+        checkpoint_every: a.checkpoint_every,
+        ..Default::default()
+    };
+    let shutdown = CancellationToken::new();
+    let n = node::start(
+        trainer,
+        settings,
+        NodeAddrs {
+            listen: a.listen,
+            advertise: a.advertise.clone(),
+            coordinator: a.coordinator.clone(),
+            metrics: a.metrics_listen,
+        },
+        shutdown.clone(),
+    )
+    .await?;
+    // One machine-readable line, so scripts and tests find the ports picked.
+    println!(
+        "{{\"grpc\":\"{}\",\"metrics\":\"{}\"}}",
+        n.addr,
+        n.metrics_addr.map(|m| m.to_string()).unwrap_or_default()
+    );
+    tokio::select! {
+        _ = skysep_proto::telemetry::terminated() => {
+            tracing::info!("shutting down");
+            shutdown.cancel();
+        }
+        _ = shutdown.cancelled() => {}
+    }
+    n.done.await??;
+    Ok(())
+}

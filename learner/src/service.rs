@@ -1,0 +1,499 @@
+//! The learner as a gRPC service: takes its own fleet's episodes from actors (committed only
+//! whole), trains on them one update per episode, and publishes each new version's weights.
+//!
+//! Every check on incoming data happens before anything changes: a refused episode leaves the
+//! counters (but the refusal counter), the queue, the known episode ids and the policy as
+//! they were.
+
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use futures::{Stream, StreamExt};
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::Histogram;
+use prometheus_client::registry::Registry;
+use skysep_actor::trajectory::Flight;
+use skysep_actor::wire;
+use skysep_proto::v1::{self, learner_server::Learner};
+use tokio::sync::{mpsc, watch};
+use tokio_util::sync::CancellationToken;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::ppo::{Batch, Trainer};
+
+/// What a learner is and how it treats input.
+#[derive(Debug, Clone)]
+pub struct LearnerSettings {
+    /// The fleet (company) it trains; it takes no other fleet's transitions.
+    pub fleet: String,
+    /// Aircraft configuration of that fleet, e.g. `X`.
+    pub config: String,
+    /// Episodes produced by a version older than `version − max_policy_lag` are refused.
+    pub max_policy_lag: u64,
+    /// Most transitions one episode may carry.
+    pub max_episode_transitions: usize,
+    /// Where to checkpoint (and what was resumed from), if anywhere.
+    pub checkpoint: Option<PathBuf>,
+    /// Checkpoint every this many updates (and at shutdown).
+    pub checkpoint_every: u64,
+    /// Committed episodes waiting for training, at most.
+    pub queue: usize,
+}
+
+impl Default for LearnerSettings {
+    fn default() -> Self {
+        Self {
+            fleet: "A".into(),
+            config: "X".into(),
+            max_policy_lag: 4,
+            max_episode_transitions: 200_000,
+            checkpoint: None,
+            checkpoint_every: 50,
+            queue: 8,
+        }
+    }
+}
+
+/// The learner's Prometheus metrics.
+#[derive(Debug, Clone)]
+pub struct LearnerMetrics {
+    episodes: Counter,
+    stale: Counter,
+    rejected: Counter,
+    transitions: Counter,
+    version: Gauge,
+    queued: Gauge,
+    lag: Histogram,
+    update_ms: Histogram,
+}
+
+impl LearnerMetrics {
+    fn new() -> Self {
+        Self {
+            lag: Histogram::new([0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 16.0, 32.0]),
+            update_ms: Histogram::new(prometheus_client::metrics::histogram::exponential_buckets(
+                5.0, 2.0, 10,
+            )),
+            episodes: Counter::default(),
+            stale: Counter::default(),
+            rejected: Counter::default(),
+            transitions: Counter::default(),
+            version: Gauge::default(),
+            queued: Gauge::default(),
+        }
+    }
+
+    /// Registers every metric under `skysep_learner_*`.
+    pub fn register(&self, r: &mut Registry) {
+        let sub = r.sub_registry_with_prefix("skysep_learner");
+        sub.register(
+            "episodes_accepted",
+            "Episodes committed",
+            self.episodes.clone(),
+        );
+        sub.register(
+            "episodes_stale",
+            "Episodes refused as too old",
+            self.stale.clone(),
+        );
+        sub.register(
+            "episodes_rejected",
+            "Episodes refused as bad input",
+            self.rejected.clone(),
+        );
+        sub.register(
+            "transitions_accepted",
+            "Transitions committed",
+            self.transitions.clone(),
+        );
+        sub.register(
+            "weights_version",
+            "Published policy version",
+            self.version.clone(),
+        );
+        sub.register(
+            "queued_episodes",
+            "Committed, not yet trained",
+            self.queued.clone(),
+        );
+        sub.register(
+            "policy_lag",
+            "Learner version minus the episode's version",
+            self.lag.clone(),
+        );
+        sub.register(
+            "update_ms",
+            "Milliseconds per PPO update",
+            self.update_ms.clone(),
+        );
+    }
+}
+
+/// Episode ids already committed, remembered up to a bound.
+#[derive(Debug, Default)]
+struct SeenIds {
+    set: HashSet<String>,
+    order: VecDeque<String>,
+}
+
+impl SeenIds {
+    const CAP: usize = 1_000_000;
+
+    fn insert(&mut self, id: &str) -> bool {
+        if !self.set.insert(id.to_string()) {
+            return false;
+        }
+        self.order.push_back(id.to_string());
+        if self.order.len() > Self::CAP
+            && let Some(old) = self.order.pop_front()
+        {
+            self.set.remove(&old);
+        }
+        true
+    }
+}
+
+struct Shared {
+    settings: LearnerSettings,
+    version: AtomicU64,
+    accepted: AtomicU64,
+    stale: AtomicU64,
+    rejected: AtomicU64,
+    transitions: AtomicU64,
+    queued: AtomicU64,
+    seen: Mutex<SeenIds>,
+    queue: mpsc::Sender<Vec<Flight>>,
+    weights: watch::Receiver<Arc<v1::Weights>>,
+    info: (u32, u32, String),
+    metrics: LearnerMetrics,
+    shutdown: CancellationToken,
+}
+
+/// The gRPC learner service; [`LearnerService::start`] also starts its training task.
+#[derive(Clone)]
+pub struct LearnerService {
+    shared: Arc<Shared>,
+}
+
+/// Handle of a running learner's training task.
+pub struct TrainerTask {
+    /// Ends after the last update and the final checkpoint.
+    pub handle: tokio::task::JoinHandle<Result<(), String>>,
+}
+
+fn weights_msg(fleet: &str, t: &Trainer) -> Result<v1::Weights, String> {
+    Ok(v1::Weights {
+        fleet: fleet.to_string(),
+        version: t.version,
+        safetensors: t.net.to_safetensors(t.version).map_err(|e| e.to_string())?,
+    })
+}
+
+fn labels(s: &LearnerSettings) -> HashMap<String, String> {
+    HashMap::from([
+        ("fleet".to_string(), s.fleet.clone()),
+        ("config".to_string(), s.config.clone()),
+    ])
+}
+
+impl LearnerService {
+    /// Wraps `trainer` as fleet `settings.fleet`'s learner and starts training on what
+    /// arrives; the task stops (after a final checkpoint) when `shutdown` fires.
+    pub fn start(
+        trainer: Trainer,
+        settings: LearnerSettings,
+        registry: &mut Registry,
+        shutdown: CancellationToken,
+    ) -> Result<(Self, TrainerTask), String> {
+        let (qtx, mut qrx) = mpsc::channel::<Vec<Flight>>(settings.queue.max(1));
+        let first = weights_msg(&settings.fleet, &trainer)?;
+        let (wtx, wrx) = watch::channel(Arc::new(first));
+        let metrics = LearnerMetrics::new();
+        metrics.register(registry);
+        metrics.version.set(trainer.version as i64);
+        let device = format!("{:?}", trainer.net.device()).to_lowercase();
+        let shared = Arc::new(Shared {
+            version: AtomicU64::new(trainer.version),
+            accepted: AtomicU64::new(0),
+            stale: AtomicU64::new(0),
+            rejected: AtomicU64::new(0),
+            transitions: AtomicU64::new(0),
+            queued: AtomicU64::new(0),
+            seen: Mutex::new(SeenIds::default()),
+            queue: qtx,
+            weights: wrx,
+            info: (
+                trainer.net.spec.embed as u32,
+                trainer.net.spec.hidden as u32,
+                device,
+            ),
+            metrics,
+            shutdown: shutdown.clone(),
+            settings,
+        });
+        let sh = Arc::clone(&shared);
+        let handle = tokio::spawn(async move {
+            let mut trainer = Some(trainer);
+            let mut since_ckpt = 0u64;
+            loop {
+                let ep = tokio::select! {
+                    e = qrx.recv() => match e { Some(e) => e, None => break },
+                    _ = sh.shutdown.cancelled() => break,
+                };
+                let Some(mut t) = trainer.take() else { break };
+                let (t, stats) = tokio::task::spawn_blocking(move || {
+                    let b = Batch::from_trajectories(&ep, &t.cfg);
+                    let s = t.update(&b);
+                    (t, s)
+                })
+                .await
+                .map_err(|e| format!("update task: {e}"))?;
+                sh.metrics.update_ms.observe(stats.ms);
+                let w = weights_msg(&sh.settings.fleet, &t)?;
+                sh.version.store(t.version, Ordering::SeqCst);
+                sh.metrics.version.set(t.version as i64);
+                tracing::debug!(fleet = %sh.settings.fleet, version = t.version, ms = stats.ms, "updated");
+                wtx.send_replace(Arc::new(w));
+                // Counted as queued until its update is published, so "queued = 0" means
+                // every committed episode is in the published weights.
+                sh.queued.fetch_sub(1, Ordering::SeqCst);
+                sh.metrics.queued.dec();
+                since_ckpt += 1;
+                if since_ckpt >= sh.settings.checkpoint_every.max(1) {
+                    since_ckpt = 0;
+                    checkpoint(&sh.settings, &t)?;
+                }
+                trainer = Some(t);
+            }
+            if let Some(t) = &trainer {
+                checkpoint(&sh.settings, t)?;
+            }
+            Ok(())
+        });
+        Ok((Self { shared }, TrainerTask { handle }))
+    }
+
+    /// The current policy version.
+    pub fn version(&self) -> u64 {
+        self.shared.version.load(Ordering::SeqCst)
+    }
+
+    fn info(&self) -> v1::LearnerInfo {
+        let s = &self.shared;
+        v1::LearnerInfo {
+            fleet: s.settings.fleet.clone(),
+            config: s.settings.config.clone(),
+            policy: format!("ppoa2c:{}", s.settings.config),
+            version: self.version(),
+            embed: s.info.0,
+            hidden: s.info.1,
+            features: skysep_proto::FEATURES,
+            max_policy_lag: s.settings.max_policy_lag,
+            episodes_accepted: s.accepted.load(Ordering::Relaxed),
+            episodes_stale: s.stale.load(Ordering::Relaxed),
+            episodes_rejected: s.rejected.load(Ordering::Relaxed),
+            transitions_accepted: s.transitions.load(Ordering::Relaxed),
+            device: s.info.2.clone(),
+            queued: s.queued.load(Ordering::SeqCst),
+        }
+    }
+
+    /// Checks version lag; `Err` is the status to return.
+    fn check_version(&self, v: u64) -> Result<u64, Status> {
+        let cur = self.version();
+        if v > cur {
+            return Err(Status::invalid_argument(format!(
+                "policy_version {v} is newer than this learner's version {cur}"
+            )));
+        }
+        let lag = cur - v;
+        if lag > self.shared.settings.max_policy_lag {
+            return Err(Status::failed_precondition(format!(
+                "stale: policy_version {v}, learner at {cur}, max policy lag {}",
+                self.shared.settings.max_policy_lag
+            )));
+        }
+        Ok(lag)
+    }
+
+    async fn receive(
+        &self,
+        mut stream: Streaming<v1::TrajectoryChunk>,
+    ) -> Result<v1::PushEpisodeResponse, Status> {
+        let s = &self.shared;
+        let mut steps = Vec::new();
+        let mut head: Option<(String, u64)> = None;
+        let mut done = false;
+        let mut next_seq = 0u32;
+        while let Some(chunk) = stream.message().await? {
+            if done {
+                return Err(Status::invalid_argument("chunk after the last chunk"));
+            }
+            if chunk.fleet != s.settings.fleet {
+                return Err(Status::permission_denied(format!(
+                    "this learner trains fleet `{}` only; got fleet `{}`",
+                    s.settings.fleet, chunk.fleet
+                )));
+            }
+            if chunk.episode_id.is_empty() || chunk.episode_id.len() > 256 {
+                return Err(Status::invalid_argument(
+                    "episode_id: 1 to 256 bytes required",
+                ));
+            }
+            match &head {
+                None => {
+                    if s.seen
+                        .lock()
+                        .map_err(|_| Status::internal("lock"))?
+                        .set
+                        .contains(&chunk.episode_id)
+                    {
+                        return Err(Status::already_exists(format!(
+                            "episode {} was already committed",
+                            chunk.episode_id
+                        )));
+                    }
+                    self.check_version(chunk.policy_version)?;
+                    head = Some((chunk.episode_id.clone(), chunk.policy_version));
+                }
+                Some((id, v)) => {
+                    if *id != chunk.episode_id || *v != chunk.policy_version {
+                        return Err(Status::invalid_argument(
+                            "episode_id and policy_version must be the same in every chunk",
+                        ));
+                    }
+                }
+            }
+            if chunk.seq != next_seq {
+                return Err(Status::invalid_argument(format!(
+                    "seq {} out of order (expected {next_seq})",
+                    chunk.seq
+                )));
+            }
+            next_seq += 1;
+            let t = chunk
+                .transitions
+                .ok_or_else(|| Status::invalid_argument("transitions: missing"))?;
+            let decoded = wire::decode(chunk.features, &t)
+                .map_err(|e| Status::invalid_argument(e.to_string()))?;
+            if steps.len() + decoded.len() > s.settings.max_episode_transitions {
+                return Err(Status::resource_exhausted(format!(
+                    "episode exceeds {} transitions",
+                    s.settings.max_episode_transitions
+                )));
+            }
+            steps.extend(decoded);
+            done = chunk.last;
+        }
+        let Some((id, v)) = head else {
+            return Err(Status::invalid_argument("empty stream: no chunks"));
+        };
+        if !done {
+            return Err(Status::invalid_argument(
+                "stream ended before the chunk with last = true; episode dropped",
+            ));
+        }
+        let lag = self.check_version(v)?;
+        if !s
+            .seen
+            .lock()
+            .map_err(|_| Status::internal("lock"))?
+            .insert(&id)
+        {
+            return Err(Status::already_exists(format!(
+                "episode {id} was already committed"
+            )));
+        }
+        let n = steps.len() as u64;
+        let flights = wire::group(steps);
+        if n > 0 {
+            s.queued.fetch_add(1, Ordering::SeqCst);
+            s.metrics.queued.inc();
+            // Back-pressure: a full queue holds the actor's stream open until there is room.
+            s.queue
+                .send(flights)
+                .await
+                .map_err(|_| Status::unavailable("learner is shutting down"))?;
+        }
+        s.accepted.fetch_add(1, Ordering::Relaxed);
+        s.transitions.fetch_add(n, Ordering::Relaxed);
+        s.metrics.episodes.inc();
+        s.metrics.transitions.inc_by(n);
+        s.metrics.lag.observe(lag as f64);
+        Ok(v1::PushEpisodeResponse {
+            transitions: n,
+            learner_version: self.version(),
+        })
+    }
+}
+
+fn checkpoint(s: &LearnerSettings, t: &Trainer) -> Result<(), String> {
+    if let Some(p) = &s.checkpoint {
+        crate::save_checkpoint(t, &labels(s), p).map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
+type WeightsStream = Pin<Box<dyn Stream<Item = Result<v1::Weights, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Learner for LearnerService {
+    async fn push_episode(
+        &self,
+        req: Request<Streaming<v1::TrajectoryChunk>>,
+    ) -> Result<Response<v1::PushEpisodeResponse>, Status> {
+        let t0 = Instant::now();
+        let r = self.receive(req.into_inner()).await;
+        match &r {
+            Ok(ok) => tracing::trace!(
+                n = ok.transitions,
+                us = t0.elapsed().as_micros() as u64,
+                "episode committed"
+            ),
+            Err(st) => {
+                if st.code() == tonic::Code::FailedPrecondition {
+                    self.shared.stale.fetch_add(1, Ordering::Relaxed);
+                    self.shared.metrics.stale.inc();
+                } else {
+                    self.shared.rejected.fetch_add(1, Ordering::Relaxed);
+                    self.shared.metrics.rejected.inc();
+                }
+                tracing::debug!(code = ?st.code(), message = st.message(), "episode refused");
+            }
+        }
+        r.map(Response::new)
+    }
+
+    type WatchWeightsStream = WeightsStream;
+
+    async fn watch_weights(
+        &self,
+        _req: Request<v1::WatchWeightsRequest>,
+    ) -> Result<Response<WeightsStream>, Status> {
+        let rx = self.shared.weights.clone();
+        let stop = self.shared.shutdown.clone().cancelled_owned();
+        let s = tokio_stream::wrappers::WatchStream::new(rx)
+            .map(|w| Ok((*w).clone()))
+            .take_until(stop);
+        Ok(Response::new(Box::pin(s)))
+    }
+
+    async fn get_weights(
+        &self,
+        _req: Request<v1::GetWeightsRequest>,
+    ) -> Result<Response<v1::Weights>, Status> {
+        Ok(Response::new((**self.shared.weights.borrow()).clone()))
+    }
+
+    async fn info(
+        &self,
+        _req: Request<v1::InfoRequest>,
+    ) -> Result<Response<v1::LearnerInfo>, Status> {
+        Ok(Response::new(self.info()))
+    }
+}

@@ -1,0 +1,25 @@
+//! The skysep wire contract and the plumbing every skysep process shares.
+//!
+//! `v1` is package `skysep.v1`, generated from `proto/skysep/v1/skysep.proto` by
+//! tonic-prost-build (never edited by hand). Around it: how servers are served (health,
+//! reflection, graceful drain), how clients connect (deadlines, keepalives, backoff), and the
+//! logs and Prometheus endpoint each process exposes.
+
+pub mod client;
+pub mod server;
+pub mod telemetry;
+
+/// Package `skysep.v1`: learner and coordinator services and every message between processes.
+#[allow(missing_docs, clippy::all, clippy::unwrap_used)]
+pub mod v1 {
+    tonic::include_proto!("skysep.v1");
+}
+
+/// Encoded `FileDescriptorSet` of `skysep.v1`, for gRPC reflection.
+pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("skysep_v1_descriptor");
+
+/// Features per ownship or intruder row in this version of the contract.
+pub const FEATURES: u32 = 4;
+
+/// Largest gRPC message any skysep server decodes (a 20-aircraft episode chunk is ~100 KiB).
+pub const MAX_MESSAGE_BYTES: usize = 8 * 1024 * 1024;

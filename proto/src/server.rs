@@ -1,0 +1,77 @@
+//! Serving a gRPC service the skysep way: on a bound listener (so tests can use port 0), with
+//! gRPC health and reflection beside it, and a drain deadline at shutdown.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+use tonic::server::NamedService;
+use tonic::service::Routes;
+
+/// How long in-flight calls get to finish after shutdown is requested.
+pub const DRAIN_DEADLINE: Duration = Duration::from_secs(5);
+
+/// Errors while serving.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// Building the reflection service failed.
+    #[error("reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    /// The transport failed.
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// The listener failed.
+    #[error("listener: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// Binds `addr` (port 0 picks a free one) and returns the listener and its real address.
+pub async fn bind(addr: SocketAddr) -> std::io::Result<(TcpListener, SocketAddr)> {
+    let l = TcpListener::bind(addr).await?;
+    let a = l.local_addr()?;
+    Ok((l, a))
+}
+
+/// Serves `routes` plus health (reporting `service_name` serving) and reflection on
+/// `listener` until `shutdown` fires, then drains for at most [`DRAIN_DEADLINE`].
+pub async fn serve<S: NamedService>(
+    listener: TcpListener,
+    routes: Routes,
+    shutdown: CancellationToken,
+) -> Result<(), ServeError> {
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter
+        .set_service_status(S::NAME, tonic_health::ServingStatus::Serving)
+        .await;
+    reporter
+        .set_service_status("", tonic_health::ServingStatus::Serving)
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let routes = routes.add_service(health).add_service(reflection);
+    let incoming = TcpListenerStream::new(listener);
+    let drain = shutdown.clone();
+    let server = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        .tcp_nodelay(true)
+        .add_routes(routes)
+        .serve_with_incoming_shutdown(incoming, async move { drain.cancelled().await });
+    tokio::pin!(server);
+    tokio::select! {
+        r = &mut server => r?,
+        _ = shutdown.cancelled() => {
+            // Streams that never end on their own (weights, sessions) watch the same token;
+            // whatever is still running after the deadline is dropped.
+            match tokio::time::timeout(DRAIN_DEADLINE, &mut server).await {
+                Ok(r) => r?,
+                Err(_) => tracing::warn!("drain deadline passed; dropping open calls"),
+            }
+        }
+    }
+    Ok(())
+}

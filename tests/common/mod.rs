@@ -1,0 +1,235 @@
+//! Starting the real skysep binaries on 127.0.0.1 with ephemeral ports, and talking to them.
+
+#![allow(dead_code, clippy::unwrap_used)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use skysep_proto::v1;
+use skysep_proto::v1::coordinator_client::CoordinatorClient;
+use skysep_proto::v1::learner_client::LearnerClient;
+use tonic::transport::Channel;
+
+/// A binary of the workspace, built by `cargo test --workspace` next to this test.
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().and_then(Path::parent).unwrap();
+    let p = dir.join(name);
+    assert!(
+        p.exists(),
+        "{} is missing: run the tests with `cargo test --workspace` (./test.sh), which builds it",
+        p.display()
+    );
+    p
+}
+
+/// A fresh temp directory.
+pub fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("skysep-it-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A running process, killed when dropped.
+pub struct Proc {
+    pub child: Child,
+    pub grpc: String,
+    pub log: PathBuf,
+}
+
+impl Proc {
+    /// Starts `name` with `args`, logging to `dir/<tag>.log`; waits for its address line
+    /// when `wait_addr`.
+    pub fn start(name: &str, args: &[String], dir: &Path, tag: &str, wait_addr: bool) -> Proc {
+        let log = dir.join(format!("{tag}.log"));
+        let mut child = Command::new(bin(name))
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap();
+        let mut grpc = String::new();
+        if wait_addr {
+            let out = child.stdout.take().unwrap();
+            let mut line = String::new();
+            BufReader::new(out).read_line(&mut line).unwrap();
+            let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap_or_else(|e| {
+                panic!(
+                    "{tag}: bad address line {line:?}: {e}; log: {}",
+                    std::fs::read_to_string(&log).unwrap_or_default()
+                )
+            });
+            grpc = format!("http://{}", v["grpc"].as_str().unwrap());
+        }
+        Proc { child, grpc, log }
+    }
+
+    /// kill -9.
+    pub fn kill9(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// SIGTERM, then wait for the exit.
+    pub fn term(&mut self) -> std::process::ExitStatus {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        self.child.wait().unwrap()
+    }
+
+    /// Waits for the process to exit by itself, at most `t`.
+    pub fn wait_exit(&mut self, t: Duration) -> Option<std::process::ExitStatus> {
+        let end = Instant::now() + t;
+        while Instant::now() < end {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return Some(s);
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        None
+    }
+
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// An experiment file with two companies.
+pub fn experiment(dir: &Path, episodes: u64, eval: u64, a: &str, b: &str) -> PathBuf {
+    let p = dir.join("experiment.toml");
+    let (ka, ca) = a.split_once(':').unwrap();
+    let (kb, cb) = b.split_once(':').unwrap();
+    std::fs::write(
+        &p,
+        format!(
+            "episodes = {episodes}\neval_episodes = {eval}\nseed = 1\n\
+             [[fleets]]\nname = \"A\"\npolicy = \"{ka}\"\nconfig = \"{ca}\"\n\
+             [[fleets]]\nname = \"B\"\npolicy = \"{kb}\"\nconfig = \"{cb}\"\n"
+        ),
+    )
+    .unwrap();
+    p
+}
+
+pub fn s(x: &str) -> String {
+    x.to_string()
+}
+
+/// Starts a coordinator for `exp` writing into `dir/out`, on `listen`.
+pub fn coordinator(dir: &Path, exp: &Path, listen: &str, extra: &[&str]) -> Proc {
+    let mut args = vec![
+        s("--experiment"),
+        exp.display().to_string(),
+        s("--listen"),
+        s(listen),
+        s("--out"),
+        dir.join("out").display().to_string(),
+    ];
+    args.extend(extra.iter().map(|x| s(x)));
+    Proc::start("skysep-coordinator", &args, dir, "coordinator", true)
+}
+
+/// Starts fleet `fleet`'s learner registering with `coord`.
+pub fn learner(dir: &Path, tag: &str, fleet: &str, coord: Option<&str>, extra: &[&str]) -> Proc {
+    let mut args = vec![
+        s("--fleet"),
+        s(fleet),
+        s("--listen"),
+        s("127.0.0.1:0"),
+        s("--device"),
+        s("cpu"),
+        s("--threads"),
+        s("1"),
+    ];
+    if let Some(c) = coord {
+        args.extend([s("--coordinator"), s(c)]);
+    }
+    args.extend(extra.iter().map(|x| s(x)));
+    Proc::start("skysep-learner", &args, dir, tag, true)
+}
+
+/// Starts an actor.
+pub fn actor(dir: &Path, tag: &str, coord: &str, slots: u32) -> Proc {
+    let args = vec![
+        s("--coordinator"),
+        s(coord),
+        s("--id"),
+        s(tag),
+        s("--slots"),
+        slots.to_string(),
+    ];
+    Proc::start("skysep-actor", &args, dir, tag, false)
+}
+
+pub async fn coord_client(addr: &str) -> CoordinatorClient<Channel> {
+    CoordinatorClient::new(skysep_proto::client::channel(addr).unwrap())
+}
+
+pub async fn learner_client(addr: &str) -> LearnerClient<Channel> {
+    LearnerClient::new(skysep_proto::client::channel(addr).unwrap())
+        .max_encoding_message_size(64 * 1024 * 1024)
+}
+
+pub async fn status(addr: &str) -> Option<v1::CoordinatorStatus> {
+    coord_client(addr)
+        .await
+        .status(v1::StatusRequest {})
+        .await
+        .ok()
+        .map(|r| r.into_inner())
+}
+
+pub async fn info(addr: &str) -> v1::LearnerInfo {
+    learner_client(addr)
+        .await
+        .info(v1::InfoRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+/// Polls `f` every 50 ms until it is true, at most `t`; panics with `what` otherwise.
+pub async fn until<F, Fut>(t: Duration, what: &str, mut f: F)
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = bool>,
+{
+    let end = Instant::now() + t;
+    while Instant::now() < end {
+        if f().await {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("timed out after {t:?} waiting for: {what}");
+}
+
+/// The coordinator's finished episodes.
+pub fn finished(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("out/episodes.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// A free loopback port (bound and released; good enough for a test).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}

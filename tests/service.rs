@@ -1,0 +1,521 @@
+//! The distributed service as users run it: real `skysep-coordinator`, `skysep-learner` and
+//! `skysep-actor` processes on 127.0.0.1 with ephemeral ports.
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::HashMap;
+use std::time::Duration;
+
+use common::*;
+use skysep_actor::Scenario;
+use skysep_actor::trajectory::Step;
+use skysep_actor::wire;
+use skysep_proto::v1;
+use tonic::Code;
+
+const T: Duration = Duration::from_secs(120);
+
+fn versions(eps: &[serde_json::Value], phase: &str, slot: usize) -> Vec<u64> {
+    eps.iter()
+        .filter(|e| e["phase"] == phase)
+        .map(|e| e["versions"][slot].as_u64().unwrap())
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn distributed_training_two_learners_two_actors() {
+    let dir = tmpdir("train");
+    let exp = experiment(&dir, 16, 4, "ppoa2c:X", "ppoa2c:Y");
+    let mut c = coordinator(
+        &dir,
+        &exp,
+        "127.0.0.1:0",
+        &["--metrics-listen", "127.0.0.1:0"],
+    );
+    let la = learner(&dir, "la", "A", Some(&c.grpc), &["--config", "X"]);
+    let lb = learner(&dir, "lb", "B", Some(&c.grpc), &["--config", "Y"]);
+    let _a1 = actor(&dir, "a1", &c.grpc, 2);
+    let _a2 = actor(&dir, "a2", &c.grpc, 1);
+    let exit = tokio::task::spawn_blocking(move || {
+        let s = c.wait_exit(T);
+        (c, s)
+    })
+    .await
+    .unwrap();
+    assert!(
+        exit.1.is_some_and(|s| s.success()),
+        "coordinator did not finish: {}",
+        exit.0.log_text()
+    );
+    let eps = finished(&dir);
+    assert_eq!(eps.iter().filter(|e| e["phase"] == "train").count(), 16);
+    assert_eq!(eps.iter().filter(|e| e["phase"] == "eval").count(), 4);
+    // Both actors worked, both learners trained on (only) their own fleets' episodes.
+    for a in ["a1", "a2"] {
+        assert!(eps.iter().any(|e| e["actor"] == a), "{a} ran nothing");
+    }
+    let (ia, ib) = (info(&la.grpc).await, info(&lb.grpc).await);
+    assert_eq!((ia.fleet.as_str(), ib.fleet.as_str()), ("A", "B"));
+    assert_eq!(ia.episodes_accepted, 16);
+    assert_eq!(ib.episodes_accepted, 16);
+    assert_eq!(ia.version, 16, "one update per committed episode");
+    assert!(ia.transitions_accepted > 16 * 50);
+    // Versions rise during training, and evaluation uses the final weights.
+    let va = versions(&eps, "train", 0);
+    assert!(va.iter().max() > va.iter().min());
+    assert!(versions(&eps, "eval", 0).iter().all(|&v| v == ia.version));
+    assert!(versions(&eps, "eval", 1).iter().all(|&v| v == ib.version));
+}
+
+/// A valid chunked episode for fleet `fleet` with `n` transitions.
+fn episode(fleet: &str, id: &str, version: u64, n: usize) -> Vec<v1::TrajectoryChunk> {
+    let flights: Vec<Vec<Step>> = (0..4)
+        .map(|f| {
+            (0..n / 4)
+                .map(|t| Step {
+                    own: [0.5, 0.1 * f as f32, 0.0, 0.0],
+                    intr: vec![[0.3, 0.2, 0.1, 0.0]; t % 3],
+                    action: (t % 3) as u8,
+                    logp: -1.1,
+                    value: 0.0,
+                    reward: -0.01,
+                })
+                .collect()
+        })
+        .collect();
+    wire::chunks(fleet, id, version, &flights)
+}
+
+async fn push(
+    addr: &str,
+    chunks: Vec<v1::TrajectoryChunk>,
+) -> Result<v1::PushEpisodeResponse, tonic::Status> {
+    learner_client(addr)
+        .await
+        .push_episode(tokio_stream::iter(chunks))
+        .await
+        .map(|r| r.into_inner())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn learner_refuses_bad_input_with_precise_statuses_and_changes_nothing() {
+    let dir = tmpdir("badinput");
+    let l = learner(&dir, "la", "A", None, &["--max-policy-lag", "0"]);
+    let a = l.grpc.clone();
+    // One good episode: version 0 → 1.
+    assert_eq!(
+        push(&a, episode("A", "good-1", 0, 400))
+            .await
+            .unwrap()
+            .transitions,
+        400
+    );
+    until(T, "first update", || async { info(&a).await.version == 1 }).await;
+    let before = info(&a).await;
+
+    let mut nan = episode("A", "nan", 1, 40);
+    nan[0].transitions.as_mut().unwrap().reward[3] = f32::NAN;
+    let mut inf = episode("A", "inf", 1, 40);
+    inf[0].transitions.as_mut().unwrap().own[0] = f32::INFINITY;
+    let mut shape = episode("A", "shape", 1, 40);
+    shape[0].transitions.as_mut().unwrap().own.pop();
+    let mut feats = episode("A", "feats", 1, 40);
+    feats[0].features = 5;
+    let mut action = episode("A", "action", 1, 40);
+    action[0].transitions.as_mut().unwrap().actions[0] = 7;
+    let mut no_last = episode("A", "no-last", 1, 40);
+    no_last[0].last = false;
+    let mut order = episode("A", "order", 1, 1200);
+    order.swap(0, 1);
+    let mut big = episode("A", "big", 1, 40);
+    big[0].transitions.as_mut().unwrap().reward = vec![0.0; 3_000_000]; // ~12 MB
+    let cases: Vec<(&str, Vec<v1::TrajectoryChunk>, Code, &str)> = vec![
+        (
+            "wrong fleet",
+            episode("B", "b-1", 1, 40),
+            Code::PermissionDenied,
+            "fleet `A` only",
+        ),
+        ("NaN", nan, Code::InvalidArgument, "not finite"),
+        ("Inf", inf, Code::InvalidArgument, "not finite"),
+        (
+            "wrong shape",
+            shape,
+            Code::InvalidArgument,
+            "transitions.own",
+        ),
+        (
+            "wrong feature count",
+            feats,
+            Code::InvalidArgument,
+            "features: got 5",
+        ),
+        (
+            "action out of range",
+            action,
+            Code::InvalidArgument,
+            "actions",
+        ),
+        (
+            "stale version",
+            episode("A", "stale", 0, 40),
+            Code::FailedPrecondition,
+            "stale",
+        ),
+        (
+            "future version",
+            episode("A", "future", 9, 40),
+            Code::InvalidArgument,
+            "newer",
+        ),
+        (
+            "duplicate episode id",
+            episode("A", "good-1", 1, 40),
+            Code::AlreadyExists,
+            "already",
+        ),
+        ("no last chunk", no_last, Code::InvalidArgument, "last"),
+        ("chunks out of order", order, Code::InvalidArgument, "seq"),
+        ("empty stream", vec![], Code::InvalidArgument, "no chunks"),
+        ("oversized message", big, Code::OutOfRange, ""),
+    ];
+    for (what, chunks, code, text) in cases {
+        let e = push(&a, chunks).await.expect_err(what);
+        // An oversized message is refused by the transport (OutOfRange or ResourceExhausted).
+        let ok_code =
+            e.code() == code || (code == Code::OutOfRange && e.code() == Code::ResourceExhausted);
+        assert!(ok_code, "{what}: got {:?} {:?}", e.code(), e.message());
+        assert!(
+            e.message().contains(text),
+            "{what}: message {:?} lacks {text:?}",
+            e.message()
+        );
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let after = info(&a).await;
+    assert_eq!(
+        after.version, before.version,
+        "bad input changed the policy"
+    );
+    assert_eq!(after.episodes_accepted, before.episodes_accepted);
+    assert_eq!(after.transitions_accepted, before.transitions_accepted);
+    assert_eq!(after.episodes_stale, 1);
+    // The learner still takes good input.
+    push(&a, episode("A", "good-2", 1, 40)).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn coordinator_refuses_bad_registrations_and_sessions() {
+    let dir = tmpdir("coordbad");
+    let exp = experiment(&dir, 4, 0, "ppoa2c:X", "rule-based:Y");
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
+    let la = learner(&dir, "la", "A", None, &[]);
+    let mut cc = coord_client(&c.grpc).await;
+    let reg = |fleet: &str, address: &str| v1::RegisterLearnerRequest {
+        fleet: fleet.into(),
+        address: address.into(),
+    };
+    let e = cc.register_learner(reg("Z", &la.grpc)).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound, "{e:?}");
+    let e = cc.register_learner(reg("B", &la.grpc)).await.unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("rule-based"));
+    let e = cc
+        .register_learner(reg("A", "not a url"))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    // Learner A cannot pose as another ppoa2c fleet: make B learnable to check.
+    let exp2 = experiment(&dir, 4, 0, "ppoa2c:X", "ppoa2c:Y");
+    let c2 = coordinator(&tmpdir("coordbad2"), &exp2, "127.0.0.1:0", &[]);
+    let e = coord_client(&c2.grpc)
+        .await
+        .register_learner(reg("B", &la.grpc))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("trains fleet `A`"), "{e:?}");
+    // A session must start with hello.
+    let first = v1::ActorMessage {
+        msg: Some(v1::actor_message::Msg::Heartbeat(v1::Heartbeat {
+            unix_ms: 0,
+        })),
+    };
+    let e = cc
+        .actor_session(tokio_stream::iter(vec![first]))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    // Nothing was registered.
+    let st = status(&c.grpc).await.unwrap();
+    assert!(st.learners.is_empty());
+    assert_eq!(st.episodes_done, 0);
+    // The good registration works.
+    let g = cc
+        .register_learner(reg("A", &la.grpc))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(g.generation, 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killed_actor_loses_only_its_episode() {
+    let dir = tmpdir("kill");
+    // Long enough that a1 always has an episode running when it is killed.
+    let exp = experiment(&dir, 200, 0, "ppoa2c:X", "rule-based:Y");
+    let mut c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
+    let la = learner(&dir, "la", "A", Some(&c.grpc), &[]);
+    until(T, "learner registered", || async {
+        status(&c.grpc).await.is_some_and(|s| s.learners.len() == 1)
+    })
+    .await;
+    let mut a1 = actor(&dir, "a1", &c.grpc, 1);
+    until(T, "a1 working", || async {
+        status(&c.grpc).await.is_some_and(|s| s.episodes_done >= 3)
+    })
+    .await;
+    a1.kill9();
+    until(T, "a1's episode counted lost", || async {
+        status(&c.grpc)
+            .await
+            .is_some_and(|s| s.episodes_lost >= 1 && s.actors == 0)
+    })
+    .await;
+    let _a2 = actor(&dir, "a2", &c.grpc, 2);
+    let (c, exit) = tokio::task::spawn_blocking(move || {
+        let s = c.wait_exit(T);
+        (c, s)
+    })
+    .await
+    .unwrap();
+    assert!(exit.is_some_and(|s| s.success()), "{}", c.log_text());
+    let eps = finished(&dir);
+    let mut idx: Vec<u64> = eps
+        .iter()
+        .map(|e| e["record"]["episode"].as_u64().unwrap())
+        .collect();
+    idx.sort_unstable();
+    assert_eq!(
+        idx,
+        (0..200).collect::<Vec<_>>(),
+        "every episode index exactly once"
+    );
+    // The learner trained on whole episodes only: the 200 reported, plus at most the one a1
+    // had pushed whole before it died; a1's broken stream, if any, was refused, not trained.
+    let i = info(&la.grpc).await;
+    assert!(
+        i.episodes_accepted >= 200 && i.episodes_accepted <= 201,
+        "{i:?}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn restarted_learner_resumes_at_its_version() {
+    let dir = tmpdir("restart");
+    let ck = dir.join("A.safetensors");
+    let ck_s = ck.display().to_string();
+    let mut l = learner(
+        &dir,
+        "l1",
+        "A",
+        None,
+        &["--checkpoint", &ck_s, "--checkpoint-every", "1"],
+    );
+    for k in 0..3 {
+        push(&l.grpc, episode("A", &format!("e{k}"), k, 200))
+            .await
+            .unwrap();
+        let a = l.grpc.clone();
+        until(T, "update", || async { info(&a).await.version == k + 1 }).await;
+    }
+    assert!(
+        l.term().success(),
+        "SIGTERM exits cleanly: {}",
+        l.log_text()
+    );
+    let l2 = learner(&dir, "l2", "A", None, &["--checkpoint", &ck_s]);
+    assert_eq!(info(&l2.grpc).await.version, 3);
+    // Its weights are the checkpoint's.
+    let w = learner_client(&l2.grpc)
+        .await
+        .get_weights(v1::GetWeightsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(w.version, 3);
+    skysep_actor::policy::Ppoa2cWeights::from_safetensors(&w.safetensors).unwrap();
+    // A checkpoint of another fleet is refused with the field named.
+    let out = std::process::Command::new(bin("skysep-learner"))
+        .args([
+            "--fleet",
+            "B",
+            "--listen",
+            "127.0.0.1:0",
+            "--device",
+            "cpu",
+            "--checkpoint",
+            &ck_s,
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("belongs to fleet A"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn swapping_fleet_b_leaves_fleet_a_training() {
+    let dir = tmpdir("swap");
+    let exp = experiment(&dir, 40, 0, "ppoa2c:X", "ppoa2c:Y");
+    let mut c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
+    let la = learner(&dir, "la", "A", Some(&c.grpc), &[]);
+    let mut lb1 = learner(&dir, "lb1", "B", Some(&c.grpc), &[]);
+    let _a1 = actor(&dir, "a1", &c.grpc, 2);
+    until(T, "some episodes", || async {
+        status(&c.grpc).await.is_some_and(|s| s.episodes_done >= 8)
+    })
+    .await;
+    let a_before = info(&la.grpc).await.version;
+    let t0 = std::time::Instant::now();
+    // B's new learner: another network size, fresh.
+    let lb2 = learner(
+        &dir,
+        "lb2",
+        "B",
+        Some(&c.grpc),
+        &["--hidden", "64", "--embed", "32"],
+    );
+    until(T, "B's new learner registered", || async {
+        status(&c.grpc).await.is_some_and(|s| {
+            s.learners
+                .iter()
+                .any(|l| l.fleet == "B" && l.generation == 2)
+        })
+    })
+    .await;
+    let registered = t0.elapsed();
+    lb1.kill9();
+    let done_at_swap = finished(&dir).len();
+    until(T, "an episode on B's new learner", || async {
+        info(&lb2.grpc).await.episodes_accepted >= 1
+    })
+    .await;
+    let first_use = t0.elapsed();
+    let (c, exit) = tokio::task::spawn_blocking(move || {
+        let s = c.wait_exit(T);
+        (c, s)
+    })
+    .await
+    .unwrap();
+    assert!(exit.is_some_and(|s| s.success()), "{}", c.log_text());
+    let a_after = info(&la.grpc).await.version;
+    println!(
+        "swap timeline: B2 registered after {:.0} ms, first B2 episode committed after {:.0} ms; \
+         A's version {a_before} at the swap, {a_after} at the end; {done_at_swap} episodes done at the swap",
+        registered.as_secs_f64() * 1e3,
+        first_use.as_secs_f64() * 1e3
+    );
+    assert!(
+        first_use < Duration::from_secs(10),
+        "new assignments use the new learner within seconds"
+    );
+    // A trained on every one of the 40 episodes (and on any whose B half failed at the swap
+    // and was re-run): none lost to the swap, one update per episode.
+    let ia = info(&la.grpc).await;
+    assert_eq!(ia.episodes_accepted, a_after);
+    assert!(
+        a_after >= 40 && a_after > a_before,
+        "{a_before} -> {a_after}"
+    );
+    let eps = finished(&dir);
+    let b2 = info(&lb2.grpc).await;
+    assert!(b2.episodes_accepted >= 1);
+    assert_eq!((b2.embed, b2.hidden), (32, 64));
+    // Episodes after the swap carry B2's (small) versions.
+    assert!(
+        eps[done_at_swap..]
+            .iter()
+            .any(|e| e["versions"][1].as_u64().unwrap() <= b2.version)
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn actors_and_learners_survive_a_coordinator_restart() {
+    let dir = tmpdir("coordrestart");
+    let exp = experiment(&dir, 24, 0, "ppoa2c:X", "rule-based:Y");
+    let listen = format!("127.0.0.1:{}", free_port());
+    let mut c = coordinator(&dir, &exp, &listen, &[]);
+    let addr = c.grpc.clone();
+    let la = learner(&dir, "la", "A", Some(&addr), &[]);
+    let _a1 = actor(&dir, "a1", &addr, 2);
+    until(T, "some episodes", || async {
+        status(&addr).await.is_some_and(|s| s.episodes_done >= 4)
+    })
+    .await;
+    c.kill9();
+    let before = finished(&dir).len();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let mut c2 = coordinator(&dir, &exp, &listen, &[]);
+    let (c2, exit) = tokio::task::spawn_blocking(move || {
+        let s = c2.wait_exit(T);
+        (c2, s)
+    })
+    .await
+    .unwrap();
+    assert!(exit.is_some_and(|s| s.success()), "{}", c2.log_text());
+    assert!(c2.log_text().contains("resumed finished episodes"));
+    let eps = finished(&dir);
+    let mut idx: Vec<u64> = eps
+        .iter()
+        .map(|e| e["record"]["episode"].as_u64().unwrap())
+        .collect();
+    idx.sort_unstable();
+    idx.dedup();
+    assert_eq!(idx.len(), 24, "{before} done before the restart");
+    assert!(info(&la.grpc).await.episodes_accepted >= 24);
+}
+
+#[test]
+fn actor_and_coordinator_do_not_link_libtorch() {
+    let needed = |name: &str| -> Vec<String> {
+        let out = std::process::Command::new("readelf")
+            .args(["-d"])
+            .arg(bin(name))
+            .output()
+            .unwrap();
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .filter(|l| l.contains("NEEDED"))
+            .map(str::to_string)
+            .collect()
+    };
+    for b in ["skysep-actor", "skysep-coordinator"] {
+        let n = needed(b);
+        assert!(!n.is_empty(), "readelf found no NEEDED entries for {b}");
+        assert!(
+            n.iter().all(|l| !l.contains("torch") && !l.contains("c10")),
+            "{b}: {n:?}"
+        );
+    }
+    assert!(
+        needed("skysep-learner")
+            .iter()
+            .any(|l| l.contains("libtorch"))
+    );
+}
+
+#[test]
+fn experiment_pairs_map_onto_the_scenario() {
+    // The built-in scenario has the two fleet slots the experiment files above fill.
+    let sc = Scenario::frisco();
+    let names: HashMap<&str, usize> = sc
+        .fleets
+        .iter()
+        .enumerate()
+        .map(|(i, f)| (f.name.as_str(), i))
+        .collect();
+    assert_eq!(names.get("A"), Some(&0));
+    assert_eq!(names.get("B"), Some(&1));
+}
