@@ -3,6 +3,7 @@
 //! baseline evaluation, `skysep eval`).
 
 mod bench;
+mod embedded;
 mod eval;
 mod plot;
 mod policy_spec;
@@ -260,6 +261,32 @@ struct TrainArgs {
     /// Run directory (default: runs/train/<policies>-s<seed>).
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
+    /// embedded: coordinator, learners and actors as gRPC servers in this process (the
+    /// same code path as separate processes); sync: one plain loop, no services.
+    #[arg(long, value_enum, default_value_t = TrainMode::Embedded)]
+    mode: TrainMode,
+    /// Embedded: actor workers.
+    #[arg(long, default_value_t = 1)]
+    actors: u32,
+    /// Embedded: episode slots per actor.
+    #[arg(long, default_value_t = 1)]
+    slots: u32,
+    /// Embedded: let actors run ahead of the learners (bounded by --max-policy-lag) instead
+    /// of starting each episode on the weights of the previous one's update.
+    #[arg(long)]
+    no_lockstep: bool,
+    /// Embedded: learners refuse episodes more than this many versions old.
+    #[arg(long, default_value_t = 4)]
+    max_policy_lag: u64,
+}
+
+/// How `skysep train` runs.
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum TrainMode {
+    /// Services on loopback in one process.
+    Embedded,
+    /// A plain synchronous loop.
+    Sync,
 }
 
 impl Default for TrainArgs {
@@ -289,6 +316,11 @@ impl Default for TrainArgs {
             checkpoint_every: 250,
             rule_params: None,
             out: None,
+            mode: TrainMode::Embedded,
+            actors: 1,
+            slots: 1,
+            no_lockstep: false,
+            max_policy_lag: 4,
         }
     }
 }
@@ -497,13 +529,27 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         "episodes": args.episodes, "seed": args.seed, "eval_episodes": args.eval_episodes,
         "device": format!("{device:?}"), "ppo": plan.ppo, "net": plan.net, "rule_params": plan.rule,
         "skysep_version": env!("CARGO_PKG_VERSION"),
+        "mode": format!("{:?}", args.mode).to_lowercase(), "actors": args.actors, "slots": args.slots,
+        "lockstep": !args.no_lockstep, "max_policy_lag": args.max_policy_lag,
     });
     std::fs::write(out.join("config.json"), serde_json::to_vec_pretty(&config)?)?;
     std::fs::write(out.join("scenario.toml"), sc.to_toml())?;
     tracing::info!(device = ?device, "{}", skysep_learner::device::describe());
     tracing::info!(episodes = args.episodes, out = %out.display(), "training {}", policies.iter().map(|p| p.to_string()).collect::<Vec<_>>().join(" + "));
     let progress = eval::Progress::new("train", args.episodes);
-    let outcome = train::run(&plan, &progress)?;
+    let outcome = match args.mode {
+        TrainMode::Sync => train::run(&plan, &progress)?,
+        TrainMode::Embedded => embedded::run(
+            &plan,
+            embedded::Layout {
+                actors: args.actors,
+                slots: args.slots,
+                lockstep: !args.no_lockstep,
+                max_policy_lag: args.max_policy_lag,
+            },
+            &progress,
+        )?,
+    };
     let last = train::trailing_summary(&sc, &outcome.records, 100);
     println!(
         "trained {} episodes in {:.1} s; last 100 episodes: NMAC {:.3}, N_s {:.2}",

@@ -68,7 +68,25 @@ pub struct TrainOutcome {
     pub wall_s: f64,
 }
 
-fn labels(plan: &TrainPlan, f: usize) -> HashMap<String, String> {
+/// Fleet `f`'s trainer: from its checkpoint if the spec names one, else fresh.
+pub fn make_trainer(plan: &TrainPlan, f: usize) -> anyhow::Result<Trainer> {
+    Ok(match &plan.policies[f].checkpoint {
+        Some(p) => {
+            load_checkpoint(p, plan.device)
+                .with_context(|| format!("fleet {}", plan.scenario.fleets[f].name))?
+                .0
+        }
+        None => Trainer::new(
+            plan.net,
+            plan.ppo,
+            derive_seed(plan.seed, 100 + f as u64),
+            plan.device,
+        ),
+    })
+}
+
+/// Checkpoint labels of fleet `f`.
+pub fn labels(plan: &TrainPlan, f: usize) -> HashMap<String, String> {
     HashMap::from([
         ("fleet".to_string(), plan.scenario.fleets[f].name.clone()),
         ("config".to_string(), plan.policies[f].config.clone()),
@@ -76,7 +94,7 @@ fn labels(plan: &TrainPlan, f: usize) -> HashMap<String, String> {
     ])
 }
 
-fn publish(trainer: &Trainer) -> anyhow::Result<Arc<Ppoa2cWeights>> {
+pub(crate) fn publish(trainer: &Trainer) -> anyhow::Result<Arc<Ppoa2cWeights>> {
     let bytes = trainer.net.to_safetensors(trainer.version)?;
     Ok(Arc::new(Ppoa2cWeights::from_safetensors(&bytes)?))
 }
@@ -95,19 +113,7 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     let mut trainers: Vec<Option<Box<Trainer>>> = Vec::new();
     for (f, spec) in plan.policies.iter().enumerate() {
         if spec.kind == PolicyKind::Ppoa2c {
-            let trainer = match &spec.checkpoint {
-                Some(p) => {
-                    load_checkpoint(p, plan.device)
-                        .with_context(|| format!("fleet {}", sc.fleets[f].name))?
-                        .0
-                }
-                None => Trainer::new(
-                    plan.net,
-                    plan.ppo,
-                    derive_seed(plan.seed, 100 + f as u64),
-                    plan.device,
-                ),
-            };
+            let trainer = make_trainer(plan, f)?;
             policies.push(Box::new(Ppoa2cPolicy::new(
                 publish(&trainer)?,
                 ActionMode::Sample,
@@ -126,31 +132,7 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
 
     std::fs::create_dir_all(&plan.out)?;
     let mut csv = std::io::BufWriter::new(std::fs::File::create(plan.out.join("episodes.csv"))?);
-    let mut header = vec![
-        "episode".to_string(),
-        "seed".into(),
-        "steps".into(),
-        "nmac_total".into(),
-        "successes".into(),
-    ];
-    for fl in &sc.fleets {
-        for c in [
-            "return",
-            "nmacs",
-            "successes",
-            "mission_time_min",
-            "policy_version",
-            "policy_loss",
-            "value_loss",
-            "entropy",
-            "approx_kl",
-            "clip_frac",
-            "update_ms",
-        ] {
-            header.push(format!("{}_{c}", fl.name));
-        }
-    }
-    writeln!(csv, "{}", header.join(","))?;
+    writeln!(csv, "{}", csv_header(sc).join(","))?;
 
     let mut env = Env::new(Arc::clone(sc), plan.configs.clone());
     let mut runner = Runner::default();
@@ -218,7 +200,41 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     })
 }
 
-fn write_row(csv: &mut impl Write, rec: &EpisodeRecord, rows: &[FleetRow]) -> anyhow::Result<()> {
+/// Columns of `episodes.csv`.
+pub fn csv_header(sc: &Scenario) -> Vec<String> {
+    let mut header = vec![
+        "episode".to_string(),
+        "seed".into(),
+        "steps".into(),
+        "nmac_total".into(),
+        "successes".into(),
+    ];
+    for fl in &sc.fleets {
+        for c in [
+            "return",
+            "nmacs",
+            "successes",
+            "mission_time_min",
+            "policy_version",
+            "policy_loss",
+            "value_loss",
+            "entropy",
+            "approx_kl",
+            "clip_frac",
+            "update_ms",
+        ] {
+            header.push(format!("{}_{c}", fl.name));
+        }
+    }
+    header
+}
+
+/// One `episodes.csv` row.
+pub fn write_row(
+    csv: &mut impl Write,
+    rec: &EpisodeRecord,
+    rows: &[FleetRow],
+) -> anyhow::Result<()> {
     let mut cols = vec![
         rec.episode.to_string(),
         rec.seed.to_string(),

@@ -287,3 +287,51 @@ fn bad_ppo_config_names_the_field() {
         stderr(&o)
     );
 }
+
+#[test]
+fn embedded_services_reproduce_the_synchronous_loop() {
+    // Same seeds, one libtorch thread per learner, lockstep with one actor slot: the run
+    // through coordinator, learners and actor over loopback gRPC gives the same episodes,
+    // versions and update statistics as the plain loop (only timings differ).
+    let dir = tmpdir("modes");
+    let run = |mode: &str| {
+        let out = dir.join(mode);
+        let o = skysep(&[
+            "train",
+            "--mode",
+            mode,
+            "--episodes",
+            "6",
+            "--eval-episodes",
+            "0",
+            "--device",
+            "cpu",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{mode}: {}", stderr(&o));
+        std::fs::read_to_string(out.join("episodes.csv")).unwrap()
+    };
+    let strip = |csv: String| -> Vec<Vec<String>> {
+        let mut lines = csv.lines();
+        let header: Vec<String> = lines
+            .next()
+            .unwrap()
+            .split(',')
+            .map(str::to_string)
+            .collect();
+        lines
+            .map(|l| {
+                l.split(',')
+                    .zip(&header)
+                    .filter(|(_, h)| !h.ends_with("update_ms"))
+                    .map(|(v, _)| v.to_string())
+                    .collect()
+            })
+            .collect()
+    };
+    let (sync, embedded) = (strip(run("sync")), strip(run("embedded")));
+    assert_eq!(sync.len(), 6);
+    assert_eq!(sync, embedded);
+    assert!(dir.join("embedded/service/episodes.jsonl").exists());
+}

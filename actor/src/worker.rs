@@ -210,15 +210,21 @@ impl Job {
         }
     }
 
-    async fn weights_for(&mut self, fleet: &str) -> anyhow::Result<Arc<Ppoa2cWeights>> {
+    async fn weights_for(
+        &mut self,
+        fleet: &str,
+        min_version: u64,
+    ) -> anyhow::Result<Arc<Ppoa2cWeights>> {
         let deadline = tokio::time::Instant::now() + WEIGHTS_WAIT;
         loop {
-            if let Some(w) = self.cache.lock().ok().and_then(|c| c.get(fleet).cloned()) {
+            if let Some(w) = self.cache.lock().ok().and_then(|c| c.get(fleet).cloned())
+                && w.version >= min_version
+            {
                 return Ok(w);
             }
             tokio::select! {
                 r = self.changed.changed() => r?,
-                _ = tokio::time::sleep_until(deadline) => anyhow::bail!("no weights for fleet {fleet}"),
+                _ = tokio::time::sleep_until(deadline) => anyhow::bail!("no weights of version {min_version} or later for fleet {fleet}"),
                 _ = self.stop.cancelled() => anyhow::bail!("session ended"),
             }
         }
@@ -252,7 +258,7 @@ impl Job {
             };
             let (pol, v): (Box<dyn Policy>, u64) = match p.kind.as_str() {
                 "ppoa2c" => {
-                    let w = self.weights_for(&p.fleet).await?;
+                    let w = self.weights_for(&p.fleet, fa.min_version).await?;
                     let v = w.version;
                     (Box::new(Ppoa2cPolicy::new(w, mode)), v)
                 }

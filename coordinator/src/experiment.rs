@@ -73,6 +73,12 @@ pub struct Experiment {
     /// Pairing rule.
     #[serde(default)]
     pub pairing: Pairing,
+    /// Lockstep: a training episode starts only after every learner has published the update
+    /// of the previous one, so episode k acts with version k, exactly like the synchronous
+    /// in-process loop (use with one actor slot). Off: actors run ahead, bounded by the
+    /// learners' policy lag.
+    #[serde(default)]
+    pub lockstep: bool,
     /// The companies.
     pub fleets: Vec<Company>,
 }

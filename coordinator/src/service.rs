@@ -45,6 +45,8 @@ pub enum Phase {
 /// A finished episode as the coordinator keeps it (one line of `episodes.jsonl`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Finished {
+    /// The id it ran under.
+    pub episode_id: String,
     /// Its phase.
     pub phase: Phase,
     /// Company flying each slot.
@@ -158,6 +160,8 @@ struct State {
     /// of all the episodes it committed.
     eval_ready: bool,
     barrier_started: bool,
+    /// Lockstep: the version each learner must publish before the next training episode.
+    await_version: HashMap<String, u64>,
 }
 
 struct Inner {
@@ -210,6 +214,7 @@ impl CoordinatorService {
             finished: Vec::new(),
             eval_ready: false,
             barrier_started: false,
+            await_version: HashMap::new(),
         };
         let mut log = None;
         if let Some(dir) = &settings.out {
@@ -357,6 +362,15 @@ impl CoordinatorService {
         let inner = &self.inner;
         let e = &inner.settings.experiment;
         let mut s = inner.state.lock().ok()?;
+        if e.lockstep && !s.train.complete() {
+            let waiting = !s.outstanding.is_empty()
+                || s.await_version
+                    .iter()
+                    .any(|(f, v)| s.weights.get(f).map_or(true, |w| w.version < *v));
+            if waiting {
+                return None;
+            }
+        }
         let (phase, index) = if let Some(i) = s.train.take() {
             (Phase::Train, i)
         } else if s.train.complete() {
@@ -380,9 +394,9 @@ impl CoordinatorService {
         let mut fleets = Vec::with_capacity(slots);
         for (slot, &c) in who.iter().enumerate() {
             let co = &e.fleets[c];
-            let address = if co.policy == Kind::Ppoa2c {
-                match (s.learners.get(&co.name), s.weights.contains_key(&co.name)) {
-                    (Some(l), true) => l.address.clone(),
+            let (address, min_version) = if co.policy == Kind::Ppoa2c {
+                match (s.learners.get(&co.name), s.weights.get(&co.name)) {
+                    (Some(l), Some(w)) => (l.address.clone(), w.version),
                     _ => {
                         // Not ready: put the episode back and wait for a learner.
                         let ph = match phase {
@@ -394,7 +408,7 @@ impl CoordinatorService {
                     }
                 }
             } else {
-                String::new()
+                (String::new(), 0)
             };
             fleets.push(v1::FleetAssignment {
                 slot: slot as u32,
@@ -405,6 +419,7 @@ impl CoordinatorService {
                 }),
                 learner_address: address,
                 sample: phase == Phase::Train,
+                min_version,
             });
         }
         s.attempts += 1;
@@ -549,7 +564,23 @@ impl CoordinatorService {
         if !ph.done.insert(o.index) {
             return Ok(false);
         }
+        if self.inner.settings.experiment.lockstep && o.phase == Phase::Train {
+            for fr in &r.fleets {
+                if self
+                    .inner
+                    .settings
+                    .experiment
+                    .fleets
+                    .iter()
+                    .any(|c| c.name == fr.fleet && c.policy == Kind::Ppoa2c)
+                {
+                    s.await_version
+                        .insert(fr.fleet.clone(), fr.policy_version + 1);
+                }
+            }
+        }
         let f = Finished {
+            episode_id: r.episode_id.clone(),
             phase: o.phase,
             fleets: o.fleets,
             versions: r.fleets.iter().map(|f| f.policy_version).collect(),
@@ -656,6 +687,7 @@ impl CoordinatorService {
             }
             // New assignments wait for the new learner's weights.
             s.weights.remove(fleet);
+            s.await_version.remove(fleet);
             g
         };
         tracing::info!(%fleet, %address, generation, version = info.version, "learner registered");

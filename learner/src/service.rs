@@ -24,7 +24,21 @@ use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::ppo::{Batch, Trainer};
+use crate::ppo::{Batch, Trainer, UpdateStats};
+
+/// One update: which episode it trained on and what it did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UpdateRecord {
+    /// The committed episode.
+    pub episode_id: String,
+    /// Version the update produced.
+    pub version: u64,
+    /// Its statistics.
+    pub stats: UpdateStats,
+}
+
+/// Updates remembered for [`LearnerService::updates`].
+pub const UPDATE_LOG_CAP: usize = 100_000;
 
 /// What a learner is and how it treats input.
 #[derive(Debug, Clone)]
@@ -43,6 +57,8 @@ pub struct LearnerSettings {
     pub checkpoint_every: u64,
     /// Committed episodes waiting for training, at most.
     pub queue: usize,
+    /// Labels written into checkpoints (fleet and config are always there).
+    pub labels: HashMap<String, String>,
 }
 
 impl Default for LearnerSettings {
@@ -55,6 +71,7 @@ impl Default for LearnerSettings {
             checkpoint: None,
             checkpoint_every: 50,
             queue: 8,
+            labels: HashMap::new(),
         }
     }
 }
@@ -167,7 +184,8 @@ struct Shared {
     transitions: AtomicU64,
     queued: AtomicU64,
     seen: Mutex<SeenIds>,
-    queue: mpsc::Sender<Vec<Flight>>,
+    queue: mpsc::Sender<(String, Vec<Flight>)>,
+    updates: Mutex<Vec<UpdateRecord>>,
     weights: watch::Receiver<Arc<v1::Weights>>,
     info: (u32, u32, String),
     metrics: LearnerMetrics,
@@ -195,10 +213,10 @@ fn weights_msg(fleet: &str, t: &Trainer) -> Result<v1::Weights, String> {
 }
 
 fn labels(s: &LearnerSettings) -> HashMap<String, String> {
-    HashMap::from([
-        ("fleet".to_string(), s.fleet.clone()),
-        ("config".to_string(), s.config.clone()),
-    ])
+    let mut l = s.labels.clone();
+    l.insert("fleet".to_string(), s.fleet.clone());
+    l.insert("config".to_string(), s.config.clone());
+    l
 }
 
 impl LearnerService {
@@ -210,7 +228,7 @@ impl LearnerService {
         registry: &mut Registry,
         shutdown: CancellationToken,
     ) -> Result<(Self, TrainerTask), String> {
-        let (qtx, mut qrx) = mpsc::channel::<Vec<Flight>>(settings.queue.max(1));
+        let (qtx, mut qrx) = mpsc::channel::<(String, Vec<Flight>)>(settings.queue.max(1));
         let first = weights_msg(&settings.fleet, &trainer)?;
         let (wtx, wrx) = watch::channel(Arc::new(first));
         let metrics = LearnerMetrics::new();
@@ -226,6 +244,7 @@ impl LearnerService {
             queued: AtomicU64::new(0),
             seen: Mutex::new(SeenIds::default()),
             queue: qtx,
+            updates: Mutex::new(Vec::new()),
             weights: wrx,
             info: (
                 trainer.net.spec.embed as u32,
@@ -246,6 +265,7 @@ impl LearnerService {
                     _ = sh.shutdown.cancelled() => break,
                 };
                 let Some(mut t) = trainer.take() else { break };
+                let (id, ep) = ep;
                 let (t, stats) = tokio::task::spawn_blocking(move || {
                     let b = Batch::from_trajectories(&ep, &t.cfg);
                     let s = t.update(&b);
@@ -254,6 +274,15 @@ impl LearnerService {
                 .await
                 .map_err(|e| format!("update task: {e}"))?;
                 sh.metrics.update_ms.observe(stats.ms);
+                if let Ok(mut u) = sh.updates.lock()
+                    && u.len() < UPDATE_LOG_CAP
+                {
+                    u.push(UpdateRecord {
+                        episode_id: id,
+                        version: t.version,
+                        stats,
+                    });
+                }
                 let w = weights_msg(&sh.settings.fleet, &t)?;
                 sh.version.store(t.version, Ordering::SeqCst);
                 sh.metrics.version.set(t.version as i64);
@@ -276,6 +305,20 @@ impl LearnerService {
             Ok(())
         });
         Ok((Self { shared }, TrainerTask { handle }))
+    }
+
+    /// The updates so far (the first [`UPDATE_LOG_CAP`]), in order.
+    pub fn updates(&self) -> Vec<UpdateRecord> {
+        self.shared
+            .updates
+            .lock()
+            .map(|u| u.clone())
+            .unwrap_or_default()
+    }
+
+    /// Committed episodes whose update is not yet published.
+    pub fn queued(&self) -> u64 {
+        self.shared.queued.load(Ordering::SeqCst)
     }
 
     /// The current policy version.
@@ -416,7 +459,7 @@ impl LearnerService {
             s.metrics.queued.inc();
             // Back-pressure: a full queue holds the actor's stream open until there is room.
             s.queue
-                .send(flights)
+                .send((id.clone(), flights))
                 .await
                 .map_err(|_| Status::unavailable("learner is shutting down"))?;
         }

@@ -1,0 +1,225 @@
+//! `skysep train` as the embedded all-in-one run: the coordinator, one learner per learnable
+//! fleet and the actors start in this process on loopback ports, and talk gRPC exactly as
+//! separate processes do. With lockstep and one actor slot (the default), episode k acts
+//! with policy version k, like the synchronous loop of [`crate::train::run`].
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use skysep_actor::worker::{self, WorkerSettings, WorkerStats};
+use skysep_coordinator::{Company, CoordinatorSettings, Experiment, Kind, Pairing, Phase};
+use skysep_learner::node::{self as learner_node, NodeAddrs};
+use skysep_learner::service::LearnerSettings;
+use tokio_util::sync::CancellationToken;
+
+use crate::eval::Progress;
+use crate::policy_spec::PolicyKind;
+use crate::train::{
+    FleetRow, TrainOutcome, TrainPlan, checkpoint_path, csv_header, labels, make_trainer, write_row,
+};
+
+/// How the embedded run is laid out.
+#[derive(Debug, Clone, Copy)]
+pub struct Layout {
+    /// Actor workers.
+    pub actors: u32,
+    /// Episode slots per actor.
+    pub slots: u32,
+    /// Lockstep episodes (see [`Experiment::lockstep`]).
+    pub lockstep: bool,
+    /// Learners refuse episodes older than this many versions.
+    pub max_policy_lag: u64,
+}
+
+/// Runs the training of `plan` through the services; writes what [`crate::train::run`] does.
+pub fn run(plan: &TrainPlan, layout: Layout, progress: &Progress) -> anyhow::Result<TrainOutcome> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(run_async(plan, layout, progress))
+}
+
+async fn run_async(
+    plan: &TrainPlan,
+    layout: Layout,
+    progress: &Progress,
+) -> anyhow::Result<TrainOutcome> {
+    let start = Instant::now();
+    let sc = &plan.scenario;
+    let loopback = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
+    let shutdown = CancellationToken::new();
+    let _stop_all = shutdown.clone().drop_guard();
+    let fleets: Vec<Company> = sc
+        .fleets
+        .iter()
+        .zip(&plan.policies)
+        .map(|(f, p)| Company {
+            name: f.name.clone(),
+            policy: match p.kind {
+                PolicyKind::Ppoa2c => Kind::Ppoa2c,
+                PolicyKind::RuleBased => Kind::RuleBased,
+                PolicyKind::Random => Kind::Random,
+            },
+            config: p.config.clone(),
+        })
+        .collect();
+    let experiment = Experiment {
+        scenario: None,
+        episodes: plan.episodes,
+        eval_episodes: 0,
+        seed: plan.seed,
+        pairing: Pairing::Fixed,
+        lockstep: layout.lockstep,
+        fleets,
+    };
+    experiment.check(sc, "embedded run")?;
+    let service_dir = plan.out.join("service");
+    // A fresh run: earlier episodes in this directory are not resumed.
+    let _ = std::fs::remove_file(service_dir.join("episodes.jsonl"));
+    let coord = skysep_coordinator::node::start(
+        CoordinatorSettings {
+            experiment,
+            scenario: Arc::clone(sc),
+            out: Some(service_dir),
+            session_timeout: Duration::from_secs(30),
+            heartbeat: Duration::from_secs(1),
+        },
+        loopback,
+        None,
+        shutdown.clone(),
+    )
+    .await?;
+    let coord_addr = format!("http://{}", coord.addr);
+
+    let learnable = plan
+        .policies
+        .iter()
+        .filter(|p| p.kind == PolicyKind::Ppoa2c)
+        .count();
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    tch::set_num_threads((cores / learnable.max(1)).max(1) as i32);
+    let mut learners = HashMap::new();
+    for (f, spec) in plan.policies.iter().enumerate() {
+        if spec.kind != PolicyKind::Ppoa2c {
+            continue;
+        }
+        let name = sc.fleets[f].name.clone();
+        let node = learner_node::start(
+            make_trainer(plan, f)?,
+            LearnerSettings {
+                fleet: name.clone(),
+                config: spec.config.clone(),
+                max_policy_lag: layout.max_policy_lag,
+                checkpoint: Some(checkpoint_path(&plan.out, &name)),
+                checkpoint_every: plan.checkpoint_every,
+                labels: labels(plan, f),
+                ..Default::default()
+            },
+            NodeAddrs {
+                listen: loopback,
+                advertise: None,
+                coordinator: Some(coord_addr.clone()),
+                metrics: None,
+            },
+            shutdown.clone(),
+        )
+        .await?;
+        learners.insert(name, node);
+    }
+    let stats = Arc::new(WorkerStats::default());
+    let mut actors = Vec::new();
+    for i in 0..layout.actors.max(1) {
+        actors.push(tokio::spawn(worker::run(
+            WorkerSettings {
+                coordinator: coord_addr.clone(),
+                actor_id: format!("embedded-{i}"),
+                slots: layout.slots.max(1),
+                exit_when_finished: true,
+            },
+            Arc::clone(&stats),
+            shutdown.clone(),
+        )));
+    }
+    // Progress from the coordinator's count of finished episodes.
+    let svc = coord.service.clone();
+    let mut seen = 0;
+    while !svc.is_finished() {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let n = svc.finished().len();
+        for _ in seen..n {
+            progress.inc();
+        }
+        seen = n;
+    }
+    progress.finish();
+    for a in actors {
+        let _ = a.await;
+    }
+    // Learners publish their last updates, then checkpoint at shutdown.
+    for l in learners.values() {
+        while l.service.queued() > 0 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    let updates: HashMap<String, HashMap<String, skysep_learner::UpdateStats>> = learners
+        .iter()
+        .map(|(f, l)| {
+            (
+                f.clone(),
+                l.service
+                    .updates()
+                    .into_iter()
+                    .map(|u| (u.episode_id, u.stats))
+                    .collect(),
+            )
+        })
+        .collect();
+    shutdown.cancel();
+    for (f, l) in learners {
+        l.done
+            .await
+            .map_err(|e| anyhow::anyhow!("learner {f}: {e}"))??;
+    }
+    coord.done.await??;
+
+    let mut finished: Vec<_> = svc
+        .finished()
+        .into_iter()
+        .filter(|f| f.phase == Phase::Train)
+        .collect();
+    finished.sort_by_key(|f| f.record.episode);
+    let mut csv = std::io::BufWriter::new(std::fs::File::create(plan.out.join("episodes.csv"))?);
+    writeln!(csv, "{}", csv_header(sc).join(","))?;
+    for f in &finished {
+        let rows: Vec<FleetRow> = sc
+            .fleets
+            .iter()
+            .enumerate()
+            .map(|(i, fl)| FleetRow {
+                version: f.versions.get(i).copied().unwrap_or(0),
+                update: updates
+                    .get(&fl.name)
+                    .and_then(|u| u.get(&f.episode_id))
+                    .copied(),
+            })
+            .collect();
+        write_row(&mut csv, &f.record, &rows)?;
+    }
+    csv.flush()?;
+    let checkpoints = plan
+        .policies
+        .iter()
+        .enumerate()
+        .map(|(f, p)| {
+            (p.kind == PolicyKind::Ppoa2c).then(|| checkpoint_path(&plan.out, &sc.fleets[f].name))
+        })
+        .collect();
+    Ok(TrainOutcome {
+        records: finished.into_iter().map(|f| f.record).collect(),
+        checkpoints,
+        wall_s: start.elapsed().as_secs_f64(),
+    })
+}
