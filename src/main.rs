@@ -3,6 +3,7 @@
 //! baseline evaluation, `skysep eval`).
 
 mod bench;
+mod bench_service;
 mod embedded;
 mod eval;
 mod plot;
@@ -63,6 +64,22 @@ enum BenchCommand {
     Learner(BenchLearnerArgs),
     /// Actor µs per pure-Rust PPOA2C forward of 20 aircraft.
     Policy(BenchPolicyArgs),
+    /// Service over loopback: transitions/s into a learner, weights latency to 10 actors,
+    /// episodes/s with 1 and 2 actor processes.
+    Service(BenchServiceArgs),
+}
+
+#[derive(Args, Debug)]
+struct BenchServiceArgs {
+    /// Episodes pushed into the learner for the acceptance figure.
+    #[arg(long, default_value_t = 200)]
+    episodes: u64,
+    /// Weight versions timed for the latency figure.
+    #[arg(long, default_value_t = 30)]
+    versions: u32,
+    /// Episodes per actor-count setting.
+    #[arg(long, default_value_t = 200)]
+    actor_episodes: u64,
 }
 
 #[derive(Args, Debug)]
@@ -379,6 +396,9 @@ fn main() -> anyhow::Result<()> {
             bench::learner(args.updates, args.samples, args.device)
         }
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(args.iters),
+        Command::Bench(BenchCommand::Service(args)) => {
+            bench_service::run(args.episodes, args.versions, args.actor_episodes)
+        }
     }
 }
 

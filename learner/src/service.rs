@@ -59,6 +59,9 @@ pub struct LearnerSettings {
     pub queue: usize,
     /// Labels written into checkpoints (fleet and config are always there).
     pub labels: HashMap<String, String>,
+    /// False: accept, check and count episodes but do not train on them (benchmarks, dry
+    /// runs); the weights stay at their version.
+    pub train: bool,
 }
 
 impl Default for LearnerSettings {
@@ -72,6 +75,7 @@ impl Default for LearnerSettings {
             checkpoint_every: 50,
             queue: 8,
             labels: HashMap::new(),
+            train: true,
         }
     }
 }
@@ -316,6 +320,11 @@ impl LearnerService {
             .unwrap_or_default()
     }
 
+    /// The published weights as they change (in-process subscribers).
+    pub fn weights_watch(&self) -> watch::Receiver<Arc<v1::Weights>> {
+        self.shared.weights.clone()
+    }
+
     /// Committed episodes whose update is not yet published.
     pub fn queued(&self) -> u64 {
         self.shared.queued.load(Ordering::SeqCst)
@@ -454,7 +463,7 @@ impl LearnerService {
         }
         let n = steps.len() as u64;
         let flights = wire::group(steps);
-        if n > 0 {
+        if n > 0 && s.settings.train {
             s.queued.fetch_add(1, Ordering::SeqCst);
             s.metrics.queued.inc();
             // Back-pressure: a full queue holds the actor's stream open until there is room.

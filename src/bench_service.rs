@@ -1,0 +1,374 @@
+//! `skysep bench service`: what the distributed service carries over loopback — transitions
+//! per second one learner accepts, latency from a learner publishing weights to 10 actor
+//! sessions holding them, and episodes per second with 1 and 2 actor processes.
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use skysep_actor::policy::Ppoa2cWeights;
+use skysep_actor::policy::ppoa2c::NetSpec;
+use skysep_actor::trajectory::{Flight, Step};
+use skysep_actor::{Scenario, wire};
+use skysep_coordinator::{Company, CoordinatorSettings, Experiment, Kind, Pairing};
+use skysep_learner::node::{self as learner_node, NodeAddrs};
+use skysep_learner::service::LearnerSettings;
+use skysep_learner::{PpoConfig, Trainer};
+use skysep_proto::v1;
+use skysep_proto::v1::coordinator_client::CoordinatorClient;
+use skysep_proto::v1::learner_client::LearnerClient;
+use tokio_util::sync::CancellationToken;
+
+const LOOPBACK: SocketAddr =
+    SocketAddr::new(std::net::IpAddr::V4(std::net::Ipv4Addr::LOCALHOST), 0);
+
+/// Runs the three service benchmarks and prints one line each.
+pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<()> {
+    tch::set_num_threads(1);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        accept(episodes).await?;
+        publish_latency(versions).await?;
+        for n in [1, 2] {
+            actors(n, actor_episodes).await?;
+        }
+        Ok(())
+    })
+}
+
+fn trainer() -> Trainer {
+    Trainer::new(
+        NetSpec::default(),
+        PpoConfig::default(),
+        0,
+        tch::Device::Cpu,
+    )
+}
+
+async fn start_learner(
+    fleet: &str,
+    train: bool,
+    coordinator: Option<String>,
+    stop: &CancellationToken,
+) -> anyhow::Result<learner_node::LearnerNode> {
+    learner_node::start(
+        trainer(),
+        LearnerSettings {
+            fleet: fleet.into(),
+            train,
+            queue: 64,
+            max_policy_lag: u64::MAX / 2,
+            ..Default::default()
+        },
+        NodeAddrs {
+            listen: LOOPBACK,
+            advertise: None,
+            coordinator,
+            metrics: None,
+        },
+        stop.clone(),
+    )
+    .await
+}
+
+/// An episode's worth of one fleet's transitions at the size a trained policy produces:
+/// 10 flights of 240 decisions (12 min), 0–4 intruders each (2 on average).
+fn sample_flights() -> Vec<Flight> {
+    (0..10)
+        .map(|f| {
+            (0..240)
+                .map(|t| Step {
+                    own: [0.5 - t as f32 / 480.0, 0.6, 0.25 * f as f32, 0.0],
+                    intr: (0..(t + f) % 5)
+                        .map(|k| [0.1 * k as f32, 0.5, -0.5, 0.0])
+                        .collect(),
+                    action: ((t + f) % 3) as u8,
+                    logp: -1.0986,
+                    value: -0.2,
+                    reward: -0.01,
+                })
+                .collect()
+        })
+        .collect()
+}
+
+async fn accept(episodes: u64) -> anyhow::Result<()> {
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let l = start_learner("A", false, None, &stop).await?;
+    let addr = format!("http://{}", l.addr);
+    let flights = sample_flights();
+    let per = skysep_actor::trajectory::transitions(&flights) as u64;
+    // Four concurrent streams, as four actors would send them; chunks are built beforehand
+    // so the figure is the learner's (decode, checks, commit), not the encoder's.
+    let streams = 4u64;
+    let mut tasks = Vec::new();
+    let t0 = Instant::now();
+    for s in 0..streams {
+        let addr = addr.clone();
+        let eps: Vec<Vec<v1::TrajectoryChunk>> = (0..episodes / streams)
+            .map(|e| wire::chunks("A", &format!("bench-{s}-{e}"), 0, &flights))
+            .collect();
+        tasks.push(tokio::spawn(async move {
+            let mut c = LearnerClient::new(skysep_proto::client::channel(&addr)?);
+            let mut n = 0u64;
+            for ep in eps {
+                n += c
+                    .push_episode(tokio_stream::iter(ep))
+                    .await?
+                    .into_inner()
+                    .transitions;
+            }
+            anyhow::Ok(n)
+        }));
+    }
+    let mut total = 0;
+    for t in tasks {
+        total += t.await??;
+    }
+    let dt = t0.elapsed().as_secs_f64();
+    println!(
+        "service accept: {:.0} transitions/s into one learner over loopback ({total} transitions, {} episodes of {per}, 4 streams, {dt:.2} s; target >= 200,000/s)",
+        total as f64 / dt,
+        episodes / streams * streams
+    );
+    Ok(())
+}
+
+async fn publish_latency(versions: u32) -> anyhow::Result<()> {
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let exp = Experiment {
+        scenario: None,
+        episodes: 0,
+        eval_episodes: 0,
+        seed: 0,
+        pairing: Pairing::Fixed,
+        lockstep: false,
+        fleets: vec![
+            Company {
+                name: "A".into(),
+                policy: Kind::Ppoa2c,
+                config: "X".into(),
+            },
+            Company {
+                name: "B".into(),
+                policy: Kind::RuleBased,
+                config: "Y".into(),
+            },
+        ],
+    };
+    // Episodes would be assigned to our listening sessions; a campaign of 0 episodes has none.
+    let coord = skysep_coordinator::node::start(
+        CoordinatorSettings {
+            experiment: exp,
+            scenario: Arc::new(Scenario::frisco()),
+            out: None,
+            session_timeout: Duration::from_secs(30),
+            heartbeat: Duration::from_secs(1),
+        },
+        LOOPBACK,
+        None,
+        stop.clone(),
+    )
+    .await?;
+    let caddr = format!("http://{}", coord.addr);
+    let l = start_learner("A", true, Some(caddr.clone()), &stop).await?;
+    let laddr = format!("http://{}", l.addr);
+    // Ten actor sessions that record when each version arrives, parsed as actors parse it.
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(u64, Instant)>();
+    for i in 0..10 {
+        let caddr = caddr.clone();
+        let tx = tx.clone();
+        let stop = stop.clone();
+        tokio::spawn(async move {
+            let (otx, orx) = tokio::sync::mpsc::channel(8);
+            let _ = otx
+                .send(v1::ActorMessage {
+                    msg: Some(v1::actor_message::Msg::Hello(v1::ActorHello {
+                        actor_id: format!("bench-{i}"),
+                        slots: 1,
+                    })),
+                })
+                .await;
+            let Ok(ch) = skysep_proto::client::channel(&caddr) else {
+                return;
+            };
+            let Ok(resp) = CoordinatorClient::new(ch)
+                .max_decoding_message_size(skysep_proto::MAX_MESSAGE_BYTES)
+                .actor_session(tokio_stream::wrappers::ReceiverStream::new(orx))
+                .await
+            else {
+                return;
+            };
+            let mut s = resp.into_inner();
+            loop {
+                tokio::select! {
+                    m = s.message() => match m {
+                        Ok(Some(v1::CoordinatorMessage { msg: Some(v1::coordinator_message::Msg::Weights(w)) })) => {
+                            if Ppoa2cWeights::from_safetensors(&w.safetensors).is_ok() {
+                                let _ = tx.send((w.version, Instant::now()));
+                            }
+                        }
+                        Ok(Some(_)) => {}
+                        _ => return,
+                    },
+                    _ = stop.cancelled() => return,
+                }
+            }
+        });
+    }
+    // Wait until the sessions hold version 0.
+    let mut held: HashMap<u64, Vec<Instant>> = HashMap::new();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while held.get(&0).map_or(0, Vec::len) < 10 {
+        let (v, t) = tokio::time::timeout_at(deadline.into(), rx.recv())
+            .await?
+            .context("sessions ended")?;
+        held.entry(v).or_default().push(t);
+    }
+    // The learner's own channel tells the instant each version is published.
+    let mut own = l.service.weights_watch();
+    own.borrow_and_update();
+    let small: Vec<Flight> = sample_flights()
+        .into_iter()
+        .take(1)
+        .map(|f| f[..20].to_vec())
+        .collect();
+    let mut lat = Vec::new();
+    let mut c = LearnerClient::new(skysep_proto::client::channel(&laddr)?);
+    for k in 0..versions {
+        c.push_episode(tokio_stream::iter(wire::chunks(
+            "A",
+            &format!("lat-{k}"),
+            k as u64,
+            &small,
+        )))
+        .await?;
+        own.changed().await?;
+        let published = Instant::now();
+        let version = own.borrow_and_update().version;
+        let mut got = 0;
+        while got < 10 {
+            let (v, t) = tokio::time::timeout(Duration::from_secs(10), rx.recv())
+                .await?
+                .context("sessions ended")?;
+            if v == version {
+                got += 1;
+                if got == 10 {
+                    lat.push(t.saturating_duration_since(published).as_secs_f64() * 1e3);
+                }
+            }
+        }
+    }
+    lat.sort_by(f64::total_cmp);
+    println!(
+        "service publish: learner publishes -> 10 actor sessions hold it: median {:.2} ms, max {:.2} ms over {} versions (target <= 50 ms)",
+        lat[lat.len() / 2],
+        lat[lat.len() - 1],
+        lat.len()
+    );
+    Ok(())
+}
+
+fn actor_binary() -> anyhow::Result<PathBuf> {
+    let me = std::env::current_exe()?;
+    let p = me.with_file_name("skysep-actor");
+    anyhow::ensure!(
+        p.exists(),
+        "{} not found: build it with `cargo build --release --workspace --bins` (./run.sh does)",
+        p.display()
+    );
+    Ok(p)
+}
+
+async fn actors(n: u32, episodes: u64) -> anyhow::Result<()> {
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let exp = Experiment {
+        scenario: None,
+        episodes,
+        eval_episodes: 0,
+        seed: 0,
+        pairing: Pairing::Fixed,
+        lockstep: false,
+        fleets: vec![
+            Company {
+                name: "A".into(),
+                policy: Kind::Ppoa2c,
+                config: "X".into(),
+            },
+            Company {
+                name: "B".into(),
+                policy: Kind::Ppoa2c,
+                config: "Y".into(),
+            },
+        ],
+    };
+    let coord = skysep_coordinator::node::start(
+        CoordinatorSettings {
+            experiment: exp,
+            scenario: Arc::new(Scenario::frisco()),
+            out: None,
+            session_timeout: Duration::from_secs(30),
+            heartbeat: Duration::from_secs(1),
+        },
+        LOOPBACK,
+        None,
+        stop.clone(),
+    )
+    .await?;
+    let caddr = format!("http://{}", coord.addr);
+    // Learners accept and count but do not train, so the figure is the actors'.
+    let _la = start_learner("A", false, Some(caddr.clone()), &stop).await?;
+    let _lb = start_learner("B", false, Some(caddr.clone()), &stop).await?;
+    let bin = actor_binary()?;
+    let t0 = Instant::now();
+    let mut kids = Vec::new();
+    for i in 0..n {
+        kids.push(
+            tokio::process::Command::new(&bin)
+                .args([
+                    "--coordinator",
+                    &caddr,
+                    "--id",
+                    &format!("bench-actor-{i}"),
+                    "--slots",
+                    "1",
+                ])
+                .env("RUST_LOG", "warn")
+                .kill_on_drop(true)
+                .spawn()?,
+        );
+    }
+    coord.service.wait_finished().await;
+    let dt = t0.elapsed().as_secs_f64();
+    for mut k in kids {
+        let _ = tokio::time::timeout(Duration::from_secs(5), k.wait()).await;
+    }
+    let steps: u64 = coord
+        .service
+        .finished()
+        .iter()
+        .map(|f| {
+            f.record
+                .fleets
+                .iter()
+                .map(|x| x.aircraft_steps)
+                .sum::<u64>()
+        })
+        .sum();
+    println!(
+        "service actors: {n} actor process(es), 1 slot each: {:.1} episodes/s, {:.0} transitions/s streamed ({episodes} episodes of untrained PPOA2C(X)+PPOA2C(Y), {:.0} aircraft-steps each, {dt:.1} s)",
+        episodes as f64 / dt,
+        steps as f64 / dt,
+        steps as f64 / episodes.max(1) as f64
+    );
+    Ok(())
+}
