@@ -5,5 +5,6 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 source scripts/libtorch.sh
-cargo build --release --bin skysep
+# All binaries: skysep (umbrella), skysep-learner, skysep-coordinator, skysep-actor.
+cargo build --release --workspace --bins
 exec target/release/skysep "$@"

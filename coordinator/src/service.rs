@@ -366,7 +366,7 @@ impl CoordinatorService {
             let waiting = !s.outstanding.is_empty()
                 || s.await_version
                     .iter()
-                    .any(|(f, v)| s.weights.get(f).map_or(true, |w| w.version < *v));
+                    .any(|(f, v)| s.weights.get(f).is_none_or(|w| w.version < *v));
             if waiting {
                 return None;
             }
