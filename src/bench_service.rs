@@ -13,7 +13,7 @@ use skysep_actor::policy::Ppoa2cWeights;
 use skysep_actor::policy::ppoa2c::NetSpec;
 use skysep_actor::trajectory::{Flight, Step};
 use skysep_actor::{Scenario, wire};
-use skysep_coordinator::{Company, CoordinatorSettings, Experiment, Kind, Pairing};
+use skysep_coordinator::{Company, Experiment, Kind, Pairing};
 use skysep_learner::node::{self as learner_node, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
 use skysep_learner::{PpoConfig, Trainer};
@@ -40,6 +40,36 @@ pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<
         }
         Ok(())
     })
+}
+
+/// A coordinator on loopback for A = PPOA2C(X) and B = `b`(Y), fixed pairing.
+async fn coordinator(
+    episodes: u64,
+    b: Kind,
+    stop: &CancellationToken,
+) -> anyhow::Result<skysep_coordinator::node::CoordinatorNode> {
+    let exp = Experiment {
+        scenario: None,
+        episodes,
+        eval_episodes: 0,
+        seed: 0,
+        pairing: Pairing::Fixed,
+        lockstep: false,
+        fleets: vec![
+            Company {
+                name: "A".into(),
+                policy: Kind::Ppoa2c,
+                config: "X".into(),
+            },
+            Company {
+                name: "B".into(),
+                policy: b,
+                config: "Y".into(),
+            },
+        ],
+    };
+    skysep_coordinator::node::start_local(exp, Arc::new(Scenario::frisco()), None, stop.clone())
+        .await
 }
 
 fn trainer() -> Trainer {
@@ -144,40 +174,8 @@ async fn accept(episodes: u64) -> anyhow::Result<()> {
 async fn publish_latency(versions: u32) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
-    let exp = Experiment {
-        scenario: None,
-        episodes: 0,
-        eval_episodes: 0,
-        seed: 0,
-        pairing: Pairing::Fixed,
-        lockstep: false,
-        fleets: vec![
-            Company {
-                name: "A".into(),
-                policy: Kind::Ppoa2c,
-                config: "X".into(),
-            },
-            Company {
-                name: "B".into(),
-                policy: Kind::RuleBased,
-                config: "Y".into(),
-            },
-        ],
-    };
     // Episodes would be assigned to our listening sessions; a campaign of 0 episodes has none.
-    let coord = skysep_coordinator::node::start(
-        CoordinatorSettings {
-            experiment: exp,
-            scenario: Arc::new(Scenario::frisco()),
-            out: None,
-            session_timeout: Duration::from_secs(30),
-            heartbeat: Duration::from_secs(1),
-        },
-        LOOPBACK,
-        None,
-        stop.clone(),
-    )
-    .await?;
+    let coord = coordinator(0, Kind::RuleBased, &stop).await?;
     let caddr = format!("http://{}", coord.addr);
     let l = start_learner("A", true, Some(caddr.clone()), &stop).await?;
     let laddr = format!("http://{}", l.addr);
@@ -269,8 +267,9 @@ async fn publish_latency(versions: u32) -> anyhow::Result<()> {
     }
     lat.sort_by(f64::total_cmp);
     println!(
-        "service publish: learner publishes -> 10 actor sessions hold it: median {:.2} ms, max {:.2} ms over {} versions (target <= 50 ms)",
+        "service publish: learner publishes -> 10 actor sessions hold it: median {:.2} ms, p90 {:.2} ms, max {:.2} ms over {} versions (target <= 50 ms)",
         lat[lat.len() / 2],
+        lat[lat.len() * 9 / 10],
         lat[lat.len() - 1],
         lat.len()
     );
@@ -291,39 +290,7 @@ fn actor_binary() -> anyhow::Result<PathBuf> {
 async fn actors(n: u32, episodes: u64) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
-    let exp = Experiment {
-        scenario: None,
-        episodes,
-        eval_episodes: 0,
-        seed: 0,
-        pairing: Pairing::Fixed,
-        lockstep: false,
-        fleets: vec![
-            Company {
-                name: "A".into(),
-                policy: Kind::Ppoa2c,
-                config: "X".into(),
-            },
-            Company {
-                name: "B".into(),
-                policy: Kind::Ppoa2c,
-                config: "Y".into(),
-            },
-        ],
-    };
-    let coord = skysep_coordinator::node::start(
-        CoordinatorSettings {
-            experiment: exp,
-            scenario: Arc::new(Scenario::frisco()),
-            out: None,
-            session_timeout: Duration::from_secs(30),
-            heartbeat: Duration::from_secs(1),
-        },
-        LOOPBACK,
-        None,
-        stop.clone(),
-    )
-    .await?;
+    let coord = coordinator(episodes, Kind::Ppoa2c, &stop).await?;
     let caddr = format!("http://{}", coord.addr);
     // Learners accept and count but do not train, so the figure is the actors'.
     let _la = start_learner("A", false, Some(caddr.clone()), &stop).await?;

@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use skysep_actor::worker::{self, WorkerSettings, WorkerStats};
-use skysep_coordinator::{Company, CoordinatorSettings, Experiment, Kind, Pairing, Phase};
+use skysep_coordinator::{Company, Experiment, Kind, Pairing, Phase};
 use skysep_learner::node::{self as learner_node, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
 use tokio_util::sync::CancellationToken;
@@ -79,16 +79,10 @@ async fn run_async(
     let service_dir = plan.out.join("service");
     // A fresh run: earlier episodes in this directory are not resumed.
     let _ = std::fs::remove_file(service_dir.join("episodes.jsonl"));
-    let coord = skysep_coordinator::node::start(
-        CoordinatorSettings {
-            experiment,
-            scenario: Arc::clone(sc),
-            out: Some(service_dir),
-            session_timeout: Duration::from_secs(30),
-            heartbeat: Duration::from_secs(1),
-        },
-        loopback,
-        None,
+    let coord = skysep_coordinator::node::start_local(
+        experiment,
+        Arc::clone(sc),
+        Some(service_dir),
         shutdown.clone(),
     )
     .await?;

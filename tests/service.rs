@@ -34,7 +34,13 @@ async fn distributed_training_two_learners_two_actors() {
         "127.0.0.1:0",
         &["--metrics-listen", "127.0.0.1:0"],
     );
-    let la = learner(&dir, "la", "A", Some(&c.grpc), &["--config", "X"]);
+    let la = learner(
+        &dir,
+        "la",
+        "A",
+        Some(&c.grpc),
+        &["--config", "X", "--metrics-listen", "127.0.0.1:0"],
+    );
     let lb = learner(&dir, "lb", "B", Some(&c.grpc), &["--config", "Y"]);
     let _a1 = actor(&dir, "a1", &c.grpc, 2);
     let _a2 = actor(&dir, "a2", &c.grpc, 1);
@@ -58,10 +64,28 @@ async fn distributed_training_two_learners_two_actors() {
     }
     let (ia, ib) = (info(&la.grpc).await, info(&lb.grpc).await);
     assert_eq!((ia.fleet.as_str(), ib.fleet.as_str()), ("A", "B"));
-    assert_eq!(ia.episodes_accepted, 16);
-    assert_eq!(ib.episodes_accepted, 16);
-    assert_eq!(ia.version, 16, "one update per committed episode");
+    // 16 reported episodes; a few more may have been committed by one fleet's learner when
+    // the other's refused them (stale) and the episode was re-run.
+    assert!(
+        ia.episodes_accepted >= 16 && ib.episodes_accepted >= 16,
+        "{ia:?} {ib:?}"
+    );
+    assert_eq!(
+        ia.version, ia.episodes_accepted,
+        "one update per committed episode"
+    );
     assert!(ia.transitions_accepted > 16 * 50);
+    // Prometheus metrics tell the same story.
+    let m = scrape(&la.metrics);
+    let n = ia.episodes_accepted;
+    for line in [
+        format!("skysep_learner_episodes_accepted_total {n}"),
+        format!("skysep_learner_weights_version {n}"),
+        format!("skysep_learner_policy_lag_count {n}"),
+        format!("skysep_learner_update_ms_count {n}"),
+    ] {
+        assert!(m.contains(&line), "no `{line}` in {m}");
+    }
     // Versions rise during training, and evaluation uses the final weights.
     let va = versions(&eps, "train", 0);
     assert!(va.iter().max() > va.iter().min());

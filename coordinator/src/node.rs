@@ -58,3 +58,26 @@ pub async fn start(
         done,
     })
 }
+
+/// Starts a coordinator for `experiment` on a free loopback port with the default session
+/// timeout (30 s) and heartbeat (1 s): the embedded run's and the benchmarks' coordinator.
+pub async fn start_local(
+    experiment: crate::Experiment,
+    scenario: Arc<skysep_actor::Scenario>,
+    out: Option<std::path::PathBuf>,
+    shutdown: CancellationToken,
+) -> anyhow::Result<CoordinatorNode> {
+    start(
+        CoordinatorSettings {
+            experiment,
+            scenario,
+            out,
+            session_timeout: std::time::Duration::from_secs(30),
+            heartbeat: std::time::Duration::from_secs(1),
+        },
+        SocketAddr::from(([127, 0, 0, 1], 0)),
+        None,
+        shutdown,
+    )
+    .await
+}

@@ -37,6 +37,7 @@ pub fn tmpdir(name: &str) -> PathBuf {
 pub struct Proc {
     pub child: Child,
     pub grpc: String,
+    pub metrics: String,
     pub log: PathBuf,
 }
 
@@ -53,6 +54,7 @@ impl Proc {
             .spawn()
             .unwrap();
         let mut grpc = String::new();
+        let mut metrics = String::new();
         if wait_addr {
             let out = child.stdout.take().unwrap();
             let mut line = String::new();
@@ -64,8 +66,14 @@ impl Proc {
                 )
             });
             grpc = format!("http://{}", v["grpc"].as_str().unwrap());
+            metrics = v["metrics"].as_str().unwrap_or_default().to_string();
         }
-        Proc { child, grpc, log }
+        Proc {
+            child,
+            grpc,
+            metrics,
+            log,
+        }
     }
 
     /// kill -9.
@@ -232,4 +240,18 @@ pub fn free_port() -> u16 {
         .local_addr()
         .unwrap()
         .port()
+}
+
+/// GET http://addr/metrics, the body as text.
+pub fn scrape(addr: &str) -> String {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    write!(
+        s,
+        "GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    out
 }
