@@ -534,6 +534,7 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         episodes: args.episodes,
         seed: args.seed,
         ppo: load_toml::<PpoConfig>(&args.ppo, "--ppo")?,
+        ppo_explicit: args.ppo.is_some(),
         net: NetSpec {
             embed: args.embed,
             hidden: args.hidden,

@@ -39,6 +39,8 @@ pub struct TrainPlan {
     pub seed: u64,
     /// PPO hyperparameters.
     pub ppo: PpoConfig,
+    /// `ppo` was given by the user: it also replaces a resumed checkpoint's settings.
+    pub ppo_explicit: bool,
     /// Network sizes of fresh learners.
     pub net: NetSpec,
     /// Learner device.
@@ -68,13 +70,18 @@ pub struct TrainOutcome {
     pub wall_s: f64,
 }
 
-/// Fleet `f`'s trainer: from its checkpoint if the spec names one, else fresh.
+/// Fleet `f`'s trainer: from its checkpoint if the spec names one (with the checkpoint's
+/// PPO settings unless `--ppo` was given), else fresh.
 pub fn make_trainer(plan: &TrainPlan, f: usize) -> anyhow::Result<Trainer> {
     Ok(match &plan.policies[f].checkpoint {
         Some(p) => {
-            load_checkpoint(p, plan.device)
+            let mut t = load_checkpoint(p, plan.device)
                 .with_context(|| format!("fleet {}", plan.scenario.fleets[f].name))?
-                .0
+                .0;
+            if plan.ppo_explicit {
+                t.cfg = plan.ppo;
+            }
+            t
         }
         None => Trainer::new(
             plan.net,

@@ -211,9 +211,11 @@ fn train_writes_a_run_directory_and_resumes_from_its_checkpoint() {
             .unwrap();
     assert_eq!(summary["episodes"], 4);
 
-    // Continue from the checkpoint: versions go on from 3.
+    // Continue from the checkpoint: versions go on from 3, under the --ppo given now.
     let out2 = dir.join("resumed");
     let spec = format!("ppoa2c:X@{}", ckpt.display());
+    let ppo = dir.join("ppo.toml");
+    std::fs::write(&ppo, "entropy = 0.0125\n").unwrap();
     let o = skysep(&[
         "train",
         "--a",
@@ -226,6 +228,8 @@ fn train_writes_a_run_directory_and_resumes_from_its_checkpoint() {
         "0",
         "--device",
         "cpu",
+        "--ppo",
+        ppo.to_str().unwrap(),
         "--out",
         out2.to_str().unwrap(),
     ]);
@@ -234,6 +238,15 @@ fn train_writes_a_run_directory_and_resumes_from_its_checkpoint() {
     assert_eq!(
         csv.lines().nth(1).unwrap().split(',').nth(version).unwrap(),
         "3"
+    );
+    let bytes = std::fs::read(out2.join("checkpoints/A.safetensors")).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let cfg: serde_json::Value =
+        serde_json::from_str(header["__metadata__"]["ppo_config"].as_str().unwrap()).unwrap();
+    assert_eq!(
+        cfg["entropy"], 0.0125,
+        "--ppo replaces a resumed checkpoint's settings"
     );
     // And evaluation reads the checkpoint as weights.
     let o = skysep(&[

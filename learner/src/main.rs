@@ -109,6 +109,11 @@ async fn main() -> anyhow::Result<()> {
                 );
             }
             tracing::info!(path = %p.display(), version = t.version, "resumed");
+            let mut t = t;
+            if a.ppo.is_some() {
+                // An explicit --ppo replaces the checkpoint's settings.
+                t.cfg = ppo;
+            }
             t
         }
         None => Trainer::new(

@@ -38,6 +38,21 @@ pub struct PpoConfig {
     pub max_grad_norm: f64,
     /// Normalise advantages per minibatch.
     pub normalize_advantages: bool,
+    /// Anneal the learning rate linearly from `lr` to 0 over this many updates (0: constant).
+    /// Each PPO update here is 8 epochs on one episode, so the policy moves every episode;
+    /// annealing lets the last one settle instead of stopping wherever the last step took it.
+    pub lr_anneal_updates: u64,
+}
+
+impl PpoConfig {
+    /// The learning rate of update `v` (0-based).
+    pub fn lr_at(&self, v: u64) -> f64 {
+        if self.lr_anneal_updates == 0 {
+            self.lr
+        } else {
+            self.lr * (1.0 - v as f64 / self.lr_anneal_updates as f64).max(0.0)
+        }
+    }
 }
 
 impl Default for PpoConfig {
@@ -53,6 +68,7 @@ impl Default for PpoConfig {
             epochs: 8,
             max_grad_norm: 0.5,
             normalize_advantages: true,
+            lr_anneal_updates: 0,
         }
     }
 }
@@ -194,6 +210,7 @@ impl Trainer {
             return UpdateStats::default();
         }
         let k = batch.k as i64;
+        self.adam.lr = self.cfg.lr_at(self.version);
         let all = ObsBatch {
             own: Tensor::from_slice(&batch.own)
                 .view([n, FEATURES as i64])
@@ -310,6 +327,20 @@ mod tests {
             value: v,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn learning_rate_anneals_linearly_to_zero() {
+        let c = PpoConfig {
+            lr: 1e-3,
+            lr_anneal_updates: 100,
+            ..Default::default()
+        };
+        assert_eq!(c.lr_at(0), 1e-3);
+        assert!((c.lr_at(50) - 5e-4).abs() < 1e-12);
+        assert_eq!(c.lr_at(100), 0.0);
+        assert_eq!(c.lr_at(1000), 0.0);
+        assert_eq!(PpoConfig::default().lr_at(1000), 1e-4);
     }
 
     #[test]
