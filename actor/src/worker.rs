@@ -185,6 +185,9 @@ struct Job {
     stop: CancellationToken,
 }
 
+/// Deadline of one episode's PushEpisode stream.
+const PUSH_DEADLINE: Duration = Duration::from_secs(60);
+
 /// How long an assignment waits for weights it needs.
 const WEIGHTS_WAIT: Duration = Duration::from_secs(10);
 
@@ -285,8 +288,11 @@ impl Job {
             }
             let chunks = wire::chunks(&names[f], &a.episode_id, versions[f], &flights[f]);
             let mut client = self.learner(&fa.learner_address)?;
+            let mut req = tonic::Request::new(tokio_stream::iter(chunks));
+            // Generous: a learner with a full queue holds the stream open (back-pressure).
+            req.set_timeout(PUSH_DEADLINE);
             let resp = client
-                .push_episode(tokio_stream::iter(chunks))
+                .push_episode(req)
                 .await
                 .map_err(|s| {
                     anyhow::anyhow!(
