@@ -34,6 +34,22 @@ pub struct ObsBatch {
     pub mask: Tensor,
 }
 
+/// The same observations with only the real intruders, packed: ownship `[B, 4]`, intruder
+/// rows `[M, 4]` and the sample each row belongs to, `owner` `[M]` (int64). Training uses it:
+/// a batch has ~1–2 real intruders per sample against a padded width of up to 20, so packing
+/// shrinks every intruder-sized tensor of the forward and backward passes about tenfold.
+#[derive(Debug)]
+pub struct PackedObs {
+    /// Ownship features.
+    pub own: Tensor,
+    /// Real intruders' features.
+    pub intr: Tensor,
+    /// Sample index of each intruder row (rows are grouped by sample, in order).
+    pub owner: Tensor,
+    /// Intruder rows of each sample, `[B]` int64.
+    pub counts: Tensor,
+}
+
 impl Ppoa2cNet {
     /// A freshly initialised network (PyTorch-style uniform init from `seed`).
     pub fn new(spec: NetSpec, seed: u64, device: Device) -> Self {
@@ -104,6 +120,48 @@ impl Ppoa2cNet {
         // (uniform) weights and the context is zero.
         let w = scores.softmax(-1, Kind::Float) * mask;
         let ctx = w.unsqueeze(1).bmm(&intr).squeeze_dim(1);
+        let h = Tensor::cat(&[own, ctx], 1)
+            .linear(p(5), Some(p(6)))
+            .relu()
+            .linear(p(7), Some(p(8)))
+            .relu();
+        let logits = h.linear(p(9), Some(p(10)));
+        let value = h.linear(p(11), Some(p(12))).squeeze_dim(-1);
+        (logits, value)
+    }
+
+    /// [`Ppoa2cNet::forward_with`] on packed intruders; equal up to float rounding.
+    pub fn forward_packed(&self, params: &Params, obs: &PackedObs) -> (Tensor, Tensor) {
+        let p = |i: usize| &params.0[i];
+        let b = obs.own.size()[0];
+        let own = obs.own.linear(p(0), Some(p(1))).relu();
+        let intr = obs.intr.linear(p(2), Some(p(3))).relu();
+        let q = own.linear::<&Tensor>(p(4), None);
+        let scores =
+            (&intr * q.index_select(0, &obs.owner)).sum_dim_intlist(-1, false, Kind::Float);
+        // Softmax per sample over its rows; the per-sample max only stabilises exp, so it is
+        // taken without gradient (the softmax does not depend on it).
+        let max = tch::no_grad(|| {
+            Tensor::segment_reduce(
+                &scores,
+                "max",
+                Some(&obs.counts),
+                None::<&Tensor>,
+                None::<&Tensor>,
+                0,
+                false,
+                f64::NEG_INFINITY,
+            )
+        });
+        let e = (&scores - max.index_select(0, &obs.owner)).exp();
+        let denom = Tensor::zeros([b], (Kind::Float, e.device())).index_add(0, &obs.owner, &e);
+        let w = &e / denom.index_select(0, &obs.owner);
+        // Samples without intruders get no rows, so their context stays zero.
+        let ctx = Tensor::zeros([b, intr.size()[1]], (Kind::Float, intr.device())).index_add(
+            0,
+            &obs.owner,
+            &(w.unsqueeze(1) * &intr),
+        );
         let h = Tensor::cat(&[own, ctx], 1)
             .linear(p(5), Some(p(6)))
             .relu()

@@ -12,7 +12,7 @@ pub use skysep_actor::trajectory::Step;
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
-use crate::net::{ObsBatch, Ppoa2cNet};
+use crate::net::{PackedObs, Ppoa2cNet};
 
 /// Training hyperparameters (SPEC §5 defaults; see docs/learning.md for what we changed).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -209,17 +209,26 @@ impl Trainer {
         if n == 0 {
             return UpdateStats::default();
         }
-        let k = batch.k as i64;
         self.adam.lr = self.cfg.lr_at(self.version);
-        let all = ObsBatch {
-            own: Tensor::from_slice(&batch.own)
-                .view([n, FEATURES as i64])
-                .to_device(dev),
-            intr: Tensor::from_slice(&batch.intr)
-                .view([n, k, FEATURES as i64])
-                .to_device(dev),
-            mask: Tensor::from_slice(&batch.mask).view([n, k]).to_device(dev),
-        };
+        // Real intruders only, packed (CSR by sample): see `PackedObs`.
+        let k = batch.k;
+        let mut starts = Vec::with_capacity(batch.n + 1);
+        let mut packed = Vec::new();
+        starts.push(0i64);
+        for i in 0..batch.n {
+            let c = batch.mask[i * k..(i + 1) * k]
+                .iter()
+                .take_while(|&&m| m > 0.0)
+                .count();
+            packed.extend_from_slice(&batch.intr[i * k * FEATURES..(i * k + c) * FEATURES]);
+            starts.push(starts[i] + c as i64);
+        }
+        let own_all = Tensor::from_slice(&batch.own)
+            .view([n, FEATURES as i64])
+            .to_device(dev);
+        let intr_all = Tensor::from_slice(&packed)
+            .view([packed.len() as i64 / FEATURES as i64, FEATURES as i64])
+            .to_device(dev);
         let actions = Tensor::from_slice(&batch.actions).to_device(dev);
         let old_logp = Tensor::from_slice(&batch.logp).to_device(dev);
         let adv = Tensor::from_slice(&batch.adv).to_device(dev);
@@ -235,9 +244,7 @@ impl Trainer {
             // One gather per tensor per epoch; minibatches are then contiguous views.
             idx.shuffle(&mut rng);
             let perm = Tensor::from_slice(&idx).to_device(dev);
-            let own_e = all.own.index_select(0, &perm);
-            let intr_e = all.intr.index_select(0, &perm);
-            let mask_e = all.mask.index_select(0, &perm);
+            let own_e = own_all.index_select(0, &perm);
             let act_e = actions.index_select(0, &perm).unsqueeze(1);
             let old_e = old_logp.index_select(0, &perm);
             let adv_e = adv.index_select(0, &perm);
@@ -245,12 +252,20 @@ impl Trainer {
             let mut lo = 0;
             while lo < n {
                 let len = mb.min(n - lo);
-                let obs = ObsBatch {
+                let (mut rows, mut owner, mut counts) = (Vec::new(), Vec::new(), Vec::new());
+                for (local, &i) in idx[lo as usize..(lo + len) as usize].iter().enumerate() {
+                    let (a, b) = (starts[i as usize], starts[i as usize + 1]);
+                    rows.extend(a..b);
+                    owner.extend(std::iter::repeat_n(local as i64, (b - a) as usize));
+                    counts.push(b - a);
+                }
+                let obs = PackedObs {
                     own: own_e.narrow(0, lo, len),
-                    intr: intr_e.narrow(0, lo, len),
-                    mask: mask_e.narrow(0, lo, len),
+                    intr: intr_all.index_select(0, &Tensor::from_slice(&rows).to_device(dev)),
+                    owner: Tensor::from_slice(&owner).to_device(dev),
+                    counts: Tensor::from_slice(&counts).to_device(dev),
                 };
-                let (logits, value) = self.net.forward_with(&params, &obs);
+                let (logits, value) = self.net.forward_packed(&params, &obs);
                 let logp_all = logits.log_softmax(-1, Kind::Float);
                 let logp = logp_all
                     .gather(1, &act_e.narrow(0, lo, len), false)

@@ -6,7 +6,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use skysep_actor::policy::ppoa2c::{NetSpec, Ppoa2cWeights, Workspace};
 use skysep_learner::Ppoa2cNet;
-use skysep_learner::net::{ObsBatch, tensor_to_vec};
+use skysep_learner::net::{ObsBatch, PackedObs, tensor_to_vec};
 use tch::{Device, Tensor};
 
 const K: usize = 19;
@@ -46,6 +46,23 @@ fn check(spec: NetSpec, seed: u64) {
     };
     let (logits, values) = tch::no_grad(|| net.forward(&obs));
     let (want_l, want_v) = (tensor_to_vec(&logits), tensor_to_vec(&values));
+    // The packed form training uses (real intruders only) computes the same.
+    let rows: Vec<f32> = (0..b)
+        .flat_map(|r| intr[r * K..r * K + counts[r]].iter().flatten().copied())
+        .collect();
+    let owner: Vec<i64> = (0..b)
+        .flat_map(|r| std::iter::repeat_n(r as i64, counts[r]))
+        .collect();
+    let packed = PackedObs {
+        own: Tensor::from_slice(&flat_own).view([b as i64, 4]),
+        intr: Tensor::from_slice(&rows).view([owner.len() as i64, 4]),
+        owner: Tensor::from_slice(&owner),
+        counts: Tensor::from_slice(&counts.iter().map(|&c| c as i64).collect::<Vec<_>>()),
+    };
+    let (pl, pv) = tch::no_grad(|| net.forward_packed(&net.params(), &packed));
+    let dl = (&pl - &logits).abs().max().double_value(&[]);
+    let dv = (&pv - &values).abs().max().double_value(&[]);
+    assert!(dl <= 1e-5 && dv <= 1e-5, "packed: {dl:e} {dv:e}");
     let lists: Vec<&[[f32; 4]]> = (0..b).map(|r| &intr[r * K..r * K + counts[r]]).collect();
     let (mut got_l, mut got_v) = (Vec::new(), Vec::new());
     weights.forward(
