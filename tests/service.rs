@@ -543,3 +543,50 @@ fn experiment_pairs_map_onto_the_scenario() {
     assert_eq!(names.get("A"), Some(&0));
     assert_eq!(names.get("B"), Some(&1));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_companies_in_random_pairs() {
+    // More companies than the scenario has fleet slots: each episode draws two of them.
+    let dir = tmpdir("pairs");
+    let exp = dir.join("experiment.toml");
+    std::fs::write(
+        &exp,
+        "episodes = 30\npairing = \"random-pairs\"\n\
+         [[fleets]]\nname = \"A\"\npolicy = \"ppoa2c\"\nconfig = \"X\"\n\
+         [[fleets]]\nname = \"B\"\npolicy = \"rule-based\"\nconfig = \"Y\"\n\
+         [[fleets]]\nname = \"C\"\npolicy = \"random\"\nconfig = \"Y\"\n",
+    )
+    .unwrap();
+    let mut c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
+    let la = learner(&dir, "la", "A", Some(&c.grpc), &[]);
+    let _a1 = actor(&dir, "a1", &c.grpc, 2);
+    let (c, exit) = tokio::task::spawn_blocking(move || {
+        let s = c.wait_exit(T);
+        (c, s)
+    })
+    .await
+    .unwrap();
+    assert!(exit.is_some_and(|s| s.success()), "{}", c.log_text());
+    let eps = finished(&dir);
+    assert_eq!(eps.len(), 30);
+    let mut pairs = std::collections::HashSet::new();
+    for e in &eps {
+        let f: Vec<&str> = e["fleets"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_str().unwrap())
+            .collect();
+        assert_eq!(f.len(), 2);
+        assert_ne!(f[0], f[1]);
+        pairs.insert((f[0].to_string(), f[1].to_string()));
+    }
+    assert!(pairs.len() >= 4, "pairings seen: {pairs:?}");
+    // A's learner got exactly the episodes A flew in, in either slot.
+    let with_a = eps
+        .iter()
+        .filter(|e| e["fleets"].as_array().unwrap().iter().any(|x| x == "A"))
+        .count() as u64;
+    assert!(with_a > 0);
+    assert_eq!(info(&la.grpc).await.episodes_accepted, with_a);
+}
