@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The main job. With no arguments: train PPOA2C(X) + PPOA2C(Y) for 2,500 episodes through the
-# embedded services (coordinator, two learners, an actor, in one process), with the settings
-# that meet the paper's bar (docs/learning.md), then evaluate 300 held-out episodes.
+# embedded services (coordinator, two learners, an actor, in one process), with our best
+# settings (docs/learning.md), then evaluate 300 held-out episodes.
 # Arguments go to `skysep` instead (e.g. `./run.sh eval --a rule-based:X`).
 # Installs libtorch into .libtorch/ on first use.
 set -euo pipefail

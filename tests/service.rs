@@ -590,3 +590,50 @@ async fn three_companies_in_random_pairs() {
     assert!(with_a > 0);
     assert_eq!(info(&la.grpc).await.episodes_accepted, with_a);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn servers_answer_health_and_reflection() {
+    use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+    use tonic_reflection::pb::v1::{
+        ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
+        server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+    };
+    let dir = tmpdir("health");
+    let exp = experiment(&dir, 0, 0, "ppoa2c:X", "rule-based:Y");
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &["--stay"]);
+    let l = learner(&dir, "la", "A", None, &[]);
+    for (addr, service) in [
+        (&c.grpc, "skysep.v1.Coordinator"),
+        (&l.grpc, "skysep.v1.Learner"),
+    ] {
+        let ch = skysep_proto::client::channel(addr).unwrap();
+        let h = HealthClient::new(ch.clone())
+            .check(HealthCheckRequest {
+                service: service.into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(h.status, 1, "{service} SERVING");
+        let req = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut s = ServerReflectionClient::new(ch)
+            .server_reflection_info(tokio_stream::iter(vec![req]))
+            .await
+            .unwrap()
+            .into_inner();
+        let Some(MessageResponse::ListServicesResponse(list)) =
+            s.message().await.unwrap().unwrap().message_response
+        else {
+            panic!("no service list from {service}");
+        };
+        let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+        assert!(names.iter().any(|n| n == service), "{names:?}");
+        assert!(
+            names.iter().any(|n| n == "grpc.health.v1.Health"),
+            "{names:?}"
+        );
+    }
+}
