@@ -28,7 +28,7 @@ fn versions(eps: &[serde_json::Value], phase: &str, slot: usize) -> Vec<u64> {
 async fn distributed_training_two_learners_two_actors() {
     let dir = tmpdir("train");
     let exp = experiment(&dir, 16, 4, "ppoa2c:X", "ppoa2c:Y");
-    let mut c = coordinator(
+    let c = coordinator(
         &dir,
         &exp,
         "127.0.0.1:0",
@@ -44,12 +44,7 @@ async fn distributed_training_two_learners_two_actors() {
     let lb = learner(&dir, "lb", "B", Some(&c.grpc), &["--config", "Y"]);
     let _a1 = actor(&dir, "a1", &c.grpc, 2);
     let _a2 = actor(&dir, "a2", &c.grpc, 1);
-    let exit = tokio::task::spawn_blocking(move || {
-        let s = c.wait_exit(T);
-        (c, s)
-    })
-    .await
-    .unwrap();
+    let exit = wait_exit_async(c).await;
     assert!(
         exit.1.is_some_and(|s| s.success()),
         "coordinator did not finish: {}",
@@ -290,7 +285,7 @@ async fn killed_actor_loses_only_its_episode() {
     let dir = tmpdir("kill");
     // Long enough that a1 always has an episode running when it is killed.
     let exp = experiment(&dir, 200, 0, "ppoa2c:X", "rule-based:Y");
-    let mut c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
     let la = learner(&dir, "la", "A", Some(&c.grpc), &[]);
     until(T, "learner registered", || async {
         status(&c.grpc).await.is_some_and(|s| s.learners.len() == 1)
@@ -309,12 +304,7 @@ async fn killed_actor_loses_only_its_episode() {
     })
     .await;
     let _a2 = actor(&dir, "a2", &c.grpc, 2);
-    let (c, exit) = tokio::task::spawn_blocking(move || {
-        let s = c.wait_exit(T);
-        (c, s)
-    })
-    .await
-    .unwrap();
+    let (c, exit) = wait_exit_async(c).await;
     assert!(exit.is_some_and(|s| s.success()), "{}", c.log_text());
     let eps = finished(&dir);
     let mut idx: Vec<u64> = eps
@@ -393,7 +383,7 @@ async fn restarted_learner_resumes_at_its_version() {
 async fn swapping_fleet_b_leaves_fleet_a_training() {
     let dir = tmpdir("swap");
     let exp = experiment(&dir, 40, 0, "ppoa2c:X", "ppoa2c:Y");
-    let mut c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
     let la = learner(&dir, "la", "A", Some(&c.grpc), &[]);
     let mut lb1 = learner(&dir, "lb1", "B", Some(&c.grpc), &[]);
     let _a1 = actor(&dir, "a1", &c.grpc, 2);
@@ -427,12 +417,7 @@ async fn swapping_fleet_b_leaves_fleet_a_training() {
     })
     .await;
     let first_use = t0.elapsed();
-    let (c, exit) = tokio::task::spawn_blocking(move || {
-        let s = c.wait_exit(T);
-        (c, s)
-    })
-    .await
-    .unwrap();
+    let (c, exit) = wait_exit_async(c).await;
     assert!(exit.is_some_and(|s| s.success()), "{}", c.log_text());
     let a_after = info(&la.grpc).await.version;
     println!(
@@ -481,13 +466,8 @@ async fn actors_and_learners_survive_a_coordinator_restart() {
     c.kill9();
     let before = finished(&dir).len();
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let mut c2 = coordinator(&dir, &exp, &listen, &[]);
-    let (c2, exit) = tokio::task::spawn_blocking(move || {
-        let s = c2.wait_exit(T);
-        (c2, s)
-    })
-    .await
-    .unwrap();
+    let c2 = coordinator(&dir, &exp, &listen, &[]);
+    let (c2, exit) = wait_exit_async(c2).await;
     assert!(exit.is_some_and(|s| s.success()), "{}", c2.log_text());
     assert!(c2.log_text().contains("resumed finished episodes"));
     let eps = finished(&dir);
@@ -557,15 +537,10 @@ async fn three_companies_in_random_pairs() {
          [[fleets]]\nname = \"C\"\npolicy = \"random\"\nconfig = \"Y\"\n",
     )
     .unwrap();
-    let mut c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
     let la = learner(&dir, "la", "A", Some(&c.grpc), &[]);
     let _a1 = actor(&dir, "a1", &c.grpc, 2);
-    let (c, exit) = tokio::task::spawn_blocking(move || {
-        let s = c.wait_exit(T);
-        (c, s)
-    })
-    .await
-    .unwrap();
+    let (c, exit) = wait_exit_async(c).await;
     assert!(exit.is_some_and(|s| s.success()), "{}", c.log_text());
     let eps = finished(&dir);
     assert_eq!(eps.len(), 30);

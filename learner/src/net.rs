@@ -22,6 +22,19 @@ pub struct Ppoa2cNet {
 #[derive(Debug)]
 pub struct Params(Vec<Tensor>);
 
+/// concat(own, context) → fc1 → fc2 → actor logits `[B, 3]` and critic values `[B]`.
+fn heads(params: &Params, own: Tensor, ctx: Tensor) -> (Tensor, Tensor) {
+    let p = |i: usize| &params.0[i];
+    let h = Tensor::cat(&[own, ctx], 1)
+        .linear(p(5), Some(p(6)))
+        .relu()
+        .linear(p(7), Some(p(8)))
+        .relu();
+    let logits = h.linear(p(9), Some(p(10)));
+    let value = h.linear(p(11), Some(p(12))).squeeze_dim(-1);
+    (logits, value)
+}
+
 /// A batch of observations on the network's device: ownship `[B, 4]`, intruders
 /// `[B, K, 4]`, mask `[B, K]` (1 for real intruders).
 #[derive(Debug)]
@@ -120,14 +133,7 @@ impl Ppoa2cNet {
         // (uniform) weights and the context is zero.
         let w = scores.softmax(-1, Kind::Float) * mask;
         let ctx = w.unsqueeze(1).bmm(&intr).squeeze_dim(1);
-        let h = Tensor::cat(&[own, ctx], 1)
-            .linear(p(5), Some(p(6)))
-            .relu()
-            .linear(p(7), Some(p(8)))
-            .relu();
-        let logits = h.linear(p(9), Some(p(10)));
-        let value = h.linear(p(11), Some(p(12))).squeeze_dim(-1);
-        (logits, value)
+        heads(params, own, ctx)
     }
 
     /// [`Ppoa2cNet::forward_with`] on packed intruders; equal up to float rounding.
@@ -162,14 +168,7 @@ impl Ppoa2cNet {
             &obs.owner,
             &(w.unsqueeze(1) * &intr),
         );
-        let h = Tensor::cat(&[own, ctx], 1)
-            .linear(p(5), Some(p(6)))
-            .relu()
-            .linear(p(7), Some(p(8)))
-            .relu();
-        let logits = h.linear(p(9), Some(p(10)));
-        let value = h.linear(p(11), Some(p(12))).squeeze_dim(-1);
-        (logits, value)
+        heads(params, own, ctx)
     }
 
     /// The parameters as `(name, shape, data)` on the CPU.

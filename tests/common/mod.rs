@@ -255,3 +255,13 @@ pub fn scrape(addr: &str) -> String {
     s.read_to_string(&mut out).unwrap();
     out
 }
+
+/// Waits (off the async runtime) for `p` to exit by itself, at most two minutes.
+pub async fn wait_exit_async(mut p: Proc) -> (Proc, Option<std::process::ExitStatus>) {
+    tokio::task::spawn_blocking(move || {
+        let s = p.wait_exit(Duration::from_secs(120));
+        (p, s)
+    })
+    .await
+    .unwrap()
+}
