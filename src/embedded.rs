@@ -142,7 +142,7 @@ async fn run_async(
     let mut seen = 0;
     while !svc.is_finished() {
         tokio::time::sleep(Duration::from_millis(200)).await;
-        let n = svc.finished().len();
+        let n = svc.finished_len();
         for _ in seen..n {
             progress.inc();
         }

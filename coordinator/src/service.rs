@@ -299,6 +299,15 @@ impl CoordinatorService {
             .unwrap_or_default()
     }
 
+    /// How many episodes have finished (without copying their records).
+    pub fn finished_len(&self) -> usize {
+        self.inner
+            .state
+            .lock()
+            .map(|s| s.finished.len())
+            .unwrap_or(0)
+    }
+
     /// True once every training and evaluation episode has been reported.
     pub fn is_finished(&self) -> bool {
         self.inner
