@@ -31,6 +31,8 @@ pub struct Layout {
     pub lockstep: bool,
     /// Learners refuse episodes older than this many versions.
     pub max_policy_lag: u64,
+    /// Cores this run may use (libtorch threads are split among its learners).
+    pub cores: usize,
 }
 
 /// Runs the training of `plan` through the services; writes what [`crate::train::run`] does.
@@ -93,8 +95,7 @@ async fn run_async(
         .iter()
         .filter(|p| p.kind == PolicyKind::Ppoa2c)
         .count();
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    tch::set_num_threads((cores / learnable.max(1)).max(1) as i32);
+    tch::set_num_threads((layout.cores / learnable.max(1)).max(1) as i32);
     let mut learners = HashMap::new();
     for (f, spec) in plan.policies.iter().enumerate() {
         if spec.kind != PolicyKind::Ppoa2c {

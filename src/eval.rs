@@ -101,6 +101,10 @@ pub struct Progress {
     done: AtomicU64,
     start: Instant,
     label: String,
+    /// Shared by several stages (an experiment's runs): `finish` leaves it open.
+    shared: bool,
+    /// Seconds after `start` of the last periodic log line.
+    last_log_s: AtomicU64,
 }
 
 impl Progress {
@@ -122,6 +126,25 @@ impl Progress {
             done: AtomicU64::new(0),
             start: Instant::now(),
             label: label.to_string(),
+            shared: false,
+            last_log_s: AtomicU64::new(0),
+        }
+    }
+
+    /// Progress over several stages that each call [`Progress::finish`]; [`Progress::close`]
+    /// ends it.
+    pub fn shared(label: &str, total: u64) -> Self {
+        Self {
+            shared: true,
+            ..Self::new(label, total)
+        }
+    }
+
+    /// No bar and no log lines (work counted elsewhere, or not worth showing).
+    pub fn quiet() -> Self {
+        Self {
+            bar: None,
+            ..Self::new("", 0)
         }
     }
 
@@ -130,7 +153,7 @@ impl Progress {
         let done = self.done.fetch_add(1, Ordering::Relaxed) + 1;
         if let Some(b) = &self.bar {
             b.inc(1);
-        } else if self.total >= 10 && done.is_multiple_of(self.total / 10) {
+        } else if (self.total >= 10 && done.is_multiple_of(self.total / 10)) || self.log_due() {
             let el = self.start.elapsed().as_secs_f64();
             let eta = el / done as f64 * (self.total - done) as f64;
             tracing::info!(
@@ -142,8 +165,29 @@ impl Progress {
         }
     }
 
-    /// All done.
+    /// A shared (long) progress also logs at least once a minute.
+    fn log_due(&self) -> bool {
+        if !self.shared {
+            return false;
+        }
+        let now = self.start.elapsed().as_secs();
+        let last = self.last_log_s.load(Ordering::Relaxed);
+        now >= last + 60
+            && self
+                .last_log_s
+                .compare_exchange(last, now, Ordering::Relaxed, Ordering::Relaxed)
+                .is_ok()
+    }
+
+    /// This stage is done (a shared progress stays open).
     pub fn finish(&self) {
+        if !self.shared {
+            self.close();
+        }
+    }
+
+    /// All done.
+    pub fn close(&self) {
         if let Some(b) = &self.bar {
             b.finish_and_clear();
         }
@@ -292,13 +336,7 @@ mod tests {
     #[test]
     fn same_seed_same_metrics_whatever_the_thread_count() {
         for (a, b) in [("random:X", "random:Y"), ("rule-based:X", "rule-based:Y")] {
-            let quiet = Progress {
-                bar: None,
-                total: 0,
-                done: AtomicU64::new(0),
-                start: Instant::now(),
-                label: String::new(),
-            };
+            let quiet = Progress::quiet();
             let one = run(&plan(1, a, b), &quiet);
             let three = run(&plan(3, a, b), &quiet);
             assert_eq!(one.len(), 24);

@@ -6,6 +6,7 @@ mod bench;
 mod bench_service;
 mod embedded;
 mod eval;
+mod experiment;
 mod plot;
 mod policy_spec;
 mod train;
@@ -51,9 +52,37 @@ enum Command {
     Eval(EvalArgs),
     /// Train learnable fleets (ppoa2c) against each other or fixed policies, then evaluate.
     Train(TrainArgs),
+    /// Run a whole study: every policy combination × seed trained (learnable ones) and
+    /// evaluated, then Table I beside the paper's, figures and a report.
+    Experiment(ExperimentArgs),
     /// Measure speed.
     #[command(subcommand)]
     Bench(BenchCommand),
+}
+
+#[derive(Args, Debug)]
+struct ExperimentArgs {
+    /// `paper` (the built-in study of SPEC §6) or an experiment TOML file.
+    #[arg(value_name = "paper|FILE")]
+    which: String,
+    /// Output directory (default: runs/experiment/<name>, with the overrides in the name).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Override: training episodes per learnable cell.
+    #[arg(long)]
+    episodes: Option<u64>,
+    /// Override: number of seeds (the first N of the file's).
+    #[arg(long)]
+    seeds: Option<u64>,
+    /// Override: evaluation episodes per cell.
+    #[arg(long)]
+    eval_episodes: Option<u64>,
+    /// Cells at a time (default: one per 4 cores, at least 1); the cores are split among them.
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Learner device.
+    #[arg(long, default_value = "auto")]
+    device: DeviceChoice,
 }
 
 #[derive(Subcommand, Debug)]
@@ -391,6 +420,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command.unwrap_or(Command::Train(TrainArgs::default())) {
         Command::Eval(args) => run_eval(args),
         Command::Train(args) => run_train(args),
+        Command::Experiment(args) => run_experiment(args),
         Command::Bench(BenchCommand::Sim(args)) => run_bench_sim(args),
         Command::Bench(BenchCommand::Learner(args)) => {
             bench::learner(args.updates, args.samples, args.device)
@@ -416,6 +446,43 @@ fn load_toml<T: serde::de::DeserializeOwned + Default>(
 }
 
 fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
+    let done = eval_job(&args, false)?;
+    println!("{}", done.table);
+    println!(
+        "{} episodes in {:.2} s ({:.1} episodes/s, {} threads)",
+        done.episodes,
+        done.wall_s,
+        done.episodes as f64 / done.wall_s,
+        done.threads
+    );
+    println!(
+        "wrote {}",
+        done.files
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(())
+}
+
+/// What an evaluation left behind.
+struct EvalJob {
+    /// The Table I column as Markdown.
+    table: String,
+    /// Files written.
+    files: Vec<PathBuf>,
+    /// Episodes run.
+    episodes: usize,
+    /// Seconds.
+    wall_s: f64,
+    /// Worker threads used.
+    threads: usize,
+}
+
+/// `skysep eval`: runs the episodes and writes the outputs, with a progress bar unless
+/// `quiet` (an experiment's cell).
+fn eval_job(args: &EvalArgs, quiet: bool) -> anyhow::Result<EvalJob> {
     let sc = args.scenario.load()?;
     let (policies, configs) = args
         .fleets
@@ -448,22 +515,83 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         .iter()
         .map(|p| p.label().replace(':', ""))
         .collect();
-    let out = args.out.unwrap_or_else(|| {
+    let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs/eval").join(format!("{}-s{}", combo.join("+"), args.seed))
     });
     tracing::info!(scenario = %sc.name, episodes = args.episodes, threads, "evaluating {}", policies.iter().map(|p| p.to_string()).collect::<Vec<_>>().join(" + "));
     let start = std::time::Instant::now();
-    let progress = eval::Progress::new("eval", args.episodes);
+    let progress = if quiet {
+        eval::Progress::quiet()
+    } else {
+        eval::Progress::new("eval", args.episodes)
+    };
     let records = eval::run(&plan, &progress);
-    let wall = start.elapsed().as_secs_f64();
+    let wall_s = start.elapsed().as_secs_f64();
     let summary = Summary::of(&sc, &records);
     let files = eval::write_outputs(&out, &plan, &records, &summary)?;
-    println!("{}", eval::markdown_table(&plan, &summary.table_rows()));
+    Ok(EvalJob {
+        table: eval::markdown_table(&plan, &summary.table_rows()),
+        files,
+        episodes: records.len(),
+        wall_s,
+        threads,
+    })
+}
+
+fn run_experiment(args: ExperimentArgs) -> anyhow::Result<()> {
+    let mut plan = experiment::ExperimentPlan::load(&args.which)?;
+    let mut suffix = String::new();
+    if let Some(e) = args.episodes {
+        if e == 0 {
+            bail!("--episodes: must be at least 1");
+        }
+        plan.episodes = e;
+        suffix.push_str(&format!("-e{e}"));
+    }
+    if let Some(n) = args.seeds {
+        if n == 0 || n as usize > plan.seeds.len() {
+            bail!(
+                "--seeds: must be 1 to {} (the experiment's seeds)",
+                plan.seeds.len()
+            );
+        }
+        plan.seeds.truncate(n as usize);
+        suffix.push_str(&format!("-s{n}"));
+    }
+    if let Some(v) = args.eval_episodes {
+        if v == 0 {
+            bail!("--eval-episodes: must be at least 1");
+        }
+        plan.eval_episodes = v;
+        suffix.push_str(&format!("-v{v}"));
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let jobs = match args.jobs {
+        Some(0) => bail!("--jobs: must be at least 1"),
+        Some(j) => j,
+        None => (cores / 4).max(1),
+    };
+    args.device.resolve().map_err(|e| anyhow::anyhow!(e))?;
+    let out = args
+        .out
+        .unwrap_or_else(|| PathBuf::from("runs/experiment").join(format!("{}{suffix}", plan.name)));
+    let report = experiment::runner::run(
+        &plan,
+        &out,
+        &experiment::runner::RunOptions {
+            jobs,
+            cores,
+            device: args.device,
+        },
+    )?;
+    let files = experiment::report::write_all(&plan, &out, report.wall_s)?;
     println!(
-        "{} episodes in {wall:.2} s ({:.1} episodes/s, {threads} threads)",
-        records.len(),
-        records.len() as f64 / wall
+        "{} cells run, {} kept from before, in {:.1} s",
+        report.ran, report.kept, report.wall_s
     );
+    if let Ok(t) = std::fs::read_to_string(out.join("table.md")) {
+        println!("{t}");
+    }
     println!(
         "wrote {}",
         files
@@ -508,6 +636,39 @@ fn run_bench_sim(args: BenchSimArgs) -> anyhow::Result<()> {
 }
 
 fn run_train(args: TrainArgs) -> anyhow::Result<()> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let done = train_job(&args, None, cores)?;
+    println!(
+        "trained {} episodes in {:.1} s; last 100 episodes: NMAC {:.3}, N_s {:.2}",
+        args.episodes, done.train_wall_s, done.last100.nmac_total.mean, done.last100.successes.mean
+    );
+    if let Some(t) = &done.eval_table {
+        println!("{t}");
+    }
+    println!("run directory: {}", done.out.display());
+    Ok(())
+}
+
+/// What a training run left behind.
+struct TrainJob {
+    /// Run directory.
+    out: PathBuf,
+    /// Seconds spent training (evaluation excluded).
+    train_wall_s: f64,
+    /// Summary of the last 100 training episodes.
+    last100: Summary,
+    /// The evaluation's Table I column as Markdown (None when evaluation was skipped).
+    eval_table: Option<String>,
+}
+
+/// `skysep train`: trains, draws the learning curve, evaluates. `shared` progress (an
+/// experiment's) counts its training episodes instead of bars of its own (the quick
+/// evaluation is not shown then); `cores` bounds the threads it uses.
+fn train_job(
+    args: &TrainArgs,
+    shared: Option<&eval::Progress>,
+    cores: usize,
+) -> anyhow::Result<TrainJob> {
     let sc = args.scenario.load()?;
     let (policies, configs) = args
         .fleets
@@ -557,9 +718,16 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
     std::fs::write(out.join("scenario.toml"), sc.to_toml())?;
     tracing::info!(device = ?device, "{}", skysep_learner::device::describe());
     tracing::info!(episodes = args.episodes, out = %out.display(), "training {}", policies.iter().map(|p| p.to_string()).collect::<Vec<_>>().join(" + "));
-    let progress = eval::Progress::new("train", args.episodes);
+    let own;
+    let progress = match shared {
+        Some(p) => p,
+        None => {
+            own = eval::Progress::new("train", args.episodes);
+            &own
+        }
+    };
     let outcome = match args.mode {
-        TrainMode::Sync => train::run(&plan, &progress)?,
+        TrainMode::Sync => train::run(&plan, progress)?,
         TrainMode::Embedded => embedded::run(
             &plan,
             embedded::Layout {
@@ -567,22 +735,25 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
                 slots: args.slots,
                 lockstep: !args.no_lockstep,
                 max_policy_lag: args.max_policy_lag,
+                cores,
             },
-            &progress,
+            progress,
         )?,
     };
-    let last = train::trailing_summary(&sc, &outcome.records, 100);
-    println!(
-        "trained {} episodes in {:.1} s; last 100 episodes: NMAC {:.3}, N_s {:.2}",
-        args.episodes, outcome.wall_s, last.nmac_total.mean, last.successes.mean
-    );
+    let last100 = train::trailing_summary(&sc, &outcome.records, 100);
     let png = out.join("learning_curve.png");
     match plot::learning_curve(&sc, &outcome.records, &png) {
-        Ok(()) => println!("learning curve: {}", png.display()),
+        Ok(()) => tracing::info!("learning curve: {}", png.display()),
         Err(e) => tracing::warn!("learning curve not drawn: {e}"),
     }
+    let mut job = TrainJob {
+        out: out.clone(),
+        train_wall_s: outcome.wall_s,
+        last100,
+        eval_table: None,
+    };
     if args.eval_episodes == 0 {
-        return Ok(());
+        return Ok(job);
     }
     let eval_policies: Vec<PolicySpec> = policies
         .iter()
@@ -605,14 +776,16 @@ fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         mode: ActionMode::Greedy,
         episodes: args.eval_episodes,
         seed: args.seed,
-        threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        threads: cores.max(1),
     };
     plan.check()?;
-    let progress = eval::Progress::new("eval", args.eval_episodes);
+    let progress = match shared {
+        Some(_) => eval::Progress::quiet(),
+        None => eval::Progress::new("eval", args.eval_episodes),
+    };
     let records = eval::run(&plan, &progress);
     let summary = Summary::of(&sc, &records);
     eval::write_outputs(&out.join("eval"), &plan, &records, &summary)?;
-    println!("{}", eval::markdown_table(&plan, &summary.table_rows()));
-    println!("run directory: {}", out.display());
-    Ok(())
+    job.eval_table = Some(eval::markdown_table(&plan, &summary.table_rows()));
+    Ok(job)
 }

@@ -1,0 +1,310 @@
+//! The experiment file (TOML) and the plan resolved from it: scenario, PPO settings, policy
+//! combinations, seeds and episode budgets.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+use serde::Deserialize;
+use skysep_actor::Scenario;
+use skysep_actor::policy::RuleParams;
+use skysep_learner::PpoConfig;
+
+use crate::policy_spec::{PolicyKind, PolicySpec};
+
+/// The built-in `paper` experiment and the files it names, shipped in the binary.
+const PAPER: &str = include_str!("../../docs/experiments/paper.toml");
+const BUILTIN_FILES: [(&str, &str); 2] = [
+    (
+        "frisco-follower.toml",
+        include_str!("../../docs/experiments/frisco-follower.toml"),
+    ),
+    (
+        "ppoa2c-recipe.toml",
+        include_str!("../../docs/experiments/ppoa2c-recipe.toml"),
+    ),
+];
+
+/// An experiment file as written.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ExperimentFile {
+    name: String,
+    #[serde(default = "default_episodes")]
+    episodes: u64,
+    #[serde(default = "default_eval_episodes")]
+    eval_episodes: u64,
+    #[serde(default = "default_seeds")]
+    seeds: u64,
+    #[serde(default)]
+    first_seed: u64,
+    scenario: Option<String>,
+    ppo: Option<String>,
+    rule_params: Option<String>,
+    combinations: Vec<String>,
+}
+
+fn default_episodes() -> u64 {
+    2500
+}
+fn default_eval_episodes() -> u64 {
+    300
+}
+fn default_seeds() -> u64 {
+    5
+}
+
+/// One policy combination: a policy spec per scenario fleet.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Combination {
+    /// As written, normalised: `ppoa2c:X+rule-based:Y`.
+    pub label: String,
+    /// Policy of each fleet, in scenario order.
+    pub policies: Vec<PolicySpec>,
+}
+
+impl Combination {
+    /// Whether any fleet learns (the cell trains before it evaluates).
+    pub fn learnable(&self) -> bool {
+        self.policies.iter().any(|p| p.kind == PolicyKind::Ppoa2c)
+    }
+
+    /// Directory name of its cells: `ppoa2cX+rule-basedY`.
+    pub fn dir_name(&self) -> String {
+        self.label.replace(':', "")
+    }
+
+    /// The paper's way of writing it: `PPOA2C(X)+Rule-based(Y)`.
+    pub fn display(&self) -> String {
+        self.policies
+            .iter()
+            .map(|p| {
+                let k = match p.kind {
+                    PolicyKind::Random => "Random",
+                    PolicyKind::RuleBased => "Rule-based",
+                    PolicyKind::Ppoa2c => "PPOA2C",
+                };
+                format!("{k}({})", p.config)
+            })
+            .collect::<Vec<_>>()
+            .join("+")
+    }
+}
+
+/// A resolved experiment.
+#[derive(Debug, Clone)]
+pub struct ExperimentPlan {
+    /// Name (the default output directory is `runs/experiment/<name>`).
+    pub name: String,
+    /// Training episodes per learnable cell.
+    pub episodes: u64,
+    /// Evaluation episodes per cell.
+    pub eval_episodes: u64,
+    /// Seeds; each combination runs once per seed.
+    pub seeds: Vec<u64>,
+    /// The scenario.
+    pub scenario: Arc<Scenario>,
+    /// PPO settings of the learners, as TOML (None: the paper's defaults).
+    pub ppo_toml: Option<String>,
+    /// Rule-based thresholds, as TOML (None: defaults).
+    pub rule_toml: Option<String>,
+    /// Combinations, in the order given.
+    pub combinations: Vec<Combination>,
+    /// The experiment file's text, kept with the results.
+    pub source: String,
+}
+
+impl ExperimentPlan {
+    /// `paper` (built in) or the path of an experiment file.
+    pub fn load(which: &str) -> anyhow::Result<Self> {
+        if which == "paper" && !Path::new(which).exists() {
+            return Self::parse(PAPER, "built-in experiment `paper`", &|name| {
+                BUILTIN_FILES
+                    .iter()
+                    .find(|(n, _)| *n == name)
+                    .map(|(_, t)| t.to_string())
+                    .with_context(|| format!("built-in experiment `paper`: no file `{name}`"))
+            });
+        }
+        let path = PathBuf::from(which);
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!("experiment: cannot read `{which}` (give `paper` or a TOML file)")
+        })?;
+        let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        Self::parse(&text, which, &|name| {
+            let p = dir.join(name);
+            std::fs::read_to_string(&p)
+                .with_context(|| format!("{which}: cannot read {}", p.display()))
+        })
+    }
+
+    /// Parses an experiment file; `read` fetches the files it names (relative to it).
+    pub fn parse(
+        text: &str,
+        origin: &str,
+        read: &dyn Fn(&str) -> anyhow::Result<String>,
+    ) -> anyhow::Result<Self> {
+        let f: ExperimentFile =
+            toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        if f.name.is_empty() || f.name.contains(['/', '\\']) || f.name.starts_with('.') {
+            bail!(
+                "{origin}: name: must be a plain directory name, got `{}`",
+                f.name
+            );
+        }
+        if f.seeds == 0 {
+            bail!("{origin}: seeds: must be at least 1");
+        }
+        if f.eval_episodes == 0 {
+            bail!("{origin}: eval_episodes: must be at least 1");
+        }
+        let scenario = match &f.scenario {
+            Some(name) => {
+                let t = read(name)?;
+                Scenario::from_toml_str(&t, name)
+                    .map_err(|e| anyhow::anyhow!("{origin}: scenario: {e}"))?
+            }
+            None => Scenario::frisco(),
+        };
+        let ppo_toml = f.ppo.as_deref().map(read).transpose()?;
+        if let Some(t) = &ppo_toml {
+            toml::from_str::<PpoConfig>(t).map_err(|e| anyhow::anyhow!("{origin}: ppo: {e}"))?;
+        }
+        let rule_toml = f.rule_params.as_deref().map(read).transpose()?;
+        if let Some(t) = &rule_toml {
+            toml::from_str::<RuleParams>(t)
+                .map_err(|e| anyhow::anyhow!("{origin}: rule_params: {e}"))?;
+        }
+        if f.combinations.is_empty() {
+            bail!("{origin}: combinations: give at least one, e.g. \"ppoa2c:X+rule-based:Y\"");
+        }
+        let mut combinations: Vec<Combination> = Vec::new();
+        for (i, c) in f.combinations.iter().enumerate() {
+            let field = format!("{origin}: combinations[{i}]");
+            let policies = c
+                .split('+')
+                .map(|p| p.trim().parse::<PolicySpec>())
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| anyhow::anyhow!("{field}: {e}"))?;
+            if policies.len() != scenario.fleets.len() {
+                bail!(
+                    "{field}: `{c}` names {} policies, the scenario has {} fleets ({})",
+                    policies.len(),
+                    scenario.fleets.len(),
+                    scenario
+                        .fleets
+                        .iter()
+                        .map(|f| f.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
+            for p in &policies {
+                p.resolve_config(&scenario, &field)?;
+            }
+            let label = policies
+                .iter()
+                .map(PolicySpec::to_string)
+                .collect::<Vec<_>>()
+                .join("+");
+            if combinations.iter().any(|k| k.label == label) {
+                bail!("{field}: `{label}` is listed twice");
+            }
+            combinations.push(Combination { label, policies });
+        }
+        Ok(Self {
+            name: f.name,
+            episodes: f.episodes,
+            eval_episodes: f.eval_episodes,
+            seeds: (f.first_seed..f.first_seed + f.seeds).collect(),
+            scenario: Arc::new(scenario),
+            ppo_toml,
+            rule_toml,
+            combinations,
+            source: text.to_string(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_paper_experiment_has_the_seven_combinations() {
+        let p = ExperimentPlan::load("paper").unwrap();
+        assert_eq!(p.seeds, vec![0, 1, 2, 3, 4]);
+        assert_eq!((p.episodes, p.eval_episodes), (2500, 300));
+        let labels: Vec<String> = p.combinations.iter().map(Combination::display).collect();
+        assert_eq!(
+            labels,
+            [
+                "Random(X)+Random(Y)",
+                "Rule-based(X)+Rule-based(Y)",
+                "PPOA2C(X)+PPOA2C(Y)",
+                "PPOA2C(X)+Rule-based(Y)",
+                "Rule-based(X)+Rule-based(X)",
+                "PPOA2C(X)+PPOA2C(X)",
+                "PPOA2C(X)+Rule-based(X)",
+            ]
+        );
+        assert_eq!(p.combinations.iter().filter(|c| c.learnable()).count(), 4);
+        assert!(p.scenario.observation.include_follower);
+        assert!(p.ppo_toml.as_deref().unwrap().contains("lr_anneal_updates"));
+    }
+
+    fn parse(text: &str) -> anyhow::Result<ExperimentPlan> {
+        ExperimentPlan::parse(text, "t.toml", &|n| anyhow::bail!("no file {n}"))
+    }
+
+    #[test]
+    fn bad_files_name_the_field() {
+        let cases = [
+            ("name = \"x\"\ncombinations = []", "combinations"),
+            (
+                "name = \"x\"\ncombinations = [\"ppoa2c:X\"]",
+                "combinations[0]",
+            ),
+            (
+                "name = \"x\"\ncombinations = [\"ppoa2c:Z+random:Y\"]",
+                "unknown aircraft configuration",
+            ),
+            (
+                "name = \"x\"\ncombinations = [\"magic:X+random:Y\"]",
+                "unknown policy kind",
+            ),
+            (
+                "name = \"x\"\nseeds = 0\ncombinations = [\"random:X+random:Y\"]",
+                "seeds",
+            ),
+            (
+                "name = \"../x\"\ncombinations = [\"random:X+random:Y\"]",
+                "name",
+            ),
+            (
+                "name = \"x\"\nepisodez = 3\ncombinations = [\"random:X+random:Y\"]",
+                "episodez",
+            ),
+            (
+                "name = \"x\"\nppo = \"p.toml\"\ncombinations = [\"random:X+random:Y\"]",
+                "no file p.toml",
+            ),
+            (
+                "name = \"x\"\ncombinations = [\"random:X+random:Y\", \"random:X + random:Y\"]",
+                "twice",
+            ),
+        ];
+        for (text, needle) in cases {
+            let e = format!("{:#}", parse(text).unwrap_err());
+            assert!(e.contains(needle), "{text:?}: {e}");
+        }
+        let ok = parse(
+            "name = \"x\"\nseeds = 2\nfirst_seed = 7\ncombinations = [\"random:X + rule-based:Y\"]",
+        )
+        .unwrap();
+        assert_eq!(ok.seeds, vec![7, 8]);
+        assert_eq!(ok.combinations[0].label, "random:X+rule-based:Y");
+        assert_eq!(ok.combinations[0].dir_name(), "randomX+rule-basedY");
+        assert!(!ok.combinations[0].learnable());
+    }
+}

@@ -1,0 +1,277 @@
+//! Table I: one column per combination, pooled over seeds and episodes, each cell ours with
+//! the paper's value beside it (from the shipped `assets/paper-table1.csv`).
+
+use skysep_actor::metrics::{MeanStd, Summary};
+
+use super::plan::ExperimentPlan;
+use super::results::CellData;
+
+const PAPER_CSV: &str = include_str!("../../assets/paper-table1.csv");
+
+/// The paper's Table I as printed.
+#[derive(Debug, Clone)]
+pub struct PaperTable {
+    columns: Vec<String>,
+    rows: Vec<(String, Vec<String>)>,
+}
+
+impl PaperTable {
+    /// The shipped transcription.
+    pub fn shipped() -> Self {
+        Self::parse(PAPER_CSV)
+    }
+
+    fn parse(text: &str) -> Self {
+        let body: String = text
+            .lines()
+            .filter(|l| !l.starts_with('#'))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        let mut r = csv::Reader::from_reader(body.as_bytes());
+        let columns = r
+            .headers()
+            .map(|h| h.iter().skip(1).map(str::to_string).collect())
+            .unwrap_or_default();
+        let rows = r
+            .records()
+            .flatten()
+            .filter_map(|rec| {
+                let mut it = rec.iter().map(str::to_string);
+                Some((it.next()?, it.collect()))
+            })
+            .collect();
+        Self { columns, rows }
+    }
+
+    /// The paper's value of `metric` for combination `label` (None if it has none).
+    pub fn get(&self, label: &str, metric: &str) -> Option<&str> {
+        let c = self.columns.iter().position(|x| x == label)?;
+        let (_, vals) = self.rows.iter().find(|(m, _)| m == metric)?;
+        vals.get(c).map(String::as_str).filter(|v| *v != "-")
+    }
+
+    /// The leading number of a value (`19.55 ± 0.98` → 19.55).
+    pub fn number(&self, label: &str, metric: &str) -> Option<f64> {
+        self.get(label, metric)?
+            .split('±')
+            .next()?
+            .trim()
+            .parse()
+            .ok()
+    }
+}
+
+/// One column: a combination's evaluation over all its finished seeds.
+#[derive(Debug, Clone)]
+pub struct Column {
+    /// Combination label.
+    pub label: String,
+    /// The paper's way of writing it.
+    pub display: String,
+    /// Whether it trained.
+    pub learnable: bool,
+    /// Seeds it has.
+    pub seeds: Vec<u64>,
+    /// All its evaluation episodes pooled.
+    pub summary: Summary,
+    /// Per seed.
+    pub per_seed: Vec<Summary>,
+}
+
+/// Columns of the plan's combinations (those with at least one finished cell).
+pub fn columns(plan: &ExperimentPlan, data: &[Vec<CellData>]) -> Vec<Column> {
+    let sc = &plan.scenario;
+    plan.combinations
+        .iter()
+        .zip(data)
+        .filter(|(_, cells)| !cells.is_empty())
+        .map(|(comb, cells)| {
+            let pooled: Vec<_> = cells.iter().flat_map(|c| c.eval.iter().cloned()).collect();
+            Column {
+                label: comb.label.clone(),
+                display: comb.display(),
+                learnable: comb.learnable(),
+                seeds: cells.iter().map(|c| c.record.seed).collect(),
+                summary: Summary::of(sc, &pooled),
+                per_seed: cells.iter().map(|c| Summary::of(sc, &c.eval)).collect(),
+            }
+        })
+        .collect()
+}
+
+/// Whether a column meets or beats the paper on N_s and total NMAC (None when the paper
+/// has no such column).
+pub fn meets_paper(col: &Column, paper: &PaperTable) -> Option<bool> {
+    let ns_key = format!("N_s / {}", col.summary.aircraft);
+    let ns = paper.number(&col.label, &ns_key)?;
+    let nmac = paper.number(&col.label, "NMAC total")?;
+    Some(col.summary.successes.mean >= ns && col.summary.nmac_total.mean <= nmac)
+}
+
+fn range(xs: impl Iterator<Item = f64>, digits: usize) -> String {
+    let v: Vec<f64> = xs.collect();
+    let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if v.is_empty() {
+        "—".into()
+    } else {
+        format!("{lo:.digits$}–{hi:.digits$}")
+    }
+}
+
+/// One row: the metric, then per column ours and the paper's value (if it has one).
+pub type Row = (String, Vec<(String, Option<String>)>);
+
+/// A row the paper does not have: its name and how a column computes it.
+type Extra = (&'static str, fn(&Column) -> String);
+
+/// The table as rows, in the paper's order, then rows of our own.
+pub fn rows(cols: &[Column], paper: &PaperTable) -> Vec<Row> {
+    let Some(first) = cols.first() else {
+        return Vec::new();
+    };
+    let metrics: Vec<String> = first
+        .summary
+        .table_rows()
+        .into_iter()
+        .map(|(k, _)| k)
+        .collect();
+    let mut out: Vec<Row> = metrics
+        .iter()
+        .map(|m| {
+            let cells = cols
+                .iter()
+                .map(|c| {
+                    let ours = c
+                        .summary
+                        .table_rows()
+                        .into_iter()
+                        .find(|(k, _)| k == m)
+                        .map_or("—".into(), |(_, v)| v);
+                    (ours, paper.get(&c.label, m).map(str::to_string))
+                })
+                .collect();
+            (m.clone(), cells)
+        })
+        .collect();
+    let extra: [Extra; 5] = [
+        ("NMAC total, range over seeds", |c| {
+            range(c.per_seed.iter().map(|s| s.nmac_total.mean), 3)
+        }),
+        ("N_s, range over seeds", |c| {
+            range(c.per_seed.iter().map(|s| s.successes.mean), 2)
+        }),
+        ("truncated / episode", |c| {
+            format!(
+                "{:.3}",
+                c.summary
+                    .fleets
+                    .iter()
+                    .map(|f| f.truncated_per_episode)
+                    .sum::<f64>()
+            )
+        }),
+        ("NMAC total, std over episodes", |c| {
+            let MeanStd { std, .. } = c.summary.nmac_total;
+            format!("{std:.3}")
+        }),
+        ("seeds × episodes", |c| {
+            format!(
+                "{} × {}",
+                c.seeds.len(),
+                c.summary.episodes / c.seeds.len().max(1)
+            )
+        }),
+    ];
+    for (name, f) in extra {
+        out.push((
+            name.to_string(),
+            cols.iter().map(|c| (f(c), None)).collect(),
+        ));
+    }
+    out.push((
+        "meets the paper (N_s ≥, NMAC ≤)".into(),
+        cols.iter()
+            .map(|c| {
+                let v = match (c.learnable, meets_paper(c, paper)) {
+                    (true, Some(true)) => "yes",
+                    (true, Some(false)) => "**no**",
+                    _ => "",
+                };
+                (v.to_string(), None)
+            })
+            .collect(),
+    ));
+    out
+}
+
+/// `table.md`: each cell `ours (paper)`.
+pub fn markdown(cols: &[Column], paper: &PaperTable) -> String {
+    let mut s = String::from("| metric |");
+    for c in cols {
+        s.push_str(&format!(" {} |", c.display));
+    }
+    s.push_str("\n|---|");
+    s.push_str(&"---:|".repeat(cols.len()));
+    s.push('\n');
+    for (metric, cells) in rows(cols, paper) {
+        s.push_str(&format!("| {metric} |"));
+        for (ours, theirs) in cells {
+            match theirs {
+                Some(p) => s.push_str(&format!(" {ours} ({p}) |")),
+                None => s.push_str(&format!(" {ours} |")),
+            }
+        }
+        s.push('\n');
+    }
+    s.push_str(
+        "\nEach cell: ours (the paper's Table I). Ours pool every seed's held-out evaluation \
+         episodes; N_s is mean ± std over those episodes.\n",
+    );
+    s
+}
+
+/// `table.csv`: metric, then per combination `ours` and `paper` columns.
+pub fn csv_text(cols: &[Column], paper: &PaperTable) -> anyhow::Result<String> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    let mut header = vec!["metric".to_string()];
+    for c in cols {
+        header.push(c.label.clone());
+        header.push(format!("{} (paper)", c.label));
+    }
+    w.write_record(&header)?;
+    for (metric, cells) in rows(cols, paper) {
+        let mut rec = vec![metric];
+        for (ours, theirs) in cells {
+            rec.push(ours);
+            rec.push(theirs.unwrap_or_default());
+        }
+        w.write_record(&rec)?;
+    }
+    Ok(String::from_utf8(
+        w.into_inner().map_err(|e| anyhow::anyhow!("{e}"))?,
+    )?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_paper_table_reads_as_printed() {
+        let p = PaperTable::shipped();
+        assert_eq!(p.get("ppoa2c:X+ppoa2c:Y", "NMAC total"), Some("0.22"));
+        assert_eq!(p.number("ppoa2c:X+ppoa2c:Y", "N_s / 20"), Some(19.55));
+        assert_eq!(p.number("ppoa2c:X+rule-based:X", "NMAC AB"), Some(0.13));
+        assert_eq!(p.get("random:X+random:Y", "T̄_A (min)"), None);
+        assert_eq!(p.get("ppoa2c:X+rule-based:Z", "NMAC total"), None);
+        assert_eq!(
+            p.number("rule-based:X+rule-based:X", "F_t (%)"),
+            Some(100.0)
+        );
+        // Every paper column has every paper row.
+        assert_eq!(p.columns.len(), 7);
+        assert_eq!(p.rows.len(), 12);
+        assert!(p.rows.iter().all(|(_, v)| v.len() == 7));
+    }
+}
