@@ -83,6 +83,10 @@ struct ExperimentArgs {
     /// Learner device.
     #[arg(long, default_value = "auto")]
     device: DeviceChoice,
+    /// Run nothing: rebuild the table, figures and report from the cells finished so far
+    /// (e.g. while the experiment runs in another terminal).
+    #[arg(long)]
+    report_only: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -575,15 +579,29 @@ fn run_experiment(args: ExperimentArgs) -> anyhow::Result<()> {
     let out = args
         .out
         .unwrap_or_else(|| PathBuf::from("runs/experiment").join(format!("{}{suffix}", plan.name)));
-    let report = experiment::runner::run(
-        &plan,
-        &out,
-        &experiment::runner::RunOptions {
-            jobs,
-            cores,
-            device: args.device,
-        },
-    )?;
+    let report = if args.report_only {
+        if !out.is_dir() {
+            bail!("--report-only: no experiment directory {}", out.display());
+        }
+        experiment::runner::RunReport {
+            ran: 0,
+            kept: experiment::runner::cells(&plan, &out)
+                .iter()
+                .filter(|c| experiment::runner::finished(&plan, c).is_some())
+                .count(),
+            wall_s: 0.0,
+        }
+    } else {
+        experiment::runner::run(
+            &plan,
+            &out,
+            &experiment::runner::RunOptions {
+                jobs,
+                cores,
+                device: args.device,
+            },
+        )?
+    };
     let files = experiment::report::write_all(&plan, &out, report.wall_s)?;
     println!(
         "{} cells run, {} kept from before, in {:.1} s",

@@ -138,6 +138,15 @@ fn a_small_study_runs_resumes_and_each_cell_reruns_alone() {
         let bytes = std::fs::read(out.join("figures").join(f)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{f}");
     }
+    // --report-only rebuilds the aggregates from finished cells and runs nothing.
+    std::fs::remove_file(out.join("table.md")).unwrap();
+    let o = run(&file, &out, &["--report-only"]);
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("0 cells run, 4 kept"),
+        "{}",
+        text(&o)
+    );
+    assert!(out.join("table.md").exists());
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(report.contains("Cells finished: 4 of 4"), "{report}");
     assert!(report.contains("figures/map.png"), "{report}");

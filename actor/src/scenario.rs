@@ -173,6 +173,10 @@ pub struct ObservationFile {
     /// Also observe the nearest follower, as one more intruder slot whose distance feature
     /// is negative (behind). Default false (SPEC: front intruders only).
     pub include_follower: Option<bool>,
+    /// With `include_follower`: while nobody follows the ownship yet, the next aircraft its
+    /// route will launch within this many seconds fills the follower slot, at the route
+    /// origin where it will appear (a company knows its own launch schedule). Default 0: off.
+    pub pending_follower_s: Option<f64>,
 }
 
 /// Resolved observation settings.
@@ -192,6 +196,8 @@ pub struct ObservationParams {
     pub heading_scale_deg: f64,
     /// See [`ObservationFile::include_follower`].
     pub include_follower: bool,
+    /// See [`ObservationFile::pending_follower_s`] (0: off).
+    pub pending_follower_s: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -666,6 +672,10 @@ impl Scenario {
             )?,
             heading_scale_deg: 180.0,
             include_follower: o.include_follower.unwrap_or(false),
+            pending_follower_s: match o.pending_follower_s {
+                Some(v) => non_negative("observation.pending_follower_s", v)?,
+                None => 0.0,
+            },
         };
         let r = f.reward;
         for (k, v) in [

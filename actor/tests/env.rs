@@ -264,6 +264,67 @@ fn intruders_are_sorted_closest_first() {
 }
 
 #[test]
+fn pending_follower_fills_the_follower_slot_until_a_real_one_exists() {
+    let with = |extra: &str| {
+        let text = skysep_actor::scenario::FRISCO_TOML.to_string()
+            + "\n[observation]\ninclude_follower = true\n"
+            + extra;
+        let sc = Arc::new(Scenario::from_toml_str(&text, "test").unwrap());
+        let cfg = vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];
+        Env::new(sc, cfg)
+    };
+    let (mut on, mut off) = (with("pending_follower_s = 6.0\n"), with(""));
+    let scale = on.scenario().observation.intruder_distance_scale_m;
+    let v0 = on.scenario().spawn.initial_speed_mps;
+    let mut seen = 0;
+    for seed in 0..4 {
+        on.reset(seed);
+        off.reset(seed);
+        let hold = vec![Action::Hold; on.aircraft().len()];
+        while !on.is_over() {
+            for (i, a) in on.aircraft().iter().enumerate() {
+                if a.status != Status::Active {
+                    continue;
+                }
+                let n_off = off.intruder_count(i);
+                let n_on = on.intruder_count(i);
+                // Same front intruders and real follower; at most the pending one more.
+                assert_eq!(on.front_intruders(i).len(), off.front_intruders(i).len());
+                let t = on.time_s();
+                let next = on
+                    .aircraft()
+                    .iter()
+                    .filter(|b| b.route == a.route && b.status == Status::Pending)
+                    .map(|b| b.spawn_s)
+                    .fold(f64::INFINITY, f64::min);
+                let origin = on.scenario().routes[a.route].geom.points[0];
+                let d = (a.pos - origin).norm();
+                let expect = off.nearest_follower(i).is_none()
+                    && next - t <= 6.0
+                    && d <= on.config(a.fleet).sensing_m
+                    && n_off < on.max_intruders();
+                assert_eq!(
+                    n_on,
+                    n_off + usize::from(expect),
+                    "seed {seed} t {t} ac {i}"
+                );
+                if expect {
+                    seen += 1;
+                    let f = on.intruder_features(i)[n_on - 1];
+                    assert!((f64::from(f[0]) + d / scale).abs() < 1e-5, "{f:?} d {d}");
+                    assert!(f[0] <= 0.0);
+                    let sc = on.scenario();
+                    assert!((f64::from(f[1]) - v0 / sc.observation.speed_scale_mps).abs() < 1e-6);
+                }
+            }
+            on.step(&hold);
+            off.step(&hold);
+        }
+    }
+    assert!(seen > 20, "the pending follower showed {seen} times");
+}
+
+#[test]
 fn follower_slot_is_optional_and_negative() {
     let text = skysep_actor::scenario::FRISCO_TOML.to_string()
         + "\n[observation]\ninclude_follower = true\n";

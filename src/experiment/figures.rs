@@ -231,7 +231,7 @@ pub fn map(
             .draw_series(
                 points
                     .iter()
-                    .map(|&(x, y)| Cross::new((x, y), 4, c.stroke_width(2))),
+                    .map(|&(x, y)| Cross::new((x, y), 3, c.stroke_width(1))),
             )?
             .label(format!("{label} ({} points)", points.len()))
             .legend(move |(x, y)| Cross::new((x + 9, y), 4, c.stroke_width(2)));

@@ -52,25 +52,33 @@ type Drawn = (String, String, anyhow::Result<()>);
 fn draw_figures(plan: &ExperimentPlan, data: &[Vec<CellData>], figs: &Path) -> Vec<Drawn> {
     let sc = &plan.scenario;
     let mut out: Vec<Drawn> = Vec::new();
-    // Fig. 1 with where NMACs happened: up to three combinations that had any (fixed ones
-    // from their first seed only, so random flights do not bury the map).
-    let mut overlays = Vec::new();
-    for (comb, cells) in plan.combinations.iter().zip(data) {
-        let take = if comb.learnable() { cells.len() } else { 1 };
-        let pts: Vec<(f64, f64)> = cells
+    // Fig. 1 with where evaluation NMACs happened: the learnable combinations' (up to
+    // three); fixed ones only when no learned one collided (random ones bury the map).
+    let overlay = |learnable: bool| -> Vec<(String, Vec<(f64, f64)>)> {
+        plan.combinations
             .iter()
-            .take(take)
-            .flat_map(|c| c.eval.iter().flat_map(|r| &r.nmac_events))
-            .map(|e| (e.midpoint.x, e.midpoint.y))
-            .collect();
-        if !pts.is_empty() && overlays.len() < 3 {
-            let seeds = if take == 1 {
-                "1 seed".to_string()
-            } else {
-                format!("{take} seeds")
-            };
-            overlays.push((format!("NMACs, {} ({seeds})", comb.display()), pts));
-        }
+            .zip(data)
+            .filter(|(c, _)| c.learnable() == learnable)
+            .filter_map(|(c, cells)| {
+                let pts: Vec<(f64, f64)> = cells
+                    .iter()
+                    .flat_map(|x| x.eval.iter().flat_map(|r| &r.nmac_events))
+                    .map(|e| (e.midpoint.x, e.midpoint.y))
+                    .collect();
+                let seeds = if cells.len() == 1 {
+                    "1 seed".to_string()
+                } else {
+                    format!("{} seeds", cells.len())
+                };
+                let label = format!("NMACs, {} ({seeds})", c.display());
+                (!pts.is_empty()).then_some((label, pts))
+            })
+            .take(3)
+            .collect()
+    };
+    let mut overlays = overlay(true);
+    if overlays.is_empty() {
+        overlays = overlay(false);
     }
     out.push((
         "map.png".into(),
@@ -338,13 +346,20 @@ fn report_text(
     );
     let _ = writeln!(s, "\n## Wall time and machine\n");
     let _ = writeln!(s, "- Cells finished: {} of {expected}.", cells.len());
-    let _ = writeln!(
+    let _ = write!(
         s,
-        "- Sum over cells: {} ({} of it training); the last `skysep experiment` invocation took {}.",
+        "- Sum of the cells' wall times: {} ({} of it training)",
         hms(cell_s),
-        hms(train_s),
-        hms(invocation_s)
+        hms(train_s)
     );
+    if invocation_s > 0.0 {
+        let _ = write!(
+            s,
+            "; the last `skysep experiment` invocation took {}",
+            hms(invocation_s)
+        );
+    }
+    s.push_str(".\n");
     let _ = writeln!(s, "- Machine: {}.", machine());
     let _ = writeln!(
         s,

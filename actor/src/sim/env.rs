@@ -128,6 +128,8 @@ pub struct Env {
     prev: Vec<Action>,
     alive: Vec<usize>,
     d2: Vec<f64>,
+    /// Per route, the earliest spawn time of its aircraft not yet launched.
+    next_spawn: Vec<f64>,
 }
 
 /// Derives an independent seed from a base seed and a stream index (SplitMix64 finaliser).
@@ -149,6 +151,7 @@ impl Env {
             sc.fleets.len(),
             "one configuration per fleet"
         );
+        let routes = sc.routes.len();
         let mut ac = Vec::new();
         for (f, fleet) in sc.fleets.iter().enumerate() {
             for &r in &fleet.routes {
@@ -209,6 +212,7 @@ impl Env {
             prev: vec![Action::Hold; n],
             alive: Vec::with_capacity(n),
             d2: vec![0.0; n * n],
+            next_spawn: vec![f64::INFINITY; routes],
         }
     }
 
@@ -484,6 +488,15 @@ impl Env {
             }
         }
         let clearance = sc.observation.clearance_m;
+        let pending_s = sc.observation.pending_follower_s;
+        if pending_s > 0.0 {
+            self.next_spawn.fill(f64::INFINITY);
+            for a in &self.ac {
+                if a.status == Status::Pending && a.spawn_s < self.next_spawn[a.route] {
+                    self.next_spawn[a.route] = a.spawn_s;
+                }
+            }
+        }
         for &o in &self.alive {
             let a = &self.ac[o];
             let geom = &sc.routes[a.route].geom;
@@ -542,12 +555,22 @@ impl Env {
                 self.intr[base + slot] = self.norm.intruder(e.dist, b.v, hdg, b.accel);
             }
             let mut slots = count;
-            if let (true, Some(f), true) = (sc.observation.include_follower, follower, count < k) {
-                let b = &self.ac[f.id];
-                let hdg = sc.routes[b.route].geom.heading[b.leg];
-                // Negative distance: behind the ownship.
-                self.intr[base + slots] = self.norm.intruder(-f.dist, b.v, hdg, b.accel);
-                slots += 1;
+            if sc.observation.include_follower && count < k {
+                if let Some(f) = follower {
+                    let b = &self.ac[f.id];
+                    let hdg = sc.routes[b.route].geom.heading[b.leg];
+                    // Negative distance: behind the ownship.
+                    self.intr[base + slots] = self.norm.intruder(-f.dist, b.v, hdg, b.accel);
+                    slots += 1;
+                } else if self.next_spawn[a.route] - self.t <= pending_s {
+                    // The next launch on this route, where and how it will appear.
+                    let d = (a.pos - geom.points[0]).norm();
+                    if d * d <= r2 {
+                        let v0 = sc.spawn.initial_speed_mps;
+                        self.intr[base + slots] = self.norm.intruder(-d, v0, geom.heading[0], 0.0);
+                        slots += 1;
+                    }
+                }
             }
             // Masked slots are zero, so stale values never leak into a batch.
             for slot in slots..k {
