@@ -3,6 +3,7 @@
 use std::path::Path;
 use std::sync::Once;
 
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 use skysep_actor::Scenario;
@@ -21,6 +22,43 @@ pub fn register_font() {
     ONCE.call_once(|| {
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
     });
+}
+
+/// The plain 2-D chart every figure draws on.
+pub type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// A series `ys` over its index as a solid line with a legend entry.
+pub fn labelled_line<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    ys: &[f64],
+    color: RGBColor,
+    label: String,
+) -> anyhow::Result<()> {
+    chart
+        .draw_series(LineSeries::new(
+            ys.iter().enumerate().map(|(i, &y)| (i as f64, y)),
+            color.stroke_width(2),
+        ))?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+    Ok(())
+}
+
+/// The legend box at `pos`.
+pub fn legend<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    pos: SeriesLabelPosition,
+    font: u32,
+) -> anyhow::Result<()> {
+    chart
+        .configure_series_labels()
+        .position(pos)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", font))
+        .draw()?;
+    Ok(())
 }
 
 /// Trailing mean over `w` points.
@@ -86,26 +124,10 @@ pub fn learning_curve(sc: &Scenario, records: &[EpisodeRecord], path: &Path) -> 
                 ys.iter().enumerate().map(|(i, &y)| (i as f64, y)),
                 c.mix(0.2),
             ))?;
-            let name = format!("{} ({})", sc.fleets[f].name, "50-episode mean");
-            chart
-                .draw_series(LineSeries::new(
-                    moving_average(ys, 50)
-                        .into_iter()
-                        .enumerate()
-                        .map(|(i, y)| (i as f64, y)),
-                    c.stroke_width(2),
-                ))?
-                .label(name)
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
-                });
+            let name = format!("{} (50-episode mean)", sc.fleets[f].name);
+            labelled_line(&mut chart, &moving_average(ys, 50), c, name)?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::UpperLeft, 14)?;
     }
     root.present()?;
     Ok(())

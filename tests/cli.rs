@@ -2,23 +2,11 @@
 
 #![allow(clippy::unwrap_used)]
 
-use std::path::PathBuf;
-use std::process::{Command, Output};
+mod common;
 
-fn skysep(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_skysep"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run skysep")
-}
+use common::{skysep, tmpdir};
 
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("skysep-cli-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("create temp dir");
-    d
-}
+use std::process::Output;
 
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()

@@ -4,23 +4,12 @@
 
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
+use common::{skysep, tmpdir};
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-
-fn skysep(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_skysep"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run skysep")
-}
-
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("skysep-exp-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("create temp dir");
-    d
-}
 
 fn text(o: &Output) -> String {
     format!(

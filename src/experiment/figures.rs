@@ -7,7 +7,7 @@ use std::path::Path;
 use plotters::prelude::*;
 use skysep_actor::Scenario;
 
-use crate::plot::{COLORS, moving_average, register_font};
+use crate::plot::{COLORS, labelled_line, legend, moving_average, register_font};
 
 /// A smoothed curve over seeds: mean with a min–max band.
 #[derive(Debug, Clone, PartialEq)]
@@ -104,23 +104,9 @@ pub fn bands(path: &Path, panels: &[Panel], width_per_panel: u32) -> anyhow::Res
                     .chain(b.lo.iter().enumerate().rev().map(|(i, &y)| (i as f64, y)))
                     .collect();
             chart.draw_series(std::iter::once(Polygon::new(poly, c.mix(0.18).filled())))?;
-            chart
-                .draw_series(LineSeries::new(
-                    b.mean.iter().enumerate().map(|(i, &y)| (i as f64, y)),
-                    c.stroke_width(2),
-                ))?
-                .label(b.name.clone())
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
-                });
+            labelled_line(&mut chart, &b.mean, c, b.name.clone())?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::LowerRight, 14)?;
     }
     root.present()?;
     Ok(())
@@ -236,13 +222,7 @@ pub fn map(
             .label(format!("{label} ({} points)", points.len()))
             .legend(move |(x, y)| Cross::new((x + 9, y), 4, c.stroke_width(2)));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::LowerLeft)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 15))
-        .draw()?;
+    legend(&mut chart, SeriesLabelPosition::LowerLeft, 15)?;
     root.present()?;
     Ok(())
 }
@@ -348,13 +328,7 @@ pub fn boxes(
             }
         }
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()?;
+    legend(&mut chart, SeriesLabelPosition::UpperLeft, 14)?;
     root.present()?;
     Ok(())
 }

@@ -25,6 +25,15 @@ pub fn bin(name: &str) -> PathBuf {
     p
 }
 
+/// Runs the umbrella `skysep` binary to completion, with warnings-only logs.
+pub fn skysep(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_skysep"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run skysep")
+}
+
 /// A fresh temp directory.
 pub fn tmpdir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("skysep-it-{}-{name}", std::process::id()));
