@@ -10,7 +10,7 @@ source scripts/libtorch.sh
 # All binaries: skysep (umbrella), skysep-learner, skysep-coordinator, skysep-actor.
 cargo build --release --workspace --bins
 if [ $# -eq 0 ]; then
-  set -- train --ppo docs/experiments/ppoa2c-recipe.toml \
-    --scenario docs/experiments/frisco-follower.toml
+  set -- train --ppo docs/experiments/ppoa2c-best.toml \
+    --scenario docs/experiments/frisco-follower-pending.toml
 fi
 exec target/release/skysep "$@"

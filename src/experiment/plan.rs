@@ -16,12 +16,12 @@ use crate::policy_spec::{PolicyKind, PolicySpec};
 const PAPER: &str = include_str!("../../docs/experiments/paper.toml");
 const BUILTIN_FILES: [(&str, &str); 2] = [
     (
-        "frisco-follower.toml",
-        include_str!("../../docs/experiments/frisco-follower.toml"),
+        "frisco-follower-pending.toml",
+        include_str!("../../docs/experiments/frisco-follower-pending.toml"),
     ),
     (
-        "ppoa2c-recipe.toml",
-        include_str!("../../docs/experiments/ppoa2c-recipe.toml"),
+        "ppoa2c-best.toml",
+        include_str!("../../docs/experiments/ppoa2c-best.toml"),
     ),
 ];
 
@@ -250,6 +250,7 @@ mod tests {
         );
         assert_eq!(p.combinations.iter().filter(|c| c.learnable()).count(), 4);
         assert!(p.scenario.observation.include_follower);
+        assert_eq!(p.scenario.observation.pending_follower_s, 10.0);
         assert!(p.ppo_toml.as_deref().unwrap().contains("lr_anneal_updates"));
     }
 

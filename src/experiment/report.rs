@@ -452,9 +452,10 @@ const DIFFERENCES: &str = "
   bottleneck first, the nearest follower) with our own thresholds (docs/scenario.md). It is much
   stronger than the paper's (its rule-based columns report 0.77 and 0.53 NMACs per episode),
   which changes the mixed PPOA2C + rule-based columns too.
-- **PPO settings.** Our learners use the settings of docs/learning.md (nearest-follower
-  observation slot, entropy 0.01, lr 3e-4 annealed to 0, γ 0.95, λ 0.9) because the paper's
-  settings did not reach its numbers in our simulator.
+- **Settings.** `report.md`'s setup lists the PPO settings and scenario file the cells used;
+  our best (docs/learning.md) observe the nearest follower and the route's next launch, and
+  train with entropy 0.01, lr 3e-4 annealed to 0, γ 0.97, λ 0.9, because the paper's settings
+  did not reach its numbers in our simulator.
 - **Spread over seeds.** One 2,500-episode run of PPO lands in quite different places
   depending on its seed (the range rows above); the paper reports one number per column and
   does not say over how many training seeds.
@@ -467,6 +468,7 @@ const DIFFERENCES: &str = "
   What would fix it: training that reliably learns it (several seeds with model selection on
   held-out episodes, longer annealing, an entropy schedule, or initialising PPOA2C from the
   rule-based policy by behaviour cloning before PPO), or, as a scenario choice, letting the
-  ownship observe its own company's launch schedule (companies know when their next drone
-  departs) or holding a launch until the origin is clear.
+  ownship observe its own company's launch schedule (`[observation] pending_follower_s`,
+  docs/scenario.md; with γ 0.95 it removed the spawn collisions in our runs, docs/learning.md)
+  or holding a launch until the origin is clear.
 ";
