@@ -136,19 +136,19 @@ pub fn rows(cols: &[Column], paper: &PaperTable) -> Vec<Row> {
         .into_iter()
         .map(|(k, _)| k)
         .collect();
+    let ours: Vec<Vec<(String, String)>> = cols.iter().map(|c| c.summary.table_rows()).collect();
     let mut out: Vec<Row> = metrics
         .iter()
         .map(|m| {
             let cells = cols
                 .iter()
-                .map(|c| {
-                    let ours = c
-                        .summary
-                        .table_rows()
-                        .into_iter()
+                .zip(&ours)
+                .map(|(c, rows)| {
+                    let v = rows
+                        .iter()
                         .find(|(k, _)| k == m)
-                        .map_or("—".into(), |(_, v)| v);
-                    (ours, paper.get(&c.label, m).map(str::to_string))
+                        .map_or("—".into(), |(_, v)| v.clone());
+                    (v, paper.get(&c.label, m).map(str::to_string))
                 })
                 .collect();
             (m.clone(), cells)
