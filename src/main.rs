@@ -77,7 +77,9 @@ struct ExperimentArgs {
     /// Override: evaluation episodes per cell.
     #[arg(long)]
     eval_episodes: Option<u64>,
-    /// Cells at a time (default: one per 4 cores, at least 1); the cores are split among them.
+    /// Cells at a time (default: one per core); the cores are split among them. A cell alone
+    /// leaves cores idle while its actor simulates, so this default ran the study 2.2× faster
+    /// than one cell at a time on a 2-core machine (docs/experiments.md).
     #[arg(long)]
     jobs: Option<usize>,
     /// Learner device.
@@ -328,6 +330,11 @@ struct TrainArgs {
     /// Embedded: learners refuse episodes more than this many versions old.
     #[arg(long, default_value_t = 4)]
     max_policy_lag: u64,
+    /// Cores the run may use (default: all); the learners split them. libtorch's float
+    /// rounding depends on its thread count, so a run repeats bit for bit only with the same
+    /// value here.
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 /// How `skysep train` runs.
@@ -371,6 +378,7 @@ impl Default for TrainArgs {
             slots: 1,
             no_lockstep: false,
             max_policy_lag: 4,
+            threads: None,
         }
     }
 }
@@ -573,7 +581,7 @@ fn run_experiment(args: ExperimentArgs) -> anyhow::Result<()> {
     let jobs = match args.jobs {
         Some(0) => bail!("--jobs: must be at least 1"),
         Some(j) => j,
-        None => (cores / 4).max(1),
+        None => cores.max(1),
     };
     args.device.resolve().map_err(|e| anyhow::anyhow!(e))?;
     let out = args
@@ -654,7 +662,11 @@ fn run_bench_sim(args: BenchSimArgs) -> anyhow::Result<()> {
 }
 
 fn run_train(args: TrainArgs) -> anyhow::Result<()> {
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let cores = match args.threads {
+        Some(0) => bail!("--threads: must be at least 1"),
+        Some(t) => t,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
     let done = train_job(&args, None, cores)?;
     println!(
         "trained {} episodes in {:.1} s; last 100 episodes: NMAC {:.3}, N_s {:.2}",
@@ -721,6 +733,7 @@ fn train_job(
         device,
         checkpoint_every: args.checkpoint_every,
         out: out.clone(),
+        cores: cores.max(1),
     };
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let config = serde_json::json!({
@@ -730,7 +743,7 @@ fn train_job(
         "device": format!("{device:?}"), "ppo": plan.ppo, "net": plan.net, "rule_params": plan.rule,
         "skysep_version": env!("CARGO_PKG_VERSION"),
         "mode": format!("{:?}", args.mode).to_lowercase(), "actors": args.actors, "slots": args.slots,
-        "lockstep": !args.no_lockstep, "max_policy_lag": args.max_policy_lag,
+        "lockstep": !args.no_lockstep, "max_policy_lag": args.max_policy_lag, "threads": cores,
     });
     std::fs::write(out.join("config.json"), serde_json::to_vec_pretty(&config)?)?;
     std::fs::write(out.join("scenario.toml"), sc.to_toml())?;

@@ -49,6 +49,8 @@ pub struct TrainPlan {
     pub checkpoint_every: u64,
     /// Run directory.
     pub out: PathBuf,
+    /// Cores the run may use (the learners split them).
+    pub cores: usize,
 }
 
 /// Per-fleet numbers of one training episode.
@@ -134,8 +136,7 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     let record: Vec<bool> = trainers.iter().map(Option::is_some).collect();
     let learnable = record.iter().filter(|&&r| r).count();
     // Learnable fleets update in parallel, one libtorch thread each; a single one gets all.
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    tch::set_num_threads((cores / learnable.max(1)).max(1) as i32);
+    tch::set_num_threads((plan.cores / learnable.max(1)).max(1) as i32);
 
     std::fs::create_dir_all(&plan.out)?;
     let mut csv = std::io::BufWriter::new(std::fs::File::create(plan.out.join("episodes.csv"))?);

@@ -261,6 +261,8 @@ fn run_cell(
             cmd.extend(["--ppo".into(), p.display().to_string()]);
         }
         cmd.extend(["--device".into(), opts.device.to_string()]);
+        // libtorch rounds differently with another thread count: pin it for the re-run.
+        cmd.extend(["--threads".into(), cores.to_string()]);
         let done = crate::train_job(&args, Some(progress), cores)?;
         (done.train_wall_s, cell.dir.join("eval"))
     } else {
