@@ -132,21 +132,37 @@ pub fn learner(
         "PPO update: {} samples (real rule-based observations, up to {} intruders), {} epochs of {}-sample minibatches",
         batch.n, batch.k, cfg.epochs, cfg.minibatch
     );
-    let mut settings: Vec<(String, tch::Device, i32)> = Vec::new();
+    // (label, device, threads, hand-written CPU pass rather than autograd)
+    let mut settings: Vec<(String, tch::Device, i32, bool)> = Vec::new();
     if device != skysep_learner::device::DeviceChoice::Cuda {
-        settings.push(("cpu, 1 thread".into(), tch::Device::Cpu, 1));
-        settings.push(("cpu, 2 threads".into(), tch::Device::Cpu, 2));
+        for (threads, fused) in [(1, true), (2, true), (1, false), (2, false)] {
+            let path = if fused { "fused (default)" } else { "autograd" };
+            let s = if threads == 1 { "" } else { "s" };
+            settings.push((
+                format!("cpu {path}, {threads} thread{s}"),
+                tch::Device::Cpu,
+                threads,
+                fused,
+            ));
+        }
     }
     if device != skysep_learner::device::DeviceChoice::Cpu && tch::Cuda::is_available() {
-        settings.push(("cuda:0".into(), tch::Device::Cuda(0), 1));
+        settings.push(("cuda:0".into(), tch::Device::Cuda(0), 1, false));
     } else if device == skysep_learner::device::DeviceChoice::Cuda {
         anyhow::bail!("--device cuda: no CUDA device is available to libtorch");
     }
-    for (label, dev, threads) in settings {
+    for (label, dev, threads, fused) in settings {
         tch::set_num_threads(threads);
         let mut t = Trainer::new(NetSpec::default(), cfg, 1, dev);
-        t.update(&batch); // warm-up: allocator, kernels, caches
-        let mut ms: Vec<f64> = (0..updates.max(1)).map(|_| t.update(&batch).ms).collect();
+        let update = |t: &mut Trainer| {
+            if fused {
+                t.update_fused(&batch).ms
+            } else {
+                t.update_autograd(&batch).ms
+            }
+        };
+        update(&mut t); // warm-up: allocator, kernels, caches
+        let mut ms: Vec<f64> = (0..updates.max(1)).map(|_| update(&mut t)).collect();
         ms.sort_by(f64::total_cmp);
         let med = ms[ms.len() / 2];
         println!(

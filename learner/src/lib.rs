@@ -1,5 +1,6 @@
 //! skysep's learner: one fleet's PPOA2C policy (attention actor–critic) trained with PPO on
-//! libtorch through tch, on CPU or CUDA. It is the only crate that links libtorch; weights
+//! libtorch through tch, on CPU or CUDA (on the CPU, the update's passes are hand-written
+//! around libtorch's BLAS: `fused`). It is the only crate that links libtorch; weights
 //! leave it as safetensors bytes with a version, which the actors' pure-Rust inference
 //! (`skysep_actor::policy::ppoa2c`) and PyTorch's `safetensors.torch.load` both read.
 //! `service` and `node` serve it over gRPC as the `skysep-learner` process.
@@ -7,6 +8,7 @@
 pub mod adam;
 pub mod checkpoint;
 pub mod device;
+pub mod fused;
 pub mod net;
 pub mod node;
 pub mod ppo;

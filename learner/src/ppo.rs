@@ -12,6 +12,7 @@ pub use skysep_actor::trajectory::Step;
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
+use crate::fused::{self, AdamBuffers, FlatLayout, LossConfig, Minibatch, Workspace};
 use crate::net::{PackedObs, Ppoa2cNet};
 
 /// Training hyperparameters (SPEC §5 defaults; see docs/learning.md for what we changed).
@@ -153,6 +154,77 @@ impl Batch {
     }
 }
 
+/// Real intruders only, packed by sample (see `PackedObs`): sample i's rows are
+/// `starts[i]..starts[i + 1]` of the returned `[rows, 4]` features.
+fn pack(batch: &Batch) -> (Vec<i64>, Vec<f32>) {
+    let k = batch.k;
+    let mut starts = Vec::with_capacity(batch.n + 1);
+    let mut packed = Vec::new();
+    starts.push(0i64);
+    for i in 0..batch.n {
+        let c = batch.mask[i * k..(i + 1) * k]
+            .iter()
+            .take_while(|&&m| m > 0.0)
+            .count();
+        packed.extend_from_slice(&batch.intr[i * k * FEATURES..(i * k + c) * FEATURES]);
+        starts.push(starts[i] + c as i64);
+    }
+    (starts, packed)
+}
+
+/// The PPO loss of one minibatch and the terms it is made of.
+pub struct LossTerms {
+    /// policy_loss + value_coef · value_loss − entropy_coef · entropy.
+    pub loss: Tensor,
+    /// Clipped surrogate loss.
+    pub policy_loss: Tensor,
+    /// (return − V)².
+    pub value_loss: Tensor,
+    /// Mean policy entropy.
+    pub entropy: Tensor,
+    /// Log-probability of each taken action `[B]`.
+    pub logp: Tensor,
+    /// New over old probability of each taken action `[B]`.
+    pub ratio: Tensor,
+}
+
+/// PPO-clip loss with entropy bonus and value loss from the network's `logits` `[B, 3]`
+/// and `value` `[B]`; `actions` is `[B, 1]` int64.
+pub fn ppo_loss(
+    cfg: &PpoConfig,
+    logits: &Tensor,
+    value: &Tensor,
+    actions: &Tensor,
+    old_logp: &Tensor,
+    adv: &Tensor,
+    ret: &Tensor,
+) -> LossTerms {
+    let c = cfg.clip;
+    let logp_all = logits.log_softmax(-1, Kind::Float);
+    let logp = logp_all.gather(1, actions, false).squeeze_dim(1);
+    let a = if cfg.normalize_advantages && adv.size()[0] > 1 {
+        (adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8)
+    } else {
+        adv.shallow_clone()
+    };
+    let ratio = (&logp - old_logp).exp();
+    let surr = (&ratio * &a).minimum(&(ratio.clamp(1.0 - c, 1.0 + c) * &a));
+    let policy_loss = -surr.mean(Kind::Float);
+    let entropy = -(logp_all.exp() * &logp_all)
+        .sum_dim_intlist(-1, false, Kind::Float)
+        .mean(Kind::Float);
+    let value_loss = (ret - value).square().mean(Kind::Float);
+    let loss = &policy_loss + cfg.value_coef * &value_loss - cfg.entropy * &entropy;
+    LossTerms {
+        loss,
+        policy_loss,
+        value_loss,
+        entropy,
+        logp,
+        ratio,
+    }
+}
+
 /// What one update did (means over its minibatches).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct UpdateStats {
@@ -201,8 +273,95 @@ impl Trainer {
         }
     }
 
-    /// Runs the configured epochs of minibatch PPO on `batch` and bumps the version.
+    /// Runs the configured epochs of minibatch PPO on `batch` and bumps the version: on the
+    /// CPU with the hand-written pass of [`crate::fused`], elsewhere with libtorch autograd.
     pub fn update(&mut self, batch: &Batch) -> UpdateStats {
+        if self.net.device() == Device::Cpu {
+            self.update_fused(batch)
+        } else {
+            self.update_autograd(batch)
+        }
+    }
+
+    /// [`Trainer::update`] through the hand-written CPU pass ([`crate::fused`]).
+    pub fn update_fused(&mut self, batch: &Batch) -> UpdateStats {
+        let start = Instant::now();
+        if batch.n == 0 {
+            return UpdateStats::default();
+        }
+        self.adam.lr = self.cfg.lr_at(self.version);
+        let (starts, packed) = pack(batch);
+        let lay = FlatLayout::new(self.net.spec);
+        let mut params = crate::net::tensor_to_vec(&self.net.flat);
+        let mut m = crate::net::tensor_to_vec(&self.adam.m);
+        let mut v = crate::net::tensor_to_vec(&self.adam.v);
+        let mut grad = vec![0.0f32; lay.len()];
+        let lc = LossConfig {
+            clip: self.cfg.clip as f32,
+            entropy: self.cfg.entropy as f32,
+            value_coef: self.cfg.value_coef as f32,
+            normalize_advantages: self.cfg.normalize_advantages,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(self.seed, self.version));
+        let mut idx: Vec<usize> = (0..batch.n).collect();
+        let mut ws = Workspace::default();
+        let mut mb = Minibatch::default();
+        let mut sums = [0.0f64; 5];
+        let mut count = 0;
+        let size = self.cfg.minibatch.max(1);
+        for _ in 0..self.cfg.epochs {
+            idx.shuffle(&mut rng);
+            for chunk in idx.chunks(size) {
+                mb.clear();
+                mb.b = chunk.len();
+                for &i in chunk {
+                    mb.own
+                        .extend_from_slice(&batch.own[i * FEATURES..(i + 1) * FEATURES]);
+                    let (a, b) = (starts[i] as usize, starts[i + 1] as usize);
+                    mb.intr
+                        .extend_from_slice(&packed[a * FEATURES..b * FEATURES]);
+                    mb.starts.push(mb.starts[mb.starts.len() - 1] + (b - a));
+                    mb.actions.push(batch.actions[i] as u8);
+                    mb.old_logp.push(batch.logp[i]);
+                    mb.adv.push(batch.adv[i]);
+                    mb.ret.push(batch.ret[i]);
+                }
+                let st = fused::loss_and_grad(&params, &lay, &mb, &lc, &mut ws, &mut grad);
+                for (s, x) in sums.iter_mut().zip(st) {
+                    *s += x;
+                }
+                count += 1;
+                if self.cfg.max_grad_norm > 0.0 {
+                    fused::clip_grad_norm(&mut grad, self.cfg.max_grad_norm);
+                }
+                self.adam.t += 1;
+                AdamBuffers {
+                    m: &mut m,
+                    v: &mut v,
+                }
+                .step(&mut params, &grad, &self.adam);
+            }
+        }
+        tch::no_grad(|| {
+            self.net.flat.copy_(&Tensor::from_slice(&params));
+            self.adam.m.copy_(&Tensor::from_slice(&m));
+            self.adam.v.copy_(&Tensor::from_slice(&v));
+        });
+        self.version += 1;
+        let mean = |i: usize| sums[i] / count.max(1) as f64;
+        UpdateStats {
+            samples: batch.n,
+            policy_loss: mean(0),
+            value_loss: mean(1),
+            entropy: mean(2),
+            approx_kl: mean(3),
+            clip_frac: mean(4),
+            ms: start.elapsed().as_secs_f64() * 1e3,
+        }
+    }
+
+    /// [`Trainer::update`] through libtorch autograd (any device).
+    pub fn update_autograd(&mut self, batch: &Batch) -> UpdateStats {
         let start = Instant::now();
         let dev = self.net.device();
         let n = batch.n as i64;
@@ -210,19 +369,7 @@ impl Trainer {
             return UpdateStats::default();
         }
         self.adam.lr = self.cfg.lr_at(self.version);
-        // Real intruders only, packed (CSR by sample): see `PackedObs`.
-        let k = batch.k;
-        let mut starts = Vec::with_capacity(batch.n + 1);
-        let mut packed = Vec::new();
-        starts.push(0i64);
-        for i in 0..batch.n {
-            let c = batch.mask[i * k..(i + 1) * k]
-                .iter()
-                .take_while(|&&m| m > 0.0)
-                .count();
-            packed.extend_from_slice(&batch.intr[i * k * FEATURES..(i * k + c) * FEATURES]);
-            starts.push(starts[i] + c as i64);
-        }
+        let (starts, packed) = pack(batch);
         let own_all = Tensor::from_slice(&batch.own)
             .view([n, FEATURES as i64])
             .to_device(dev);
@@ -235,7 +382,7 @@ impl Trainer {
         let ret = Tensor::from_slice(&batch.ret).to_device(dev);
         let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(self.seed, self.version));
         let mut idx: Vec<i64> = (0..n).collect();
-        let (c, beta, vc) = (self.cfg.clip, self.cfg.entropy, self.cfg.value_coef);
+        let c = self.cfg.clip;
         let mut sums = Tensor::zeros([5], (Kind::Float, dev));
         let mut count = 0;
         let params = self.net.params();
@@ -266,25 +413,23 @@ impl Trainer {
                     counts: Tensor::from_slice(&counts).to_device(dev),
                 };
                 let (logits, value) = self.net.forward_packed(&params, &obs);
-                let logp_all = logits.log_softmax(-1, Kind::Float);
-                let logp = logp_all
-                    .gather(1, &act_e.narrow(0, lo, len), false)
-                    .squeeze_dim(1);
                 let old = old_e.narrow(0, lo, len);
-                let mut a = adv_e.narrow(0, lo, len);
-                if self.cfg.normalize_advantages && len > 1 {
-                    a = (&a - a.mean(Kind::Float)) / (a.std(true) + 1e-8);
-                }
-                let ratio = (&logp - &old).exp();
-                let surr = (&ratio * &a).minimum(&(ratio.clamp(1.0 - c, 1.0 + c) * &a));
-                let policy_loss = -surr.mean(Kind::Float);
-                let entropy = -(logp_all.exp() * &logp_all)
-                    .sum_dim_intlist(-1, false, Kind::Float)
-                    .mean(Kind::Float);
-                let value_loss = (ret_e.narrow(0, lo, len) - value)
-                    .square()
-                    .mean(Kind::Float);
-                let loss = &policy_loss + vc * &value_loss - beta * &entropy;
+                let LossTerms {
+                    loss,
+                    policy_loss,
+                    value_loss,
+                    entropy,
+                    logp,
+                    ratio,
+                } = ppo_loss(
+                    &self.cfg,
+                    &logits,
+                    &value,
+                    &act_e.narrow(0, lo, len),
+                    &old,
+                    &adv_e.narrow(0, lo, len),
+                    &ret_e.narrow(0, lo, len),
+                );
                 self.net.flat.zero_grad();
                 loss.backward();
                 tch::no_grad(|| {
