@@ -299,20 +299,21 @@ pub fn loss_and_grad(
             continue;
         }
         let qi = &q[i * e..(i + 1) * e];
+        let (wi, ixi) = (&mut w[lo..hi], &ix[lo * e..hi * e]);
         let mut max = f32::NEG_INFINITY;
-        for r in lo..hi {
-            w[r] = dot(&ix[r * e..(r + 1) * e], qi);
-            max = max.max(w[r]);
+        for (wr, ixr) in wi.iter_mut().zip(ixi.chunks_exact(e)) {
+            *wr = dot(ixr, qi);
+            max = max.max(*wr);
         }
         let mut sum = 0.0;
-        for wr in &mut w[lo..hi] {
+        for wr in wi.iter_mut() {
             *wr = (*wr - max).exp();
             sum += *wr;
         }
-        for r in lo..hi {
-            w[r] /= sum;
-            for (c, v) in ctx.iter_mut().zip(&ix[r * e..(r + 1) * e]) {
-                *c += w[r] * v;
+        for (wr, ixr) in wi.iter_mut().zip(ixi.chunks_exact(e)) {
+            *wr /= sum;
+            for (c, v) in ctx.iter_mut().zip(ixr) {
+                *c += *wr * v;
             }
         }
     }
@@ -359,10 +360,10 @@ pub fn loss_and_grad(
         let mut logp_all = [0.0f32; ACTIONS];
         let mut prob = [0.0f32; ACTIONS];
         let mut ent = 0.0f32;
-        for j in 0..ACTIONS {
-            logp_all[j] = z[j] - lse;
-            prob[j] = logp_all[j].exp();
-            ent -= prob[j] * logp_all[j];
+        for ((l, pr), zj) in logp_all.iter_mut().zip(prob.iter_mut()).zip(z) {
+            *l = zj - lse;
+            *pr = l.exp();
+            ent -= *pr * *l;
         }
         let act = mb.actions[i] as usize;
         let logp = logp_all[act];
@@ -375,10 +376,9 @@ pub fn loss_and_grad(
         let g = if u <= c { a } else { 0.0 };
         let dlogp = -g * ratio * inv_b;
         let dz = &mut dhead[i * nh..(i + 1) * nh];
-        for j in 0..ACTIONS {
+        for (j, d) in dz[..ACTIONS].iter_mut().enumerate() {
             let onehot = if j == act { 1.0 } else { 0.0 };
-            dz[j] =
-                dlogp * (onehot - prob[j]) + cfg.entropy * inv_b * prob[j] * (logp_all[j] + ent);
+            *d = dlogp * (onehot - prob[j]) + cfg.entropy * inv_b * prob[j] * (logp_all[j] + ent);
         }
         let dv = value - mb.ret[i];
         dz[ACTIONS] = cfg.value_coef * 2.0 * inv_b * dv;
@@ -424,22 +424,30 @@ pub fn loss_and_grad(
         do_[i * e..(i + 1) * e].copy_from_slice(&dxi[..e]);
         let dctx = &dxi[e..];
         let (lo, hi) = (mb.starts[i], mb.starts[i + 1]);
+        let (wi, ixi, dixi) = (&w[lo..hi], &ix[lo * e..hi * e], &mut dix[lo * e..hi * e]);
         let mut wdw = 0.0;
-        for r in lo..hi {
-            let dw = dot(dctx, &ix[r * e..(r + 1) * e]);
+        for ((wr, ixr), dixr) in wi
+            .iter()
+            .zip(ixi.chunks_exact(e))
+            .zip(dixi.chunks_exact_mut(e))
+        {
+            let dw = dot(dctx, ixr);
             // Keep dw in dix's first slot until the softmax sum is known.
-            wdw += w[r] * dw;
-            dix[r * e] = dw;
+            wdw += wr * dw;
+            dixr[0] = dw;
         }
         let qi = &q[i * e..(i + 1) * e];
         let dqi = &mut dq[i * e..(i + 1) * e];
-        for r in lo..hi {
-            let ds = w[r] * (dix[r * e] - wdw);
-            let ixr = &ix[r * e..(r + 1) * e];
-            let dixr = &mut dix[r * e..(r + 1) * e];
-            for k in 0..e {
-                dixr[k] = w[r] * dctx[k] + ds * qi[k];
-                dqi[k] += ds * ixr[k];
+        for ((wr, ixr), dixr) in wi
+            .iter()
+            .zip(ixi.chunks_exact(e))
+            .zip(dixi.chunks_exact_mut(e))
+        {
+            let ds = wr * (dixr[0] - wdw);
+            let terms = dixr.iter_mut().zip(dctx).zip(qi);
+            for (((d, dc), qk), (dqk, xk)) in terms.zip(dqi.iter_mut().zip(ixr)) {
+                *d = wr * dc + ds * qk;
+                *dqk += ds * xk;
             }
         }
     }
