@@ -471,4 +471,11 @@ const DIFFERENCES: &str = "
   ownship observe its own company's launch schedule (`[observation] pending_follower_s`,
   docs/scenario.md; with γ 0.95 it removed the spawn collisions in our runs, docs/learning.md)
   or holding a launch until the origin is clear.
+- **Where learned fleets fall short of 20 arrivals.** With collisions gone, a seed can still
+  settle on a weak fleet (Y) that flies slowly and leaves aircraft in the air at the 18-minute
+  limit (the truncated row above; such an aircraft counts as neither arrived nor lost). The
+  reward makes that cheap: below 5.14 m/s it costs 1e-3 per step, against −1 for an NMAC.
+  What would fix it: an observation of the time left (or of the elapsed mission time), a
+  terminal cost for a truncated flight, or picking each seed's checkpoint by held-out
+  arrivals instead of taking the last one.
 ";
