@@ -3,13 +3,15 @@
 
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use skysep_actor::policy::ppoa2c::NetSpec;
 use skysep_learner::fused::{self, FlatLayout, LossConfig, Minibatch, Workspace};
 use skysep_learner::net::{PackedObs, Ppoa2cNet, tensor_to_vec};
 use skysep_learner::ppo::{LossTerms, ppo_loss};
-use skysep_learner::{Batch, PpoConfig, Step, Trainer};
+use skysep_learner::{Batch, PpoConfig, Trainer};
 use tch::{Device, Kind, Tensor};
 
 /// A minibatch with 0, 1, 2, 5 and 19 intruders per sample and old log-probabilities far
@@ -139,24 +141,7 @@ fn gradient_and_loss_match_autograd() {
 }
 
 fn batch(seed: u64) -> Batch {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let flights: Vec<Vec<Step>> = (0..14)
-        .map(|_| {
-            (0..rng.random_range(30..90))
-                .map(|_| Step {
-                    own: std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
-                    intr: (0..rng.random_range(0..5))
-                        .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
-                        .collect(),
-                    action: rng.random_range(0..3),
-                    logp: -(3f32.ln()),
-                    value: rng.random_range(-0.1..0.1),
-                    reward: rng.random_range(-0.1..0.0),
-                })
-                .collect()
-        })
-        .collect();
-    Batch::from_trajectories(&flights, &PpoConfig::default())
+    common::random_batch(seed, 14, 30..90, 5)
 }
 
 #[test]

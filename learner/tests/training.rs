@@ -2,33 +2,17 @@
 
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use std::collections::HashMap;
 
 use skysep_actor::policy::ppoa2c::NetSpec;
 use skysep_learner::net::tensor_to_vec;
-use skysep_learner::{Batch, PpoConfig, Step, Trainer, load_checkpoint, save_checkpoint};
+use skysep_learner::{Batch, PpoConfig, Trainer, load_checkpoint, save_checkpoint};
 use tch::Device;
 
 fn batch(seed: u64) -> Batch {
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let flights: Vec<Vec<Step>> = (0..12)
-        .map(|_| {
-            (0..rng.random_range(20..80))
-                .map(|_| Step {
-                    own: std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
-                    intr: (0..rng.random_range(0..4))
-                        .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
-                        .collect(),
-                    action: rng.random_range(0..3),
-                    logp: -(3f32.ln()),
-                    value: rng.random_range(-0.1..0.1),
-                    reward: rng.random_range(-0.1..0.0),
-                })
-                .collect()
-        })
-        .collect();
-    Batch::from_trajectories(&flights, &PpoConfig::default())
+    common::random_batch(seed, 12, 20..80, 4)
 }
 
 fn cfg() -> PpoConfig {
