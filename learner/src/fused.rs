@@ -239,10 +239,9 @@ fn bias_relu(y: &mut [f32], bias: &[f32]) {
 
 /// Zeroes `dy` where the ReLU output `y` was not positive.
 fn relu_back(dy: &mut [f32], y: &[f32]) {
+    // A select with an unconditional store, so it vectorises (a conditional store doesn't).
     for (d, v) in dy.iter_mut().zip(y) {
-        if *v <= 0.0 {
-            *d = 0.0;
-        }
+        *d = if *v > 0.0 { *d } else { 0.0 };
     }
 }
 
@@ -256,8 +255,26 @@ fn col_sums(out: &mut [f32], dy: &[f32]) {
     }
 }
 
+/// Dot product with 16 independent partial sums, so it vectorises (a single running f32 sum
+/// is a serial chain the compiler may not reorder).
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+    const L: usize = 16;
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f32; L];
+    let (ca, cb) = (a.chunks_exact(L), b.chunks_exact(L));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (xa, xb) in ca.zip(cb) {
+        for ((s, x), y) in acc.iter_mut().zip(xa).zip(xb) {
+            *s += x * y;
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 /// Loss of `mb` under `params` and its gradient into `grad` (overwritten), with the
@@ -477,11 +494,16 @@ pub fn loss_and_grad(
 
 /// Scales `g` to global L2 norm at most `max_norm` (as `g · min(1, max / (‖g‖ + 1e-6))`).
 pub fn clip_grad_norm(g: &mut [f32], max_norm: f64) {
-    let norm = g
-        .iter()
-        .map(|&v| (v as f64) * (v as f64))
-        .sum::<f64>()
-        .sqrt();
+    // Eight partial sums: one running f64 sum is a serial chain of ~40k dependent adds.
+    let mut acc = [0.0f64; 8];
+    let chunks = g.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().map(|&v| (v as f64).powi(2)).sum();
+    for c in chunks {
+        for (s, &v) in acc.iter_mut().zip(c) {
+            *s += (v as f64) * (v as f64);
+        }
+    }
+    let norm = (acc.iter().sum::<f64>() + tail).sqrt();
     let f = (max_norm / (norm + 1e-6)).min(1.0) as f32;
     if f < 1.0 {
         for v in g {
@@ -513,5 +535,52 @@ impl AdamBuffers<'_> {
             *v = *v * b2f + g * g * c2;
             *p -= *m / ((*v * inv_bc2).sqrt() + eps) * step;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn random(rng: &mut impl Rng, n: usize) -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
+    }
+
+    #[test]
+    fn dot_matches_a_plain_sum_at_every_length() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        // Lengths below, at and between the 16-lane chunks, so the tail is exercised.
+        for n in 0..70 {
+            let (a, b) = (random(&mut rng, n), random(&mut rng, n));
+            let want: f64 = a.iter().zip(&b).map(|(x, y)| (x * y) as f64).sum();
+            let got = dot(&a, &b) as f64;
+            assert!(
+                (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                "n={n}: {got} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn relu_back_keeps_gradient_only_where_the_output_was_positive() {
+        let y = [1.0, 0.0, -2.0, 0.5, 0.0, 3.0, -0.1, 2.0, 1e-30];
+        let mut dy = [9.0, 8.0, 7.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.0];
+        relu_back(&mut dy, &y);
+        assert_eq!(dy, [9.0, 0.0, 0.0, 6.0, 0.0, 4.0, 0.0, 2.0, 1.0]);
+    }
+
+    #[test]
+    fn clip_grad_norm_scales_to_the_bound_and_leaves_small_gradients() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let g0: Vec<f32> = random(&mut rng, 1001);
+        let norm = |g: &[f32]| g.iter().map(|&v| (v as f64).powi(2)).sum::<f64>().sqrt();
+        let n0 = norm(&g0);
+        let mut g = g0.clone();
+        clip_grad_norm(&mut g, n0 / 4.0);
+        assert!((norm(&g) - n0 / 4.0).abs() < 1e-4 * n0);
+        let mut g = g0.clone();
+        clip_grad_norm(&mut g, n0 * 2.0);
+        assert_eq!(g, g0);
     }
 }
