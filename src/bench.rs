@@ -222,16 +222,31 @@ pub fn policy(iters: usize) -> anyhow::Result<()> {
     for _ in 0..100 {
         w.forward(&own, &lists, &mut ws, &mut l, &mut v);
     }
-    let t = Instant::now();
-    for _ in 0..iters.max(1) {
-        w.forward(std::hint::black_box(&own), &lists, &mut ws, &mut l, &mut v);
-    }
-    let us = t.elapsed().as_secs_f64() * 1e6 / iters.max(1) as f64;
+    // Twenty timed rounds, reported by their median: one slow round (another process taking
+    // the core) then moves the minimum and maximum, not the figure.
+    const ROUNDS: usize = 20;
+    let per_round = iters.div_ceil(ROUNDS).max(1);
+    let mut us: Vec<f64> = (0..ROUNDS)
+        .map(|_| {
+            let t = Instant::now();
+            for _ in 0..per_round {
+                w.forward(std::hint::black_box(&own), &lists, &mut ws, &mut l, &mut v);
+            }
+            t.elapsed().as_secs_f64() * 1e6 / per_round as f64
+        })
+        .collect();
+    us.sort_by(f64::total_cmp);
     let real: usize = intr.iter().map(Vec::len).sum();
     println!(
         "PPOA2C forward (pure Rust, 1 thread): {} aircraft, {real} real intruders in all",
         own.len()
     );
-    println!("policy: {us:.2} µs per forward of {} aircraft", own.len());
+    println!(
+        "policy: median {:.2} µs per forward of {} aircraft (min {:.2}, max {:.2}, {ROUNDS} rounds of {per_round})",
+        us[ROUNDS / 2],
+        own.len(),
+        us[0],
+        us[ROUNDS - 1]
+    );
     Ok(())
 }

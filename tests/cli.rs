@@ -138,6 +138,66 @@ fn bench_sim_ends_with_the_figure_line() {
     );
 }
 
+/// The number right after `key` in `line` (e.g. "median 18.7 µs" with key "median ").
+fn figure_after(line: &str, key: &str) -> f64 {
+    let rest = &line[line
+        .find(key)
+        .unwrap_or_else(|| panic!("no {key:?} in {line}"))
+        + key.len()..];
+    let num: String = rest
+        .chars()
+        .take_while(|c| c.is_ascii_digit() || *c == '.')
+        .collect();
+    num.parse()
+        .unwrap_or_else(|_| panic!("no number after {key:?} in {line}"))
+}
+
+#[test]
+fn bench_policy_reports_a_median_forward_time() {
+    let o = skysep(&["bench", "policy", "--iters", "200"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let last = stdout.lines().last().unwrap();
+    assert!(
+        last.starts_with("policy: median ") && last.contains("µs per forward of 20 aircraft"),
+        "{last}"
+    );
+    let (med, min, max) = (
+        figure_after(last, "median "),
+        figure_after(last, "min "),
+        figure_after(last, "max "),
+    );
+    assert!(0.0 < min && min <= med && med <= max, "{last}");
+}
+
+#[test]
+fn bench_learner_times_both_cpu_update_paths() {
+    let o = skysep(&[
+        "bench",
+        "learner",
+        "--updates",
+        "1",
+        "--samples",
+        "600",
+        "--device",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    for label in [
+        "cpu fused (default), 1 thread: ",
+        "cpu fused (default), 2 threads: ",
+        "cpu autograd, 1 thread: ",
+        "cpu autograd, 2 threads: ",
+    ] {
+        let line = stdout
+            .lines()
+            .find(|l| l.starts_with(label))
+            .unwrap_or_else(|| panic!("no {label:?} line in\n{stdout}"));
+        assert!(figure_after(line, "median ") > 0.0, "{line}");
+    }
+}
+
 #[test]
 fn train_writes_a_run_directory_and_resumes_from_its_checkpoint() {
     let dir = tmpdir("train");
