@@ -13,7 +13,7 @@
 // (`Mat::view`, `gemm`), each view dropped before the borrow ends.
 #![allow(unsafe_code)]
 
-use skysep_actor::policy::ppoa2c::{ACTIONS, NetSpec};
+use skysep_actor::policy::ppoa2c::{ACTIONS, NetSpec, dot};
 use skysep_actor::sim::observation::FEATURES;
 use tch::{Device, Kind, Tensor};
 
@@ -253,28 +253,6 @@ fn col_sums(out: &mut [f32], dy: &[f32]) {
             *o += d;
         }
     }
-}
-
-/// Dot product with 16 independent partial sums, so it vectorises (a single running f32 sum
-/// is a serial chain the compiler may not reorder).
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    const L: usize = 16;
-    let n = a.len().min(b.len());
-    let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0.0f32; L];
-    let (ca, cb) = (a.chunks_exact(L), b.chunks_exact(L));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (xa, xb) in ca.zip(cb) {
-        for ((s, x), y) in acc.iter_mut().zip(xa).zip(xb) {
-            *s += x * y;
-        }
-    }
-    acc.iter().sum::<f32>() + tail
 }
 
 /// Loss of `mb` under `params` and its gradient into `grad` (overwritten), with the
@@ -545,21 +523,6 @@ mod tests {
 
     fn random(rng: &mut impl Rng, n: usize) -> Vec<f32> {
         (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
-    }
-
-    #[test]
-    fn dot_matches_a_plain_sum_at_every_length() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        // Lengths below, at and between the 16-lane chunks, so the tail is exercised.
-        for n in 0..70 {
-            let (a, b) = (random(&mut rng, n), random(&mut rng, n));
-            let want: f64 = a.iter().zip(&b).map(|(x, y)| (x * y) as f64).sum();
-            let got = dot(&a, &b) as f64;
-            assert!(
-                (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
-                "n={n}: {got} vs {want}"
-            );
-        }
     }
 
     #[test]

@@ -178,8 +178,11 @@ fn gemm(m: usize, k: usize, n: usize, a: &[f32], lda: usize, b: &[f32], c: &mut 
     gemm_kernel::<false>(m, k, n, a, lda, b, c);
 }
 
-/// Dot product with 16 independent partial sums, so it vectorises without reassociating.
-fn dot(a: &[f32], b: &[f32]) -> f32 {
+/// Dot product of equal-length slices with 16 independent partial sums, so it vectorises
+/// (one running `f32` sum is a serial chain the compiler may not reorder). The learner's
+/// fused update uses it too.
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    debug_assert_eq!(a.len(), b.len());
     let mut acc = [0f32; 16];
     let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
     let tail: f32 = ca
@@ -753,6 +756,22 @@ mod tests {
     fn weights(seed: u64) -> Ppoa2cWeights {
         let bytes = to_safetensors(&random_weights(NetSpec::default(), seed), 7).unwrap();
         Ppoa2cWeights::from_safetensors(&bytes).unwrap()
+    }
+
+    #[test]
+    fn dot_matches_a_plain_sum_at_every_length() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        // Lengths below, at and between the 16-lane chunks, so the tail is exercised.
+        for n in 0..70 {
+            let a: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let b: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let want: f64 = a.iter().zip(&b).map(|(x, y)| (x * y) as f64).sum();
+            let got = dot(&a, &b) as f64;
+            assert!(
+                (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                "n={n}: {got} vs {want}"
+            );
+        }
     }
 
     #[test]
