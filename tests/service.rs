@@ -382,7 +382,10 @@ async fn restarted_learner_resumes_at_its_version() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn swapping_fleet_b_leaves_fleet_a_training() {
     let dir = tmpdir("swap");
-    let exp = experiment(&dir, 40, 0, "ppoa2c:X", "ppoa2c:Y");
+    // Long enough that episodes remain after the swap: B's new learner takes ~0.7 s to start
+    // and register, and with the fused update ~30 episodes run meanwhile.
+    const EPISODES: u64 = 200;
+    let exp = experiment(&dir, EPISODES, 0, "ppoa2c:X", "ppoa2c:Y");
     let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
     let la = learner(&dir, "la", "A", Some(&c.grpc), &[]);
     let mut lb1 = learner(&dir, "lb1", "B", Some(&c.grpc), &[]);
@@ -419,6 +422,12 @@ async fn swapping_fleet_b_leaves_fleet_a_training() {
     let first_use = t0.elapsed();
     let (c, exit) = wait_exit_async(c).await;
     assert!(exit.is_some_and(|s| s.success()), "{}", c.log_text());
+    // The learner may still be working through accepted episodes when the run ends.
+    until(T, "A's learner caught up", || async {
+        let i = info(&la.grpc).await;
+        i.version == i.episodes_accepted
+    })
+    .await;
     let a_after = info(&la.grpc).await.version;
     println!(
         "swap timeline: B2 registered after {:.0} ms, first B2 episode committed after {:.0} ms; \
@@ -430,13 +439,15 @@ async fn swapping_fleet_b_leaves_fleet_a_training() {
         first_use < Duration::from_secs(10),
         "new assignments use the new learner within seconds"
     );
-    // A trained on every one of the 40 episodes (and on any whose B half failed at the swap
+    // A trained on every one of the episodes (and on any whose B half failed at the swap
     // and was re-run): none lost to the swap, one update per episode.
-    let ia = info(&la.grpc).await;
-    assert_eq!(ia.episodes_accepted, a_after);
     assert!(
-        a_after >= 40 && a_after > a_before,
+        a_after >= EPISODES && a_after > a_before,
         "{a_before} -> {a_after}"
+    );
+    assert!(
+        (done_at_swap as u64) < EPISODES,
+        "all {EPISODES} episodes ran before the swap; the test needs a longer run"
     );
     let eps = finished(&dir);
     let b2 = info(&lb2.grpc).await;
@@ -453,7 +464,9 @@ async fn swapping_fleet_b_leaves_fleet_a_training() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn actors_and_learners_survive_a_coordinator_restart() {
     let dir = tmpdir("coordrestart");
-    let exp = experiment(&dir, 24, 0, "ppoa2c:X", "rule-based:Y");
+    // Long enough that the restart comes mid-run (episodes take ~20 ms each here).
+    const EPISODES: u64 = 100;
+    let exp = experiment(&dir, EPISODES, 0, "ppoa2c:X", "rule-based:Y");
     let listen = format!("127.0.0.1:{}", free_port());
     let mut c = coordinator(&dir, &exp, &listen, &[]);
     let addr = c.grpc.clone();
@@ -465,6 +478,10 @@ async fn actors_and_learners_survive_a_coordinator_restart() {
     .await;
     c.kill9();
     let before = finished(&dir).len();
+    assert!(
+        (before as u64) < EPISODES,
+        "the run ended before the restart; the test needs a longer run"
+    );
     tokio::time::sleep(Duration::from_millis(500)).await;
     let c2 = coordinator(&dir, &exp, &listen, &[]);
     let (c2, exit) = wait_exit_async(c2).await;
@@ -477,8 +494,12 @@ async fn actors_and_learners_survive_a_coordinator_restart() {
         .collect();
     idx.sort_unstable();
     idx.dedup();
-    assert_eq!(idx.len(), 24, "{before} done before the restart");
-    assert!(info(&la.grpc).await.episodes_accepted >= 24);
+    assert_eq!(
+        idx.len() as u64,
+        EPISODES,
+        "{before} done before the restart"
+    );
+    assert!(info(&la.grpc).await.episodes_accepted >= EPISODES);
 }
 
 #[test]
