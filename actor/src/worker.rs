@@ -47,7 +47,8 @@ pub struct WorkerStats {
     pub failed: AtomicU64,
 }
 
-type WeightsCache = Arc<Mutex<HashMap<String, Arc<Ppoa2cWeights>>>>;
+/// Each fleet's latest weights, with the registration generation of the learner they came from.
+type WeightsCache = Arc<Mutex<HashMap<String, (u64, Arc<Ppoa2cWeights>)>>>;
 
 /// Runs the worker until the campaign is finished (if `exit_when_finished`) or `shutdown`.
 pub async fn run(settings: WorkerSettings, stats: Arc<WorkerStats>, shutdown: CancellationToken) {
@@ -143,7 +144,7 @@ async fn session(
                 Some(v1::CoordinatorMessage { msg: Some(m) }) => match m {
                     In::Weights(w) => match Ppoa2cWeights::from_safetensors(&w.safetensors) {
                         Ok(p) => {
-                            if let Ok(mut c) = cache.lock() { c.insert(w.fleet.clone(), Arc::new(p)); }
+                            if let Ok(mut c) = cache.lock() { c.insert(w.fleet.clone(), (w.learner_generation, Arc::new(p))); }
                             changed_tx.send_modify(|v| *v += 1);
                         }
                         Err(e) => tracing::warn!(fleet = %w.fleet, error = %e, "unreadable weights; ignored"),
@@ -171,6 +172,12 @@ async fn session(
             _ = shutdown.cancelled() => return Ok(true),
         }
     }
+}
+
+/// Whether cached weights (learner generation `g`, `version`) may play an episode that asks
+/// for generation `want_g` (0: any) and at least `min_version`.
+fn usable(g: u64, version: u64, want_g: u64, min_version: u64) -> bool {
+    (want_g == 0 || g == want_g) && version >= min_version
 }
 
 struct Job {
@@ -213,21 +220,25 @@ impl Job {
         }
     }
 
+    /// Waits for `fleet`'s weights of at least `min_version` from learner generation
+    /// `generation` (0: any). Checking the generation keeps a swapped-out learner's weights,
+    /// whose versions can exceed its successor's, out of the successor's episodes.
     async fn weights_for(
         &mut self,
         fleet: &str,
         min_version: u64,
+        generation: u64,
     ) -> anyhow::Result<Arc<Ppoa2cWeights>> {
         let deadline = tokio::time::Instant::now() + WEIGHTS_WAIT;
         loop {
-            if let Some(w) = self.cache.lock().ok().and_then(|c| c.get(fleet).cloned())
-                && w.version >= min_version
+            if let Some((g, w)) = self.cache.lock().ok().and_then(|c| c.get(fleet).cloned())
+                && usable(g, w.version, generation, min_version)
             {
                 return Ok(w);
             }
             tokio::select! {
                 r = self.changed.changed() => r?,
-                _ = tokio::time::sleep_until(deadline) => anyhow::bail!("no weights of version {min_version} or later for fleet {fleet}"),
+                _ = tokio::time::sleep_until(deadline) => anyhow::bail!("no weights of version {min_version} or later (learner generation {generation}) for fleet {fleet}"),
                 _ = self.stop.cancelled() => anyhow::bail!("session ended"),
             }
         }
@@ -261,7 +272,9 @@ impl Job {
             };
             let (pol, v): (Box<dyn Policy>, u64) = match p.kind.as_str() {
                 "ppoa2c" => {
-                    let w = self.weights_for(&p.fleet, fa.min_version).await?;
+                    let w = self
+                        .weights_for(&p.fleet, fa.min_version, fa.learner_generation)
+                        .await?;
                     let v = w.version;
                     (Box::new(Ppoa2cPolicy::new(w, mode)), v)
                 }
@@ -327,5 +340,24 @@ impl Job {
             .max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES);
         m.insert(addr.to_string(), c.clone());
         Ok(c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::usable;
+
+    #[test]
+    fn weights_must_come_from_the_assigned_learner_generation() {
+        // A swapped-out learner (generation 1) at version 5 must not play for its successor
+        // (generation 2), which restarts at version 0.
+        assert!(!usable(1, 5, 2, 0));
+        assert!(usable(2, 0, 2, 0));
+        // The version floor still holds within a generation.
+        assert!(!usable(2, 3, 2, 4));
+        assert!(usable(2, 4, 2, 4));
+        // Generation 0 in the assignment accepts any learner's weights.
+        assert!(usable(7, 3, 0, 3));
+        assert!(!usable(7, 2, 0, 3));
     }
 }

@@ -403,9 +403,9 @@ impl CoordinatorService {
         let mut fleets = Vec::with_capacity(slots);
         for (slot, &c) in who.iter().enumerate() {
             let co = &e.fleets[c];
-            let (address, min_version) = if co.policy == Kind::Ppoa2c {
+            let (address, min_version, learner_generation) = if co.policy == Kind::Ppoa2c {
                 match (s.learners.get(&co.name), s.weights.get(&co.name)) {
-                    (Some(l), Some(w)) => (l.address.clone(), w.version),
+                    (Some(l), Some(w)) => (l.address.clone(), w.version, l.generation),
                     _ => {
                         // Not ready: put the episode back and wait for a learner.
                         let ph = match phase {
@@ -417,7 +417,7 @@ impl CoordinatorService {
                     }
                 }
             } else {
-                (String::new(), 0)
+                (String::new(), 0, 0)
             };
             fleets.push(v1::FleetAssignment {
                 slot: slot as u32,
@@ -429,6 +429,7 @@ impl CoordinatorService {
                 learner_address: address,
                 sample: phase == Phase::Train,
                 min_version,
+                learner_generation,
             });
         }
         s.attempts += 1;
@@ -737,20 +738,26 @@ impl CoordinatorService {
                         tracing::warn!(%fleet, error = %e, "learner sent unreadable weights; ignored");
                         continue;
                     }
-                    let w = Arc::new(w);
+                    let w = Arc::new(v1::Weights {
+                        learner_generation: generation,
+                        ..w
+                    });
                     {
                         let Ok(mut st) = self.inner.state.lock() else { break };
                         if st.learners.get(&fleet).map(|l| l.generation) != Some(generation) {
                             return Ok(());
                         }
                         st.weights.insert(fleet.clone(), Arc::clone(&w));
+                        // Broadcast inside the same critical section as the generation check:
+                        // a swapped-out learner's last weights then can't reach actors after
+                        // its successor's (the actor keeps the last weights it is sent).
+                        let _ = self.inner.weights_tx.send(Arc::clone(&w));
                     }
                     self.inner
                         .metrics
                         .versions
                         .get_or_create(&FleetLabel { fleet: fleet.clone() })
                         .set(w.version as i64);
-                    let _ = self.inner.weights_tx.send(w);
                     self.bump();
                 }
                 Ok(())

@@ -213,6 +213,8 @@ fn weights_msg(fleet: &str, t: &Trainer) -> Result<v1::Weights, String> {
         fleet: fleet.to_string(),
         version: t.version,
         safetensors: t.net.to_safetensors(t.version).map_err(|e| e.to_string())?,
+        // The coordinator stamps its registration generation when it relays them.
+        learner_generation: 0,
     })
 }
 
