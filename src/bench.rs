@@ -3,10 +3,10 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use skysep_actor::policy::{Policy, RandomPolicy};
-use skysep_actor::rollout::eval_seed;
-use skysep_actor::scenario::AircraftConfig;
-use skysep_actor::{Action, Env, Scenario};
+use skysep_sim::policy::{Policy, RandomPolicy};
+use skysep_sim::scenario::AircraftConfig;
+use skysep_sim::seed;
+use skysep_sim::{Action, Env, Scenario};
 
 /// What `bench sim` measured.
 #[derive(Debug, Clone, Copy)]
@@ -51,7 +51,7 @@ pub fn sim(sc: Arc<Scenario>, configs: Vec<AircraftConfig>, episodes: u64, seed:
     };
     for e in 0..episodes {
         let t = Instant::now();
-        env.reset(eval_seed(seed, e));
+        env.reset(seed::eval_episode(seed, e));
         r.sim_time += t.elapsed();
         while !env.is_over() {
             for (f, p) in policies.iter_mut().enumerate() {
@@ -76,7 +76,7 @@ pub fn sim(sc: Arc<Scenario>, configs: Vec<AircraftConfig>, episodes: u64, seed:
 /// Rule-based rollouts until `samples` real observations are collected (what a learner
 /// sees), with uniform-policy log-probabilities and small rewards.
 fn real_flights(samples: usize) -> Vec<Vec<skysep_learner::Step>> {
-    use skysep_actor::policy::RulePolicy;
+    use skysep_sim::policy::RulePolicy;
     let sc = Arc::new(Scenario::frisco());
     let configs = vec![
         sc.config("X").unwrap_or(sc.configs["X"]),
@@ -90,7 +90,7 @@ fn real_flights(samples: usize) -> Vec<Vec<skysep_learner::Step>> {
     let mut total = 0;
     let mut ep = 0;
     while total < samples {
-        env.reset(eval_seed(99, ep));
+        env.reset(seed::eval_episode(99, ep));
         ep += 1;
         let mut cur: Vec<Vec<skysep_learner::Step>> = vec![Vec::new(); n];
         while !env.is_over() && total < samples {
@@ -124,8 +124,8 @@ pub fn learner(
     samples: usize,
     device: skysep_learner::device::DeviceChoice,
 ) -> anyhow::Result<()> {
-    use skysep_actor::policy::ppoa2c::NetSpec;
     use skysep_learner::{Batch, PpoConfig, Trainer};
+    use skysep_sim::model::NetSpec;
     let cfg = PpoConfig::default();
     let batch = Batch::from_trajectories(&real_flights(samples), &cfg);
     println!(
@@ -178,17 +178,16 @@ pub fn learner(
 /// `skysep bench policy`: µs per pure-Rust PPOA2C forward of one fleet-size batch of real
 /// observations (a mid-episode state with all 20 aircraft flying).
 pub fn policy(iters: usize) -> anyhow::Result<()> {
-    use skysep_actor::policy::RulePolicy;
-    use skysep_actor::policy::ppoa2c::{
-        NetSpec, Ppoa2cWeights, Workspace, random_weights, to_safetensors,
-    };
+    use skysep_sim::model::{NetSpec, random_weights, to_safetensors};
+    use skysep_sim::policy::RulePolicy;
+    use skysep_sim::policy::ppoa2c::{Ppoa2cWeights, Workspace};
     let sc = Arc::new(Scenario::frisco());
     let configs = vec![sc.configs["X"], sc.configs["Y"]];
     let mut env = Env::new(Arc::clone(&sc), configs);
     let mut rule = RulePolicy::default();
     let n = env.aircraft().len();
     let mut actions = vec![Action::Hold; n];
-    env.reset(eval_seed(0, 0));
+    env.reset(seed::eval_episode(0, 0));
     type Snapshot = (Vec<[f32; 4]>, Vec<Vec<[f32; 4]>>);
     let mut best: Option<Snapshot> = None;
     while !env.is_over() {

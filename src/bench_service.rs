@@ -9,17 +9,18 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use skysep_actor::policy::Ppoa2cWeights;
-use skysep_actor::policy::ppoa2c::NetSpec;
-use skysep_actor::trajectory::{Flight, Step};
-use skysep_actor::{Scenario, wire};
 use skysep_coordinator::{Company, Experiment, Kind, Pairing};
 use skysep_learner::node::{self as learner_node, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
 use skysep_learner::{PpoConfig, Trainer};
+use skysep_proto::convert;
 use skysep_proto::v1;
 use skysep_proto::v1::coordinator_client::CoordinatorClient;
 use skysep_proto::v1::learner_client::LearnerClient;
+use skysep_sim::Scenario;
+use skysep_sim::model::NetSpec;
+use skysep_sim::policy::Ppoa2cWeights;
+use skysep_sim::trajectory::{Flight, Step};
 use tokio_util::sync::CancellationToken;
 
 const LOOPBACK: SocketAddr =
@@ -134,7 +135,7 @@ async fn accept(episodes: u64) -> anyhow::Result<()> {
     let l = start_learner("A", false, None, &stop).await?;
     let addr = format!("http://{}", l.addr);
     let flights = sample_flights();
-    let per = skysep_actor::trajectory::transitions(&flights) as u64;
+    let per = skysep_sim::trajectory::transitions(&flights) as u64;
     // Four concurrent streams, as four actors would send them; chunks are built beforehand
     // so the figure is the learner's (decode, checks, commit), not the encoder's.
     let streams = 4u64;
@@ -143,7 +144,7 @@ async fn accept(episodes: u64) -> anyhow::Result<()> {
     for s in 0..streams {
         let addr = addr.clone();
         let eps: Vec<Vec<v1::TrajectoryChunk>> = (0..episodes / streams)
-            .map(|e| wire::chunks("A", &format!("bench-{s}-{e}"), 0, &flights))
+            .map(|e| convert::chunks("A", &format!("bench-{s}-{e}"), 0, &flights))
             .collect();
         tasks.push(tokio::spawn(async move {
             let mut c = LearnerClient::new(skysep_proto::client::channel(&addr)?);
@@ -242,7 +243,7 @@ async fn publish_latency(versions: u32) -> anyhow::Result<()> {
     let mut lat = Vec::new();
     let mut c = LearnerClient::new(skysep_proto::client::channel(&laddr)?);
     for k in 0..versions {
-        c.push_episode(tokio_stream::iter(wire::chunks(
+        c.push_episode(tokio_stream::iter(convert::chunks(
             "A",
             &format!("lat-{k}"),
             k as u64,

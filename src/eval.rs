@@ -8,11 +8,11 @@ use std::time::Instant;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
-use skysep_actor::metrics::{EpisodeRecord, Summary, pair_names};
-use skysep_actor::policy::{ActionMode, Ppoa2cWeights, RuleParams};
-use skysep_actor::rollout::{Runner, eval_seed};
-use skysep_actor::scenario::AircraftConfig;
-use skysep_actor::{Env, Scenario};
+use skysep_sim::metrics::{EpisodeRecord, Summary, pair_names};
+use skysep_sim::policy::{ActionMode, Ppoa2cWeights, RuleParams};
+use skysep_sim::rollout::Runner;
+use skysep_sim::scenario::AircraftConfig;
+use skysep_sim::{Env, Scenario};
 
 use crate::policy_spec::PolicySpec;
 
@@ -33,7 +33,7 @@ pub struct EvalPlan {
     pub mode: ActionMode,
     /// Number of episodes.
     pub episodes: u64,
-    /// Base seed; episode i uses `eval_seed(seed, i)`.
+    /// Base seed; episode i uses `skysep_sim::seed::eval_episode(seed, i)`.
     pub seed: u64,
     /// Worker threads.
     pub threads: usize,
@@ -76,7 +76,12 @@ pub fn run(plan: &EvalPlan, progress: &Progress) -> Vec<EpisodeRecord> {
                     if i >= plan.episodes {
                         break;
                     }
-                    let rec = runner.run(&mut env, &mut policies, i, eval_seed(plan.seed, i));
+                    let rec = runner.run(
+                        &mut env,
+                        &mut policies,
+                        i,
+                        skysep_sim::seed::eval_episode(plan.seed, i),
+                    );
                     if tx.send(rec).is_err() {
                         break;
                     }

@@ -16,13 +16,13 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use skysep_actor::Scenario;
-use skysep_actor::metrics::Summary;
-use skysep_actor::policy::ppoa2c::NetSpec;
-use skysep_actor::policy::{ActionMode, RuleParams};
-use skysep_actor::scenario::AircraftConfig;
 use skysep_learner::PpoConfig;
 use skysep_learner::device::DeviceChoice;
+use skysep_sim::Scenario;
+use skysep_sim::metrics::Summary;
+use skysep_sim::model::NetSpec;
+use skysep_sim::policy::{ActionMode, RuleParams};
+use skysep_sim::scenario::AircraftConfig;
 
 use crate::policy_spec::PolicySpec;
 

@@ -6,8 +6,8 @@ use std::sync::Once;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
-use skysep_actor::Scenario;
-use skysep_actor::metrics::EpisodeRecord;
+use skysep_sim::Scenario;
+use skysep_sim::metrics::EpisodeRecord;
 
 const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 pub const COLORS: [RGBColor; 4] = [
@@ -83,7 +83,7 @@ pub fn learning_curve(sc: &Scenario, records: &[EpisodeRecord], path: &Path) -> 
     root.fill(&WHITE)?;
     let panels = root.split_evenly((1, 3));
     let n = records.len() as f64;
-    type Getter = fn(&skysep_actor::metrics::FleetEpisode) -> f64;
+    type Getter = fn(&skysep_sim::metrics::FleetEpisode) -> f64;
     let series: [(&str, Getter); 3] = [
         ("return per aircraft", |f| {
             f.reward_sum / f.aircraft.max(1) as f64

@@ -6,11 +6,11 @@ use std::str::FromStr;
 use std::sync::Arc;
 
 use anyhow::Context;
-use skysep_actor::Scenario;
-use skysep_actor::policy::{
+use skysep_sim::Scenario;
+use skysep_sim::policy::{
     ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RandomPolicy, RuleParams, RulePolicy,
 };
-use skysep_actor::scenario::AircraftConfig;
+use skysep_sim::scenario::AircraftConfig;
 
 /// A kind of fleet policy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

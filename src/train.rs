@@ -9,14 +9,13 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
-use skysep_actor::metrics::{EpisodeRecord, Summary};
-use skysep_actor::policy::ppoa2c::NetSpec;
-use skysep_actor::policy::{ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RuleParams};
-use skysep_actor::rollout::{Runner, train_seed};
-use skysep_actor::scenario::AircraftConfig;
-use skysep_actor::sim::env::derive_seed;
-use skysep_actor::{Env, Scenario};
 use skysep_learner::{Batch, PpoConfig, Trainer, UpdateStats, load_checkpoint, save_checkpoint};
+use skysep_sim::metrics::{EpisodeRecord, Summary};
+use skysep_sim::model::NetSpec;
+use skysep_sim::policy::{ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RuleParams};
+use skysep_sim::rollout::Runner;
+use skysep_sim::scenario::AircraftConfig;
+use skysep_sim::{Env, Scenario};
 use tch::Device;
 
 use crate::eval::Progress;
@@ -88,7 +87,7 @@ pub fn make_trainer(plan: &TrainPlan, f: usize) -> anyhow::Result<Trainer> {
         None => Trainer::new(
             plan.net,
             plan.ppo,
-            derive_seed(plan.seed, 100 + f as u64),
+            skysep_sim::seed::trainer(plan.seed, f),
             plan.device,
         ),
     })
@@ -146,7 +145,7 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     let mut runner = Runner::default();
     let mut records = Vec::new();
     for ep in 0..plan.episodes {
-        let seed = train_seed(plan.seed, ep);
+        let seed = skysep_sim::seed::train_episode(plan.seed, ep);
         let versions: Vec<u64> = trainers
             .iter()
             .map(|t| t.as_ref().map_or(0, |t| t.version))

@@ -74,7 +74,7 @@ fn eval_prints_the_table_and_writes_csv_and_json() {
 #[test]
 fn bad_scenario_file_names_the_field() {
     let dir = tmpdir("bad-scenario");
-    let text = skysep_actor::scenario::FRISCO_TOML.replace("\"WP2\", \"WP3\"", "\"WP2\", \"WP33\"");
+    let text = skysep_sim::scenario::FRISCO_TOML.replace("\"WP2\", \"WP3\"", "\"WP2\", \"WP33\"");
     let path = dir.join("bad.toml");
     std::fs::write(&path, text).unwrap();
     let o = skysep(&[

@@ -9,10 +9,10 @@ use std::collections::HashMap;
 use std::time::Duration;
 
 use common::*;
-use skysep_actor::Scenario;
-use skysep_actor::trajectory::Step;
-use skysep_actor::wire;
+use skysep_proto::convert;
 use skysep_proto::v1;
+use skysep_sim::Scenario;
+use skysep_sim::trajectory::Step;
 use tonic::Code;
 
 const T: Duration = Duration::from_secs(120);
@@ -104,7 +104,7 @@ fn episode(fleet: &str, id: &str, version: u64, n: usize) -> Vec<v1::TrajectoryC
                 .collect()
         })
         .collect();
-    wire::chunks(fleet, id, version, &flights)
+    convert::chunks(fleet, id, version, &flights)
 }
 
 async fn push(
@@ -360,7 +360,7 @@ async fn restarted_learner_resumes_at_its_version() {
         .unwrap()
         .into_inner();
     assert_eq!(w.version, 3);
-    skysep_actor::policy::Ppoa2cWeights::from_safetensors(&w.safetensors).unwrap();
+    skysep_sim::policy::Ppoa2cWeights::from_safetensors(&w.safetensors).unwrap();
     // A checkpoint of another fleet is refused with the field named.
     let out = std::process::Command::new(bin("skysep-learner"))
         .args([

@@ -17,11 +17,12 @@ use skysep_proto::v1::{
 use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
-use crate::policy::{
+use skysep_proto::convert;
+use skysep_sim::policy::{
     ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RandomPolicy, RuleParams, RulePolicy,
 };
-use crate::rollout::Runner;
-use crate::{Env, Scenario, wire};
+use skysep_sim::rollout::Runner;
+use skysep_sim::{Env, Scenario};
 
 /// How an actor runs.
 #[derive(Debug, Clone)]
@@ -299,7 +300,7 @@ impl Job {
             if !record[f] {
                 continue;
             }
-            let chunks = wire::chunks(&names[f], &a.episode_id, versions[f], &flights[f]);
+            let chunks = convert::chunks(&names[f], &a.episode_id, versions[f], &flights[f]);
             let mut client = self.learner(&fa.learner_address)?;
             let mut req = tonic::Request::new(tokio_stream::iter(chunks));
             // Generous: a learner with a full queue holds the stream open (back-pressure).
@@ -322,7 +323,7 @@ impl Job {
                 .transitions
                 .fetch_add(resp.transitions, Ordering::Relaxed);
         }
-        Ok(wire::report(
+        Ok(convert::report(
             &rec,
             &a.episode_id,
             &names,

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
-use skysep_actor::Scenario;
+use skysep_sim::Scenario;
 
 /// How companies are put into the scenario's fleet slots each episode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]

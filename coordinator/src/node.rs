@@ -63,7 +63,7 @@ pub async fn start(
 /// timeout (30 s) and heartbeat (1 s): the embedded run's and the benchmarks' coordinator.
 pub async fn start_local(
     experiment: crate::Experiment,
-    scenario: Arc<skysep_actor::Scenario>,
+    scenario: Arc<skysep_sim::Scenario>,
     out: Option<std::path::PathBuf>,
     shutdown: CancellationToken,
 ) -> anyhow::Result<CoordinatorNode> {

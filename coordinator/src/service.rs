@@ -18,13 +18,13 @@ use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::registry::Registry;
-use skysep_actor::Scenario;
-use skysep_actor::metrics::{EpisodeRecord, pair_names};
-use skysep_actor::policy::Ppoa2cWeights;
-use skysep_actor::rollout::{eval_seed, train_seed};
-use skysep_actor::wire;
 use skysep_proto::client::{Backoff, channel, request};
+use skysep_proto::convert;
 use skysep_proto::v1::{self, coordinator_server::Coordinator, learner_client::LearnerClient};
+use skysep_sim::Scenario;
+use skysep_sim::metrics::{EpisodeRecord, pair_names};
+use skysep_sim::policy::Ppoa2cWeights;
+use skysep_sim::seed;
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
@@ -395,8 +395,8 @@ impl CoordinatorService {
             return None;
         };
         let seed = match phase {
-            Phase::Train => train_seed(e.seed, index),
-            Phase::Eval => eval_seed(e.seed, index),
+            Phase::Train => seed::train_episode(e.seed, index),
+            Phase::Eval => seed::eval_episode(e.seed, index),
         };
         let slots = inner.settings.scenario.fleets.len();
         let who = pair(e.pairing, e.fleets.len(), slots, index, seed);
@@ -546,7 +546,7 @@ impl CoordinatorService {
     /// Records a report; `Err` means the report is malformed.
     fn complete(&self, actor: &str, r: &v1::EpisodeReport) -> Result<bool, Status> {
         let sc = &self.inner.settings.scenario;
-        let rec = wire::record(
+        let rec = convert::record(
             r,
             sc.fleets.len(),
             pair_names(sc).len(),

@@ -7,7 +7,8 @@ use std::io::Write;
 use std::path::Path;
 
 use safetensors::{Dtype, SafeTensors};
-use skysep_actor::policy::ppoa2c::{NetSpec, Ppoa2cWeights, VERSION_KEY, WeightsError};
+use skysep_sim::model::{NetSpec, VERSION_KEY, WeightsError};
+use skysep_sim::policy::Ppoa2cWeights;
 use tch::{Device, Tensor};
 
 use crate::adam::Adam;
@@ -190,13 +191,12 @@ pub fn load(path: &Path, device: Device) -> Result<(Trainer, Checkpoint), Checkp
         tensors.push((name.to_string(), shape, data));
     }
     // Same validation as weights from the network (finite values, consistent sizes).
-    let weights =
-        skysep_actor::policy::ppoa2c::to_safetensors(&tensors, version).map_err(|source| {
-            CheckpointError::Weights {
-                path: p.clone(),
-                source,
-            }
-        })?;
+    let weights = skysep_sim::model::to_safetensors(&tensors, version).map_err(|source| {
+        CheckpointError::Weights {
+            path: p.clone(),
+            source,
+        }
+    })?;
     Ppoa2cWeights::from_safetensors(&weights).map_err(|source| CheckpointError::Weights {
         path: p.clone(),
         source,

@@ -13,35 +13,30 @@
 // (`Mat::view`, `gemm`), each view dropped before the borrow ends.
 #![allow(unsafe_code)]
 
-use skysep_actor::policy::ppoa2c::{ACTIONS, NetSpec, dot};
-use skysep_actor::sim::observation::FEATURES;
+use skysep_sim::model::FEATURES;
+use skysep_sim::model::Param::{self, *};
+use skysep_sim::model::{ACTIONS, NetSpec, dot};
 use tch::{Device, Kind, Tensor};
 
-/// Offsets of each parameter tensor in the flat vector ([`NetSpec::tensor_shapes`] order).
+/// Where each parameter lies in the flat vector ([`Param::ALL`] order), precomputed.
 #[derive(Debug, Clone)]
 pub struct FlatLayout {
     /// Embedding width.
     pub e: usize,
     /// Hidden width.
     pub h: usize,
-    off: [usize; 13],
+    ranges: [std::ops::Range<usize>; Param::ALL.len()],
     len: usize,
 }
 
 impl FlatLayout {
     /// The layout of `spec`.
     pub fn new(spec: NetSpec) -> Self {
-        let mut off = [0; 13];
-        let mut at = 0;
-        for (i, (_, shape)) in spec.tensor_shapes().iter().enumerate() {
-            off[i] = at;
-            at += shape.iter().product::<usize>();
-        }
         Self {
             e: spec.embed,
             h: spec.hidden,
-            off,
-            len: at,
+            ranges: Param::ALL.map(|p| spec.offset(p)),
+            len: spec.numel(),
         }
     }
 
@@ -55,9 +50,8 @@ impl FlatLayout {
         self.len == 0
     }
 
-    fn range(&self, i: usize) -> std::ops::Range<usize> {
-        let end = self.off.get(i + 1).copied().unwrap_or(self.len);
-        self.off[i]..end
+    fn range(&self, p: Param) -> std::ops::Range<usize> {
+        self.ranges[p as usize].clone()
     }
 }
 
@@ -267,19 +261,23 @@ pub fn loss_and_grad(
 ) -> LossStats {
     let (e, h, b) = (lay.e, lay.h, mb.b);
     let rows = mb.starts[b];
-    let p = |i: usize| &params[lay.range(i)];
+    let p = |q: Param| &params[lay.range(q)];
     let nh = ACTIONS + 1;
     debug_assert_eq!(grad.len(), lay.len);
 
     // Forward. Encoders, query.
     let o = sized(&mut ws.o, b * e);
-    gemm(o, m(&mb.own, b, FEATURES), mt(p(0), e, FEATURES));
-    bias_relu(o, p(1));
+    gemm(o, m(&mb.own, b, FEATURES), mt(p(OwnEncWeight), e, FEATURES));
+    bias_relu(o, p(OwnEncBias));
     let ix = sized(&mut ws.ix, rows * e);
-    gemm(ix, m(&mb.intr, rows, FEATURES), mt(p(2), e, FEATURES));
-    bias_relu(ix, p(3));
+    gemm(
+        ix,
+        m(&mb.intr, rows, FEATURES),
+        mt(p(IntrEncWeight), e, FEATURES),
+    );
+    bias_relu(ix, p(IntrEncBias));
     let q = sized(&mut ws.q, b * e);
-    gemm(q, m(o, b, e), mt(p(4), e, e));
+    gemm(q, m(o, b, e), mt(p(Attention), e, e));
     // Attention: per-sample softmax over its intruder rows; the context goes beside the
     // ownship embedding in x = [o, ctx].
     let w = sized(&mut ws.w, rows);
@@ -313,16 +311,16 @@ pub fn loss_and_grad(
         }
     }
     let h1 = sized(&mut ws.h1, b * h);
-    gemm(h1, m(x, b, 2 * e), mt(p(5), h, 2 * e));
-    bias_relu(h1, p(6));
+    gemm(h1, m(x, b, 2 * e), mt(p(Fc1Weight), h, 2 * e));
+    bias_relu(h1, p(Fc1Bias));
     let h2 = sized(&mut ws.h2, b * h);
-    gemm(h2, m(h1, b, h), mt(p(7), h, h));
-    bias_relu(h2, p(8));
+    gemm(h2, m(h1, b, h), mt(p(Fc2Weight), h, h));
+    bias_relu(h2, p(Fc2Bias));
     // Heads as one [4, h] matrix: three logits, then the value.
     let wh = sized(&mut ws.wh, nh * h);
-    wh[..ACTIONS * h].copy_from_slice(p(9));
-    wh[ACTIONS * h..].copy_from_slice(p(11));
-    let bh: Vec<f32> = p(10).iter().chain(p(12)).copied().collect();
+    wh[..ACTIONS * h].copy_from_slice(p(ActorWeight));
+    wh[ACTIONS * h..].copy_from_slice(p(CriticWeight));
+    let bh: Vec<f32> = p(ActorBias).iter().chain(p(CriticBias)).copied().collect();
     let head = sized(&mut ws.head, b * nh);
     gemm(head, m(h2, b, h), mt(wh, nh, h));
     for row in head.chunks_exact_mut(nh) {
@@ -390,25 +388,29 @@ pub fn loss_and_grad(
     // Backward. Heads.
     let dwh = sized(&mut ws.dwh, nh * h);
     gemm(dwh, mt(dhead, b, nh), m(h2, b, h));
-    grad[lay.range(9)].copy_from_slice(&dwh[..ACTIONS * h]);
-    grad[lay.range(11)].copy_from_slice(&dwh[ACTIONS * h..]);
+    grad[lay.range(ActorWeight)].copy_from_slice(&dwh[..ACTIONS * h]);
+    grad[lay.range(CriticWeight)].copy_from_slice(&dwh[ACTIONS * h..]);
     let mut dbh = [0.0f32; ACTIONS + 1];
     col_sums(&mut dbh, dhead);
-    grad[lay.range(10)].copy_from_slice(&dbh[..ACTIONS]);
-    grad[lay.range(12)].copy_from_slice(&dbh[ACTIONS..]);
+    grad[lay.range(ActorBias)].copy_from_slice(&dbh[..ACTIONS]);
+    grad[lay.range(CriticBias)].copy_from_slice(&dbh[ACTIONS..]);
     // fc2, fc1.
     let dh2 = sized(&mut ws.dh2, b * h);
     gemm(dh2, m(dhead, b, nh), m(wh, nh, h));
     relu_back(dh2, h2);
-    gemm(&mut grad[lay.range(7)], mt(dh2, b, h), m(h1, b, h));
-    col_sums(&mut grad[lay.range(8)], dh2);
+    gemm(&mut grad[lay.range(Fc2Weight)], mt(dh2, b, h), m(h1, b, h));
+    col_sums(&mut grad[lay.range(Fc2Bias)], dh2);
     let dh1 = sized(&mut ws.dh1, b * h);
-    gemm(dh1, m(dh2, b, h), m(p(7), h, h));
+    gemm(dh1, m(dh2, b, h), m(p(Fc2Weight), h, h));
     relu_back(dh1, h1);
-    gemm(&mut grad[lay.range(5)], mt(dh1, b, h), m(x, b, 2 * e));
-    col_sums(&mut grad[lay.range(6)], dh1);
+    gemm(
+        &mut grad[lay.range(Fc1Weight)],
+        mt(dh1, b, h),
+        m(x, b, 2 * e),
+    );
+    col_sums(&mut grad[lay.range(Fc1Bias)], dh1);
     let dx = sized(&mut ws.dx, b * 2 * e);
-    gemm(dx, m(dh1, b, h), m(p(5), h, 2 * e));
+    gemm(dx, m(dh1, b, h), m(p(Fc1Weight), h, 2 * e));
     // Attention: ctx = Σ w_r ix_r, w = softmax(s), s_r = ix_r · q.
     let do_ = sized(&mut ws.do_, b * e);
     let dq = sized(&mut ws.dq, b * e);
@@ -446,27 +448,27 @@ pub fn loss_and_grad(
             }
         }
     }
-    gemm(&mut grad[lay.range(4)], mt(dq, b, e), m(o, b, e));
+    gemm(&mut grad[lay.range(Attention)], mt(dq, b, e), m(o, b, e));
     let tmp = sized(&mut ws.tmp, b * e);
-    gemm(tmp, m(dq, b, e), m(p(4), e, e));
+    gemm(tmp, m(dq, b, e), m(p(Attention), e, e));
     for (d, t) in do_.iter_mut().zip(tmp.iter()) {
         *d += t;
     }
     // Encoders.
     relu_back(do_, o);
     gemm(
-        &mut grad[lay.range(0)],
+        &mut grad[lay.range(OwnEncWeight)],
         mt(do_, b, e),
         m(&mb.own, b, FEATURES),
     );
-    col_sums(&mut grad[lay.range(1)], do_);
+    col_sums(&mut grad[lay.range(OwnEncBias)], do_);
     relu_back(dix, ix);
     gemm(
-        &mut grad[lay.range(2)],
+        &mut grad[lay.range(IntrEncWeight)],
         mt(dix, rows, e),
         m(&mb.intr, rows, FEATURES),
     );
-    col_sums(&mut grad[lay.range(3)], dix);
+    col_sums(&mut grad[lay.range(IntrEncBias)], dix);
     st
 }
 

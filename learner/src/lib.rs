@@ -2,7 +2,7 @@
 //! libtorch through tch, on CPU or CUDA (on the CPU, the update's passes are hand-written
 //! around libtorch's BLAS: `fused`). It is the only crate that links libtorch; weights
 //! leave it as safetensors bytes with a version, which the actors' pure-Rust inference
-//! (`skysep_actor::policy::ppoa2c`) and PyTorch's `safetensors.torch.load` both read.
+//! (`skysep_sim::policy::ppoa2c`) and PyTorch's `safetensors.torch.load` both read.
 //! `service` and `node` serve it over gRPC as the `skysep-learner` process.
 
 pub mod adam;

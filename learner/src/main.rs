@@ -7,12 +7,12 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
-use skysep_actor::policy::ppoa2c::NetSpec;
 use skysep_learner::device::DeviceChoice;
 use skysep_learner::node::{self, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
 use skysep_learner::{PpoConfig, Trainer, load_checkpoint};
 use skysep_proto::telemetry::{LogFormat, init_logs};
+use skysep_sim::model::NetSpec;
 use tokio_util::sync::CancellationToken;
 
 /// One fleet's learner.

@@ -5,7 +5,8 @@
 //! exactly. Layers are views into it, in the tensor order and PyTorch layout of
 //! [`NetSpec::tensor_shapes`], so exported weights load into `nn.Linear` modules unchanged.
 
-use skysep_actor::policy::ppoa2c::{NetSpec, WeightsError, random_weights, to_safetensors};
+use skysep_sim::model::Param::{self, *};
+use skysep_sim::model::{NetSpec, WeightsError, random_weights, to_safetensors};
 use tch::{Device, Kind, Tensor};
 
 /// The network: sizes, flat parameters and their layout.
@@ -24,14 +25,16 @@ pub struct Params(Vec<Tensor>);
 
 /// concat(own, context) → fc1 → fc2 → actor logits `[B, 3]` and critic values `[B]`.
 fn heads(params: &Params, own: Tensor, ctx: Tensor) -> (Tensor, Tensor) {
-    let p = |i: usize| &params.0[i];
+    let p = |q: Param| &params.0[q as usize];
     let h = Tensor::cat(&[own, ctx], 1)
-        .linear(p(5), Some(p(6)))
+        .linear(p(Fc1Weight), Some(p(Fc1Bias)))
         .relu()
-        .linear(p(7), Some(p(8)))
+        .linear(p(Fc2Weight), Some(p(Fc2Bias)))
         .relu();
-    let logits = h.linear(p(9), Some(p(10)));
-    let value = h.linear(p(11), Some(p(12))).squeeze_dim(-1);
+    let logits = h.linear(p(ActorWeight), Some(p(ActorBias)));
+    let value = h
+        .linear(p(CriticWeight), Some(p(CriticBias)))
+        .squeeze_dim(-1);
     (logits, value)
 }
 
@@ -121,13 +124,13 @@ impl Ppoa2cNet {
 
     /// [`Ppoa2cNet::forward`] with prebuilt parameter views.
     pub fn forward_with(&self, params: &Params, obs: &ObsBatch) -> (Tensor, Tensor) {
-        let p = |i: usize| &params.0[i];
+        let p = |q: Param| &params.0[q as usize];
         let mask = &obs.mask;
-        let own = obs.own.linear(p(0), Some(p(1))).relu();
+        let own = obs.own.linear(p(OwnEncWeight), Some(p(OwnEncBias))).relu();
         // Zeroing padded slots first keeps garbage (even huge values) out of the graph.
         let x = &obs.intr * mask.unsqueeze(-1);
-        let intr = x.linear(p(2), Some(p(3))).relu();
-        let q = own.linear::<&Tensor>(p(4), None);
+        let intr = x.linear(p(IntrEncWeight), Some(p(IntrEncBias))).relu();
+        let q = own.linear::<&Tensor>(p(Attention), None);
         let scores = intr.bmm(&q.unsqueeze(-1)).squeeze_dim(-1) + (mask - 1.0) * 1e9;
         // Softmax over real intruders only; with none, the product with the mask zeroes the
         // (uniform) weights and the context is zero.
@@ -138,11 +141,14 @@ impl Ppoa2cNet {
 
     /// [`Ppoa2cNet::forward_with`] on packed intruders; equal up to float rounding.
     pub fn forward_packed(&self, params: &Params, obs: &PackedObs) -> (Tensor, Tensor) {
-        let p = |i: usize| &params.0[i];
+        let p = |q: Param| &params.0[q as usize];
         let b = obs.own.size()[0];
-        let own = obs.own.linear(p(0), Some(p(1))).relu();
-        let intr = obs.intr.linear(p(2), Some(p(3))).relu();
-        let q = own.linear::<&Tensor>(p(4), None);
+        let own = obs.own.linear(p(OwnEncWeight), Some(p(OwnEncBias))).relu();
+        let intr = obs
+            .intr
+            .linear(p(IntrEncWeight), Some(p(IntrEncBias)))
+            .relu();
+        let q = own.linear::<&Tensor>(p(Attention), None);
         let scores =
             (&intr * q.index_select(0, &obs.owner)).sum_dim_intlist(-1, false, Kind::Float);
         // Softmax per sample over its rows; the per-sample max only stabilises exp, so it is

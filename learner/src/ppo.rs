@@ -5,10 +5,10 @@ use std::time::Instant;
 use rand::{SeedableRng, seq::SliceRandom};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use skysep_actor::policy::ppoa2c::NetSpec;
-use skysep_actor::sim::env::derive_seed;
-use skysep_actor::sim::observation::FEATURES;
-pub use skysep_actor::trajectory::Step;
+use skysep_sim::model::FEATURES;
+use skysep_sim::model::NetSpec;
+use skysep_sim::seed;
+pub use skysep_sim::trajectory::Step;
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
@@ -262,7 +262,7 @@ pub struct Trainer {
 impl Trainer {
     /// A fresh trainer on `device`.
     pub fn new(spec: NetSpec, cfg: PpoConfig, seed: u64, device: Device) -> Self {
-        let net = Ppoa2cNet::new(spec, derive_seed(seed, 0x1417), device);
+        let net = Ppoa2cNet::new(spec, seed::net_init(seed), device);
         let adam = Adam::new(net.numel(), cfg.lr, device);
         Self {
             net,
@@ -302,7 +302,7 @@ impl Trainer {
             value_coef: self.cfg.value_coef as f32,
             normalize_advantages: self.cfg.normalize_advantages,
         };
-        let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(self.seed, self.version));
+        let mut rng = ChaCha8Rng::seed_from_u64(seed::minibatch_order(self.seed, self.version));
         let mut idx: Vec<usize> = (0..batch.n).collect();
         let mut ws = Workspace::default();
         let mut mb = Minibatch::default();
@@ -380,7 +380,7 @@ impl Trainer {
         let old_logp = Tensor::from_slice(&batch.logp).to_device(dev);
         let adv = Tensor::from_slice(&batch.adv).to_device(dev);
         let ret = Tensor::from_slice(&batch.ret).to_device(dev);
-        let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(self.seed, self.version));
+        let mut rng = ChaCha8Rng::seed_from_u64(seed::minibatch_order(self.seed, self.version));
         let mut idx: Vec<i64> = (0..n).collect();
         let c = self.cfg.clip;
         let mut sums = Tensor::zeros([5], (Kind::Float, dev));

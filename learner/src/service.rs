@@ -17,9 +17,9 @@ use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::registry::Registry;
-use skysep_actor::trajectory::Flight;
-use skysep_actor::wire;
+use skysep_proto::convert;
 use skysep_proto::v1::{self, learner_server::Learner};
+use skysep_sim::trajectory::Flight;
 use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
@@ -433,7 +433,7 @@ impl LearnerService {
             let t = chunk
                 .transitions
                 .ok_or_else(|| Status::invalid_argument("transitions: missing"))?;
-            let decoded = wire::decode(chunk.features, &t)
+            let decoded = convert::decode(chunk.features, &t)
                 .map_err(|e| Status::invalid_argument(e.to_string()))?;
             if steps.len() + decoded.len() > s.settings.max_episode_transitions {
                 return Err(Status::resource_exhausted(format!(
@@ -464,7 +464,7 @@ impl LearnerService {
             )));
         }
         let n = steps.len() as u64;
-        let flights = wire::group(steps);
+        let flights = convert::group(steps);
         if n > 0 && s.settings.train {
             s.queued.fetch_add(1, Ordering::SeqCst);
             s.metrics.queued.inc();

@@ -7,11 +7,11 @@ mod common;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use skysep_actor::policy::ppoa2c::NetSpec;
 use skysep_learner::fused::{self, FlatLayout, LossConfig, Minibatch, Workspace};
 use skysep_learner::net::{PackedObs, Ppoa2cNet, tensor_to_vec};
 use skysep_learner::ppo::{LossTerms, ppo_loss};
 use skysep_learner::{Batch, PpoConfig, Trainer};
+use skysep_sim::model::NetSpec;
 use tch::{Device, Kind, Tensor};
 
 /// A minibatch with 0, 1, 2, 5 and 19 intruders per sample and old log-probabilities far

@@ -4,9 +4,10 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use skysep_actor::policy::ppoa2c::{NetSpec, Ppoa2cWeights, Workspace};
 use skysep_learner::Ppoa2cNet;
 use skysep_learner::net::{ObsBatch, PackedObs, tensor_to_vec};
+use skysep_sim::model::NetSpec;
+use skysep_sim::policy::ppoa2c::{Ppoa2cWeights, Workspace};
 use tch::{Device, Tensor};
 
 const K: usize = 19;

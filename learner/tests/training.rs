@@ -6,9 +6,9 @@ mod common;
 
 use std::collections::HashMap;
 
-use skysep_actor::policy::ppoa2c::NetSpec;
 use skysep_learner::net::tensor_to_vec;
 use skysep_learner::{Batch, PpoConfig, Trainer, load_checkpoint, save_checkpoint};
+use skysep_sim::model::NetSpec;
 use tch::Device;
 
 fn batch(seed: u64) -> Batch {

@@ -1,11 +1,13 @@
 //! The skysep wire contract and the plumbing every skysep process shares.
 //!
 //! `v1` is package `skysep.v1`, generated from `proto/skysep/v1/skysep.proto` by
-//! tonic-prost-build (never edited by hand). Around it: how servers are served (health,
-//! reflection, graceful drain), how clients connect (deadlines, keepalives, backoff), and the
-//! logs and Prometheus endpoint each process exposes.
+//! tonic-prost-build (never edited by hand); `convert` maps it to and from the domain types
+//! of `skysep-sim`, with the checks every receiver applies. Around it: how servers are served
+//! (health, reflection, graceful drain), how clients connect (deadlines, keepalives,
+//! backoff), and the logs and Prometheus endpoint each process exposes.
 
 pub mod client;
+pub mod convert;
 pub mod server;
 pub mod telemetry;
 
@@ -19,7 +21,7 @@ pub mod v1 {
 pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("skysep_v1_descriptor");
 
 /// Features per ownship or intruder row in this version of the contract.
-pub const FEATURES: u32 = 4;
+pub const FEATURES: u32 = skysep_sim::model::FEATURES as u32;
 
 /// Largest gRPC message any skysep server decodes (a 20-aircraft episode chunk is ~100 KiB).
 pub const MAX_MESSAGE_BYTES: usize = 8 * 1024 * 1024;

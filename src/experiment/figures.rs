@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use plotters::prelude::*;
-use skysep_actor::Scenario;
+use skysep_sim::Scenario;
 
 use crate::plot::{COLORS, labelled_line, legend, moving_average, register_font};
 

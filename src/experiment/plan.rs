@@ -6,9 +6,9 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 use serde::Deserialize;
-use skysep_actor::Scenario;
-use skysep_actor::policy::RuleParams;
 use skysep_learner::PpoConfig;
+use skysep_sim::Scenario;
+use skysep_sim::policy::RuleParams;
 
 use crate::policy_spec::{PolicyKind, PolicySpec};
 

@@ -4,7 +4,7 @@ use std::collections::BTreeSet;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use skysep_actor::Scenario;
+use skysep_sim::Scenario;
 
 use super::figures::{self, Band, Panel};
 use super::plan::ExperimentPlan;

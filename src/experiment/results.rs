@@ -3,8 +3,8 @@
 use std::path::Path;
 
 use anyhow::Context;
-use skysep_actor::Scenario;
-use skysep_actor::metrics::EpisodeRecord;
+use skysep_sim::Scenario;
+use skysep_sim::metrics::EpisodeRecord;
 
 use super::plan::ExperimentPlan;
 use super::runner::{CellRecord, cells, finished};

@@ -1,7 +1,7 @@
 //! Table I: one column per combination, pooled over seeds and episodes, each cell ours with
 //! the paper's value beside it (from the shipped `assets/paper-table1.csv`).
 
-use skysep_actor::metrics::{MeanStd, Summary};
+use skysep_sim::metrics::{MeanStd, Summary};
 
 use super::plan::ExperimentPlan;
 use super::results::CellData;

@@ -7,10 +7,10 @@ use std::sync::Arc;
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use skysep_actor::policy::{Policy, RandomPolicy, RulePolicy};
-use skysep_actor::rollout::Runner;
-use skysep_actor::sim::{Outcome, Status};
-use skysep_actor::{Action, Env, Scenario};
+use skysep_sim::policy::{Policy, RandomPolicy, RulePolicy};
+use skysep_sim::rollout::Runner;
+use skysep_sim::{Action, Env, Scenario};
+use skysep_sim::{Outcome, Status};
 
 fn env(cfg_a: &str, cfg_b: &str) -> Env {
     let sc = Arc::new(Scenario::frisco());

@@ -10,7 +10,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::sim::geometry::{RouteGeom, Vec2};
+use crate::geometry::{RouteGeom, Vec2};
 
 /// The Frisco scenario file that ships inside the binary.
 pub const FRISCO_TOML: &str = include_str!("frisco.toml");

@@ -2,9 +2,9 @@
 
 use serde::Serialize;
 
+use crate::reward::RewardTerms;
 use crate::scenario::Scenario;
-use crate::sim::reward::RewardTerms;
-use crate::sim::{Env, Outcome, Status};
+use crate::{Env, Outcome, Status};
 
 /// One fleet's share of an episode.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize)]
@@ -45,7 +45,7 @@ pub struct EpisodeRecord {
     /// All NMACs (events; each removes two aircraft).
     pub nmac_total: u32,
     /// Each NMAC: time, pair, fleets, closest approach, bottleneck and where it happened.
-    pub nmac_events: Vec<crate::sim::NmacEvent>,
+    pub nmac_events: Vec<crate::NmacEvent>,
 }
 
 /// Names of the unordered fleet pairs, e.g. `AA`, `AB`, `BB`.

@@ -2,14 +2,14 @@
 //! trajectory chunks and back (with the checks a learner applies to what arrives), episode
 //! records to reports and back.
 
-use skysep_proto::v1;
+use crate::v1;
 
-use crate::metrics::{EpisodeRecord, FleetEpisode};
-use crate::sim::NmacEvent;
-use crate::sim::geometry::Vec2;
-use crate::sim::observation::FEATURES;
-use crate::sim::reward::RewardTerms;
-use crate::trajectory::{Flight, Step};
+use skysep_sim::NmacEvent;
+use skysep_sim::geometry::Vec2;
+use skysep_sim::metrics::{EpisodeRecord, FleetEpisode};
+use skysep_sim::observation::FEATURES;
+use skysep_sim::reward::RewardTerms;
+use skysep_sim::trajectory::{Flight, Step};
 
 /// Transitions per chunk: ~40 KiB of protobuf, well under any message limit.
 pub const CHUNK_TRANSITIONS: usize = 512;
@@ -440,15 +440,15 @@ mod tests {
 
     #[test]
     fn reports_round_trip_to_the_same_record() {
-        use crate::policy::{Policy, RandomPolicy};
-        let sc = std::sync::Arc::new(crate::Scenario::frisco());
+        use skysep_sim::policy::{Policy, RandomPolicy};
+        let sc = std::sync::Arc::new(skysep_sim::Scenario::frisco());
         let cfgs = vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];
-        let mut env = crate::Env::new(std::sync::Arc::clone(&sc), cfgs);
+        let mut env = skysep_sim::Env::new(std::sync::Arc::clone(&sc), cfgs);
         let mut ps: Vec<Box<dyn Policy>> = vec![
             Box::new(RandomPolicy::new(0)),
             Box::new(RandomPolicy::new(1)),
         ];
-        let rec = crate::rollout::Runner::default().run(&mut env, &mut ps, 3, 42);
+        let rec = skysep_sim::rollout::Runner::default().run(&mut env, &mut ps, 3, 42);
         assert!(rec.nmac_total > 0);
         let names = vec!["A".to_string(), "B".to_string()];
         let r = report(&rec, "e", &names, &[1, 2], &[0, 0]);

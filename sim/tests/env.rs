@@ -7,8 +7,8 @@
 
 use std::sync::Arc;
 
-use skysep_actor::sim::{Outcome, Status};
-use skysep_actor::{Action, Env, Scenario};
+use skysep_sim::{Action, Env, Scenario};
+use skysep_sim::{Outcome, Status};
 
 const IN: usize = 2; // bottleneck index of WP9
 
@@ -266,7 +266,7 @@ fn intruders_are_sorted_closest_first() {
 #[test]
 fn pending_follower_fills_the_follower_slot_until_a_real_one_exists() {
     let with = |extra: &str| {
-        let text = skysep_actor::scenario::FRISCO_TOML.to_string()
+        let text = skysep_sim::scenario::FRISCO_TOML.to_string()
             + "\n[observation]\ninclude_follower = true\n"
             + extra;
         let sc = Arc::new(Scenario::from_toml_str(&text, "test").unwrap());
@@ -326,7 +326,7 @@ fn pending_follower_fills_the_follower_slot_until_a_real_one_exists() {
 
 #[test]
 fn follower_slot_is_optional_and_negative() {
-    let text = skysep_actor::scenario::FRISCO_TOML.to_string()
+    let text = skysep_sim::scenario::FRISCO_TOML.to_string()
         + "\n[observation]\ninclude_follower = true\n";
     let sc = Arc::new(Scenario::from_toml_str(&text, "test").unwrap());
     let cfg = vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];

@@ -1,13 +1,4 @@
-//! The airspace simulator: plain, deterministic data-in/data-out code with no I/O.
-
-pub mod dynamics;
-pub mod env;
-pub mod geometry;
-pub mod observation;
-pub mod reward;
-pub mod separation;
-
-pub use env::{AircraftState, Env, FrontEntry, NmacEvent, Outcome, Status};
+//! The action a fleet's policy chooses for each of its aircraft at a decision step.
 
 /// A speed action: the fleet's acceleration magnitude a_f applied with a sign, or none.
 #[derive(

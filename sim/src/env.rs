@@ -10,13 +10,13 @@ use std::sync::Arc;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::Action;
+use crate::dynamics::{MotionInput, StepMotion, integrate};
+use crate::geometry::Vec2;
+use crate::observation::{FEATURES, Front, Kin, Normaliser, front_of};
+use crate::reward::{RewardTerms, StepFacts, terms};
 use crate::scenario::{AircraftConfig, Scenario};
-use crate::sim::Action;
-use crate::sim::dynamics::{MotionInput, StepMotion, integrate};
-use crate::sim::geometry::Vec2;
-use crate::sim::observation::{FEATURES, Front, Kin, Normaliser, front_of};
-use crate::sim::reward::{RewardTerms, StepFacts, terms};
-use crate::sim::separation::first_breach;
+use crate::separation::first_breach;
 
 /// How an aircraft's flight ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -123,21 +123,13 @@ pub struct Env {
     // scratch
     motion: Vec<StepMotion>,
     present: Vec<usize>,
-    breaches: Vec<(f64, usize, usize, crate::sim::separation::Breach)>,
+    breaches: Vec<(f64, usize, usize, crate::separation::Breach)>,
     nmac_now: Vec<bool>,
     prev: Vec<Action>,
     alive: Vec<usize>,
     d2: Vec<f64>,
     /// Per route, the earliest spawn time of its aircraft not yet launched.
     next_spawn: Vec<f64>,
-}
-
-/// Derives an independent seed from a base seed and a stream index (SplitMix64 finaliser).
-pub fn derive_seed(base: u64, stream: u64) -> u64 {
-    let mut z = base ^ stream.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
 }
 
 impl Env {
@@ -195,7 +187,7 @@ impl Env {
                     id: 0,
                     dist: 0.0,
                     front: Front {
-                        kind: crate::sim::observation::FrontKind::SharedLeg,
+                        kind: crate::observation::FrontKind::SharedLeg,
                         gap: 0.0
                     }
                 };

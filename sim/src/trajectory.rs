@@ -1,7 +1,7 @@
 //! What a learning fleet's aircraft saw, did and got, one flight (spawn to removal) at a time:
 //! the unit GAE runs over and the payload actors stream to learners.
 
-use crate::sim::observation::FEATURES;
+use crate::observation::FEATURES;
 
 /// One aircraft's decision and what followed.
 #[derive(Debug, Clone, Default, PartialEq)]

@@ -1,7 +1,7 @@
 //! The per-aircraft, per-step reward of the paper: r = R_LoS + R_V + R_A + R_M + R_T.
 
+use crate::Action;
 use crate::scenario::{AircraftConfig, RewardParams, Separation};
-use crate::sim::Action;
 
 /// The five reward terms of one aircraft's step.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]

@@ -16,7 +16,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::policy::Policy;
-use crate::sim::{Action, Env};
+use crate::{Action, Env};
 
 /// Thresholds of the rule-based policy.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -4,7 +4,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::policy::Policy;
-use crate::sim::{Action, Env};
+use crate::{Action, Env};
 
 /// Picks each aircraft's action uniformly at random.
 #[derive(Debug, Clone)]

@@ -6,7 +6,7 @@
 //! [`Segment`]s, each with constant acceleration on one straight leg, so that separation can be
 //! checked exactly between any two aircraft.
 
-use crate::sim::geometry::{RouteGeom, Vec2};
+use crate::geometry::{RouteGeom, Vec2};
 
 /// Most segments one step can have: saturation splits it once, and each waypoint passed once
 /// more; 8 covers legs far shorter than a step's travel.

@@ -1,14 +1,14 @@
 //! Continuous separation checking: the true closest approach of two aircraft within a step.
 //!
-//! Both motions are piecewise quadratic in time (see [`crate::sim::dynamics`]), so on each
+//! Both motions are piecewise quadratic in time (see [`crate::dynamics`]), so on each
 //! common piece the squared distance is a quartic. Its critical points are the roots of a
 //! cubic, found by splitting the piece at the roots of the cubic's derivative (a quadratic)
 //! and bisecting each monotone part; the minimum over those points and the piece's ends is
 //! exact to floating-point precision. No sampling, so a crossing between two 3 s samples
 //! is never missed.
 
-use crate::sim::dynamics::Segment;
-use crate::sim::geometry::Vec2;
+use crate::dynamics::Segment;
+use crate::geometry::Vec2;
 
 /// Floating-point slack on "strictly below": positions are differences of ~10 km
 /// coordinates, so two aircraft spawned exactly d_NMAC apart may compute as 1e-12 m closer.

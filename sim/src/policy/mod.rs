@@ -4,7 +4,7 @@ pub mod ppoa2c;
 pub mod random;
 pub mod rule;
 
-use crate::sim::{Action, Env};
+use crate::{Action, Env};
 
 pub use ppoa2c::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights};
 pub use random::RandomPolicy;

@@ -2,10 +2,9 @@
 
 use crate::metrics::EpisodeRecord;
 use crate::policy::Policy;
-use crate::sim::env::derive_seed;
-use crate::sim::reward::RewardTerms;
-use crate::sim::{Action, Env};
+use crate::reward::RewardTerms;
 use crate::trajectory::{Flight, Step};
+use crate::{Action, Env};
 
 /// Reusable buffers for running episodes on one environment.
 #[derive(Debug, Default)]
@@ -58,7 +57,7 @@ impl Runner {
         let mut flights: Vec<Vec<Flight>> = vec![Vec::new(); nf];
         env.reset(seed);
         for (f, p) in policies.iter_mut().enumerate() {
-            p.reset(derive_seed(seed, 1 + f as u64));
+            p.reset(crate::seed::policy(seed, f));
         }
         while !env.is_over() {
             for (f, p) in policies.iter_mut().enumerate() {
@@ -104,19 +103,4 @@ impl Runner {
         let rec = EpisodeRecord::from_env(env, episode, seed, &self.rewards, &self.steps);
         (rec, flights)
     }
-}
-
-/// Stream of evaluation seeds, disjoint from training's.
-const EVAL_STREAM: u64 = 0xE7A1_0000_0000_0001;
-/// Stream of training seeds.
-const TRAIN_STREAM: u64 = 0x7EA1_0000_0000_0002;
-
-/// Seed of evaluation episode `i` of a run with base seed `base`.
-pub fn eval_seed(base: u64, i: u64) -> u64 {
-    derive_seed(derive_seed(base, EVAL_STREAM), i)
-}
-
-/// Seed of training episode `i` of a run with base seed `base`.
-pub fn train_seed(base: u64, i: u64) -> u64 {
-    derive_seed(derive_seed(base, TRAIN_STREAM), i)
 }

@@ -1,0 +1,35 @@
+//! skysep's domain core: the shared airspace of several companies' drone fleets, as plain
+//! deterministic data-in/data-out code with no I/O, no network and no libtorch.
+//!
+//! - the scenario ([`scenario`]: a TOML file or the built-in Frisco layout, validated into
+//!   [`Scenario`]);
+//! - the simulator: [`geometry`] of the routes, [`dynamics`] of one step, [`separation`]
+//!   (continuous NMAC detection), [`observation`] (front intruders, normalised features),
+//!   [`reward`] (facts to terms), and [`env`], which steps all of them together;
+//! - the fleet [`policy`]s (random, rule-based, PPOA2C inference) and the network contract
+//!   they share with the learner ([`model`]);
+//! - [`rollout`] (whole episodes), the columnar [`trajectory`] they record, the episode
+//!   [`metrics`], and every seed derivation ([`seed`]).
+//!
+//! The same seed gives the same episode on any machine and any number of threads. The
+//! services (`skysep-actor`, `skysep-learner`, `skysep-coordinator`) wrap this crate;
+//! docs/architecture.md shows how.
+
+pub mod action;
+pub mod dynamics;
+pub mod env;
+pub mod geometry;
+pub mod metrics;
+pub mod model;
+pub mod observation;
+pub mod policy;
+pub mod reward;
+pub mod rollout;
+pub mod scenario;
+pub mod seed;
+pub mod separation;
+pub mod trajectory;
+
+pub use action::Action;
+pub use env::{AircraftState, Env, FrontEntry, NmacEvent, Outcome, Status};
+pub use scenario::Scenario;

@@ -1,0 +1,80 @@
+//! Every seed skysep derives, in one place: the same base seed gives the same episodes,
+//! policies, networks and minibatch orders on any machine, in any process layout.
+//!
+//! Each derivation is a named stream of [`derive`]; changing a stream constant changes every
+//! result that depends on it, so they are fixed here and nowhere else.
+
+/// Derives an independent seed from a base seed and a stream index (SplitMix64 finaliser).
+pub fn derive(base: u64, stream: u64) -> u64 {
+    let mut z = base ^ stream.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Stream of evaluation seeds, disjoint from training's.
+const EVAL_STREAM: u64 = 0xE7A1_0000_0000_0001;
+/// Stream of training seeds.
+const TRAIN_STREAM: u64 = 0x7EA1_0000_0000_0002;
+/// Stream of a learner's network initialisation.
+const NET_INIT_STREAM: u64 = 0x1417;
+/// Offset of the per-fleet trainer streams of a run.
+const TRAINER_STREAM: u64 = 100;
+/// Mixed into an episode seed for the company-to-slot draw.
+const PAIRING_MIX: u64 = 0x9A1E_D0C5_0000_0001;
+
+/// Seed of evaluation episode `i` of a run with base seed `base`.
+pub fn eval_episode(base: u64, i: u64) -> u64 {
+    derive(derive(base, EVAL_STREAM), i)
+}
+
+/// Seed of training episode `i` of a run with base seed `base`.
+pub fn train_episode(base: u64, i: u64) -> u64 {
+    derive(derive(base, TRAIN_STREAM), i)
+}
+
+/// Seed with which fleet `f`'s policy is reset for the episode with seed `episode`.
+pub fn policy(episode: u64, f: usize) -> u64 {
+    derive(episode, 1 + f as u64)
+}
+
+/// Seed of fleet `f`'s trainer in a run with base seed `base`.
+pub fn trainer(base: u64, f: usize) -> u64 {
+    derive(base, TRAINER_STREAM + f as u64)
+}
+
+/// Seed of a trainer's initial network weights.
+pub fn net_init(trainer: u64) -> u64 {
+    derive(trainer, NET_INIT_STREAM)
+}
+
+/// Seed of the minibatch shuffle of the update that starts at policy `version`.
+pub fn minibatch_order(trainer: u64, version: u64) -> u64 {
+    derive(trainer, version)
+}
+
+/// Seed of the random company-to-slot draw of the episode with seed `episode`.
+pub fn pairing(episode: u64) -> u64 {
+    episode ^ PAIRING_MIX
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn training_and_evaluation_seeds_never_meet_in_the_first_hundred_thousand() {
+        let train: std::collections::HashSet<u64> =
+            (0..100_000).map(|i| train_episode(0, i)).collect();
+        assert!((0..100_000).all(|i| !train.contains(&eval_episode(0, i))));
+    }
+
+    #[test]
+    fn derivations_are_pinned() {
+        // Every recorded result (docs/results) depends on these values.
+        assert_eq!(derive(0, 0), 0xE220_A839_7B1D_CDAF);
+        assert_eq!(policy(5, 0), derive(5, 1));
+        assert_eq!(trainer(3, 1), derive(3, 101));
+        assert_eq!(net_init(9), derive(9, 0x1417));
+    }
+}
