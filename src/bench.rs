@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 use skysep_sim::policy::{Policy, RandomPolicy};
 use skysep_sim::scenario::AircraftConfig;
 use skysep_sim::seed;
+use skysep_sim::trajectory::Transitions;
 use skysep_sim::{Action, Env, Scenario};
 
 /// What `bench sim` measured.
@@ -75,7 +76,7 @@ pub fn sim(sc: Arc<Scenario>, configs: Vec<AircraftConfig>, episodes: u64, seed:
 
 /// Rule-based rollouts until `samples` real observations are collected (what a learner
 /// sees), with uniform-policy log-probabilities and small rewards.
-fn real_flights(samples: usize) -> Vec<Vec<skysep_learner::Step>> {
+fn real_transitions(samples: usize) -> Transitions {
     use skysep_sim::policy::RulePolicy;
     let sc = Arc::new(Scenario::frisco());
     let configs = vec![
@@ -86,13 +87,14 @@ fn real_flights(samples: usize) -> Vec<Vec<skysep_learner::Step>> {
     let mut rule = RulePolicy::default();
     let n = env.aircraft().len();
     let mut actions = vec![Action::Hold; n];
-    let mut flights: Vec<Vec<skysep_learner::Step>> = Vec::new();
+    let mut all = Transitions::default();
+    let mut flights = 0u32;
     let mut total = 0;
     let mut ep = 0;
     while total < samples {
         env.reset(seed::eval_episode(99, ep));
         ep += 1;
-        let mut cur: Vec<Vec<skysep_learner::Step>> = vec![Vec::new(); n];
+        let mut cur = vec![Transitions::default(); n];
         while !env.is_over() && total < samples {
             for f in 0..2 {
                 let ids = env.fleet_active(f).to_vec();
@@ -100,22 +102,27 @@ fn real_flights(samples: usize) -> Vec<Vec<skysep_learner::Step>> {
                 rule.act(&env, &ids, &mut out);
                 for (&i, &a) in ids.iter().zip(&out) {
                     actions[i] = a;
-                    cur[i].push(skysep_learner::Step {
-                        own: *env.ownship_features(i),
-                        intr: env.intruder_features(i)[..env.intruder_count(i)].to_vec(),
-                        action: a.index() as u8,
-                        logp: -(3f32.ln()),
-                        value: 0.0,
-                        reward: -1e-3,
-                    });
+                    let intr = &env.intruder_features(i)[..env.intruder_count(i)];
+                    cur[i].push(
+                        0,
+                        env.ownship_features(i),
+                        intr,
+                        a.index() as u8,
+                        -(3f32.ln()),
+                        0.0,
+                        -1e-3,
+                    );
                     total += 1;
                 }
             }
             env.step(&actions);
         }
-        flights.extend(cur.into_iter().filter(|c| !c.is_empty()));
+        for c in cur.iter().filter(|c| !c.is_empty()) {
+            all.append_as_flight(flights, c);
+            flights += 1;
+        }
     }
-    flights
+    all
 }
 
 /// `skysep bench learner`: ms per PPO update on CPU with 1 and 2 threads, and on CUDA.
@@ -127,10 +134,19 @@ pub fn learner(
     use skysep_learner::{Batch, PpoConfig, Trainer};
     use skysep_sim::model::NetSpec;
     let cfg = PpoConfig::default();
-    let batch = Batch::from_trajectories(&real_flights(samples), &cfg);
+    let batch = Batch::new(real_transitions(samples), &cfg);
+    let most = batch
+        .transitions
+        .intruder_counts
+        .iter()
+        .max()
+        .copied()
+        .unwrap_or(0);
     println!(
-        "PPO update: {} samples (real rule-based observations, up to {} intruders), {} epochs of {}-sample minibatches",
-        batch.n, batch.k, cfg.epochs, cfg.minibatch
+        "PPO update: {} samples (real rule-based observations, up to {most} intruders), {} epochs of {}-sample minibatches",
+        batch.len(),
+        cfg.epochs,
+        cfg.minibatch
     );
     // (label, device, threads, hand-written CPU pass rather than autograd)
     let mut settings: Vec<(String, tch::Device, i32, bool)> = Vec::new();

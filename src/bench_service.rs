@@ -20,7 +20,7 @@ use skysep_proto::v1::learner_client::LearnerClient;
 use skysep_sim::Scenario;
 use skysep_sim::model::NetSpec;
 use skysep_sim::policy::Ppoa2cWeights;
-use skysep_sim::trajectory::{Flight, Step};
+use skysep_sim::trajectory::Transitions;
 use tokio_util::sync::CancellationToken;
 
 const LOOPBACK: SocketAddr =
@@ -110,23 +110,26 @@ async fn start_learner(
 
 /// An episode's worth of one fleet's transitions at the size a trained policy produces:
 /// 10 flights of 240 decisions (12 min), 0–4 intruders each (2 on average).
-fn sample_flights() -> Vec<Flight> {
-    (0..10)
-        .map(|f| {
-            (0..240)
-                .map(|t| Step {
-                    own: [0.5 - t as f32 / 480.0, 0.6, 0.25 * f as f32, 0.0],
-                    intr: (0..(t + f) % 5)
-                        .map(|k| [0.1 * k as f32, 0.5, -0.5, 0.0])
-                        .collect(),
-                    action: ((t + f) % 3) as u8,
-                    logp: -1.0986,
-                    value: -0.2,
-                    reward: -0.01,
-                })
-                .collect()
-        })
-        .collect()
+fn sample_transitions() -> Transitions {
+    let mut t = Transitions::default();
+    for f in 0..10usize {
+        for k in 0..240usize {
+            let intr: Vec<[f32; 4]> = (0..(k + f) % 5)
+                .map(|j| [0.1 * j as f32, 0.5, -0.5, 0.0])
+                .collect();
+            let own = [0.5 - k as f32 / 480.0, 0.6, 0.25 * f as f32, 0.0];
+            t.push(
+                f as u32,
+                &own,
+                &intr,
+                ((k + f) % 3) as u8,
+                -1.0986,
+                -0.2,
+                -0.01,
+            );
+        }
+    }
+    t
 }
 
 async fn accept(episodes: u64) -> anyhow::Result<()> {
@@ -134,8 +137,8 @@ async fn accept(episodes: u64) -> anyhow::Result<()> {
     let _g = stop.clone().drop_guard();
     let l = start_learner("A", false, None, &stop).await?;
     let addr = format!("http://{}", l.addr);
-    let flights = sample_flights();
-    let per = skysep_sim::trajectory::transitions(&flights) as u64;
+    let flights = sample_transitions();
+    let per = flights.len() as u64;
     // Four concurrent streams, as four actors would send them; chunks are built beforehand
     // so the figure is the learner's (decode, checks, commit), not the encoder's.
     let streams = 4u64;
@@ -235,11 +238,7 @@ async fn publish_latency(versions: u32) -> anyhow::Result<()> {
     // The learner's own channel tells the instant each version is published.
     let mut own = l.service.weights_watch();
     own.borrow_and_update();
-    let small: Vec<Flight> = sample_flights()
-        .into_iter()
-        .take(1)
-        .map(|f| f[..20].to_vec())
-        .collect();
+    let small = sample_transitions().slice(0..20);
     let mut lat = Vec::new();
     let mut c = LearnerClient::new(skysep_proto::client::channel(&laddr)?);
     for k in 0..versions {

@@ -150,22 +150,17 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
             .iter()
             .map(|t| t.as_ref().map_or(0, |t| t.version))
             .collect();
-        let (rec, flights) = runner.run_recording(&mut env, &mut policies, &record, ep, seed);
+        let (rec, mut flights) = runner.run_recording(&mut env, &mut policies, &record, ep, seed);
 
         // Each learner trains on its own fleet's flights only, in parallel.
         let mut rows = vec![FleetRow::default(); nf];
         let stats: Vec<(usize, UpdateStats)> = std::thread::scope(|scope| {
             let handles: Vec<_> = trainers
                 .iter_mut()
+                .zip(flights.iter_mut())
                 .enumerate()
-                .filter_map(|(f, t)| t.as_mut().map(|t| (f, t)))
-                .map(|(f, t)| {
-                    let fl = &flights[f];
-                    (
-                        f,
-                        scope.spawn(move || t.update(&Batch::from_trajectories(fl, &t.cfg))),
-                    )
-                })
+                .filter_map(|(f, (t, fl))| t.as_mut().map(|t| (f, t, std::mem::take(fl))))
+                .map(|(f, t, fl)| (f, scope.spawn(move || t.update(&Batch::new(fl, &t.cfg)))))
                 .collect();
             handles
                 .into_iter()

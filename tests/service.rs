@@ -12,7 +12,7 @@ use common::*;
 use skysep_proto::convert;
 use skysep_proto::v1;
 use skysep_sim::Scenario;
-use skysep_sim::trajectory::Step;
+use skysep_sim::trajectory::Transitions;
 use tonic::Code;
 
 const T: Duration = Duration::from_secs(120);
@@ -90,21 +90,22 @@ async fn distributed_training_two_learners_two_actors() {
 
 /// A valid chunked episode for fleet `fleet` with `n` transitions.
 fn episode(fleet: &str, id: &str, version: u64, n: usize) -> Vec<v1::TrajectoryChunk> {
-    let flights: Vec<Vec<Step>> = (0..4)
-        .map(|f| {
-            (0..n / 4)
-                .map(|t| Step {
-                    own: [0.5, 0.1 * f as f32, 0.0, 0.0],
-                    intr: vec![[0.3, 0.2, 0.1, 0.0]; t % 3],
-                    action: (t % 3) as u8,
-                    logp: -1.1,
-                    value: 0.0,
-                    reward: -0.01,
-                })
-                .collect()
-        })
-        .collect();
-    convert::chunks(fleet, id, version, &flights)
+    let mut t = Transitions::default();
+    for f in 0..4u32 {
+        for k in 0..n / 4 {
+            let own = [0.5, 0.1 * f as f32, 0.0, 0.0];
+            t.push(
+                f,
+                &own,
+                &vec![[0.3, 0.2, 0.1, 0.0]; k % 3],
+                (k % 3) as u8,
+                -1.1,
+                0.0,
+                -0.01,
+            );
+        }
+    }
+    convert::chunks(fleet, id, version, &t)
 }
 
 async fn push(

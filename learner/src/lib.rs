@@ -18,4 +18,4 @@ pub use checkpoint::{
     Checkpoint, CheckpointError, load as load_checkpoint, save as save_checkpoint,
 };
 pub use net::Ppoa2cNet;
-pub use ppo::{Batch, PpoConfig, Step, Trainer, UpdateStats};
+pub use ppo::{Batch, PpoConfig, Trainer, UpdateStats};

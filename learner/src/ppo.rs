@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use skysep_sim::model::FEATURES;
 use skysep_sim::model::NetSpec;
 use skysep_sim::seed;
-pub use skysep_sim::trajectory::Step;
+use skysep_sim::trajectory::Transitions;
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
@@ -74,102 +74,102 @@ impl Default for PpoConfig {
     }
 }
 
-/// Advantages and returns of one aircraft's whole flight (it ends terminal: arrival, NMAC or
-/// truncation all remove the aircraft, so nothing is bootstrapped past the last step).
-pub fn gae(steps: &[Step], gamma: f64, lambda: f64) -> (Vec<f32>, Vec<f32>) {
-    let n = steps.len();
-    let mut adv = vec![0.0f32; n];
-    let mut ret = vec![0.0f32; n];
+/// Advantages and returns of one aircraft's whole flight from its `reward` and `value`
+/// columns (it ends terminal: arrival, NMAC or truncation all remove the aircraft, so
+/// nothing is bootstrapped past the last step), written into `adv` and `ret`.
+pub fn gae(
+    reward: &[f32],
+    value: &[f32],
+    gamma: f64,
+    lambda: f64,
+    adv: &mut [f32],
+    ret: &mut [f32],
+) {
     let mut next_value = 0.0f64;
     let mut acc = 0.0f64;
-    for t in (0..n).rev() {
-        let delta = steps[t].reward as f64 + gamma * next_value - steps[t].value as f64;
+    for t in (0..reward.len()).rev() {
+        let delta = reward[t] as f64 + gamma * next_value - value[t] as f64;
         acc = delta + gamma * lambda * acc;
         adv[t] = acc as f32;
-        ret[t] = (acc + steps[t].value as f64) as f32;
-        next_value = steps[t].value as f64;
+        ret[t] = (acc + value[t] as f64) as f32;
+        next_value = value[t] as f64;
     }
-    (adv, ret)
 }
 
-/// A training batch in host memory, intruders padded to the batch's largest count.
+/// What one update trains on: a fleet's committed transitions, as they arrived (see
+/// [`skysep_sim::trajectory`]), with the two columns training adds.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Batch {
-    /// Samples.
-    pub n: usize,
-    /// Intruder slots per sample (≥ 1).
-    pub k: usize,
-    /// `[n, 4]`.
-    pub own: Vec<f32>,
-    /// `[n, k, 4]`.
-    pub intr: Vec<f32>,
-    /// `[n, k]`.
-    pub mask: Vec<f32>,
-    /// `[n]`.
-    pub actions: Vec<i64>,
-    /// `[n]`.
-    pub logp: Vec<f32>,
-    /// `[n]`.
+    /// The transitions.
+    pub transitions: Transitions,
+    /// Row t's intruders are `intruder_starts[t]..intruder_starts[t + 1]`.
+    pub intruder_starts: Vec<usize>,
+    /// GAE advantage of each row.
     pub adv: Vec<f32>,
-    /// `[n]`.
+    /// Return (advantage + value) of each row.
     pub ret: Vec<f32>,
 }
 
 impl Batch {
-    /// The batch of these aircraft flights (each a complete trajectory).
-    pub fn from_trajectories(flights: &[Vec<Step>], cfg: &PpoConfig) -> Self {
-        let n: usize = flights.iter().map(Vec::len).sum();
-        let k = flights
-            .iter()
-            .flatten()
-            .map(|s| s.intr.len())
-            .max()
-            .unwrap_or(0)
-            .max(1);
-        let mut b = Batch {
-            n,
-            k,
-            ..Default::default()
-        };
-        b.intr = vec![0.0; n * k * FEATURES];
-        b.mask = vec![0.0; n * k];
-        let mut row = 0;
-        for f in flights {
-            let (adv, ret) = gae(f, cfg.gamma, cfg.lambda);
-            for (t, s) in f.iter().enumerate() {
-                b.own.extend_from_slice(&s.own);
-                for (j, x) in s.intr.iter().enumerate() {
-                    let at = (row * k + j) * FEATURES;
-                    b.intr[at..at + FEATURES].copy_from_slice(x);
-                    b.mask[row * k + j] = 1.0;
-                }
-                b.actions.push(s.action as i64);
-                b.logp.push(s.logp);
-                b.adv.push(adv[t]);
-                b.ret.push(ret[t]);
-                row += 1;
-            }
+    /// The batch of these transitions, with GAE per flight under `cfg`'s γ and λ.
+    pub fn new(transitions: Transitions, cfg: &PpoConfig) -> Self {
+        let n = transitions.len();
+        let (mut adv, mut ret) = (vec![0.0f32; n], vec![0.0f32; n]);
+        for r in transitions.flights() {
+            gae(
+                &transitions.reward[r.clone()],
+                &transitions.value[r.clone()],
+                cfg.gamma,
+                cfg.lambda,
+                &mut adv[r.clone()],
+                &mut ret[r],
+            );
         }
-        b
+        Self {
+            intruder_starts: transitions.intruder_starts(),
+            transitions,
+            adv,
+            ret,
+        }
+    }
+
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.transitions.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.transitions.is_empty()
+    }
+
+    /// Intruder features of sample `i` (`F` per intruder).
+    pub fn intruders(&self, i: usize) -> &[f32] {
+        let (a, b) = (self.intruder_starts[i], self.intruder_starts[i + 1]);
+        &self.transitions.intruders[a * FEATURES..b * FEATURES]
     }
 }
 
-/// Real intruders only, packed by sample (see `PackedObs`): sample i's rows are
-/// `starts[i]..starts[i + 1]` of the returned `[rows, 4]` features.
-fn pack(batch: &Batch) -> (Vec<i64>, Vec<f32>) {
-    let k = batch.k;
-    let mut starts = Vec::with_capacity(batch.n + 1);
-    let mut packed = Vec::new();
-    starts.push(0i64);
-    for i in 0..batch.n {
-        let c = batch.mask[i * k..(i + 1) * k]
-            .iter()
-            .take_while(|&&m| m > 0.0)
-            .count();
-        packed.extend_from_slice(&batch.intr[i * k * FEATURES..(i * k + c) * FEATURES]);
-        starts.push(starts[i] + c as i64);
+/// The epoch loop both update paths share: `cfg.epochs` passes over a fresh shuffle (seeded
+/// by `seed`) of `n` samples, each cut into minibatches of `cfg.minibatch` handed to `step`
+/// as sample indices. Returns the number of minibatches.
+fn for_each_minibatch(
+    n: usize,
+    cfg: &PpoConfig,
+    seed: u64,
+    mut step: impl FnMut(&[usize]),
+) -> usize {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut idx: Vec<usize> = (0..n).collect();
+    let mut count = 0;
+    for _ in 0..cfg.epochs {
+        idx.shuffle(&mut rng);
+        for chunk in idx.chunks(cfg.minibatch.max(1)) {
+            step(chunk);
+            count += 1;
+        }
     }
-    (starts, packed)
+    count
 }
 
 /// The PPO loss of one minibatch and the terms it is made of.
@@ -283,14 +283,34 @@ impl Trainer {
         }
     }
 
+    /// What [`Trainer::update`] reports, from per-minibatch sums of the five statistics.
+    fn finish(
+        &mut self,
+        batch: &Batch,
+        sums: [f64; 5],
+        count: usize,
+        start: Instant,
+    ) -> UpdateStats {
+        self.version += 1;
+        let mean = |i: usize| sums[i] / count.max(1) as f64;
+        UpdateStats {
+            samples: batch.len(),
+            policy_loss: mean(0),
+            value_loss: mean(1),
+            entropy: mean(2),
+            approx_kl: mean(3),
+            clip_frac: mean(4),
+            ms: start.elapsed().as_secs_f64() * 1e3,
+        }
+    }
+
     /// [`Trainer::update`] through the hand-written CPU pass ([`crate::fused`]).
     pub fn update_fused(&mut self, batch: &Batch) -> UpdateStats {
         let start = Instant::now();
-        if batch.n == 0 {
+        if batch.is_empty() {
             return UpdateStats::default();
         }
         self.adam.lr = self.cfg.lr_at(self.version);
-        let (starts, packed) = pack(batch);
         let lay = FlatLayout::new(self.net.spec);
         let mut params = crate::net::tensor_to_vec(&self.net.flat);
         let mut m = crate::net::tensor_to_vec(&self.adam.m);
@@ -302,192 +322,153 @@ impl Trainer {
             value_coef: self.cfg.value_coef as f32,
             normalize_advantages: self.cfg.normalize_advantages,
         };
-        let mut rng = ChaCha8Rng::seed_from_u64(seed::minibatch_order(self.seed, self.version));
-        let mut idx: Vec<usize> = (0..batch.n).collect();
+        let t = &batch.transitions;
         let mut ws = Workspace::default();
         let mut mb = Minibatch::default();
         let mut sums = [0.0f64; 5];
-        let mut count = 0;
-        let size = self.cfg.minibatch.max(1);
-        for _ in 0..self.cfg.epochs {
-            idx.shuffle(&mut rng);
-            for chunk in idx.chunks(size) {
-                mb.clear();
-                mb.b = chunk.len();
-                for &i in chunk {
-                    mb.own
-                        .extend_from_slice(&batch.own[i * FEATURES..(i + 1) * FEATURES]);
-                    let (a, b) = (starts[i] as usize, starts[i + 1] as usize);
-                    mb.intr
-                        .extend_from_slice(&packed[a * FEATURES..b * FEATURES]);
-                    mb.starts.push(mb.starts[mb.starts.len() - 1] + (b - a));
-                    mb.actions.push(batch.actions[i] as u8);
-                    mb.old_logp.push(batch.logp[i]);
-                    mb.adv.push(batch.adv[i]);
-                    mb.ret.push(batch.ret[i]);
-                }
-                let st = fused::loss_and_grad(&params, &lay, &mb, &lc, &mut ws, &mut grad);
-                for (s, x) in sums.iter_mut().zip(st) {
-                    *s += x;
-                }
-                count += 1;
-                if self.cfg.max_grad_norm > 0.0 {
-                    fused::clip_grad_norm(&mut grad, self.cfg.max_grad_norm);
-                }
-                self.adam.t += 1;
-                AdamBuffers {
-                    m: &mut m,
-                    v: &mut v,
-                }
-                .step(&mut params, &grad, &self.adam);
+        let seed = seed::minibatch_order(self.seed, self.version);
+        let (cfg, adam) = (self.cfg, &mut self.adam);
+        let count = for_each_minibatch(batch.len(), &cfg, seed, |chunk| {
+            mb.clear();
+            mb.b = chunk.len();
+            for &i in chunk {
+                mb.own
+                    .extend_from_slice(&t.own[i * FEATURES..(i + 1) * FEATURES]);
+                let intr = batch.intruders(i);
+                mb.intr.extend_from_slice(intr);
+                mb.starts
+                    .push(mb.starts[mb.starts.len() - 1] + intr.len() / FEATURES);
+                mb.actions.push(t.actions[i]);
+                mb.old_logp.push(t.logp[i]);
+                mb.adv.push(batch.adv[i]);
+                mb.ret.push(batch.ret[i]);
             }
-        }
+            let st = fused::loss_and_grad(&params, &lay, &mb, &lc, &mut ws, &mut grad);
+            for (s, x) in sums.iter_mut().zip(st) {
+                *s += x;
+            }
+            if cfg.max_grad_norm > 0.0 {
+                fused::clip_grad_norm(&mut grad, cfg.max_grad_norm);
+            }
+            adam.t += 1;
+            AdamBuffers {
+                m: &mut m,
+                v: &mut v,
+            }
+            .step(&mut params, &grad, adam);
+        });
         tch::no_grad(|| {
             self.net.flat.copy_(&Tensor::from_slice(&params));
             self.adam.m.copy_(&Tensor::from_slice(&m));
             self.adam.v.copy_(&Tensor::from_slice(&v));
         });
-        self.version += 1;
-        let mean = |i: usize| sums[i] / count.max(1) as f64;
-        UpdateStats {
-            samples: batch.n,
-            policy_loss: mean(0),
-            value_loss: mean(1),
-            entropy: mean(2),
-            approx_kl: mean(3),
-            clip_frac: mean(4),
-            ms: start.elapsed().as_secs_f64() * 1e3,
-        }
+        self.finish(batch, sums, count, start)
     }
 
     /// [`Trainer::update`] through libtorch autograd (any device).
     pub fn update_autograd(&mut self, batch: &Batch) -> UpdateStats {
         let start = Instant::now();
         let dev = self.net.device();
-        let n = batch.n as i64;
-        if n == 0 {
+        if batch.is_empty() {
             return UpdateStats::default();
         }
         self.adam.lr = self.cfg.lr_at(self.version);
-        let (starts, packed) = pack(batch);
-        let own_all = Tensor::from_slice(&batch.own)
+        let t = &batch.transitions;
+        let n = batch.len() as i64;
+        let rows_all = batch.intruder_starts[batch.len()] as i64;
+        let own_all = Tensor::from_slice(&t.own)
             .view([n, FEATURES as i64])
             .to_device(dev);
-        let intr_all = Tensor::from_slice(&packed)
-            .view([packed.len() as i64 / FEATURES as i64, FEATURES as i64])
+        let intr_all = Tensor::from_slice(&t.intruders)
+            .view([rows_all, FEATURES as i64])
             .to_device(dev);
-        let actions = Tensor::from_slice(&batch.actions).to_device(dev);
-        let old_logp = Tensor::from_slice(&batch.logp).to_device(dev);
+        let actions: Vec<i64> = t.actions.iter().map(|&a| a as i64).collect();
+        let actions = Tensor::from_slice(&actions).to_device(dev);
+        let old_logp = Tensor::from_slice(&t.logp).to_device(dev);
         let adv = Tensor::from_slice(&batch.adv).to_device(dev);
         let ret = Tensor::from_slice(&batch.ret).to_device(dev);
-        let mut rng = ChaCha8Rng::seed_from_u64(seed::minibatch_order(self.seed, self.version));
-        let mut idx: Vec<i64> = (0..n).collect();
         let c = self.cfg.clip;
         let mut sums = Tensor::zeros([5], (Kind::Float, dev));
-        let mut count = 0;
         let params = self.net.params();
-        let mb = self.cfg.minibatch.max(1) as i64;
-        for _ in 0..self.cfg.epochs {
-            // One gather per tensor per epoch; minibatches are then contiguous views.
-            idx.shuffle(&mut rng);
-            let perm = Tensor::from_slice(&idx).to_device(dev);
-            let own_e = own_all.index_select(0, &perm);
-            let act_e = actions.index_select(0, &perm).unsqueeze(1);
-            let old_e = old_logp.index_select(0, &perm);
-            let adv_e = adv.index_select(0, &perm);
-            let ret_e = ret.index_select(0, &perm);
-            let mut lo = 0;
-            while lo < n {
-                let len = mb.min(n - lo);
-                let (mut rows, mut owner, mut counts) = (Vec::new(), Vec::new(), Vec::new());
-                for (local, &i) in idx[lo as usize..(lo + len) as usize].iter().enumerate() {
-                    let (a, b) = (starts[i as usize], starts[i as usize + 1]);
-                    rows.extend(a..b);
-                    owner.extend(std::iter::repeat_n(local as i64, (b - a) as usize));
-                    counts.push(b - a);
-                }
-                let obs = PackedObs {
-                    own: own_e.narrow(0, lo, len),
-                    intr: intr_all.index_select(0, &Tensor::from_slice(&rows).to_device(dev)),
-                    owner: Tensor::from_slice(&owner).to_device(dev),
-                    counts: Tensor::from_slice(&counts).to_device(dev),
-                };
-                let (logits, value) = self.net.forward_packed(&params, &obs);
-                let old = old_e.narrow(0, lo, len);
-                let LossTerms {
-                    loss,
-                    policy_loss,
-                    value_loss,
-                    entropy,
-                    logp,
-                    ratio,
-                } = ppo_loss(
-                    &self.cfg,
-                    &logits,
-                    &value,
-                    &act_e.narrow(0, lo, len),
-                    &old,
-                    &adv_e.narrow(0, lo, len),
-                    &ret_e.narrow(0, lo, len),
+        let seed = seed::minibatch_order(self.seed, self.version);
+        let cfg = self.cfg;
+        let (net, adam) = (&mut self.net, &mut self.adam);
+        let count = for_each_minibatch(batch.len(), &cfg, seed, |chunk| {
+            let (mut idx, mut rows, mut owner, mut counts) =
+                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            for (local, &i) in chunk.iter().enumerate() {
+                let (a, b) = (
+                    batch.intruder_starts[i] as i64,
+                    batch.intruder_starts[i + 1] as i64,
                 );
-                self.net.flat.zero_grad();
-                loss.backward();
-                tch::no_grad(|| {
-                    let mut g = self.net.flat.grad();
-                    if self.cfg.max_grad_norm > 0.0 {
-                        // Scale without a host sync: min(1, max_norm / ‖g‖).
-                        let f = (g.norm() + 1e-6).reciprocal() * self.cfg.max_grad_norm;
-                        let _ = g.g_mul_(&f.clamp_max(1.0));
-                    }
-                    self.adam.step(&mut self.net.flat, &g);
-                    let kl = (&old - &logp).mean(Kind::Float);
-                    let clipped = (&ratio - 1.0)
-                        .abs()
-                        .gt(c)
-                        .to_kind(Kind::Float)
-                        .mean(Kind::Float);
-                    let row = Tensor::stack(
-                        &[
-                            policy_loss.detach(),
-                            value_loss.detach(),
-                            entropy.detach(),
-                            kl,
-                            clipped,
-                        ],
-                        0,
-                    );
-                    let _ = sums.g_add_(&row);
-                });
-                count += 1;
-                lo += len;
+                idx.push(i as i64);
+                rows.extend(a..b);
+                owner.extend(std::iter::repeat_n(local as i64, (b - a) as usize));
+                counts.push(b - a);
             }
-        }
-        self.version += 1;
+            let sel = Tensor::from_slice(&idx).to_device(dev);
+            let obs = PackedObs {
+                own: own_all.index_select(0, &sel),
+                intr: intr_all.index_select(0, &Tensor::from_slice(&rows).to_device(dev)),
+                owner: Tensor::from_slice(&owner).to_device(dev),
+                counts: Tensor::from_slice(&counts).to_device(dev),
+            };
+            let (logits, value) = net.forward_packed(&params, &obs);
+            let old = old_logp.index_select(0, &sel);
+            let LossTerms {
+                loss,
+                policy_loss,
+                value_loss,
+                entropy,
+                logp,
+                ratio,
+            } = ppo_loss(
+                &cfg,
+                &logits,
+                &value,
+                &actions.index_select(0, &sel).unsqueeze(1),
+                &old,
+                &adv.index_select(0, &sel),
+                &ret.index_select(0, &sel),
+            );
+            net.flat.zero_grad();
+            loss.backward();
+            tch::no_grad(|| {
+                let mut g = net.flat.grad();
+                if cfg.max_grad_norm > 0.0 {
+                    // Scale without a host sync: min(1, max_norm / ‖g‖).
+                    let f = (g.norm() + 1e-6).reciprocal() * cfg.max_grad_norm;
+                    let _ = g.g_mul_(&f.clamp_max(1.0));
+                }
+                adam.step(&mut net.flat, &g);
+                let kl = (&old - &logp).mean(Kind::Float);
+                let clipped = (&ratio - 1.0)
+                    .abs()
+                    .gt(c)
+                    .to_kind(Kind::Float)
+                    .mean(Kind::Float);
+                let row = Tensor::stack(
+                    &[
+                        policy_loss.detach(),
+                        value_loss.detach(),
+                        entropy.detach(),
+                        kl,
+                        clipped,
+                    ],
+                    0,
+                );
+                let _ = sums.g_add_(&row);
+            });
+        });
         let s: Vec<f32> = crate::net::tensor_to_vec(&sums);
-        let m = |i: usize| s[i] as f64 / count.max(1) as f64;
-        UpdateStats {
-            samples: batch.n,
-            policy_loss: m(0),
-            value_loss: m(1),
-            entropy: m(2),
-            approx_kl: m(3),
-            clip_frac: m(4),
-            ms: start.elapsed().as_secs_f64() * 1e3,
-        }
+        let sums: [f64; 5] = std::array::from_fn(|i| s[i] as f64);
+        self.finish(batch, sums, count, start)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn step(r: f32, v: f32) -> Step {
-        Step {
-            reward: r,
-            value: v,
-            ..Default::default()
-        }
-    }
 
     #[test]
     fn learning_rate_anneals_linearly_to_zero() {
@@ -506,7 +487,8 @@ mod tests {
     #[test]
     fn gae_matches_hand_computation() {
         // Two steps, γ = 0.5, λ = 0.5: δ1 = 1 − 0.5 = 0.5 (terminal), δ0 = 0 + 0.5·0.5 − 1 = −0.75.
-        let (adv, ret) = gae(&[step(0.0, 1.0), step(1.0, 0.5)], 0.5, 0.5);
+        let (mut adv, mut ret) = ([0.0; 2], [0.0; 2]);
+        gae(&[0.0, 1.0], &[1.0, 0.5], 0.5, 0.5, &mut adv, &mut ret);
         assert!((adv[1] - 0.5).abs() < 1e-7);
         assert!((adv[0] - (-0.75 + 0.25 * 0.5)).abs() < 1e-7);
         assert!((ret[1] - 1.0).abs() < 1e-7);
@@ -514,13 +496,37 @@ mod tests {
     }
 
     #[test]
-    fn batch_pads_to_the_largest_intruder_count() {
-        let mut a = step(1.0, 0.0);
-        a.intr = vec![[1.0; 4], [2.0; 4]];
-        let b = Batch::from_trajectories(&[vec![a, step(0.0, 0.0)]], &PpoConfig::default());
-        assert_eq!((b.n, b.k), (2, 2));
-        assert_eq!(b.mask, vec![1.0, 1.0, 0.0, 0.0]);
-        assert_eq!(&b.intr[4..8], &[2.0; 4]);
-        assert_eq!(&b.intr[8..], &[0.0; 8]);
+    fn gae_restarts_at_each_flight() {
+        let mut t = Transitions::default();
+        for (f, r) in [(0, 1.0), (0, 2.0), (1, 4.0)] {
+            t.push(f, &[0.0; FEATURES], &[], 1, 0.0, 0.0, r);
+        }
+        let b = Batch::new(
+            t,
+            &PpoConfig {
+                gamma: 0.5,
+                lambda: 1.0,
+                ..Default::default()
+            },
+        );
+        // Flight 0: 1 + 0.5·2 = 2, then 2; flight 1 alone: 4 (nothing leaks across flights).
+        assert_eq!(b.ret, vec![2.0, 2.0, 4.0]);
+        assert_eq!(b.intruder_starts, vec![0, 0, 0, 0]);
+    }
+
+    #[test]
+    fn every_sample_is_in_exactly_one_minibatch_per_epoch() {
+        let cfg = PpoConfig {
+            epochs: 3,
+            minibatch: 7,
+            ..Default::default()
+        };
+        let mut seen = vec![0u32; 50];
+        let count = for_each_minibatch(50, &cfg, 1, |c| {
+            assert!(c.len() <= 7);
+            c.iter().for_each(|&i| seen[i] += 1);
+        });
+        assert_eq!(count, 3 * 8);
+        assert!(seen.iter().all(|&s| s == 3));
     }
 }

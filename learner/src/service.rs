@@ -19,7 +19,7 @@ use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::registry::Registry;
 use skysep_proto::convert;
 use skysep_proto::v1::{self, learner_server::Learner};
-use skysep_sim::trajectory::Flight;
+use skysep_sim::trajectory::Transitions;
 use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
@@ -188,7 +188,7 @@ struct Shared {
     transitions: AtomicU64,
     queued: AtomicU64,
     seen: Mutex<SeenIds>,
-    queue: mpsc::Sender<(String, Vec<Flight>)>,
+    queue: mpsc::Sender<(String, Transitions)>,
     updates: Mutex<Vec<UpdateRecord>>,
     weights: watch::Receiver<Arc<v1::Weights>>,
     info: (u32, u32, String),
@@ -234,7 +234,7 @@ impl LearnerService {
         registry: &mut Registry,
         shutdown: CancellationToken,
     ) -> Result<(Self, TrainerTask), String> {
-        let (qtx, mut qrx) = mpsc::channel::<(String, Vec<Flight>)>(settings.queue.max(1));
+        let (qtx, mut qrx) = mpsc::channel::<(String, Transitions)>(settings.queue.max(1));
         let first = weights_msg(&settings.fleet, &trainer)?;
         let (wtx, wrx) = watch::channel(Arc::new(first));
         let metrics = LearnerMetrics::new();
@@ -273,7 +273,7 @@ impl LearnerService {
                 let Some(mut t) = trainer.take() else { break };
                 let (id, ep) = ep;
                 let (t, stats) = tokio::task::spawn_blocking(move || {
-                    let b = Batch::from_trajectories(&ep, &t.cfg);
+                    let b = Batch::new(ep, &t.cfg);
                     let s = t.update(&b);
                     (t, s)
                 })
@@ -380,7 +380,7 @@ impl LearnerService {
         mut stream: Streaming<v1::TrajectoryChunk>,
     ) -> Result<v1::PushEpisodeResponse, Status> {
         let s = &self.shared;
-        let mut steps = Vec::new();
+        let mut steps = Transitions::default();
         let mut head: Option<(String, u64)> = None;
         let mut done = false;
         let mut next_seq = 0u32;
@@ -433,15 +433,15 @@ impl LearnerService {
             let t = chunk
                 .transitions
                 .ok_or_else(|| Status::invalid_argument("transitions: missing"))?;
-            let decoded = convert::decode(chunk.features, &t)
-                .map_err(|e| Status::invalid_argument(e.to_string()))?;
-            if steps.len() + decoded.len() > s.settings.max_episode_transitions {
+            // Bounded before decoding: the count comes from the length of one column.
+            if steps.len() + t.actions.len() > s.settings.max_episode_transitions {
                 return Err(Status::resource_exhausted(format!(
                     "episode exceeds {} transitions",
                     s.settings.max_episode_transitions
                 )));
             }
-            steps.extend(decoded);
+            convert::append_chunk(&mut steps, chunk.features, t)
+                .map_err(|e| Status::invalid_argument(e.to_string()))?;
             done = chunk.last;
         }
         let Some((id, v)) = head else {
@@ -464,13 +464,12 @@ impl LearnerService {
             )));
         }
         let n = steps.len() as u64;
-        let flights = convert::group(steps);
         if n > 0 && s.settings.train {
             s.queued.fetch_add(1, Ordering::SeqCst);
             s.metrics.queued.inc();
             // Back-pressure: a full queue holds the actor's stream open until there is room.
             s.queue
-                .send((id.clone(), flights))
+                .send((id.clone(), steps))
                 .await
                 .map_err(|_| Status::unavailable("learner is shutting down"))?;
         }

@@ -157,7 +157,10 @@ fn updates_match_autograd() {
     let before = tensor_to_vec(&a.net.flat);
     for v in 0..2 {
         let batch = batch(v);
-        assert!(batch.n > 2 * cfg.minibatch, "want a partial last minibatch");
+        assert!(
+            batch.len() > 2 * cfg.minibatch,
+            "want a partial last minibatch"
+        );
         let sa = a.update_fused(&batch);
         let sb = b.update_autograd(&batch);
         for (x, y, what) in [

@@ -1,15 +1,15 @@
-//! Conversions between the simulator's types and the `skysep.v1` messages: flights to
-//! trajectory chunks and back (with the checks a learner applies to what arrives), episode
-//! records to reports and back.
+//! Conversions between the domain types of `skysep-sim` and the `skysep.v1` messages:
+//! [`Transitions`] to trajectory chunks and back (with the checks a learner applies to what
+//! arrives), episode records to reports and back.
 
 use crate::v1;
 
 use skysep_sim::NmacEvent;
 use skysep_sim::geometry::Vec2;
 use skysep_sim::metrics::{EpisodeRecord, FleetEpisode};
-use skysep_sim::observation::FEATURES;
+use skysep_sim::model::FEATURES;
 use skysep_sim::reward::RewardTerms;
-use skysep_sim::trajectory::{Flight, Step};
+use skysep_sim::trajectory::Transitions;
 
 /// Transitions per chunk: ~40 KiB of protobuf, well under any message limit.
 pub const CHUNK_TRANSITIONS: usize = 512;
@@ -63,52 +63,118 @@ pub enum WireError {
         /// The limit.
         max: u32,
     },
+    /// Flight numbers go back: a flight's rows must be contiguous, across chunks too.
+    #[error(
+        "transitions.flight[{index}] = {value} after flight {previous}: flights must be contiguous and in order"
+    )]
+    FlightOrder {
+        /// Index in the chunk's column.
+        index: usize,
+        /// The value.
+        value: u32,
+        /// The flight before it.
+        previous: u32,
+    },
 }
 
 /// Most intruders one transition may carry (the scenario has at most 19 others plus a
 /// follower slot; this leaves room for larger layouts).
 pub const MAX_INTRUDERS: u32 = 256;
 
-/// Encodes flights as chunks of at most [`CHUNK_TRANSITIONS`] transitions; the last has
-/// `last = true` (an episode with no transitions is one empty last chunk).
+impl From<Transitions> for v1::Transitions {
+    fn from(t: Transitions) -> Self {
+        v1::Transitions {
+            flight: t.flight,
+            own: t.own,
+            intruder_counts: t.intruder_counts,
+            intruders: t.intruders,
+            actions: t.actions.into_iter().map(u32::from).collect(),
+            logp: t.logp,
+            value: t.value,
+            reward: t.reward,
+        }
+    }
+}
+
+/// The checks every receiver applies: column lengths, intruder counts, action range,
+/// finiteness, and flights in order within the message.
+impl TryFrom<v1::Transitions> for Transitions {
+    type Error = WireError;
+
+    fn try_from(t: v1::Transitions) -> Result<Self, WireError> {
+        let n = t.actions.len();
+        check_len("flight", t.flight.len(), n)?;
+        check_len("own", t.own.len(), n * FEATURES)?;
+        check_len("intruder_counts", t.intruder_counts.len(), n)?;
+        check_len("logp", t.logp.len(), n)?;
+        check_len("value", t.value.len(), n)?;
+        check_len("reward", t.reward.len(), n)?;
+        if let Some(index) = t.intruder_counts.iter().position(|&c| c > MAX_INTRUDERS) {
+            return Err(WireError::Intruders {
+                index,
+                value: t.intruder_counts[index],
+                max: MAX_INTRUDERS,
+            });
+        }
+        let total: usize = t.intruder_counts.iter().map(|&c| c as usize).sum();
+        check_len("intruders", t.intruders.len(), total * FEATURES)?;
+        if let Some(index) = t.actions.iter().position(|&a| a > 2) {
+            return Err(WireError::Action {
+                index,
+                value: t.actions[index],
+            });
+        }
+        if let Some(index) = t.flight.windows(2).position(|w| w[1] < w[0]) {
+            return Err(WireError::FlightOrder {
+                index: index + 1,
+                value: t.flight[index + 1],
+                previous: t.flight[index],
+            });
+        }
+        check_finite("own", &t.own)?;
+        check_finite("intruders", &t.intruders)?;
+        check_finite("logp", &t.logp)?;
+        check_finite("value", &t.value)?;
+        check_finite("reward", &t.reward)?;
+        Ok(Transitions {
+            flight: t.flight,
+            own: t.own,
+            intruder_counts: t.intruder_counts,
+            intruders: t.intruders,
+            // Checked above: every action is 0, 1 or 2.
+            actions: t.actions.into_iter().map(|a| a as u8).collect(),
+            logp: t.logp,
+            value: t.value,
+            reward: t.reward,
+        })
+    }
+}
+
+/// Encodes one fleet's transitions of an episode as chunks of at most
+/// [`CHUNK_TRANSITIONS`] rows; the last has `last = true` (an episode with no transitions is
+/// one empty last chunk).
 pub fn chunks(
     fleet: &str,
     episode_id: &str,
     version: u64,
-    flights: &[Flight],
+    t: &Transitions,
 ) -> Vec<v1::TrajectoryChunk> {
-    let mut out = Vec::new();
-    let mut t = v1::Transitions::default();
-    let push = |t: &mut v1::Transitions, last: bool, out: &mut Vec<v1::TrajectoryChunk>| {
-        out.push(v1::TrajectoryChunk {
-            fleet: fleet.to_string(),
-            episode_id: episode_id.to_string(),
-            policy_version: version,
-            seq: out.len() as u32,
-            last,
-            features: FEATURES as u32,
-            transitions: Some(std::mem::take(t)),
-        });
-    };
-    for (fi, f) in flights.iter().enumerate() {
-        for s in f {
-            if t.actions.len() == CHUNK_TRANSITIONS {
-                push(&mut t, false, &mut out);
+    let n = t.len();
+    let count = n.div_ceil(CHUNK_TRANSITIONS).max(1);
+    (0..count)
+        .map(|seq| {
+            let rows = seq * CHUNK_TRANSITIONS..((seq + 1) * CHUNK_TRANSITIONS).min(n);
+            v1::TrajectoryChunk {
+                fleet: fleet.to_string(),
+                episode_id: episode_id.to_string(),
+                policy_version: version,
+                seq: seq as u32,
+                last: seq + 1 == count,
+                features: FEATURES as u32,
+                transitions: Some(t.slice(rows).into()),
             }
-            t.flight.push(fi as u32);
-            t.own.extend_from_slice(&s.own);
-            t.intruder_counts.push(s.intr.len() as u32);
-            for x in &s.intr {
-                t.intruders.extend_from_slice(x);
-            }
-            t.actions.push(s.action as u32);
-            t.logp.push(s.logp);
-            t.value.push(s.value);
-            t.reward.push(s.reward);
-        }
-    }
-    push(&mut t, true, &mut out);
-    out
+        })
+        .collect()
 }
 
 fn check_len(column: &'static str, got: usize, want: usize) -> Result<(), WireError> {
@@ -130,77 +196,31 @@ fn check_finite(column: &'static str, v: &[f32]) -> Result<(), WireError> {
     }
 }
 
-/// Checks one chunk's transitions and decodes them as `(flight, step)` pairs in order.
-pub fn decode(features: u32, t: &v1::Transitions) -> Result<Vec<(u32, Step)>, WireError> {
+/// Checks one chunk (feature width, then [`Transitions::try_from`]) and appends it to the
+/// episode's rows so far, refusing flight numbers that go back across chunks.
+pub fn append_chunk(
+    episode: &mut Transitions,
+    features: u32,
+    t: v1::Transitions,
+) -> Result<(), WireError> {
     if features != FEATURES as u32 {
         return Err(WireError::Features {
             got: features,
             want: FEATURES as u32,
         });
     }
-    let n = t.actions.len();
-    check_len("flight", t.flight.len(), n)?;
-    check_len("own", t.own.len(), n * FEATURES)?;
-    check_len("intruder_counts", t.intruder_counts.len(), n)?;
-    check_len("logp", t.logp.len(), n)?;
-    check_len("value", t.value.len(), n)?;
-    check_len("reward", t.reward.len(), n)?;
-    if let Some(index) = t.intruder_counts.iter().position(|&c| c > MAX_INTRUDERS) {
-        return Err(WireError::Intruders {
-            index,
-            value: t.intruder_counts[index],
-            max: MAX_INTRUDERS,
+    let part = Transitions::try_from(t)?;
+    if let (Some(&previous), Some(&value)) = (episode.flight.last(), part.flight.first())
+        && value < previous
+    {
+        return Err(WireError::FlightOrder {
+            index: 0,
+            value,
+            previous,
         });
     }
-    let total: usize = t.intruder_counts.iter().map(|&c| c as usize).sum();
-    check_len("intruders", t.intruders.len(), total * FEATURES)?;
-    if let Some(index) = t.actions.iter().position(|&a| a > 2) {
-        return Err(WireError::Action {
-            index,
-            value: t.actions[index],
-        });
-    }
-    check_finite("own", &t.own)?;
-    check_finite("intruders", &t.intruders)?;
-    check_finite("logp", &t.logp)?;
-    check_finite("value", &t.value)?;
-    check_finite("reward", &t.reward)?;
-    let mut out = Vec::with_capacity(n);
-    let mut at = 0;
-    for i in 0..n {
-        let mut own = [0.0; FEATURES];
-        own.copy_from_slice(&t.own[i * FEATURES..(i + 1) * FEATURES]);
-        let k = t.intruder_counts[i] as usize;
-        let intr = (0..k)
-            .map(|j| {
-                let mut x = [0.0; FEATURES];
-                x.copy_from_slice(&t.intruders[(at + j) * FEATURES..(at + j + 1) * FEATURES]);
-                x
-            })
-            .collect();
-        at += k;
-        out.push((
-            t.flight[i],
-            Step {
-                own,
-                intr,
-                action: t.actions[i] as u8,
-                logp: t.logp[i],
-                value: t.value[i],
-                reward: t.reward[i],
-            },
-        ));
-    }
-    Ok(out)
-}
-
-/// Groups decoded `(flight, step)` pairs back into flights (ordered by flight number).
-pub fn group(steps: Vec<(u32, Step)>) -> Vec<Flight> {
-    let mut by: std::collections::BTreeMap<u32, Flight> = Default::default();
-    for (f, s) in steps {
-        by.entry(f).or_default().push(s);
-    }
-    by.into_values().collect()
+    episode.append(&part);
+    Ok(())
 }
 
 /// The report of an episode; `fleets[f]`/`versions[f]` name who flew slot `f` with which
@@ -351,58 +371,64 @@ pub fn record(
 mod tests {
     use super::*;
 
-    fn flights() -> Vec<Flight> {
-        (0..3)
-            .map(|f| {
-                (0..400)
-                    .map(|t| Step {
-                        own: [f as f32, t as f32, 0.5, -0.5],
-                        intr: vec![[t as f32; FEATURES]; t % 3],
-                        action: (t % 3) as u8,
-                        logp: -1.0,
-                        value: 0.25,
-                        reward: -0.01 * t as f32,
-                    })
-                    .collect()
-            })
-            .collect()
+    fn episode() -> Transitions {
+        let mut t = Transitions::default();
+        for f in 0..3u32 {
+            for k in 0..400usize {
+                let x = [k as f32; FEATURES];
+                t.push(
+                    f,
+                    &[f as f32, k as f32, 0.5, -0.5],
+                    &vec![x; k % 3],
+                    (k % 3) as u8,
+                    -1.0,
+                    0.25,
+                    -0.01 * k as f32,
+                );
+            }
+        }
+        t
+    }
+
+    fn decode_all(cs: Vec<v1::TrajectoryChunk>) -> Result<Transitions, WireError> {
+        let mut t = Transitions::default();
+        for c in cs {
+            append_chunk(&mut t, c.features, c.transitions.unwrap_or_default())?;
+        }
+        Ok(t)
     }
 
     #[test]
-    fn chunks_round_trip_to_the_same_flights() {
-        let fl = flights();
-        let cs = chunks("A", "e1", 7, &fl);
+    fn chunks_round_trip_to_the_same_transitions() {
+        let t = episode();
+        let cs = chunks("A", "e1", 7, &t);
         assert_eq!(cs.len(), 3); // 1,200 transitions in chunks of 512
         assert!(cs.iter().rev().skip(1).all(|c| !c.last) && cs[2].last);
         assert_eq!(cs.iter().map(|c| c.seq).collect::<Vec<_>>(), vec![0, 1, 2]);
-        let mut all = Vec::new();
-        for c in &cs {
-            let t = c.transitions.as_ref().unwrap();
-            all.extend(decode(c.features, t).unwrap());
-        }
-        assert_eq!(group(all), fl);
+        assert_eq!(decode_all(cs).unwrap(), t);
+        let empty = chunks("A", "e2", 0, &Transitions::default());
+        assert!(empty.len() == 1 && empty[0].last);
     }
 
     #[test]
-    fn decode_refuses_each_kind_of_bad_column() {
-        let base = chunks("A", "e", 0, &flights()[..1])[0]
-            .transitions
-            .clone()
-            .unwrap();
+    fn each_kind_of_bad_column_is_refused() {
+        let base: v1::Transitions = episode().slice(0..400).into();
+        let dec =
+            |f: u32, t: &v1::Transitions| append_chunk(&mut Transitions::default(), f, t.clone());
         assert!(matches!(
-            decode(5, &base),
+            dec(5, &base),
             Err(WireError::Features { got: 5, want: 4 })
         ));
         let mut t = base.clone();
         t.own.pop();
         assert!(matches!(
-            decode(4, &t),
+            dec(4, &t),
             Err(WireError::Length { column: "own", .. })
         ));
         let mut t = base.clone();
         t.reward[3] = f32::NAN;
         assert!(matches!(
-            decode(4, &t),
+            dec(4, &t),
             Err(WireError::NotFinite {
                 column: "reward",
                 index: 3,
@@ -412,7 +438,7 @@ mod tests {
         let mut t = base.clone();
         t.intruders[0] = f32::INFINITY;
         assert!(matches!(
-            decode(4, &t),
+            dec(4, &t),
             Err(WireError::NotFinite {
                 column: "intruders",
                 ..
@@ -421,21 +447,50 @@ mod tests {
         let mut t = base.clone();
         t.actions[1] = 3;
         assert!(matches!(
-            decode(4, &t),
+            dec(4, &t),
             Err(WireError::Action { index: 1, value: 3 })
         ));
         let mut t = base.clone();
         t.intruder_counts[2] += 1;
         assert!(matches!(
-            decode(4, &t),
+            dec(4, &t),
             Err(WireError::Length {
                 column: "intruders",
                 ..
             })
         ));
+        let mut t = base.clone();
+        t.flight[5] = 1;
+        t.flight[6] = 0;
+        assert!(matches!(
+            dec(4, &t),
+            Err(WireError::FlightOrder {
+                index: 6,
+                value: 0,
+                previous: 1
+            })
+        ));
         let mut t = base;
         t.intruder_counts[0] = 1_000_000;
-        assert!(matches!(decode(4, &t), Err(WireError::Intruders { .. })));
+        assert!(matches!(dec(4, &t), Err(WireError::Intruders { .. })));
+    }
+
+    #[test]
+    fn a_chunk_whose_flights_go_back_is_refused() {
+        let t = episode();
+        let mut acc = Transitions::default();
+        append_chunk(&mut acc, 4, t.slice(800..900).into()).unwrap();
+        let before = acc.clone();
+        let e = append_chunk(&mut acc, 4, t.slice(0..10).into()).unwrap_err();
+        assert!(matches!(
+            e,
+            WireError::FlightOrder {
+                index: 0,
+                value: 0,
+                previous: 2
+            }
+        ));
+        assert_eq!(acc, before, "a refused chunk changes nothing");
     }
 
     #[test]

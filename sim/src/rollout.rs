@@ -3,7 +3,7 @@
 use crate::metrics::EpisodeRecord;
 use crate::policy::Policy;
 use crate::reward::RewardTerms;
-use crate::trajectory::{Flight, Step};
+use crate::trajectory::Transitions;
 use crate::{Action, Env};
 
 /// Reusable buffers for running episodes on one environment.
@@ -13,8 +13,10 @@ pub struct Runner {
     out: Vec<Action>,
     rewards: Vec<RewardTerms>,
     steps: Vec<u64>,
-    pending: Vec<Option<Step>>,
-    current: Vec<Flight>,
+    /// Whether aircraft i's last row in `current[i]` awaits the step's reward.
+    staged: Vec<bool>,
+    /// Each aircraft's flight so far (reused across episodes: no allocation per step).
+    current: Vec<Transitions>,
 }
 
 impl Runner {
@@ -32,8 +34,9 @@ impl Runner {
         self.run_recording(env, policies, &[], episode, seed).0
     }
 
-    /// [`Runner::run`], also recording the flights of every fleet `f` with `record[f]` (whose
-    /// policy must give [`Policy::learning_outputs`]): `flights[f]` in order of removal.
+    /// [`Runner::run`], also recording the transitions of every fleet `f` with `record[f]`
+    /// (whose policy must give [`Policy::learning_outputs`]): `out[f]`, flights numbered in
+    /// order of removal.
     pub fn run_recording(
         &mut self,
         env: &mut Env,
@@ -41,7 +44,7 @@ impl Runner {
         record: &[bool],
         episode: u64,
         seed: u64,
-    ) -> (EpisodeRecord, Vec<Vec<Flight>>) {
+    ) -> (EpisodeRecord, Vec<Transitions>) {
         let nf = env.scenario().fleets.len();
         let n = env.aircraft().len();
         self.actions.clear();
@@ -50,11 +53,12 @@ impl Runner {
         self.rewards.resize(nf, RewardTerms::default());
         self.steps.clear();
         self.steps.resize(nf, 0);
-        self.pending.clear();
-        self.pending.resize(n, None);
-        self.current.clear();
-        self.current.resize(n, Vec::new());
-        let mut flights: Vec<Vec<Flight>> = vec![Vec::new(); nf];
+        self.staged.clear();
+        self.staged.resize(n, false);
+        self.current.resize_with(n, Transitions::default);
+        self.current.iter_mut().for_each(Transitions::clear);
+        let mut out: Vec<Transitions> = vec![Transitions::default(); nf];
+        let mut flights = vec![0u32; nf];
         env.reset(seed);
         for (f, p) in policies.iter_mut().enumerate() {
             p.reset(crate::seed::policy(seed, f));
@@ -69,14 +73,19 @@ impl Runner {
                     && let Some((logp, value)) = p.learning_outputs()
                 {
                     for (k, &i) in ids.iter().enumerate() {
-                        self.pending[i] = Some(Step {
-                            own: *env.ownship_features(i),
-                            intr: env.intruder_features(i)[..env.intruder_count(i)].to_vec(),
-                            action: self.out[k].index() as u8,
-                            logp: logp[k],
-                            value: value[k],
-                            reward: 0.0,
-                        });
+                        if self.staged[i] {
+                            self.current[i].pop();
+                        }
+                        self.current[i].push(
+                            0,
+                            env.ownship_features(i),
+                            &env.intruder_features(i)[..env.intruder_count(i)],
+                            self.out[k].index() as u8,
+                            logp[k],
+                            value[k],
+                            0.0,
+                        );
+                        self.staged[i] = true;
                     }
                 }
                 for (&i, &a) in ids.iter().zip(&self.out) {
@@ -91,16 +100,20 @@ impl Runner {
                 let r = env.reward_terms(i);
                 self.rewards[a.fleet] = self.rewards[a.fleet].add(r);
                 self.steps[a.fleet] += 1;
-                if let Some(mut s) = self.pending[i].take() {
-                    s.reward = r.total() as f32;
-                    self.current[i].push(s);
+                if std::mem::take(&mut self.staged[i]) {
+                    let cur = &mut self.current[i];
+                    if let Some(last) = cur.reward.last_mut() {
+                        *last = r.total() as f32;
+                    }
                     if env.ended_last_step(i) {
-                        flights[a.fleet].push(std::mem::take(&mut self.current[i]));
+                        out[a.fleet].append_as_flight(flights[a.fleet], cur);
+                        flights[a.fleet] += 1;
+                        cur.clear();
                     }
                 }
             }
         }
         let rec = EpisodeRecord::from_env(env, episode, seed, &self.rewards, &self.steps);
-        (rec, flights)
+        (rec, out)
     }
 }
