@@ -521,7 +521,7 @@ mod tests {
             minibatch: 7,
             ..Default::default()
         };
-        let mut seen = vec![0u32; 50];
+        let mut seen = [0u32; 50];
         let count = for_each_minibatch(50, &cfg, 1, |c| {
             assert!(c.len() <= 7);
             c.iter().for_each(|&i| seen[i] += 1);
