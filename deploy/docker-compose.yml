@@ -17,11 +17,11 @@ x-learner: &learner
 services:
   coordinator:
     image: skysep/coordinator:dev
-    command: ["--experiment", "/config/experiment.toml", "--listen", "0.0.0.0:50050",
+    command: ["--campaign", "/config/campaign.toml", "--listen", "0.0.0.0:50050",
               "--metrics-listen", "0.0.0.0:9090", "--out", "/data/coordinator",
               "--episodes", "${SKYSEP_EPISODES:-2500}", "--eval-episodes", "${SKYSEP_EVAL_EPISODES:-300}"]
     volumes:
-      - ./experiment.toml:/config/experiment.toml:ro
+      - ./campaign.toml:/config/campaign.toml:ro
       - ./runs:/data
     ports: ["50050:50050", "9090:9090"]
 

@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use skysep_coordinator::{Company, Experiment, Kind, Pairing};
+use skysep_coordinator::{CampaignSpec, Company, Pairing};
 use skysep_learner::node::{self as learner_node, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
 use skysep_learner::{PpoConfig, Trainer};
@@ -19,7 +19,7 @@ use skysep_proto::v1::coordinator_client::CoordinatorClient;
 use skysep_proto::v1::learner_client::LearnerClient;
 use skysep_sim::Scenario;
 use skysep_sim::model::NetSpec;
-use skysep_sim::policy::Ppoa2cWeights;
+use skysep_sim::policy::{PolicyKind, Ppoa2cWeights};
 use skysep_sim::trajectory::Transitions;
 use tokio_util::sync::CancellationToken;
 
@@ -46,10 +46,10 @@ pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<
 /// A coordinator on loopback for A = PPOA2C(X) and B = `b`(Y), fixed pairing.
 async fn coordinator(
     episodes: u64,
-    b: Kind,
+    b: PolicyKind,
     stop: &CancellationToken,
 ) -> anyhow::Result<skysep_coordinator::node::CoordinatorNode> {
-    let exp = Experiment {
+    let exp = CampaignSpec {
         scenario: None,
         episodes,
         eval_episodes: 0,
@@ -59,7 +59,7 @@ async fn coordinator(
         fleets: vec![
             Company {
                 name: "A".into(),
-                policy: Kind::Ppoa2c,
+                policy: PolicyKind::Ppoa2c,
                 config: "X".into(),
             },
             Company {
@@ -179,7 +179,7 @@ async fn publish_latency(versions: u32) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     // Episodes would be assigned to our listening sessions; a campaign of 0 episodes has none.
-    let coord = coordinator(0, Kind::RuleBased, &stop).await?;
+    let coord = coordinator(0, PolicyKind::RuleBased, &stop).await?;
     let caddr = format!("http://{}", coord.addr);
     let l = start_learner("A", true, Some(caddr.clone()), &stop).await?;
     let laddr = format!("http://{}", l.addr);
@@ -290,7 +290,7 @@ fn actor_binary() -> anyhow::Result<PathBuf> {
 async fn actors(n: u32, episodes: u64) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
-    let coord = coordinator(episodes, Kind::Ppoa2c, &stop).await?;
+    let coord = coordinator(episodes, PolicyKind::Ppoa2c, &stop).await?;
     let caddr = format!("http://{}", coord.addr);
     // Learners accept and count but do not train, so the figure is the actors'.
     let _la = start_learner("A", false, Some(caddr.clone()), &stop).await?;

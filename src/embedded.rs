@@ -9,16 +9,16 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use skysep_actor::worker::{self, WorkerSettings, WorkerStats};
-use skysep_coordinator::{Company, Experiment, Kind, Pairing, Phase};
+use skysep_coordinator::{CampaignSpec, Company, Pairing, Phase};
 use skysep_learner::node::{self as learner_node, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
 use tokio_util::sync::CancellationToken;
 
 use crate::eval::Progress;
-use crate::policy_spec::PolicyKind;
 use crate::train::{
     FleetRow, TrainOutcome, TrainPlan, checkpoint_path, csv_header, labels, make_trainer, write_row,
 };
+use skysep_sim::policy::PolicyKind;
 
 /// How the embedded run is laid out.
 #[derive(Debug, Clone, Copy)]
@@ -27,7 +27,7 @@ pub struct Layout {
     pub actors: u32,
     /// Episode slots per actor.
     pub slots: u32,
-    /// Lockstep episodes (see [`Experiment::lockstep`]).
+    /// Lockstep episodes (see [`CampaignSpec::lockstep`]).
     pub lockstep: bool,
     /// Learners refuse episodes older than this many versions.
     pub max_policy_lag: u64,
@@ -60,15 +60,11 @@ async fn run_async(
         .zip(&plan.policies)
         .map(|(f, p)| Company {
             name: f.name.clone(),
-            policy: match p.kind {
-                PolicyKind::Ppoa2c => Kind::Ppoa2c,
-                PolicyKind::RuleBased => Kind::RuleBased,
-                PolicyKind::Random => Kind::Random,
-            },
+            policy: p.kind,
             config: p.config.clone(),
         })
         .collect();
-    let experiment = Experiment {
+    let campaign = CampaignSpec {
         scenario: None,
         episodes: plan.episodes,
         eval_episodes: 0,
@@ -77,12 +73,12 @@ async fn run_async(
         lockstep: layout.lockstep,
         fleets,
     };
-    experiment.check(sc, "embedded run")?;
+    campaign.check(sc, "embedded run")?;
     let service_dir = plan.out.join("service");
     // A fresh run: earlier episodes in this directory are not resumed.
     let _ = std::fs::remove_file(service_dir.join("episodes.jsonl"));
     let coord = skysep_coordinator::node::start_local(
-        experiment,
+        campaign,
         Arc::clone(sc),
         Some(service_dir),
         shutdown.clone(),

@@ -14,7 +14,7 @@ use skysep_sim::rollout::Runner;
 use skysep_sim::scenario::AircraftConfig;
 use skysep_sim::{Env, Scenario};
 
-use crate::policy_spec::PolicySpec;
+use skysep_sim::policy::PolicySpec;
 
 /// What to evaluate.
 #[derive(Debug, Clone)]
@@ -66,7 +66,7 @@ pub fn run(plan: &EvalPlan, progress: &Progress) -> Vec<EpisodeRecord> {
                     .iter()
                     .zip(&plan.weights)
                     .map(|(p, w)| p.build(plan.rule, w.as_ref(), plan.mode))
-                    .collect::<anyhow::Result<Vec<_>>>()
+                    .collect::<Result<Vec<_>, _>>()
                 else {
                     return; // validated by EvalPlan::check
                 };
@@ -316,14 +316,14 @@ pub fn markdown_table(plan: &EvalPlan, rows: &[(String, String)]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::policy_spec::PolicySpec;
+    use skysep_sim::policy::PolicySpec;
 
     fn plan(threads: usize, spec_a: &str, spec_b: &str) -> EvalPlan {
         let sc = Arc::new(Scenario::frisco());
         let policies: Vec<PolicySpec> = vec![spec_a.parse().unwrap(), spec_b.parse().unwrap()];
         let configs = policies
             .iter()
-            .map(|p| p.resolve_config(&sc, "t").unwrap())
+            .map(|p| p.resolve_config(&sc).unwrap())
             .collect();
         EvalPlan {
             scenario: sc,

@@ -8,7 +8,6 @@ mod embedded;
 mod eval;
 mod experiment;
 mod plot;
-mod policy_spec;
 mod train;
 
 use std::path::PathBuf;
@@ -24,7 +23,7 @@ use skysep_sim::model::NetSpec;
 use skysep_sim::policy::{ActionMode, RuleParams};
 use skysep_sim::scenario::AircraftConfig;
 
-use crate::policy_spec::PolicySpec;
+use skysep_sim::policy::PolicySpec;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -179,12 +178,15 @@ impl FleetArgs {
     fn resolve_with_configs(
         &self,
         sc: &Scenario,
-        default: policy_spec::PolicyKind,
+        default: skysep_sim::policy::PolicyKind,
     ) -> anyhow::Result<(Vec<PolicySpec>, Vec<AircraftConfig>)> {
         let policies = self.resolve(sc, default)?;
         let configs = policies
             .iter()
-            .map(|p| p.resolve_config(sc, "policy"))
+            .map(|p| {
+                p.resolve_config(sc)
+                    .map_err(|e| anyhow::anyhow!("policy: {e}"))
+            })
             .collect::<anyhow::Result<Vec<_>>>()?;
         Ok((policies, configs))
     }
@@ -192,7 +194,7 @@ impl FleetArgs {
     fn resolve(
         &self,
         sc: &Scenario,
-        default: policy_spec::PolicyKind,
+        default: skysep_sim::policy::PolicyKind,
     ) -> anyhow::Result<Vec<PolicySpec>> {
         let mut given: Vec<(String, PolicySpec, String)> = Vec::new();
         if let Some(a) = &self.a {
@@ -213,7 +215,8 @@ impl FleetArgs {
                     known.join(", ")
                 );
             }
-            spec.resolve_config(sc, flag)?;
+            spec.resolve_config(sc)
+                .map_err(|e| anyhow::anyhow!("{flag}: {e}"))?;
         }
         Ok(sc
             .fleets
@@ -352,12 +355,12 @@ impl Default for TrainArgs {
             scenario: ScenarioArgs { scenario: None },
             fleets: FleetArgs {
                 a: Some(PolicySpec {
-                    kind: policy_spec::PolicyKind::Ppoa2c,
+                    kind: skysep_sim::policy::PolicyKind::Ppoa2c,
                     config: "X".into(),
                     checkpoint: None,
                 }),
                 b: Some(PolicySpec {
-                    kind: policy_spec::PolicyKind::Ppoa2c,
+                    kind: skysep_sim::policy::PolicyKind::Ppoa2c,
                     config: "Y".into(),
                     checkpoint: None,
                 }),
@@ -498,7 +501,7 @@ fn eval_job(args: &EvalArgs, quiet: bool) -> anyhow::Result<EvalJob> {
     let sc = args.scenario.load()?;
     let (policies, configs) = args
         .fleets
-        .resolve_with_configs(&sc, policy_spec::PolicyKind::RuleBased)?;
+        .resolve_with_configs(&sc, skysep_sim::policy::PolicyKind::RuleBased)?;
     if args.episodes == 0 {
         bail!("--episodes: must be at least 1");
     }
@@ -509,7 +512,7 @@ fn eval_job(args: &EvalArgs, quiet: bool) -> anyhow::Result<EvalJob> {
     };
     let weights = policies
         .iter()
-        .map(|p| p.load_weights("policy"))
+        .map(|p| load_weights(p, "policy"))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let plan = eval::EvalPlan {
         scenario: Arc::clone(&sc),
@@ -702,7 +705,7 @@ fn train_job(
     let sc = args.scenario.load()?;
     let (policies, configs) = args
         .fleets
-        .resolve_with_configs(&sc, policy_spec::PolicyKind::Ppoa2c)?;
+        .resolve_with_configs(&sc, skysep_sim::policy::PolicyKind::Ppoa2c)?;
     if args.episodes == 0 {
         bail!("--episodes: must be at least 1");
     }
@@ -796,7 +799,7 @@ fn train_job(
         .collect();
     let weights = eval_policies
         .iter()
-        .map(|p| p.load_weights("checkpoint"))
+        .map(|p| load_weights(p, "checkpoint"))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let plan = eval::EvalPlan {
         scenario: Arc::clone(&sc),
@@ -819,4 +822,19 @@ fn train_job(
     eval::write_outputs(&out.join("eval"), &plan, &records, &summary)?;
     job.eval_table = Some(eval::markdown_table(&plan, &summary.table_rows()));
     Ok(job)
+}
+
+/// Loads the ppoa2c weights `spec` points at (None for other kinds or no path).
+fn load_weights(
+    spec: &PolicySpec,
+    flag: &str,
+) -> anyhow::Result<Option<std::sync::Arc<skysep_sim::policy::Ppoa2cWeights>>> {
+    let Some(path) = &spec.checkpoint else {
+        return Ok(None);
+    };
+    let bytes =
+        std::fs::read(path).with_context(|| format!("{flag}: cannot read {}", path.display()))?;
+    let w = skysep_sim::policy::Ppoa2cWeights::from_safetensors(&bytes)
+        .with_context(|| format!("{flag}: {}", path.display()))?;
+    Ok(Some(std::sync::Arc::new(w)))
 }

@@ -19,7 +19,7 @@ use skysep_sim::{Env, Scenario};
 use tch::Device;
 
 use crate::eval::Progress;
-use crate::policy_spec::{PolicyKind, PolicySpec};
+use skysep_sim::policy::{PolicyKind, PolicySpec};
 
 /// What to train.
 #[derive(Debug, Clone)]

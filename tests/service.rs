@@ -27,7 +27,7 @@ fn versions(eps: &[serde_json::Value], phase: &str, slot: usize) -> Vec<u64> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn distributed_training_two_learners_two_actors() {
     let dir = tmpdir("train");
-    let exp = experiment(&dir, 16, 4, "ppoa2c:X", "ppoa2c:Y");
+    let exp = campaign(&dir, 16, 4, "ppoa2c:X", "ppoa2c:Y");
     let c = coordinator(
         &dir,
         &exp,
@@ -229,7 +229,7 @@ async fn learner_refuses_bad_input_with_precise_statuses_and_changes_nothing() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn coordinator_refuses_bad_registrations_and_sessions() {
     let dir = tmpdir("coordbad");
-    let exp = experiment(&dir, 4, 0, "ppoa2c:X", "rule-based:Y");
+    let exp = campaign(&dir, 4, 0, "ppoa2c:X", "rule-based:Y");
     let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
     let la = learner(&dir, "la", "A", None, &[]);
     let mut cc = coord_client(&c.grpc).await;
@@ -248,7 +248,7 @@ async fn coordinator_refuses_bad_registrations_and_sessions() {
         .unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
     // Learner A cannot pose as another ppoa2c fleet: make B learnable to check.
-    let exp2 = experiment(&dir, 4, 0, "ppoa2c:X", "ppoa2c:Y");
+    let exp2 = campaign(&dir, 4, 0, "ppoa2c:X", "ppoa2c:Y");
     let c2 = coordinator(&tmpdir("coordbad2"), &exp2, "127.0.0.1:0", &[]);
     let e = coord_client(&c2.grpc)
         .await
@@ -285,7 +285,7 @@ async fn coordinator_refuses_bad_registrations_and_sessions() {
 async fn killed_actor_loses_only_its_episode() {
     let dir = tmpdir("kill");
     // Long enough that a1 always has an episode running when it is killed.
-    let exp = experiment(&dir, 200, 0, "ppoa2c:X", "rule-based:Y");
+    let exp = campaign(&dir, 200, 0, "ppoa2c:X", "rule-based:Y");
     let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
     let la = learner(&dir, "la", "A", Some(&c.grpc), &[]);
     until(T, "learner registered", || async {
@@ -386,7 +386,7 @@ async fn swapping_fleet_b_leaves_fleet_a_training() {
     // Long enough that episodes remain after the swap: B's new learner takes ~0.7 s to start
     // and register, and with the fused update ~30 episodes run meanwhile.
     const EPISODES: u64 = 200;
-    let exp = experiment(&dir, EPISODES, 0, "ppoa2c:X", "ppoa2c:Y");
+    let exp = campaign(&dir, EPISODES, 0, "ppoa2c:X", "ppoa2c:Y");
     let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
     let la = learner(&dir, "la", "A", Some(&c.grpc), &[]);
     let mut lb1 = learner(&dir, "lb1", "B", Some(&c.grpc), &[]);
@@ -467,7 +467,7 @@ async fn actors_and_learners_survive_a_coordinator_restart() {
     let dir = tmpdir("coordrestart");
     // Long enough that the restart comes mid-run (episodes take ~20 ms each here).
     const EPISODES: u64 = 100;
-    let exp = experiment(&dir, EPISODES, 0, "ppoa2c:X", "rule-based:Y");
+    let exp = campaign(&dir, EPISODES, 0, "ppoa2c:X", "rule-based:Y");
     let listen = format!("127.0.0.1:{}", free_port());
     let mut c = coordinator(&dir, &exp, &listen, &[]);
     let addr = c.grpc.clone();
@@ -533,8 +533,8 @@ fn actor_and_coordinator_do_not_link_libtorch() {
 }
 
 #[test]
-fn experiment_pairs_map_onto_the_scenario() {
-    // The built-in scenario has the two fleet slots the experiment files above fill.
+fn campaign_pairs_map_onto_the_scenario() {
+    // The built-in scenario has the two fleet slots the campaign files above fill.
     let sc = Scenario::frisco();
     let names: HashMap<&str, usize> = sc
         .fleets
@@ -550,7 +550,7 @@ fn experiment_pairs_map_onto_the_scenario() {
 async fn three_companies_in_random_pairs() {
     // More companies than the scenario has fleet slots: each episode draws two of them.
     let dir = tmpdir("pairs");
-    let exp = dir.join("experiment.toml");
+    let exp = dir.join("campaign.toml");
     std::fs::write(
         &exp,
         "episodes = 30\npairing = \"random-pairs\"\n\
@@ -596,7 +596,7 @@ async fn servers_answer_health_and_reflection() {
         server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
     };
     let dir = tmpdir("health");
-    let exp = experiment(&dir, 0, 0, "ppoa2c:X", "rule-based:Y");
+    let exp = campaign(&dir, 0, 0, "ppoa2c:X", "rule-based:Y");
     let c = coordinator(&dir, &exp, "127.0.0.1:0", &["--stay"]);
     let l = learner(&dir, "la", "A", None, &[]);
     for (addr, service) in [

@@ -18,9 +18,7 @@ use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
 use skysep_proto::convert;
-use skysep_sim::policy::{
-    ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RandomPolicy, RuleParams, RulePolicy,
-};
+use skysep_sim::policy::{ActionMode, Policy, PolicyKind, PolicySpec, Ppoa2cWeights, RuleParams};
 use skysep_sim::rollout::Runner;
 use skysep_sim::{Env, Scenario};
 
@@ -262,28 +260,28 @@ impl Job {
         let mut record = Vec::new();
         for fa in &a.fleets {
             let p = fa.policy.clone().unwrap_or_default();
-            configs.push(
-                sc.config(&p.config)
-                    .ok_or_else(|| anyhow::anyhow!("unknown configuration `{}`", p.config))?,
+            let spec = PolicySpec::new(
+                convert::policy_kind(&p).map_err(|e| anyhow::anyhow!(e))?,
+                p.config.clone(),
             );
+            configs.push(spec.resolve_config(&sc)?);
             let mode = if fa.sample {
                 ActionMode::Sample
             } else {
                 ActionMode::Greedy
             };
-            let (pol, v): (Box<dyn Policy>, u64) = match p.kind.as_str() {
-                "ppoa2c" => {
-                    let w = self
-                        .weights_for(&p.fleet, fa.min_version, fa.learner_generation)
-                        .await?;
-                    let v = w.version;
-                    (Box::new(Ppoa2cPolicy::new(w, mode)), v)
-                }
-                "rule-based" => (Box::new(RulePolicy::new(self.rule)), 0),
-                "random" => (Box::new(RandomPolicy::new(0)), 0),
-                k => anyhow::bail!("unknown policy kind `{k}`"),
+            let learns = spec.kind == PolicyKind::Ppoa2c;
+            let weights = if learns {
+                Some(
+                    self.weights_for(&p.fleet, fa.min_version, fa.learner_generation)
+                        .await?,
+                )
+            } else {
+                None
             };
-            record.push(a.train && p.kind == "ppoa2c");
+            let v = weights.as_ref().map_or(0, |w| w.version);
+            let pol = spec.build(self.rule, weights.as_ref(), mode)?;
+            record.push(a.train && learns);
             policies.push(pol);
             names.push(p.fleet);
             versions.push(v);

@@ -1,5 +1,5 @@
 //! `skysep-coordinator`: pairs fleets per episode, hands out assignments, relays weights and
-//! collects reports for one experiment file; exits when the campaign is done (or on
+//! collects reports for one campaign file; exits when the campaign is done (or on
 //! Ctrl-C/SIGTERM, draining first).
 
 use std::net::SocketAddr;
@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use skysep_coordinator::{CoordinatorSettings, Experiment, node};
+use skysep_coordinator::{CampaignSpec, CoordinatorSettings, node};
 use skysep_proto::telemetry::{LogFormat, init_logs};
 use tokio_util::sync::CancellationToken;
 
@@ -17,13 +17,14 @@ use tokio_util::sync::CancellationToken;
 #[derive(Debug, Parser)]
 #[command(name = "skysep-coordinator", version, about)]
 struct Args {
-    /// Experiment TOML: fleets with policy and config, pairing, episodes, evaluation.
-    #[arg(long, env = "SKYSEP_EXPERIMENT")]
-    experiment: PathBuf,
-    /// Override the experiment's training episodes.
+    /// Campaign TOML: companies with policy and config, pairing, episodes, evaluation
+    /// (docs/service.md#the-campaign-file). `--experiment` is its older name.
+    #[arg(long, alias = "experiment", env = "SKYSEP_CAMPAIGN")]
+    campaign: PathBuf,
+    /// Override the campaign's training episodes.
     #[arg(long)]
     episodes: Option<u64>,
-    /// Override the experiment's evaluation episodes.
+    /// Override the campaign's evaluation episodes.
     #[arg(long)]
     eval_episodes: Option<u64>,
     /// gRPC listen address (port 0 picks a free one).
@@ -50,7 +51,7 @@ struct Args {
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     init_logs(a.log_format);
-    let (mut e, sc) = Experiment::from_path(&a.experiment).context("--experiment")?;
+    let (mut e, sc) = CampaignSpec::from_path(&a.campaign).context("--campaign")?;
     if let Some(n) = a.episodes {
         e.episodes = n;
     }
@@ -60,7 +61,7 @@ async fn main() -> anyhow::Result<()> {
     let shutdown = CancellationToken::new();
     let n = node::start(
         CoordinatorSettings {
-            experiment: e,
+            campaign: e,
             scenario: Arc::new(sc),
             out: a.out.clone(),
             session_timeout: Duration::from_secs(a.session_timeout_s.max(1)),

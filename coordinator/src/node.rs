@@ -59,17 +59,17 @@ pub async fn start(
     })
 }
 
-/// Starts a coordinator for `experiment` on a free loopback port with the default session
+/// Starts a coordinator for `campaign` on a free loopback port with the default session
 /// timeout (30 s) and heartbeat (1 s): the embedded run's and the benchmarks' coordinator.
 pub async fn start_local(
-    experiment: crate::Experiment,
+    campaign: crate::CampaignSpec,
     scenario: Arc<skysep_sim::Scenario>,
     out: Option<std::path::PathBuf>,
     shutdown: CancellationToken,
 ) -> anyhow::Result<CoordinatorNode> {
     start(
         CoordinatorSettings {
-            experiment,
+            campaign,
             scenario,
             out,
             session_timeout: std::time::Duration::from_secs(30),

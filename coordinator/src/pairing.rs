@@ -4,7 +4,7 @@ use rand::SeedableRng;
 use rand::seq::index::sample;
 use rand_chacha::ChaCha8Rng;
 
-use crate::experiment::Pairing;
+use crate::spec::Pairing;
 
 /// Company index for each of `slots` slots in episode `episode` with seed `seed`.
 pub fn pair(rule: Pairing, companies: usize, slots: usize, episode: u64, seed: u64) -> Vec<usize> {
@@ -14,7 +14,7 @@ pub fn pair(rule: Pairing, companies: usize, slots: usize, episode: u64, seed: u
             .map(|s| (episode as usize + s) % companies.max(1))
             .collect(),
         Pairing::RandomPairs => {
-            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9A1E_D0C5_0000_0001);
+            let mut rng = ChaCha8Rng::seed_from_u64(skysep_sim::seed::pairing(seed));
             sample(&mut rng, companies, slots.min(companies)).into_vec()
         }
     }

@@ -1,12 +1,8 @@
-//! The coordinator service: registry of learners and actors, per-episode pairing and
-//! assignment, weight relay from learners to actors, episode reports, progress.
-//!
-//! Episodes are counted when their report arrives. An episode whose actor goes away is
-//! counted lost and its index is handed out again under a new id, so a campaign always ends
-//! with exactly its target of completed episodes, none of them partial.
+//! The coordinator service: the learner registry, actor sessions, the weights relay from
+//! learners to actors, and the tonic impl, around one [`Campaign`] (the accounting of which
+//! episode runs where, in [`crate::campaign`]) and its [`Journal`].
 
-use std::collections::{HashMap, HashSet, VecDeque};
-use std::io::Write;
+use std::collections::{HashMap, HashSet};
 use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::{Arc, Mutex};
@@ -22,53 +18,24 @@ use skysep_proto::client::{Backoff, channel, request};
 use skysep_proto::convert;
 use skysep_proto::v1::{self, coordinator_server::Coordinator, learner_client::LearnerClient};
 use skysep_sim::Scenario;
-use skysep_sim::metrics::{EpisodeRecord, pair_names};
-use skysep_sim::policy::Ppoa2cWeights;
-use skysep_sim::seed;
+use skysep_sim::metrics::pair_names;
+use skysep_sim::policy::{PolicyKind, Ppoa2cWeights};
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::experiment::{Experiment, Kind};
-use crate::pairing::pair;
-
-/// Training or evaluation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Phase {
-    /// Sampled actions, transitions streamed to learners.
-    Train,
-    /// Greedy actions, reports only.
-    Eval,
-}
-
-/// A finished episode as the coordinator keeps it (one line of `episodes.jsonl`).
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct Finished {
-    /// The id it ran under.
-    pub episode_id: String,
-    /// Its phase.
-    pub phase: Phase,
-    /// Company flying each slot.
-    pub fleets: Vec<String>,
-    /// Policy version each slot flew (0 for fixed policies).
-    pub versions: Vec<u64>,
-    /// Actor that ran it.
-    pub actor: String,
-    /// Seconds since the coordinator started.
-    pub t_s: f64,
-    /// The record.
-    pub record: EpisodeRecord,
-}
+use crate::campaign::{Campaign, Finished, LearnerView, Next};
+use crate::journal::Journal;
+use crate::spec::CampaignSpec;
 
 /// Coordinator settings.
 #[derive(Debug, Clone)]
 pub struct CoordinatorSettings {
-    /// The experiment.
-    pub experiment: Experiment,
+    /// The campaign.
+    pub campaign: CampaignSpec,
     /// Its scenario.
     pub scenario: Arc<Scenario>,
-    /// Directory for `episodes.jsonl` (resumed from when present).
+    /// Directory of the journal, `episodes.jsonl` (resumed from when present).
     pub out: Option<PathBuf>,
     /// Drop an actor not heard from for this long.
     pub session_timeout: Duration,
@@ -98,83 +65,24 @@ struct LearnerEntry {
 }
 
 #[derive(Debug)]
-struct PhaseState {
-    target: u64,
-    next: u64,
-    retry: VecDeque<u64>,
-    done: HashSet<u64>,
-}
-
-impl PhaseState {
-    fn new(target: u64) -> Self {
-        Self {
-            target,
-            next: 0,
-            retry: VecDeque::new(),
-            done: HashSet::new(),
-        }
-    }
-
-    fn take(&mut self) -> Option<u64> {
-        while let Some(i) = self.retry.pop_front() {
-            if !self.done.contains(&i) {
-                return Some(i);
-            }
-        }
-        while self.next < self.target {
-            let i = self.next;
-            self.next += 1;
-            if !self.done.contains(&i) {
-                return Some(i);
-            }
-        }
-        None
-    }
-
-    fn complete(&self) -> bool {
-        self.done.len() as u64 >= self.target
-    }
-}
-
-#[derive(Debug)]
-struct Outstanding {
-    actor: String,
-    phase: Phase,
-    index: u64,
-    fleets: Vec<String>,
-}
-
-#[derive(Debug)]
 struct State {
     learners: HashMap<String, LearnerEntry>,
     generations: HashMap<String, u64>,
     weights: HashMap<String, Arc<v1::Weights>>,
-    train: PhaseState,
-    eval: PhaseState,
-    outstanding: HashMap<String, Outstanding>,
     actors: HashMap<String, u32>,
-    lost: u64,
-    attempts: u64,
-    finished: Vec<Finished>,
-    /// Evaluation may start: training is done and every learner has published the weights
-    /// of all the episodes it committed.
-    eval_ready: bool,
-    barrier_started: bool,
-    /// Lockstep: the version each learner must publish before the next training episode.
-    await_version: HashMap<String, u64>,
+    campaign: Campaign,
 }
 
 struct Inner {
     settings: CoordinatorSettings,
     scenario_toml: String,
-    run_nonce: String,
     started: Instant,
     state: Mutex<State>,
     work: watch::Sender<u64>,
     weights_tx: broadcast::Sender<Arc<v1::Weights>>,
     metrics: Metrics,
     shutdown: CancellationToken,
-    log: Mutex<Option<std::fs::File>>,
+    journal: Mutex<Option<Journal>>,
 }
 
 /// The coordinator; clones share one state.
@@ -200,54 +108,27 @@ impl CoordinatorService {
         registry: &mut Registry,
         shutdown: CancellationToken,
     ) -> std::io::Result<Self> {
-        let e = &settings.experiment;
-        let mut st = State {
+        let mut campaign = Campaign::new(
+            settings.campaign.clone(),
+            settings.scenario.fleets.len(),
+            format!("{:x}", unix_ms()),
+        );
+        let mut journal = None;
+        if let Some(dir) = &settings.out {
+            let (j, records) = Journal::open(dir)?;
+            let n = campaign.resume(records);
+            if n > 0 {
+                tracing::info!(episodes = n, "resumed finished episodes");
+            }
+            journal = Some(j);
+        }
+        let st = State {
             learners: HashMap::new(),
             generations: HashMap::new(),
             weights: HashMap::new(),
-            train: PhaseState::new(e.episodes),
-            eval: PhaseState::new(e.eval_episodes),
-            outstanding: HashMap::new(),
             actors: HashMap::new(),
-            lost: 0,
-            attempts: 0,
-            finished: Vec::new(),
-            eval_ready: false,
-            barrier_started: false,
-            await_version: HashMap::new(),
+            campaign,
         };
-        let mut log = None;
-        if let Some(dir) = &settings.out {
-            std::fs::create_dir_all(dir)?;
-            let path = dir.join("episodes.jsonl");
-            if let Ok(text) = std::fs::read_to_string(&path) {
-                for (n, line) in text.lines().enumerate() {
-                    match serde_json::from_str::<Finished>(line) {
-                        Ok(f) => {
-                            let ph = match f.phase {
-                                Phase::Train => &mut st.train,
-                                Phase::Eval => &mut st.eval,
-                            };
-                            if ph.done.insert(f.record.episode) {
-                                st.finished.push(f);
-                            }
-                        }
-                        Err(err) => {
-                            tracing::warn!(line = n + 1, %err, "episodes.jsonl: skipping a bad line")
-                        }
-                    }
-                }
-                if !st.finished.is_empty() {
-                    tracing::info!(episodes = st.finished.len(), "resumed finished episodes");
-                }
-            }
-            log = Some(
-                std::fs::OpenOptions::new()
-                    .create(true)
-                    .append(true)
-                    .open(path)?,
-            );
-        }
         let metrics = Metrics::default();
         let sub = registry.sub_registry_with_prefix("skysep_coordinator");
         sub.register(
@@ -270,7 +151,7 @@ impl CoordinatorService {
             "Latest weights version per fleet",
             metrics.versions.clone(),
         );
-        metrics.episodes.inc_by(st.finished.len() as u64);
+        metrics.episodes.inc_by(st.campaign.finished().len() as u64);
         let (work, _) = watch::channel(0);
         let (weights_tx, _) = broadcast::channel(64);
         let scenario_toml = settings.scenario.to_toml();
@@ -278,14 +159,13 @@ impl CoordinatorService {
             inner: Arc::new(Inner {
                 settings,
                 scenario_toml,
-                run_nonce: format!("{:x}", unix_ms()),
                 started: Instant::now(),
                 state: Mutex::new(st),
                 work,
                 weights_tx,
                 metrics,
                 shutdown,
-                log: Mutex::new(log),
+                journal: Mutex::new(journal),
             }),
         })
     }
@@ -295,7 +175,7 @@ impl CoordinatorService {
         self.inner
             .state
             .lock()
-            .map(|s| s.finished.clone())
+            .map(|s| s.campaign.finished().to_vec())
             .unwrap_or_default()
     }
 
@@ -304,7 +184,7 @@ impl CoordinatorService {
         self.inner
             .state
             .lock()
-            .map(|s| s.finished.len())
+            .map(|s| s.campaign.finished().len())
             .unwrap_or(0)
     }
 
@@ -313,7 +193,7 @@ impl CoordinatorService {
         self.inner
             .state
             .lock()
-            .map(|s| s.train.complete() && s.eval.complete())
+            .map(|s| s.campaign.is_finished())
             .unwrap_or(false)
     }
 
@@ -334,7 +214,6 @@ impl CoordinatorService {
 
     fn status(&self) -> Result<v1::CoordinatorStatus, Status> {
         let s = self.inner.state.lock().map_err(lock_err)?;
-        let e = &self.inner.settings.experiment;
         let mut learners: Vec<v1::LearnerEntry> = s
             .learners
             .iter()
@@ -347,134 +226,48 @@ impl CoordinatorService {
             })
             .collect();
         learners.sort_by(|a, b| a.fleet.cmp(&b.fleet));
+        let c = &s.campaign;
         Ok(v1::CoordinatorStatus {
-            episodes_done: (s.train.done.len() + s.eval.done.len()) as u64,
-            episodes_target: e.episodes + e.eval_episodes,
-            episodes_lost: s.lost,
+            episodes_done: c.done(),
+            episodes_target: c.target(),
+            episodes_lost: c.lost(),
             actors: s.actors.len() as u32,
             learners,
-            finished: s.train.complete() && s.eval.complete(),
-            fleets: e
-                .fleets
-                .iter()
-                .map(|c| v1::FleetPolicy {
-                    fleet: c.name.clone(),
-                    kind: c.policy.as_str().into(),
-                    config: c.config.clone(),
-                })
-                .collect(),
+            finished: c.is_finished(),
+            fleets: c.spec().fleets.iter().map(|c| c.wire_policy()).collect(),
         })
     }
 
     /// The next assignment for `actor`, if any episode can run now.
     fn take_assignment(&self, actor: &str) -> Option<v1::Assignment> {
-        let inner = &self.inner;
-        let e = &inner.settings.experiment;
-        let mut s = inner.state.lock().ok()?;
-        if e.lockstep && !s.train.complete() {
-            let waiting = !s.outstanding.is_empty()
-                || s.await_version
-                    .iter()
-                    .any(|(f, v)| s.weights.get(f).is_none_or(|w| w.version < *v));
-            if waiting {
-                return None;
+        let mut guard = self.inner.state.lock().ok()?;
+        let s = &mut *guard;
+        let (learners, weights) = (&s.learners, &s.weights);
+        let view = |f: &str| {
+            let l = learners.get(f)?;
+            Some(LearnerView {
+                address: l.address.clone(),
+                generation: l.generation,
+                weights_version: weights.get(f)?.version,
+            })
+        };
+        match s.campaign.take(actor, view) {
+            Next::Assign(a) => Some(a),
+            Next::Wait => None,
+            Next::CheckLearners => {
+                tokio::spawn(self.clone().await_learners());
+                None
             }
         }
-        let (phase, index) = if let Some(i) = s.train.take() {
-            (Phase::Train, i)
-        } else if s.train.complete() {
-            if !s.eval_ready {
-                if !s.barrier_started {
-                    s.barrier_started = true;
-                    tokio::spawn(self.clone().await_learners());
-                }
-                return None;
-            }
-            (Phase::Eval, s.eval.take()?)
-        } else {
-            return None;
-        };
-        let seed = match phase {
-            Phase::Train => seed::train_episode(e.seed, index),
-            Phase::Eval => seed::eval_episode(e.seed, index),
-        };
-        let slots = inner.settings.scenario.fleets.len();
-        let who = pair(e.pairing, e.fleets.len(), slots, index, seed);
-        let mut fleets = Vec::with_capacity(slots);
-        for (slot, &c) in who.iter().enumerate() {
-            let co = &e.fleets[c];
-            let (address, min_version, learner_generation) = if co.policy == Kind::Ppoa2c {
-                match (s.learners.get(&co.name), s.weights.get(&co.name)) {
-                    (Some(l), Some(w)) => (l.address.clone(), w.version, l.generation),
-                    _ => {
-                        // Not ready: put the episode back and wait for a learner.
-                        let ph = match phase {
-                            Phase::Train => &mut s.train,
-                            Phase::Eval => &mut s.eval,
-                        };
-                        ph.retry.push_front(index);
-                        return None;
-                    }
-                }
-            } else {
-                (String::new(), 0, 0)
-            };
-            fleets.push(v1::FleetAssignment {
-                slot: slot as u32,
-                policy: Some(v1::FleetPolicy {
-                    fleet: co.name.clone(),
-                    kind: co.policy.as_str().into(),
-                    config: co.config.clone(),
-                }),
-                learner_address: address,
-                sample: phase == Phase::Train,
-                min_version,
-                learner_generation,
-            });
-        }
-        s.attempts += 1;
-        let id = format!(
-            "{}-{}-{index}-{}",
-            inner.run_nonce,
-            match phase {
-                Phase::Train => "train",
-                Phase::Eval => "eval",
-            },
-            s.attempts
-        );
-        s.outstanding.insert(
-            id.clone(),
-            Outstanding {
-                actor: actor.to_string(),
-                phase,
-                index,
-                fleets: fleets
-                    .iter()
-                    .map(|f| f.policy.as_ref().map_or(String::new(), |p| p.fleet.clone()))
-                    .collect(),
-            },
-        );
-        Some(v1::Assignment {
-            episode_id: id,
-            seed,
-            episode: index,
-            fleets,
-            train: phase == Phase::Train,
-        })
     }
 
     /// Waits until every learning fleet's learner has trained on all it committed and its
     /// final weights are cached, then opens evaluation.
     async fn await_learners(self) {
-        let learned: Vec<String> = self
-            .inner
-            .settings
-            .experiment
-            .fleets
-            .iter()
-            .filter(|c| c.policy == Kind::Ppoa2c)
-            .map(|c| c.name.clone())
-            .collect();
+        let learned = match self.inner.state.lock() {
+            Ok(s) => s.campaign.learning_fleets(),
+            Err(_) => return,
+        };
         loop {
             let mut ready = true;
             for fleet in &learned {
@@ -507,7 +300,7 @@ impl CoordinatorService {
             }
             if ready {
                 if let Ok(mut s) = self.inner.state.lock() {
-                    s.eval_ready = true;
+                    s.campaign.open_eval();
                 }
                 tracing::info!("training done; every learner is up to date; evaluating");
                 self.bump();
@@ -525,17 +318,7 @@ impl CoordinatorService {
         let Ok(mut s) = self.inner.state.lock() else {
             return;
         };
-        let mut n = 0;
-        for id in ids {
-            if let Some(o) = s.outstanding.remove(&id) {
-                match o.phase {
-                    Phase::Train => s.train.retry.push_back(o.index),
-                    Phase::Eval => s.eval.retry.push_back(o.index),
-                }
-                n += 1;
-            }
-        }
-        s.lost += n;
+        let n = s.campaign.lose(ids);
         drop(s);
         if n > 0 {
             self.inner.metrics.lost.inc_by(n);
@@ -553,62 +336,25 @@ impl CoordinatorService {
             sc.bottlenecks.len(),
         )
         .map_err(|e| Status::invalid_argument(e.to_string()))?;
+        let t_s = self.inner.started.elapsed().as_secs_f64();
         let mut s = self.inner.state.lock().map_err(lock_err)?;
-        let Some(o) = s.outstanding.get(&r.episode_id) else {
+        let done = s
+            .campaign
+            .complete(actor, r, rec, t_s)
+            .map_err(|e| Status::invalid_argument(e.to_string()))?;
+        let Some(f) = done else {
             tracing::warn!(episode = %r.episode_id, %actor, "report for an episode not outstanding; ignored");
             return Ok(false);
         };
-        if o.actor != actor || o.index != r.episode {
-            return Err(Status::invalid_argument(format!(
-                "report for episode {} does not match its assignment",
-                r.episode_id
-            )));
-        }
-        let Some(o) = s.outstanding.remove(&r.episode_id) else {
-            return Ok(false);
-        };
-        let ph = match o.phase {
-            Phase::Train => &mut s.train,
-            Phase::Eval => &mut s.eval,
-        };
-        if !ph.done.insert(o.index) {
-            return Ok(false);
-        }
-        if self.inner.settings.experiment.lockstep && o.phase == Phase::Train {
-            for fr in &r.fleets {
-                if self
-                    .inner
-                    .settings
-                    .experiment
-                    .fleets
-                    .iter()
-                    .any(|c| c.name == fr.fleet && c.policy == Kind::Ppoa2c)
-                {
-                    s.await_version
-                        .insert(fr.fleet.clone(), fr.policy_version + 1);
-                }
-            }
-        }
-        let f = Finished {
-            episode_id: r.episode_id.clone(),
-            phase: o.phase,
-            fleets: o.fleets,
-            versions: r.fleets.iter().map(|f| f.policy_version).collect(),
-            actor: actor.to_string(),
-            t_s: self.inner.started.elapsed().as_secs_f64(),
-            record: rec,
-        };
-        if let Ok(mut log) = self.inner.log.lock()
-            && let Some(file) = log.as_mut()
-            && let Ok(line) = serde_json::to_string(&f)
+        if let Ok(mut j) = self.inner.journal.lock()
+            && let Some(j) = j.as_mut()
+            && let Err(e) = j.append(f)
         {
-            let _ = writeln!(file, "{line}");
+            tracing::warn!(path = %j.path().display(), error = %e, "journal write failed");
         }
-        s.finished.push(f);
-        let n = s.train.done.len() + s.eval.done.len();
-        let total = s.train.target + s.eval.target;
+        let (n, total) = (s.campaign.done(), s.campaign.target());
         drop(s);
-        if n % 100 == 0 || n as u64 == total {
+        if n % 100 == 0 || n == total {
             tracing::info!(done = n, total, "episodes");
         }
         self.inner.metrics.episodes.inc();
@@ -622,15 +368,15 @@ impl CoordinatorService {
         fleet: &str,
         address: &str,
     ) -> Result<v1::RegisterLearnerResponse, Status> {
-        let e = &self.inner.settings.experiment;
+        let e = &self.inner.settings.campaign;
         let Some(co) = e.fleets.iter().find(|c| c.name == fleet) else {
             let known: Vec<&str> = e.fleets.iter().map(|c| c.name.as_str()).collect();
             return Err(Status::not_found(format!(
-                "unknown fleet `{fleet}` (this experiment has: {})",
+                "unknown fleet `{fleet}` (this campaign has: {})",
                 known.join(", ")
             )));
         };
-        if co.policy != Kind::Ppoa2c {
+        if co.policy != PolicyKind::Ppoa2c {
             return Err(Status::failed_precondition(format!(
                 "fleet `{fleet}` flies the fixed {} policy and takes no learner",
                 co.policy.as_str()
@@ -697,7 +443,7 @@ impl CoordinatorService {
             }
             // New assignments wait for the new learner's weights.
             s.weights.remove(fleet);
-            s.await_version.remove(fleet);
+            s.campaign.learner_replaced(fleet);
             g
         };
         tracing::info!(%fleet, %address, generation, version = info.version, "learner registered");

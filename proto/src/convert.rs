@@ -8,6 +8,7 @@ use skysep_sim::NmacEvent;
 use skysep_sim::geometry::Vec2;
 use skysep_sim::metrics::{EpisodeRecord, FleetEpisode};
 use skysep_sim::model::FEATURES;
+use skysep_sim::policy::PolicyKind;
 use skysep_sim::reward::RewardTerms;
 use skysep_sim::trajectory::Transitions;
 
@@ -221,6 +222,34 @@ pub fn append_chunk(
     }
     episode.append(&part);
     Ok(())
+}
+
+impl From<PolicyKind> for v1::PolicyKind {
+    fn from(k: PolicyKind) -> Self {
+        match k {
+            PolicyKind::Random => v1::PolicyKind::Random,
+            PolicyKind::RuleBased => v1::PolicyKind::RuleBased,
+            PolicyKind::Ppoa2c => v1::PolicyKind::Ppoa2c,
+        }
+    }
+}
+
+/// The policy kind a `FleetPolicy` names: its `policy_kind`, or for a sender older than that
+/// field, its string `kind`.
+pub fn policy_kind(p: &v1::FleetPolicy) -> Result<PolicyKind, String> {
+    match v1::PolicyKind::try_from(p.policy_kind) {
+        Ok(v1::PolicyKind::Random) => Ok(PolicyKind::Random),
+        Ok(v1::PolicyKind::RuleBased) => Ok(PolicyKind::RuleBased),
+        Ok(v1::PolicyKind::Ppoa2c) => Ok(PolicyKind::Ppoa2c),
+        Ok(v1::PolicyKind::Unspecified) => p
+            .kind
+            .parse()
+            .map_err(|e| format!("fleet policy kind: {e}")),
+        Err(_) => Err(format!(
+            "fleet policy kind: unknown value {}",
+            p.policy_kind
+        )),
+    }
 }
 
 /// The report of an episode; `fleets[f]`/`versions[f]` name who flew slot `f` with which
@@ -491,6 +520,32 @@ mod tests {
             }
         ));
         assert_eq!(acc, before, "a refused chunk changes nothing");
+    }
+
+    #[test]
+    fn policy_kinds_round_trip_and_older_peers_string_still_reads() {
+        for k in [
+            PolicyKind::Random,
+            PolicyKind::RuleBased,
+            PolicyKind::Ppoa2c,
+        ] {
+            let p = v1::FleetPolicy {
+                policy_kind: v1::PolicyKind::from(k).into(),
+                ..Default::default()
+            };
+            assert_eq!(policy_kind(&p), Ok(k));
+            let old = v1::FleetPolicy {
+                kind: k.as_str().into(),
+                ..Default::default()
+            };
+            assert_eq!(policy_kind(&old), Ok(k));
+        }
+        let bad = v1::FleetPolicy {
+            policy_kind: 99,
+            ..Default::default()
+        };
+        assert!(policy_kind(&bad).unwrap_err().contains("99"));
+        assert!(policy_kind(&v1::FleetPolicy::default()).is_err());
     }
 
     #[test]

@@ -28,7 +28,7 @@ pub struct FleetEpisode {
 }
 
 /// What one episode produced.
-#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize)]
 pub struct EpisodeRecord {
     /// Episode index within its run.
     pub episode: u64,

@@ -10,7 +10,7 @@ use skysep_learner::PpoConfig;
 use skysep_sim::Scenario;
 use skysep_sim::policy::RuleParams;
 
-use crate::policy_spec::{PolicyKind, PolicySpec};
+use skysep_sim::policy::{PolicyKind, PolicySpec};
 
 /// The built-in `paper` experiment and the files it names, shipped in the binary.
 const PAPER: &str = include_str!("../../docs/experiments/paper.toml");
@@ -200,7 +200,8 @@ impl ExperimentPlan {
                 );
             }
             for p in &policies {
-                p.resolve_config(&scenario, &field)?;
+                p.resolve_config(&scenario)
+                    .map_err(|e| anyhow::anyhow!("{field}: {e}"))?;
             }
             let label = policies
                 .iter()

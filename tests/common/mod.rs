@@ -123,9 +123,9 @@ impl Drop for Proc {
     }
 }
 
-/// An experiment file with two companies.
-pub fn experiment(dir: &Path, episodes: u64, eval: u64, a: &str, b: &str) -> PathBuf {
-    let p = dir.join("experiment.toml");
+/// A campaign file with two companies.
+pub fn campaign(dir: &Path, episodes: u64, eval: u64, a: &str, b: &str) -> PathBuf {
+    let p = dir.join("campaign.toml");
     let (ka, ca) = a.split_once(':').unwrap();
     let (kb, cb) = b.split_once(':').unwrap();
     std::fs::write(
@@ -147,7 +147,7 @@ pub fn s(x: &str) -> String {
 /// Starts a coordinator for `exp` writing into `dir/out`, on `listen`.
 pub fn coordinator(dir: &Path, exp: &Path, listen: &str, extra: &[&str]) -> Proc {
     let mut args = vec![
-        s("--experiment"),
+        s("--campaign"),
         exp.display().to_string(),
         s("--listen"),
         s(listen),

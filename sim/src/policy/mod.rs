@@ -3,12 +3,14 @@
 pub mod ppoa2c;
 pub mod random;
 pub mod rule;
+pub mod spec;
 
 use crate::{Action, Env};
 
 pub use ppoa2c::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights};
 pub use random::RandomPolicy;
 pub use rule::{RuleParams, RulePolicy};
+pub use spec::{PolicyKind, PolicySpec, SpecError};
 
 /// A fleet's policy, shared by all its aircraft and asked for all of them in one batch.
 pub trait Policy: Send {

@@ -1,10 +1,15 @@
-//! The coordinator's experiment file: which companies fly, with which policy and aircraft
-//! configuration, how they are paired per episode, and how many episodes to run.
+//! The coordinator's campaign file (`--campaign`, e.g. `deploy/campaign.toml`): which
+//! companies fly, with which policy and aircraft configuration, how they are paired per
+//! episode, and how many training and evaluation episodes to run. Not to be confused with
+//! the umbrella CLI's experiment file (`skysep experiment`), which describes a whole study
+//! of many runs; docs/service.md#the-campaign-file documents this one.
 
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
+use skysep_proto::v1;
 use skysep_sim::Scenario;
+use skysep_sim::policy::PolicyKind;
 
 /// How companies are put into the scenario's fleet slots each episode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
@@ -19,29 +24,6 @@ pub enum Pairing {
     RoundRobin,
 }
 
-/// Policy kind of a company.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Kind {
-    /// Trained by its learner.
-    Ppoa2c,
-    /// The fixed rule-based baseline.
-    RuleBased,
-    /// Uniformly random actions.
-    Random,
-}
-
-impl Kind {
-    /// The name used on the wire.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Kind::Ppoa2c => "ppoa2c",
-            Kind::RuleBased => "rule-based",
-            Kind::Random => "random",
-        }
-    }
-}
-
 /// One company.
 #[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -49,15 +31,27 @@ pub struct Company {
     /// Name, e.g. `A`; a ppoa2c company's learner registers under it.
     pub name: String,
     /// Its policy.
-    pub policy: Kind,
+    pub policy: PolicyKind,
     /// Aircraft configuration name of the scenario, e.g. `X`.
     pub config: String,
 }
 
-/// An experiment: train then evaluate.
+impl Company {
+    /// How the wire names its policy (both the enum and, for older peers, the string).
+    pub fn wire_policy(&self) -> v1::FleetPolicy {
+        v1::FleetPolicy {
+            fleet: self.name.clone(),
+            kind: self.policy.as_str().into(),
+            config: self.config.clone(),
+            policy_kind: v1::PolicyKind::from(self.policy).into(),
+        }
+    }
+}
+
+/// A campaign: train then evaluate.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Experiment {
+pub struct CampaignSpec {
     /// Scenario file (default: the built-in Frisco layout).
     #[serde(default)]
     pub scenario: Option<PathBuf>,
@@ -87,9 +81,9 @@ fn default_episodes() -> u64 {
     2500
 }
 
-/// A problem with an experiment file, naming the field.
+/// A problem with a campaign file, naming the field.
 #[derive(Debug, thiserror::Error)]
-pub enum ExperimentError {
+pub enum CampaignError {
     /// The file could not be read.
     #[error("{path}: {source}")]
     Io {
@@ -126,11 +120,11 @@ pub enum ExperimentError {
     },
 }
 
-impl Experiment {
-    /// Reads and checks an experiment file; returns it with its scenario.
-    pub fn from_path(path: &Path) -> Result<(Self, Scenario), ExperimentError> {
+impl CampaignSpec {
+    /// Reads and checks a campaign file; returns it with its scenario.
+    pub fn from_path(path: &Path) -> Result<(Self, Scenario), CampaignError> {
         let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ExperimentError::Io {
+        let text = std::fs::read_to_string(path).map_err(|source| CampaignError::Io {
             path: p.clone(),
             source,
         })?;
@@ -146,29 +140,29 @@ impl Experiment {
         Ok((e, sc))
     }
 
-    /// Parses an experiment (no scenario checks).
-    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ExperimentError> {
-        toml::from_str(text).map_err(|e| ExperimentError::Parse {
+    /// Parses a campaign (no scenario checks).
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, CampaignError> {
+        toml::from_str(text).map_err(|e| CampaignError::Parse {
             path: origin.to_string(),
             message: e.to_string(),
         })
     }
 
-    /// Loads the experiment's scenario.
-    pub fn load_scenario(&self, origin: &str) -> Result<Scenario, ExperimentError> {
+    /// Loads the campaign's scenario.
+    pub fn load_scenario(&self, origin: &str) -> Result<Scenario, CampaignError> {
         match &self.scenario {
             None => Ok(Scenario::frisco()),
-            Some(s) => Scenario::from_path(s).map_err(|e| ExperimentError::Scenario {
+            Some(s) => Scenario::from_path(s).map_err(|e| CampaignError::Scenario {
                 path: origin.to_string(),
                 message: e.to_string(),
             }),
         }
     }
 
-    /// Checks the experiment against its scenario.
-    pub fn check(&self, sc: &Scenario, origin: &str) -> Result<(), ExperimentError> {
+    /// Checks the campaign against its scenario.
+    pub fn check(&self, sc: &Scenario, origin: &str) -> Result<(), CampaignError> {
         let bad = |field: String, message: String| {
-            Err(ExperimentError::Invalid {
+            Err(CampaignError::Invalid {
                 path: origin.to_string(),
                 field,
                 message,
@@ -244,33 +238,33 @@ config = "Y"
 "#;
 
     #[test]
-    fn parses_and_checks_a_two_company_experiment() {
-        let e = Experiment::from_toml_str(TWO, "t").unwrap();
+    fn parses_and_checks_a_two_company_campaign() {
+        let e = CampaignSpec::from_toml_str(TWO, "t").unwrap();
         assert_eq!(e.episodes, 10);
         assert_eq!(e.pairing, Pairing::Fixed);
-        assert_eq!(e.fleets[1].policy, Kind::RuleBased);
+        assert_eq!(e.fleets[1].policy, PolicyKind::RuleBased);
         e.check(&Scenario::frisco(), "t").unwrap();
     }
 
     #[test]
     fn bad_fields_are_named() {
-        let e = Experiment::from_toml_str(&TWO.replace("\"Y\"", "\"Z\""), "t").unwrap();
+        let e = CampaignSpec::from_toml_str(&TWO.replace("\"Y\"", "\"Z\""), "t").unwrap();
         let msg = e.check(&Scenario::frisco(), "t").unwrap_err().to_string();
         assert!(
             msg.contains("fleets[1].config") && msg.contains("`Z`"),
             "{msg}"
         );
-        let msg = Experiment::from_toml_str(&TWO.replace("rule-based", "greedy"), "t")
+        let msg = CampaignSpec::from_toml_str(&TWO.replace("rule-based", "greedy"), "t")
             .unwrap_err()
             .to_string();
         assert!(msg.contains("policy") || msg.contains("greedy"), "{msg}");
-        let msg = Experiment::from_toml_str(&format!("{TWO}\nbogus = 1\n"), "t")
+        let msg = CampaignSpec::from_toml_str(&format!("{TWO}\nbogus = 1\n"), "t")
             .unwrap_err()
             .to_string();
         assert!(msg.contains("bogus"), "{msg}");
         let three =
             format!("{TWO}\n[[fleets]]\nname = \"C\"\npolicy = \"random\"\nconfig = \"X\"\n");
-        let e = Experiment::from_toml_str(&three, "t").unwrap();
+        let e = CampaignSpec::from_toml_str(&three, "t").unwrap();
         let msg = e.check(&Scenario::frisco(), "t").unwrap_err().to_string();
         assert!(msg.contains("pairing"), "{msg}");
     }

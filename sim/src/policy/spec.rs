@@ -1,19 +1,21 @@
-//! Parsing `KIND:CONFIG` policy specs (`rule-based:X`, `random:Y`) into fleet policies.
+//! Which policy a fleet flies: the one description the CLI (`KIND:CONFIG[@WEIGHTS]`), the
+//! coordinator's campaign file, the wire (`skysep.v1.PolicyKind`) and the actor all use, and
+//! the one place a policy instance is built from it.
 
 use std::fmt;
 use std::path::PathBuf;
 use std::str::FromStr;
 use std::sync::Arc;
 
-use anyhow::Context;
-use skysep_sim::Scenario;
-use skysep_sim::policy::{
+use crate::Scenario;
+use crate::policy::{
     ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RandomPolicy, RuleParams, RulePolicy,
 };
-use skysep_sim::scenario::AircraftConfig;
+use crate::scenario::AircraftConfig;
 
 /// A kind of fleet policy.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum PolicyKind {
     /// Uniform random actions.
     Random,
@@ -23,7 +25,41 @@ pub enum PolicyKind {
     Ppoa2c,
 }
 
-/// A fleet's policy and aircraft configuration, e.g. `rule-based:X`.
+impl PolicyKind {
+    /// Its name in files, flags and logs: `random`, `rule-based`, `ppoa2c`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PolicyKind::Random => "random",
+            PolicyKind::RuleBased => "rule-based",
+            PolicyKind::Ppoa2c => "ppoa2c",
+        }
+    }
+}
+
+impl FromStr for PolicyKind {
+    type Err = String;
+
+    /// Case-insensitive; `rule` and `rulebased` are accepted for `rule-based`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "random" => Ok(PolicyKind::Random),
+            "rule-based" | "rule" | "rulebased" => Ok(PolicyKind::RuleBased),
+            "ppoa2c" => Ok(PolicyKind::Ppoa2c),
+            other => Err(format!(
+                "unknown policy kind `{other}` (random, rule-based, ppoa2c)"
+            )),
+        }
+    }
+}
+
+impl fmt::Display for PolicyKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// A fleet's policy and aircraft configuration, e.g. `rule-based:X` or
+/// `ppoa2c:X@runs/a.safetensors`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PolicySpec {
     /// The policy.
@@ -34,6 +70,27 @@ pub struct PolicySpec {
     pub checkpoint: Option<PathBuf>,
 }
 
+/// Why a policy could not be built.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SpecError {
+    /// The configuration is not one of the scenario's.
+    #[error("unknown aircraft configuration `{config}` (scenario has: {known})")]
+    UnknownConfig {
+        /// The name given.
+        config: String,
+        /// The scenario's, comma-separated.
+        known: String,
+    },
+    /// A ppoa2c policy without weights.
+    #[error("{spec}: ppoa2c needs weights, e.g. ppoa2c:{config}@runs/train/.../A.safetensors")]
+    NoWeights {
+        /// The spec.
+        spec: String,
+        /// Its configuration.
+        config: String,
+    },
+}
+
 impl FromStr for PolicySpec {
     type Err = String;
 
@@ -41,16 +98,7 @@ impl FromStr for PolicySpec {
         let (kind, config) = s
             .split_once(':')
             .ok_or_else(|| format!("`{s}`: expected KIND:CONFIG, e.g. rule-based:X"))?;
-        let kind = match kind.to_ascii_lowercase().as_str() {
-            "random" => PolicyKind::Random,
-            "rule-based" | "rule" | "rulebased" => PolicyKind::RuleBased,
-            "ppoa2c" => PolicyKind::Ppoa2c,
-            other => {
-                return Err(format!(
-                    "`{s}`: unknown policy kind `{other}` (random, rule-based, ppoa2c)"
-                ));
-            }
-        };
+        let kind: PolicyKind = kind.parse().map_err(|e| format!("`{s}`: {e}"))?;
         let (config, checkpoint) = match config.split_once('@') {
             Some((c, p)) if kind == PolicyKind::Ppoa2c && !p.is_empty() => {
                 (c, Some(PathBuf::from(p)))
@@ -75,12 +123,7 @@ impl FromStr for PolicySpec {
 
 impl fmt::Display for PolicySpec {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let k = match self.kind {
-            PolicyKind::Random => "random",
-            PolicyKind::RuleBased => "rule-based",
-            PolicyKind::Ppoa2c => "ppoa2c",
-        };
-        write!(f, "{k}:{}", self.config)?;
+        write!(f, "{}:{}", self.kind, self.config)?;
         if let Some(p) = &self.checkpoint {
             write!(f, "@{}", p.display())?;
         }
@@ -89,37 +132,32 @@ impl fmt::Display for PolicySpec {
 }
 
 impl PolicySpec {
-    /// The aircraft configuration this spec names, or an error naming the flag.
-    pub fn resolve_config(&self, sc: &Scenario, flag: &str) -> anyhow::Result<AircraftConfig> {
-        sc.config(&self.config).ok_or_else(|| {
-            let known: Vec<&str> = sc.configs.keys().map(String::as_str).collect();
-            anyhow::anyhow!(
-                "{flag}: unknown aircraft configuration `{}` (scenario has: {})",
-                self.config,
-                known.join(", ")
-            )
-        })
+    /// A spec without weights.
+    pub fn new(kind: PolicyKind, config: impl Into<String>) -> Self {
+        Self {
+            kind,
+            config: config.into(),
+            checkpoint: None,
+        }
+    }
+
+    /// The aircraft configuration this spec names.
+    pub fn resolve_config(&self, sc: &Scenario) -> Result<AircraftConfig, SpecError> {
+        sc.config(&self.config)
+            .ok_or_else(|| SpecError::UnknownConfig {
+                config: self.config.clone(),
+                known: sc
+                    .configs
+                    .keys()
+                    .map(String::as_str)
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            })
     }
 
     /// Short label without the checkpoint path, e.g. `ppoa2c:X`.
     pub fn label(&self) -> String {
-        PolicySpec {
-            checkpoint: None,
-            ..self.clone()
-        }
-        .to_string()
-    }
-
-    /// Loads the ppoa2c weights this spec points at (None for other kinds or no path).
-    pub fn load_weights(&self, flag: &str) -> anyhow::Result<Option<Arc<Ppoa2cWeights>>> {
-        let Some(path) = &self.checkpoint else {
-            return Ok(None);
-        };
-        let bytes = std::fs::read(path)
-            .with_context(|| format!("{flag}: cannot read {}", path.display()))?;
-        let w = Ppoa2cWeights::from_safetensors(&bytes)
-            .with_context(|| format!("{flag}: {}", path.display()))?;
-        Ok(Some(Arc::new(w)))
+        format!("{}:{}", self.kind, self.config)
     }
 
     /// A fresh policy instance; ppoa2c needs `weights`.
@@ -128,16 +166,14 @@ impl PolicySpec {
         rule: RuleParams,
         weights: Option<&Arc<Ppoa2cWeights>>,
         mode: ActionMode,
-    ) -> anyhow::Result<Box<dyn Policy>> {
+    ) -> Result<Box<dyn Policy>, SpecError> {
         Ok(match self.kind {
             PolicyKind::Random => Box::new(RandomPolicy::new(0)),
             PolicyKind::RuleBased => Box::new(RulePolicy::new(rule)),
             PolicyKind::Ppoa2c => {
-                let w = weights.with_context(|| {
-                    format!(
-                        "{self}: ppoa2c needs weights, e.g. ppoa2c:{}@runs/train/.../A.safetensors",
-                        self.config
-                    )
+                let w = weights.ok_or_else(|| SpecError::NoWeights {
+                    spec: self.to_string(),
+                    config: self.config.clone(),
                 })?;
                 Box::new(Ppoa2cPolicy::new(Arc::clone(w), mode))
             }

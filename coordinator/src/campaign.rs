@@ -1,0 +1,581 @@
+//! A campaign's accounting, as plain synchronous state: which episode index runs next, who
+//! holds which episode, what is done, when evaluation may start. The service
+//! ([`crate::service`]) wraps it with sessions, the learner registry and the weights relay;
+//! here nothing waits, sleeps or touches the network, so every rule is a unit test.
+//!
+//! Episodes are counted when their report arrives. An episode whose actor goes away is
+//! counted lost and its index is handed out again under a new id, so a campaign always ends
+//! with exactly its target of completed episodes, none of them partial.
+
+use std::collections::{HashMap, HashSet, VecDeque};
+
+use skysep_proto::v1;
+use skysep_sim::metrics::EpisodeRecord;
+use skysep_sim::policy::PolicyKind;
+use skysep_sim::seed;
+
+use crate::pairing::pair;
+use crate::spec::CampaignSpec;
+
+/// Training or evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Phase {
+    /// Sampled actions, transitions streamed to learners.
+    Train,
+    /// Greedy actions, reports only.
+    Eval,
+}
+
+impl Phase {
+    fn as_str(self) -> &'static str {
+        match self {
+            Phase::Train => "train",
+            Phase::Eval => "eval",
+        }
+    }
+}
+
+/// A finished episode as the coordinator keeps it (one record of the journal).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Finished {
+    /// The id it ran under.
+    pub episode_id: String,
+    /// Its phase.
+    pub phase: Phase,
+    /// Company flying each slot.
+    pub fleets: Vec<String>,
+    /// Policy version each slot flew (0 for fixed policies).
+    pub versions: Vec<u64>,
+    /// Actor that ran it.
+    pub actor: String,
+    /// Seconds since the coordinator started.
+    pub t_s: f64,
+    /// The record.
+    pub record: EpisodeRecord,
+}
+
+/// What the campaign knows of a learning company's current learner when it assigns.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LearnerView {
+    /// Its address, for the actors.
+    pub address: String,
+    /// Its registration generation.
+    pub generation: u64,
+    /// Version of the weights the coordinator holds from it.
+    pub weights_version: u64,
+}
+
+/// What [`Campaign::take`] decided.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Next {
+    /// Run this episode.
+    Assign(v1::Assignment),
+    /// Nothing can run now; ask again when something changes.
+    Wait,
+    /// Training is complete: the caller must confirm that every learner has published the
+    /// weights of everything it committed, then call [`Campaign::open_eval`].
+    CheckLearners,
+}
+
+/// Why a report was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ReportError {
+    /// The report names an episode held by another actor, or another index.
+    #[error("report for episode {0} does not match its assignment")]
+    Mismatch(String),
+}
+
+/// Indices of one phase: handed out in order, lost ones first again.
+#[derive(Debug)]
+struct PhaseState {
+    target: u64,
+    next: u64,
+    retry: VecDeque<u64>,
+    done: HashSet<u64>,
+}
+
+impl PhaseState {
+    fn new(target: u64) -> Self {
+        Self {
+            target,
+            next: 0,
+            retry: VecDeque::new(),
+            done: HashSet::new(),
+        }
+    }
+
+    fn take(&mut self) -> Option<u64> {
+        while let Some(i) = self.retry.pop_front() {
+            if !self.done.contains(&i) {
+                return Some(i);
+            }
+        }
+        while self.next < self.target {
+            let i = self.next;
+            self.next += 1;
+            if !self.done.contains(&i) {
+                return Some(i);
+            }
+        }
+        None
+    }
+
+    fn complete(&self) -> bool {
+        self.done.len() as u64 >= self.target
+    }
+}
+
+#[derive(Debug)]
+struct Outstanding {
+    actor: String,
+    phase: Phase,
+    index: u64,
+    fleets: Vec<String>,
+}
+
+/// One campaign's state; see the module doc.
+#[derive(Debug)]
+pub struct Campaign {
+    spec: CampaignSpec,
+    slots: usize,
+    run_nonce: String,
+    train: PhaseState,
+    eval: PhaseState,
+    outstanding: HashMap<String, Outstanding>,
+    lost: u64,
+    attempts: u64,
+    finished: Vec<Finished>,
+    eval_ready: bool,
+    barrier_started: bool,
+    /// Lockstep: the version each learner must publish before the next training episode.
+    await_version: HashMap<String, u64>,
+}
+
+impl Campaign {
+    /// A fresh campaign of `spec` over a scenario with `slots` fleet slots; episode ids start
+    /// with `run_nonce`, so ids of two coordinator runs never collide.
+    pub fn new(spec: CampaignSpec, slots: usize, run_nonce: String) -> Self {
+        Self {
+            train: PhaseState::new(spec.episodes),
+            eval: PhaseState::new(spec.eval_episodes),
+            spec,
+            slots,
+            run_nonce,
+            outstanding: HashMap::new(),
+            lost: 0,
+            attempts: 0,
+            finished: Vec::new(),
+            eval_ready: false,
+            barrier_started: false,
+            await_version: HashMap::new(),
+        }
+    }
+
+    /// Counts finished episodes of an earlier run (from the journal) as done; a second record
+    /// of the same phase and index is ignored. Returns how many were taken.
+    pub fn resume(&mut self, records: impl IntoIterator<Item = Finished>) -> usize {
+        let mut n = 0;
+        for f in records {
+            if self.phase_mut(f.phase).done.insert(f.record.episode) {
+                self.finished.push(f);
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// The campaign's file.
+    pub fn spec(&self) -> &CampaignSpec {
+        &self.spec
+    }
+
+    fn phase_mut(&mut self, p: Phase) -> &mut PhaseState {
+        match p {
+            Phase::Train => &mut self.train,
+            Phase::Eval => &mut self.eval,
+        }
+    }
+
+    /// Names of the companies that train (whose learners matter for evaluation).
+    pub fn learning_fleets(&self) -> Vec<String> {
+        self.spec
+            .fleets
+            .iter()
+            .filter(|c| c.policy == PolicyKind::Ppoa2c)
+            .map(|c| c.name.clone())
+            .collect()
+    }
+
+    /// The next episode for `actor`, given each learning company's current learner
+    /// (`learner(name)`, `None` while it has none or no weights yet).
+    pub fn take(&mut self, actor: &str, learner: impl Fn(&str) -> Option<LearnerView>) -> Next {
+        let lockstep = self.spec.lockstep;
+        if lockstep && !self.train.complete() {
+            let behind = self
+                .await_version
+                .iter()
+                .any(|(f, v)| learner(f).is_none_or(|l| l.weights_version < *v));
+            if !self.outstanding.is_empty() || behind {
+                return Next::Wait;
+            }
+        }
+        let (phase, index) = if let Some(i) = self.train.take() {
+            (Phase::Train, i)
+        } else if self.train.complete() {
+            if !self.eval_ready {
+                if !self.barrier_started {
+                    self.barrier_started = true;
+                    return Next::CheckLearners;
+                }
+                return Next::Wait;
+            }
+            match self.eval.take() {
+                Some(i) => (Phase::Eval, i),
+                None => return Next::Wait,
+            }
+        } else {
+            return Next::Wait;
+        };
+        let seed = match phase {
+            Phase::Train => seed::train_episode(self.spec.seed, index),
+            Phase::Eval => seed::eval_episode(self.spec.seed, index),
+        };
+        let who = pair(
+            self.spec.pairing,
+            self.spec.fleets.len(),
+            self.slots,
+            index,
+            seed,
+        );
+        let mut fleets = Vec::with_capacity(self.slots);
+        for (slot, &c) in who.iter().enumerate() {
+            let co = &self.spec.fleets[c];
+            let (address, min_version, learner_generation) = if co.policy == PolicyKind::Ppoa2c {
+                match learner(&co.name) {
+                    Some(l) => (l.address, l.weights_version, l.generation),
+                    None => {
+                        // Not ready: put the episode back and wait for a learner.
+                        self.phase_mut(phase).retry.push_front(index);
+                        return Next::Wait;
+                    }
+                }
+            } else {
+                (String::new(), 0, 0)
+            };
+            fleets.push(v1::FleetAssignment {
+                slot: slot as u32,
+                policy: Some(co.wire_policy()),
+                learner_address: address,
+                sample: phase == Phase::Train,
+                min_version,
+                learner_generation,
+            });
+        }
+        self.attempts += 1;
+        let id = format!(
+            "{}-{}-{index}-{}",
+            self.run_nonce,
+            phase.as_str(),
+            self.attempts
+        );
+        self.outstanding.insert(
+            id.clone(),
+            Outstanding {
+                actor: actor.to_string(),
+                phase,
+                index,
+                fleets: fleets
+                    .iter()
+                    .map(|f| f.policy.as_ref().map_or(String::new(), |p| p.fleet.clone()))
+                    .collect(),
+            },
+        );
+        Next::Assign(v1::Assignment {
+            episode_id: id,
+            seed,
+            episode: index,
+            fleets,
+            train: phase == Phase::Train,
+        })
+    }
+
+    /// Every learner is up to date after training: evaluation may start.
+    pub fn open_eval(&mut self) {
+        self.eval_ready = true;
+    }
+
+    /// A company's learner was replaced: lockstep stops waiting for the old one's versions.
+    pub fn learner_replaced(&mut self, fleet: &str) {
+        self.await_version.remove(fleet);
+    }
+
+    /// Puts these episodes back in the queue (their actor is gone or failed them); ids not
+    /// outstanding are ignored. Returns how many were lost.
+    pub fn lose(&mut self, ids: impl IntoIterator<Item = String>) -> u64 {
+        let mut n = 0;
+        for id in ids {
+            if let Some(o) = self.outstanding.remove(&id) {
+                self.phase_mut(o.phase).retry.push_back(o.index);
+                n += 1;
+            }
+        }
+        self.lost += n;
+        n
+    }
+
+    /// Records `actor`'s report of an episode (already checked against the scenario and
+    /// decoded as `record`, `t_s` seconds into the run). `Ok(Some(f))`: newly finished, to be
+    /// journaled; `Ok(None)`: not outstanding or already done, ignored.
+    pub fn complete(
+        &mut self,
+        actor: &str,
+        r: &v1::EpisodeReport,
+        record: EpisodeRecord,
+        t_s: f64,
+    ) -> Result<Option<&Finished>, ReportError> {
+        match self.outstanding.get(&r.episode_id) {
+            None => return Ok(None),
+            Some(o) if o.actor != actor || o.index != r.episode => {
+                return Err(ReportError::Mismatch(r.episode_id.clone()));
+            }
+            Some(_) => {}
+        }
+        let Some(o) = self.outstanding.remove(&r.episode_id) else {
+            return Ok(None);
+        };
+        if !self.phase_mut(o.phase).done.insert(o.index) {
+            return Ok(None);
+        }
+        if self.spec.lockstep && o.phase == Phase::Train {
+            for fr in &r.fleets {
+                let learns = self
+                    .spec
+                    .fleets
+                    .iter()
+                    .any(|c| c.name == fr.fleet && c.policy == PolicyKind::Ppoa2c);
+                if learns {
+                    self.await_version
+                        .insert(fr.fleet.clone(), fr.policy_version + 1);
+                }
+            }
+        }
+        self.finished.push(Finished {
+            episode_id: r.episode_id.clone(),
+            phase: o.phase,
+            fleets: o.fleets,
+            versions: r.fleets.iter().map(|f| f.policy_version).collect(),
+            actor: actor.to_string(),
+            t_s,
+            record,
+        });
+        Ok(self.finished.last())
+    }
+
+    /// Every finished episode so far, in order of arrival.
+    pub fn finished(&self) -> &[Finished] {
+        &self.finished
+    }
+
+    /// Episodes done, of both phases.
+    pub fn done(&self) -> u64 {
+        (self.train.done.len() + self.eval.done.len()) as u64
+    }
+
+    /// Episodes the campaign runs, of both phases.
+    pub fn target(&self) -> u64 {
+        self.train.target + self.eval.target
+    }
+
+    /// Episodes lost so far (and re-run).
+    pub fn lost(&self) -> u64 {
+        self.lost
+    }
+
+    /// True once every training and evaluation episode has been reported.
+    pub fn is_finished(&self) -> bool {
+        self.train.complete() && self.eval.complete()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::spec::{Company, Pairing};
+
+    fn spec(lockstep: bool, episodes: u64, eval: u64) -> CampaignSpec {
+        CampaignSpec {
+            scenario: None,
+            episodes,
+            eval_episodes: eval,
+            seed: 3,
+            pairing: Pairing::Fixed,
+            lockstep,
+            fleets: vec![
+                Company {
+                    name: "A".into(),
+                    policy: PolicyKind::Ppoa2c,
+                    config: "X".into(),
+                },
+                Company {
+                    name: "B".into(),
+                    policy: PolicyKind::RuleBased,
+                    config: "Y".into(),
+                },
+            ],
+        }
+    }
+
+    fn view(version: u64, generation: u64) -> impl Fn(&str) -> Option<LearnerView> {
+        move |f| {
+            (f == "A").then(|| LearnerView {
+                address: "http://a".into(),
+                generation,
+                weights_version: version,
+            })
+        }
+    }
+
+    fn assign(c: &mut Campaign, actor: &str, version: u64) -> v1::Assignment {
+        match c.take(actor, view(version, 1)) {
+            Next::Assign(a) => a,
+            other => panic!("expected an assignment, got {other:?}"),
+        }
+    }
+
+    fn report(a: &v1::Assignment, version: u64) -> v1::EpisodeReport {
+        v1::EpisodeReport {
+            episode_id: a.episode_id.clone(),
+            episode: a.episode,
+            seed: a.seed,
+            fleets: vec![
+                v1::FleetReport {
+                    fleet: "A".into(),
+                    policy_version: version,
+                    ..Default::default()
+                },
+                v1::FleetReport {
+                    fleet: "B".into(),
+                    ..Default::default()
+                },
+            ],
+            ..Default::default()
+        }
+    }
+
+    fn record(a: &v1::Assignment) -> EpisodeRecord {
+        EpisodeRecord {
+            episode: a.episode,
+            seed: a.seed,
+            ..Default::default()
+        }
+    }
+
+    fn finish(c: &mut Campaign, actor: &str, a: &v1::Assignment, version: u64) {
+        let f = c
+            .complete(actor, &report(a, version), record(a), 0.0)
+            .unwrap();
+        assert!(f.is_some(), "{} should finish", a.episode_id);
+    }
+
+    #[test]
+    fn lockstep_waits_for_the_learner_to_publish_each_update() {
+        let mut c = Campaign::new(spec(true, 3, 0), 2, "n".into());
+        let a = assign(&mut c, "x", 0);
+        assert_eq!(c.take("y", view(0, 1)), Next::Wait, "one episode at a time");
+        finish(&mut c, "x", &a, 0);
+        assert_eq!(
+            c.take("x", view(0, 1)),
+            Next::Wait,
+            "version 1 not published yet"
+        );
+        let b = assign(&mut c, "x", 1);
+        assert_eq!((b.episode, b.fleets[0].min_version), (1, 1));
+    }
+
+    #[test]
+    fn a_lost_episode_is_reissued_under_a_new_id_and_counted_once() {
+        let mut c = Campaign::new(spec(false, 2, 0), 2, "n".into());
+        let a = assign(&mut c, "x", 0);
+        let b = assign(&mut c, "y", 0);
+        assert_eq!(c.lose([a.episode_id.clone(), "unknown".into()]), 1);
+        let again = assign(&mut c, "y", 0);
+        assert_eq!(again.episode, a.episode);
+        assert_ne!(again.episode_id, a.episode_id);
+        // The lost id's late report is ignored; the re-issued one counts.
+        assert_eq!(c.complete("x", &report(&a, 0), record(&a), 0.0), Ok(None));
+        finish(&mut c, "y", &again, 0);
+        finish(&mut c, "y", &b, 0);
+        assert!(c.is_finished());
+        assert_eq!((c.done(), c.lost(), c.finished().len()), (2, 1, 2));
+    }
+
+    #[test]
+    fn a_report_from_the_wrong_actor_is_refused_and_changes_nothing() {
+        let mut c = Campaign::new(spec(false, 1, 0), 2, "n".into());
+        let a = assign(&mut c, "x", 0);
+        let e = c
+            .complete("y", &report(&a, 0), record(&a), 0.0)
+            .unwrap_err();
+        assert_eq!(e, ReportError::Mismatch(a.episode_id.clone()));
+        assert_eq!(c.done(), 0);
+        finish(&mut c, "x", &a, 0);
+    }
+
+    #[test]
+    fn evaluation_opens_only_after_the_learner_check() {
+        let mut c = Campaign::new(spec(false, 1, 2), 2, "n".into());
+        let a = assign(&mut c, "x", 0);
+        finish(&mut c, "x", &a, 0);
+        assert_eq!(c.take("x", view(1, 1)), Next::CheckLearners);
+        assert_eq!(
+            c.take("x", view(1, 1)),
+            Next::Wait,
+            "the check is asked for once"
+        );
+        c.open_eval();
+        let e = assign(&mut c, "x", 1);
+        assert!(!e.train && !e.fleets[0].sample);
+        assert_eq!(e.seed, seed::eval_episode(3, 0));
+    }
+
+    #[test]
+    fn no_learner_means_the_episode_waits_at_the_front_of_the_queue() {
+        let mut c = Campaign::new(spec(false, 2, 0), 2, "n".into());
+        assert_eq!(c.take("x", |_| None), Next::Wait);
+        assert_eq!(assign(&mut c, "x", 0).episode, 0);
+    }
+
+    #[test]
+    fn resumed_records_are_not_run_again() {
+        let mut c = Campaign::new(spec(false, 3, 0), 2, "n".into());
+        let a = assign(&mut c, "x", 0);
+        finish(&mut c, "x", &a, 0);
+        let journal = c.finished().to_vec();
+        let mut d = Campaign::new(spec(false, 3, 0), 2, "m".into());
+        assert_eq!(d.resume(journal.iter().cloned().chain(journal.clone())), 1);
+        let next: Vec<u64> = (0..2).map(|_| assign(&mut d, "x", 0).episode).collect();
+        assert_eq!(next, vec![1, 2]);
+        assert_eq!(d.take("x", view(0, 1)), Next::Wait);
+    }
+
+    #[test]
+    fn assignments_carry_the_current_learner_generation() {
+        let mut c = Campaign::new(spec(true, 2, 0), 2, "n".into());
+        let a = match c.take("x", view(0, 7)) {
+            Next::Assign(a) => a,
+            n => panic!("{n:?}"),
+        };
+        assert_eq!(a.fleets[0].learner_generation, 7);
+        assert_eq!(a.fleets[1].learner_generation, 0, "fixed policies take any");
+        finish(&mut c, "x", &a, 0);
+        // Swapped: the new learner restarts at version 0; lockstep must not wait for 1.
+        assert_eq!(c.take("x", view(0, 8)), Next::Wait);
+        c.learner_replaced("A");
+        let b = match c.take("x", view(0, 8)) {
+            Next::Assign(b) => b,
+            n => panic!("{n:?}"),
+        };
+        assert_eq!(b.fleets[0].learner_generation, 8);
+    }
+}
