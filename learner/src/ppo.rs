@@ -15,7 +15,8 @@ use crate::adam::Adam;
 use crate::fused::{self, AdamBuffers, FlatLayout, LossConfig, Minibatch, Workspace};
 use crate::net::{PackedObs, Ppoa2cNet};
 
-/// Training hyperparameters (SPEC §5 defaults; see docs/learning.md for what we changed).
+/// Training hyperparameters (the study's defaults, docs/study.md#5-policies; docs/learning.md says what we
+/// changed and why).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {

@@ -1,6 +1,6 @@
 //! What an aircraft observes: the front-intruder rule and the normalised features.
 //!
-//! An intruder `j` is "in front" of ownship `o` (SPEC §4; details in docs/scenario.md) when it
+//! An intruder `j` is "in front" of ownship `o` (docs/study.md#4-observation-action-reward; details in docs/scenario.md#observation) when it
 //! is within o's sensing range and
 //! - **shared leg**: j flies a leg that o's route also flies, and is ahead of o along o's route
 //!   (same current leg, or a leg o will fly later); or

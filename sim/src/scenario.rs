@@ -112,7 +112,8 @@ pub struct AircraftConfig {
     pub sensing_m: f64,
 }
 
-/// The reward constants of SPEC §4 (the paper's values are the defaults).
+/// The reward constants of docs/study.md#4-observation-action-reward (the paper's values
+/// are the defaults).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RewardParams {
@@ -160,7 +161,7 @@ impl Default for RewardParams {
 #[serde(deny_unknown_fields, default)]
 pub struct ObservationFile {
     /// An intruder that has passed the ownship's next bottleneck stays "in front" while it is
-    /// within this distance past it (default d_LoWC); 0 gives the literal SPEC rule.
+    /// within this distance past it (default d_LoWC); 0 gives the study's literal rule.
     pub clearance_m: Option<f64>,
     /// Scale of the ownship's distance to its next waypoint (default: longest leg).
     pub waypoint_distance_scale_m: Option<f64>,
@@ -171,7 +172,7 @@ pub struct ObservationFile {
     /// Scale of accelerations (default: largest a_f).
     pub accel_scale_mps2: Option<f64>,
     /// Also observe the nearest follower, as one more intruder slot whose distance feature
-    /// is negative (behind). Default false (SPEC: front intruders only).
+    /// is negative (behind). Default false (the study observes front intruders only).
     pub include_follower: Option<bool>,
     /// With `include_follower`: while nobody follows the ownship yet, the next aircraft its
     /// route will launch within this many seconds fills the follower slot, at the route
@@ -374,7 +375,7 @@ fn unique_names<'a>(
 }
 
 impl Scenario {
-    /// The built-in Frisco scenario (SPEC §1).
+    /// The built-in Frisco scenario (docs/study.md#1-the-scenario).
     pub fn frisco() -> Self {
         // The built-in file is covered by tests; failing here is a build defect, not input.
         #[allow(clippy::expect_used)]

@@ -1,4 +1,5 @@
-//! Hand-made situations in the Frisco scenario, checked against the SPEC's rules.
+//! Hand-made situations in the Frisco scenario, checked against the study's rules
+//! (docs/study.md#3-dynamics-and-episode-rules).
 //!
 //! Aircraft ids in Frisco: fleet A flies route I (ids 0–4) and III (5–9); fleet B route II
 //! (10–14) and IV (15–19).

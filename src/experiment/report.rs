@@ -321,9 +321,9 @@ fn report_text(
     let _ = writeln!(
         s,
         "- PPO settings: {}.",
-        plan.ppo_toml
-            .as_deref()
-            .map_or("the paper's (SPEC §5)".to_string(), |t| {
+        plan.ppo_toml.as_deref().map_or(
+            "the paper's (docs/study.md, section 5)".to_string(),
+            |t| {
                 let kv: Vec<&str> = t
                     .lines()
                     .map(str::trim)
@@ -333,7 +333,8 @@ fn report_text(
                     "`{}` over the paper's defaults (`ppo.toml`)",
                     kv.join("`, `")
                 )
-            })
+            }
+        )
     );
     let _ = writeln!(
         s,
@@ -445,7 +446,7 @@ fn report_text(
 const DIFFERENCES: &str = "
 ### Why our numbers differ from the paper's
 
-- **Simulator.** Ours is skysep's own (SPEC §1–4: exact route-following kinematics, continuous
+- **Simulator.** Ours is skysep's own (docs/study.md, sections 1–4: exact route-following kinematics, continuous
   NMAC checks within each 3 s step), not BlueSky; the policies, rewards and scenario match the
   paper, but nothing here is BlueSky's integration or its conflict geometry.
 - **Rule-based baseline.** Ours is the paper's enhanced rule (merging routes, who reaches the
@@ -460,7 +461,7 @@ const DIFFERENCES: &str = "
   depending on its seed (the range rows above); the paper reports one number per column and
   does not say over how many training seeds.
 - **Where learned fleets still collide.** Aircraft of one route spawn 5 s apart at 20 m/s,
-  i.e. 100 m = d_NMAC apart (SPEC §1): a leader that brakes in its first seconds is inside
+  i.e. 100 m = d_NMAC apart (docs/study.md, section 1): a leader that brakes in its first seconds is inside
   100 m of the origin when the next aircraft appears there, and both are lost at that instant,
   before the newcomer has made a single decision (the at-spawn share above). The
   rule-based policy never brakes without an intruder close ahead; a PPOA2C fleet that has not

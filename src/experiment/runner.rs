@@ -13,7 +13,7 @@ use skysep_learner::device::DeviceChoice;
 
 use super::plan::{Combination, ExperimentPlan};
 use crate::eval::Progress;
-use crate::{EvalArgs, FleetArgs, ScenarioArgs, TrainArgs};
+use crate::request::{EvalRequest, FleetArgs, ScenarioArgs, TrainRequest};
 
 /// The code this binary was built from (`git describe --always --dirty`).
 pub fn code_version() -> &'static str {
@@ -238,9 +238,8 @@ fn run_cell(
         scenario: Some(inputs.scenario.clone()),
     };
     let fleets = fleet_args(plan, comb);
-    let mut cmd = vec!["skysep".to_string()];
-    let (train_wall_s, eval_dir) = if comb.learnable() {
-        let args = TrainArgs {
+    let (train_wall_s, eval_dir, cmd) = if comb.learnable() {
+        let req = TrainRequest {
             scenario,
             fleets,
             episodes: plan.episodes,
@@ -250,24 +249,19 @@ fn run_cell(
             ppo: inputs.ppo.clone(),
             rule_params: inputs.rule.clone(),
             out: Some(cell.dir.clone()),
-            ..TrainArgs::default()
+            // libtorch rounds differently with another thread count: pin it for the re-run.
+            threads: Some(cores),
+            ..TrainRequest::default()
         };
-        cmd.extend([
-            "train".into(),
-            "--episodes".into(),
-            plan.episodes.to_string(),
-        ]);
-        if let Some(p) = &inputs.ppo {
-            cmd.extend(["--ppo".into(), p.display().to_string()]);
-        }
-        cmd.extend(["--device".into(), opts.device.to_string()]);
-        // libtorch rounds differently with another thread count: pin it for the re-run.
-        cmd.extend(["--threads".into(), cores.to_string()]);
-        let done = crate::train_job(&args, Some(progress), cores)?;
-        (done.train_wall_s, cell.dir.join("eval"))
+        let done = crate::jobs::train_job(&req, Some(progress), cores)?;
+        (
+            done.train_wall_s,
+            cell.dir.join("eval"),
+            req.to_command_line(),
+        )
     } else {
         let eval_dir = cell.dir.join("eval");
-        let args = EvalArgs {
+        let req = EvalRequest {
             scenario,
             fleets,
             episodes: plan.eval_episodes,
@@ -275,38 +269,11 @@ fn run_cell(
             threads: Some(cores),
             rule_params: inputs.rule.clone(),
             out: Some(eval_dir.clone()),
-            ..EvalArgs::default()
+            ..EvalRequest::default()
         };
-        cmd.push("eval".into());
-        crate::eval_job(&args, true)?;
-        (0.0, eval_dir)
+        crate::jobs::eval_job(&req, true)?;
+        (0.0, eval_dir, req.to_command_line())
     };
-    cmd.extend(["--scenario".into(), inputs.scenario.display().to_string()]);
-    for (f, p) in plan.scenario.fleets.iter().zip(&comb.policies) {
-        cmd.extend(["--fleet".into(), format!("{}={p}", f.name)]);
-    }
-    if let Some(r) = &inputs.rule {
-        cmd.extend(["--rule-params".into(), r.display().to_string()]);
-    }
-    let episodes_flag = if comb.learnable() {
-        "--eval-episodes"
-    } else {
-        "--episodes"
-    };
-    cmd.extend([
-        "--seed".into(),
-        cell.seed.to_string(),
-        episodes_flag.into(),
-        plan.eval_episodes.to_string(),
-        "--out".into(),
-        if comb.learnable() {
-            &cell.dir
-        } else {
-            &eval_dir
-        }
-        .display()
-        .to_string(),
-    ]);
     let record = CellRecord {
         combination: comb.label.clone(),
         seed: cell.seed,

@@ -1,0 +1,129 @@
+//! The `skysep` command line: the clap surface (commands and their flags). The flags of
+//! `train` and `eval` are request types of their own ([`crate::request`]), so the experiment
+//! runner builds the same values and records them as command lines.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+use skysep_learner::device::DeviceChoice;
+use skysep_proto::telemetry::LogFormat;
+
+use crate::request::{EvalRequest, ScenarioArgs, TrainRequest};
+
+/// `skysep`.
+#[derive(Parser, Debug)]
+#[command(
+    name = "skysep",
+    version,
+    about = "Train and evaluate deconfliction policies for drone fleets sharing one airspace"
+)]
+pub struct Cli {
+    /// Log format on stderr: text or json.
+    #[arg(long, global = true, default_value = "text", env = "SKYSEP_LOG_FORMAT")]
+    pub log_format: LogFormat,
+    #[command(subcommand)]
+    pub command: Option<Command>,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Run evaluation episodes and print the paper's Table I column for one combination.
+    Eval(EvalRequest),
+    /// Train learnable fleets (ppoa2c) against each other or fixed policies, then evaluate.
+    Train(TrainRequest),
+    /// Run a whole study: every policy combination × seed trained (learnable ones) and
+    /// evaluated, then Table I beside the paper's, figures and a report.
+    Experiment(ExperimentArgs),
+    /// Measure speed.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Args, Debug)]
+pub struct ExperimentArgs {
+    /// `paper` (the built-in study, docs/study.md#6-the-experiments-and-the-table) or an experiment TOML file.
+    #[arg(value_name = "paper|FILE")]
+    pub which: String,
+    /// Output directory (default: runs/experiment/<name>, with the overrides in the name).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Override: training episodes per learnable cell.
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Override: number of seeds (the first N of the file's).
+    #[arg(long)]
+    pub seeds: Option<u64>,
+    /// Override: evaluation episodes per cell.
+    #[arg(long)]
+    pub eval_episodes: Option<u64>,
+    /// Cells at a time (default: one per core); the cores are split among them. A cell alone
+    /// leaves cores idle while its actor simulates, so this default ran the study 2.2× faster
+    /// than one cell at a time on a 2-core machine (docs/experiments.md).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Learner device.
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+    /// Run nothing: rebuild the table, figures and report from the cells finished so far
+    /// (e.g. while the experiment runs in another terminal).
+    #[arg(long)]
+    pub report_only: bool,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Simulator ns per decision step (observation, mask and reward included; policy excluded).
+    Sim(BenchSimArgs),
+    /// Learner ms per PPO update (2,400 samples × 8 epochs) on 1 and 2 CPU threads (and CUDA).
+    Learner(BenchLearnerArgs),
+    /// Actor µs per pure-Rust PPOA2C forward of 20 aircraft.
+    Policy(BenchPolicyArgs),
+    /// Service over loopback: transitions/s into a learner, weights latency to 10 actors,
+    /// episodes/s with 1 and 2 actor processes.
+    Service(BenchServiceArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchServiceArgs {
+    /// Episodes pushed into the learner for the acceptance figure.
+    #[arg(long, default_value_t = 200)]
+    pub episodes: u64,
+    /// Weight versions timed for the latency figure.
+    #[arg(long, default_value_t = 30)]
+    pub versions: u32,
+    /// Episodes per actor-count setting.
+    #[arg(long, default_value_t = 200)]
+    pub actor_episodes: u64,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchLearnerArgs {
+    /// Updates to time per setting (after one warm-up).
+    #[arg(long, default_value_t = 10)]
+    pub updates: usize,
+    /// Samples per update.
+    #[arg(long, default_value_t = 2400)]
+    pub samples: usize,
+    /// Device(s) to time: cpu, cuda or auto (auto adds CUDA when there is one).
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchPolicyArgs {
+    /// Forward passes to time.
+    #[arg(long, default_value_t = 20000)]
+    pub iters: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchSimArgs {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 300)]
+    pub episodes: u64,
+    /// Base seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}

@@ -1,0 +1,380 @@
+//! The bodies of `skysep`'s subcommands: each takes its request, runs, writes its outputs and
+//! returns what it left behind.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+use skysep_learner::PpoConfig;
+use skysep_sim::metrics::Summary;
+use skysep_sim::model::NetSpec;
+use skysep_sim::policy::RuleParams;
+
+use crate::cli::{BenchSimArgs, ExperimentArgs};
+use crate::request::{EvalRequest, TrainMode, TrainRequest, load_toml, load_weights};
+use crate::{bench, embedded, eval, experiment, plot, train};
+use skysep_sim::policy::{ActionMode, PolicySpec};
+
+pub fn run_eval(args: EvalRequest) -> anyhow::Result<()> {
+    let done = eval_job(&args, false)?;
+    println!("{}", done.table);
+    println!(
+        "{} episodes in {:.2} s ({:.1} episodes/s, {} threads)",
+        done.episodes,
+        done.wall_s,
+        done.episodes as f64 / done.wall_s,
+        done.threads
+    );
+    println!(
+        "wrote {}",
+        done.files
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(())
+}
+
+/// What an evaluation left behind.
+pub struct EvalJob {
+    /// The Table I column as Markdown.
+    pub table: String,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Seconds.
+    pub wall_s: f64,
+    /// Worker threads used.
+    pub threads: usize,
+}
+
+/// `skysep eval`: runs the episodes and writes the outputs, with a progress bar unless
+/// `quiet` (an experiment's cell).
+pub fn eval_job(args: &EvalRequest, quiet: bool) -> anyhow::Result<EvalJob> {
+    let sc = args.scenario.load()?;
+    let (policies, configs) = args
+        .fleets
+        .resolve_with_configs(&sc, skysep_sim::policy::PolicyKind::RuleBased)?;
+    if args.episodes == 0 {
+        bail!("--episodes: must be at least 1");
+    }
+    let threads = match args.threads {
+        Some(0) => bail!("--threads: must be at least 1"),
+        Some(t) => t,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let weights = policies
+        .iter()
+        .map(|p| load_weights(p, "policy"))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let plan = eval::EvalPlan {
+        scenario: Arc::clone(&sc),
+        policies: policies.clone(),
+        configs,
+        rule: load_toml::<RuleParams>(&args.rule_params, "--rule-params")?,
+        weights,
+        mode: args.ppo_actions.into(),
+        episodes: args.episodes,
+        seed: args.seed,
+        threads,
+    };
+    plan.check()?;
+    let combo: Vec<String> = policies
+        .iter()
+        .map(|p| p.label().replace(':', ""))
+        .collect();
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from("runs/eval").join(format!("{}-s{}", combo.join("+"), args.seed))
+    });
+    tracing::info!(scenario = %sc.name, episodes = args.episodes, threads, "evaluating {}", policies.iter().map(|p| p.to_string()).collect::<Vec<_>>().join(" + "));
+    let start = std::time::Instant::now();
+    let progress = if quiet {
+        eval::Progress::quiet()
+    } else {
+        eval::Progress::new("eval", args.episodes)
+    };
+    let records = eval::run(&plan, &progress);
+    let wall_s = start.elapsed().as_secs_f64();
+    let summary = Summary::of(&sc, &records);
+    let files = eval::write_outputs(&out, &plan, &records, &summary)?;
+    Ok(EvalJob {
+        table: eval::markdown_table(&plan, &summary.table_rows()),
+        files,
+        episodes: records.len(),
+        wall_s,
+        threads,
+    })
+}
+
+pub fn run_experiment(args: ExperimentArgs) -> anyhow::Result<()> {
+    let mut plan = experiment::ExperimentPlan::load(&args.which)?;
+    let mut suffix = String::new();
+    if let Some(e) = args.episodes {
+        if e == 0 {
+            bail!("--episodes: must be at least 1");
+        }
+        plan.episodes = e;
+        suffix.push_str(&format!("-e{e}"));
+    }
+    if let Some(n) = args.seeds {
+        if n == 0 || n as usize > plan.seeds.len() {
+            bail!(
+                "--seeds: must be 1 to {} (the experiment's seeds)",
+                plan.seeds.len()
+            );
+        }
+        plan.seeds.truncate(n as usize);
+        suffix.push_str(&format!("-s{n}"));
+    }
+    if let Some(v) = args.eval_episodes {
+        if v == 0 {
+            bail!("--eval-episodes: must be at least 1");
+        }
+        plan.eval_episodes = v;
+        suffix.push_str(&format!("-v{v}"));
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let jobs = match args.jobs {
+        Some(0) => bail!("--jobs: must be at least 1"),
+        Some(j) => j,
+        None => cores.max(1),
+    };
+    args.device.resolve().map_err(|e| anyhow::anyhow!(e))?;
+    let out = args
+        .out
+        .unwrap_or_else(|| PathBuf::from("runs/experiment").join(format!("{}{suffix}", plan.name)));
+    let report = if args.report_only {
+        if !out.is_dir() {
+            bail!("--report-only: no experiment directory {}", out.display());
+        }
+        experiment::runner::RunReport {
+            ran: 0,
+            kept: experiment::runner::cells(&plan, &out)
+                .iter()
+                .filter(|c| experiment::runner::finished(&plan, c).is_some())
+                .count(),
+            wall_s: 0.0,
+        }
+    } else {
+        experiment::runner::run(
+            &plan,
+            &out,
+            &experiment::runner::RunOptions {
+                jobs,
+                cores,
+                device: args.device,
+            },
+        )?
+    };
+    let files = experiment::report::write_all(&plan, &out, report.wall_s)?;
+    println!(
+        "{} cells run, {} kept from before, in {:.1} s",
+        report.ran, report.kept, report.wall_s
+    );
+    if let Ok(t) = std::fs::read_to_string(out.join("table.md")) {
+        println!("{t}");
+    }
+    println!(
+        "wrote {}",
+        files
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(())
+}
+
+pub fn run_bench_sim(args: BenchSimArgs) -> anyhow::Result<()> {
+    let sc = args.scenario.load()?;
+    if args.episodes == 0 {
+        bail!("--episodes: must be at least 1");
+    }
+    let configs = sc
+        .fleets
+        .iter()
+        .map(|f| sc.config(&f.config).context("fleet config"))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    // A short warm-up so the first episodes do not pay for page faults and cold caches.
+    bench::sim(Arc::clone(&sc), configs.clone(), 10, u64::MAX);
+    let r = bench::sim(Arc::clone(&sc), configs, args.episodes, args.seed);
+    println!(
+        "scenario {}: {} aircraft, random policy, 1 thread",
+        sc.name,
+        sc.aircraft_count()
+    );
+    println!(
+        "{} episodes, {} decision steps, {} aircraft-steps",
+        r.episodes, r.steps, r.aircraft_steps
+    );
+    println!("{:.1} ns per aircraft-step", r.ns_per_aircraft_step());
+    println!(
+        "sim: {:.0} ns per {} s decision step, {:.1} episodes/s",
+        r.ns_per_step(),
+        sc.timing.dt_s,
+        r.episodes_per_s()
+    );
+    Ok(())
+}
+
+pub fn run_train(args: TrainRequest) -> anyhow::Result<()> {
+    let cores = match args.threads {
+        Some(0) => bail!("--threads: must be at least 1"),
+        Some(t) => t,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let done = train_job(&args, None, cores)?;
+    println!(
+        "trained {} episodes in {:.1} s; last 100 episodes: NMAC {:.3}, N_s {:.2}",
+        args.episodes, done.train_wall_s, done.last100.nmac_total.mean, done.last100.successes.mean
+    );
+    if let Some(t) = &done.eval_table {
+        println!("{t}");
+    }
+    println!("run directory: {}", done.out.display());
+    Ok(())
+}
+
+/// What a training run left behind.
+pub struct TrainJob {
+    /// Run directory.
+    pub out: PathBuf,
+    /// Seconds spent training (evaluation excluded).
+    pub train_wall_s: f64,
+    /// Summary of the last 100 training episodes.
+    pub last100: Summary,
+    /// The evaluation's Table I column as Markdown (None when evaluation was skipped).
+    pub eval_table: Option<String>,
+}
+
+/// `skysep train`: trains, draws the learning curve, evaluates. `shared` progress (an
+/// experiment's) counts its training episodes instead of bars of its own (the quick
+/// evaluation is not shown then); `cores` bounds the threads it uses.
+pub fn train_job(
+    args: &TrainRequest,
+    shared: Option<&eval::Progress>,
+    cores: usize,
+) -> anyhow::Result<TrainJob> {
+    let sc = args.scenario.load()?;
+    let (policies, configs) = args
+        .fleets
+        .resolve_with_configs(&sc, skysep_sim::policy::PolicyKind::Ppoa2c)?;
+    if args.episodes == 0 {
+        bail!("--episodes: must be at least 1");
+    }
+    if args.embed == 0 || args.hidden == 0 {
+        bail!("--embed/--hidden: must be at least 1");
+    }
+    let device = args.device.resolve().map_err(|e| anyhow::anyhow!(e))?;
+    let combo: Vec<String> = policies
+        .iter()
+        .map(|p| p.label().replace(':', ""))
+        .collect();
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from("runs/train").join(format!("{}-s{}", combo.join("+"), args.seed))
+    });
+    let plan = train::TrainPlan {
+        scenario: Arc::clone(&sc),
+        policies: policies.clone(),
+        configs: configs.clone(),
+        rule: load_toml::<RuleParams>(&args.rule_params, "--rule-params")?,
+        episodes: args.episodes,
+        seed: args.seed,
+        ppo: load_toml::<PpoConfig>(&args.ppo, "--ppo")?,
+        ppo_explicit: args.ppo.is_some(),
+        net: NetSpec {
+            embed: args.embed,
+            hidden: args.hidden,
+        },
+        device,
+        checkpoint_every: args.checkpoint_every,
+        out: out.clone(),
+        cores: cores.max(1),
+    };
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let config = serde_json::json!({
+        "scenario": sc.name,
+        "policies": sc.fleets.iter().zip(&policies).map(|(f, p)| (f.name.clone(), p.to_string())).collect::<std::collections::BTreeMap<_, _>>(),
+        "episodes": args.episodes, "seed": args.seed, "eval_episodes": args.eval_episodes,
+        "device": format!("{device:?}"), "ppo": plan.ppo, "net": plan.net, "rule_params": plan.rule,
+        "skysep_version": env!("CARGO_PKG_VERSION"),
+        "mode": format!("{:?}", args.mode).to_lowercase(), "actors": args.actors, "slots": args.slots,
+        "lockstep": !args.no_lockstep, "max_policy_lag": args.max_policy_lag, "threads": cores,
+    });
+    std::fs::write(out.join("config.json"), serde_json::to_vec_pretty(&config)?)?;
+    std::fs::write(out.join("scenario.toml"), sc.to_toml())?;
+    tracing::info!(device = ?device, "{}", skysep_learner::device::describe());
+    tracing::info!(episodes = args.episodes, out = %out.display(), "training {}", policies.iter().map(|p| p.to_string()).collect::<Vec<_>>().join(" + "));
+    let own;
+    let progress = match shared {
+        Some(p) => p,
+        None => {
+            own = eval::Progress::new("train", args.episodes);
+            &own
+        }
+    };
+    let outcome = match args.mode {
+        TrainMode::Sync => train::run(&plan, progress)?,
+        TrainMode::Embedded => embedded::run(
+            &plan,
+            embedded::Layout {
+                actors: args.actors,
+                slots: args.slots,
+                lockstep: !args.no_lockstep,
+                max_policy_lag: args.max_policy_lag,
+                cores,
+            },
+            progress,
+        )?,
+    };
+    let last100 = train::trailing_summary(&sc, &outcome.records, 100);
+    let png = out.join("learning_curve.png");
+    match plot::learning_curve(&sc, &outcome.records, &png) {
+        Ok(()) => tracing::info!("learning curve: {}", png.display()),
+        Err(e) => tracing::warn!("learning curve not drawn: {e}"),
+    }
+    let mut job = TrainJob {
+        out: out.clone(),
+        train_wall_s: outcome.wall_s,
+        last100,
+        eval_table: None,
+    };
+    if args.eval_episodes == 0 {
+        return Ok(job);
+    }
+    let eval_policies: Vec<PolicySpec> = policies
+        .iter()
+        .zip(&outcome.checkpoints)
+        .map(|(p, c)| PolicySpec {
+            checkpoint: c.clone().or_else(|| p.checkpoint.clone()),
+            ..p.clone()
+        })
+        .collect();
+    let weights = eval_policies
+        .iter()
+        .map(|p| load_weights(p, "checkpoint"))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let plan = eval::EvalPlan {
+        scenario: Arc::clone(&sc),
+        policies: eval_policies,
+        configs,
+        rule: plan.rule,
+        weights,
+        mode: ActionMode::Greedy,
+        episodes: args.eval_episodes,
+        seed: args.seed,
+        threads: cores.max(1),
+    };
+    plan.check()?;
+    let progress = match shared {
+        Some(_) => eval::Progress::quiet(),
+        None => eval::Progress::new("eval", args.eval_episodes),
+    };
+    let records = eval::run(&plan, &progress);
+    let summary = Summary::of(&sc, &records);
+    eval::write_outputs(&out.join("eval"), &plan, &records, &summary)?;
+    job.eval_table = Some(eval::markdown_table(&plan, &summary.table_rows()));
+    Ok(job)
+}
