@@ -78,9 +78,20 @@ impl prometheus_client::collector::Collector for StatsCollector {
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     init_logs(a.log_format);
-    let slots = a
-        .slots
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() as u32));
+    // Configuration errors end the process at once; only an unreachable coordinator is retried.
+    if !(a.coordinator.starts_with("http://") || a.coordinator.starts_with("https://")) {
+        anyhow::bail!(
+            "--coordinator `{}`: expected http://host:port or https://host:port",
+            a.coordinator
+        );
+    }
+    skysep_proto::client::endpoint(&a.coordinator)
+        .map_err(|e| anyhow::anyhow!("--coordinator `{}`: {e}", a.coordinator))?;
+    let slots = match a.slots {
+        Some(0) => anyhow::bail!("--slots: must be at least 1"),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get() as u32),
+    };
     let stats = Arc::new(WorkerStats::default());
     let shutdown = CancellationToken::new();
     if let Some(m) = a.metrics_listen {
@@ -95,7 +106,7 @@ async fn main() -> anyhow::Result<()> {
         actor_id: a
             .id
             .unwrap_or_else(|| format!("actor-{}", std::process::id())),
-        slots: slots.max(1),
+        slots,
         exit_when_finished: !a.stay,
     };
     let run = worker::run(settings, Arc::clone(&stats), shutdown.clone());

@@ -174,6 +174,19 @@ impl Ppoa2cWeights {
         logits: &mut Vec<f32>,
         values: &mut Vec<f32>,
     ) {
+        self.forward_iter(own, intr.iter().copied(), ws, logits, values);
+    }
+
+    /// [`Ppoa2cWeights::forward`] with aircraft b's intruders as the b-th item of `intr`, so
+    /// a caller need not collect them (the policy's hot path allocates nothing).
+    pub fn forward_iter<'a>(
+        &self,
+        own: &[[f32; FEATURES]],
+        intr: impl IntoIterator<Item = &'a [[f32; FEATURES]]>,
+        ws: &mut Workspace,
+        logits: &mut Vec<f32>,
+        values: &mut Vec<f32>,
+    ) {
         let b = own.len();
         let (e, h) = (self.spec.embed, self.spec.hidden);
         ws.x_own.clear();
@@ -321,13 +334,12 @@ impl Policy for Ppoa2cPolicy {
         self.own.clear();
         self.own
             .extend(ids.iter().map(|&i| *env.ownship_features(i)));
-        let intr: Vec<&[[f32; FEATURES]]> = ids
+        let intr = ids
             .iter()
-            .map(|&i| &env.intruder_features(i)[..env.intruder_count(i)])
-            .collect();
-        self.weights.forward(
+            .map(|&i| &env.intruder_features(i)[..env.intruder_count(i)]);
+        self.weights.forward_iter(
             &self.own,
-            &intr,
+            intr,
             &mut self.ws,
             &mut self.logits,
             &mut self.values,
