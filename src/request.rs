@@ -24,7 +24,11 @@ impl ScenarioArgs {
     /// The scenario: the file given, else the built-in Frisco layout.
     pub fn load(&self) -> anyhow::Result<Arc<Scenario>> {
         Ok(Arc::new(match &self.scenario {
-            Some(p) => Scenario::from_path(p)?,
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("--scenario: cannot read {}", p.display()))?;
+                Scenario::from_toml_str(&text, &p.display().to_string())?
+            }
             None => Scenario::frisco(),
         }))
     }

@@ -152,10 +152,16 @@ impl CampaignSpec {
     pub fn load_scenario(&self, origin: &str) -> Result<Scenario, CampaignError> {
         match &self.scenario {
             None => Ok(Scenario::frisco()),
-            Some(s) => Scenario::from_path(s).map_err(|e| CampaignError::Scenario {
-                path: origin.to_string(),
-                message: e.to_string(),
-            }),
+            Some(s) => {
+                let bad = |message: String| CampaignError::Scenario {
+                    path: origin.to_string(),
+                    message,
+                };
+                let text = std::fs::read_to_string(s)
+                    .map_err(|e| bad(format!("cannot read {}: {e}", s.display())))?;
+                Scenario::from_toml_str(&text, &s.display().to_string())
+                    .map_err(|e| bad(e.to_string()))
+            }
         }
     }
 

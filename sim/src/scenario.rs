@@ -6,7 +6,6 @@
 //! (documented in `docs/scenario.md`).
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
@@ -18,14 +17,6 @@ pub const FRISCO_TOML: &str = include_str!("frisco.toml");
 /// Why a scenario could not be loaded. Every variant names where the problem is.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
-    /// The file could not be read.
-    #[error("cannot read scenario file {path}: {source}")]
-    Io {
-        /// The path given.
-        path: String,
-        /// The underlying error.
-        source: std::io::Error,
-    },
     /// The text is not valid TOML of the scenario format (the message names the key and line).
     #[error("scenario {origin}: {message}")]
     Parse {
@@ -380,15 +371,6 @@ impl Scenario {
         // The built-in file is covered by tests; failing here is a build defect, not input.
         #[allow(clippy::expect_used)]
         Self::from_toml_str(FRISCO_TOML, "built-in frisco").expect("built-in scenario is valid")
-    }
-
-    /// Loads and validates a scenario file.
-    pub fn from_path(path: &Path) -> Result<Self, ScenarioError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
-        Self::from_toml_str(&text, &path.display().to_string())
     }
 
     /// Parses and validates scenario TOML; `origin` names the source in errors.
