@@ -465,13 +465,14 @@ impl LearnerService {
         }
         let n = steps.len() as u64;
         if n > 0 && s.settings.train {
-            s.queued.fetch_add(1, Ordering::SeqCst);
-            s.metrics.queued.inc();
+            let slot = QueuedSlot::enter(s);
             // Back-pressure: a full queue holds the actor's stream open until there is room.
+            // A push cancelled while it waits drops `slot`, which uncounts the episode.
             s.queue
                 .send((id.clone(), steps))
                 .await
                 .map_err(|_| Status::unavailable("learner is shutting down"))?;
+            slot.hand_over();
         }
         s.accepted.fetch_add(1, Ordering::Relaxed);
         s.transitions.fetch_add(n, Ordering::Relaxed);
@@ -482,6 +483,39 @@ impl LearnerService {
             transitions: n,
             learner_version: self.version(),
         })
+    }
+}
+
+/// An episode counted in `queued` on its way into the training queue. Once handed over, the
+/// training task uncounts it when its update is published; dropped before (the push was
+/// cancelled or the queue closed), it uncounts itself, so no fault leaves a count behind for
+/// the coordinator's evaluation barrier to wait on.
+struct QueuedSlot<'a> {
+    shared: &'a Shared,
+    handed_over: bool,
+}
+
+impl<'a> QueuedSlot<'a> {
+    fn enter(shared: &'a Shared) -> Self {
+        shared.queued.fetch_add(1, Ordering::SeqCst);
+        shared.metrics.queued.inc();
+        Self {
+            shared,
+            handed_over: false,
+        }
+    }
+
+    fn hand_over(mut self) {
+        self.handed_over = true;
+    }
+}
+
+impl Drop for QueuedSlot<'_> {
+    fn drop(&mut self) {
+        if !self.handed_over {
+            self.shared.queued.fetch_sub(1, Ordering::SeqCst);
+            self.shared.metrics.queued.dec();
+        }
     }
 }
 

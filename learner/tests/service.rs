@@ -1,0 +1,95 @@
+//! The learner service in process, on an ephemeral loopback port: what its counters say
+//! after faults.
+
+#![allow(clippy::unwrap_used)]
+
+use std::time::{Duration, Instant};
+
+use skysep_learner::node::{self, NodeAddrs};
+use skysep_learner::service::LearnerSettings;
+use skysep_learner::{PpoConfig, Trainer};
+use skysep_proto::convert;
+use skysep_proto::v1::learner_client::LearnerClient;
+use skysep_sim::model::NetSpec;
+use skysep_sim::trajectory::Transitions;
+use tch::Device;
+use tokio_util::sync::CancellationToken;
+
+/// One episode of `n` transitions, in 10 flights.
+fn episode(n: usize) -> Transitions {
+    let mut t = Transitions::default();
+    for k in 0..n {
+        let intr = vec![[0.2, 0.1, -0.3, 0.0]; k % 3];
+        t.push(
+            (k * 10 / n) as u32,
+            &[0.5, 0.1, 0.0, 0.0],
+            &intr,
+            (k % 3) as u8,
+            -1.1,
+            0.0,
+            -0.01,
+        );
+    }
+    t
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cancelled_pushes_waiting_on_a_full_queue_leave_no_queued_count_behind() {
+    tch::set_num_threads(1);
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let trainer = Trainer::new(NetSpec::default(), PpoConfig::default(), 0, Device::Cpu);
+    let settings = LearnerSettings {
+        fleet: "A".into(),
+        queue: 1,
+        max_policy_lag: u64::MAX / 2,
+        ..Default::default()
+    };
+    let addrs = NodeAddrs {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        advertise: None,
+        coordinator: None,
+        metrics: None,
+    };
+    let l = node::start(trainer, settings, addrs, stop.clone())
+        .await
+        .unwrap();
+    let addr = format!("http://{}", l.addr);
+    // Eight large episodes at once: one trains, one waits in the queue (capacity 1), the rest
+    // wait for room, holding their streams open; then every client gives up.
+    let ep = episode(6000);
+    let mut pushes = Vec::new();
+    for e in 0..8 {
+        let chunks = convert::chunks("A", &format!("e{e}"), 0, &ep);
+        let addr = addr.clone();
+        pushes.push(tokio::spawn(async move {
+            let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+            c.push_episode(tokio_stream::iter(chunks)).await
+        }));
+    }
+    let t0 = Instant::now();
+    while l.service.queued() < 3 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "pushes never queued up"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    pushes.iter().for_each(|p| p.abort());
+    // Whatever was handed to training is trained; the cancelled rest must not stay counted.
+    let t0 = Instant::now();
+    while l.service.queued() > 0 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "queued stuck at {} after the pushes were cancelled",
+            l.service.queued()
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let trained = l.service.updates().len();
+    assert!(
+        trained < 8,
+        "no push was cancelled while waiting; the test proved nothing"
+    );
+    assert_eq!(l.service.version(), trained as u64);
+}
