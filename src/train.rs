@@ -168,6 +168,13 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
                 .collect()
         });
         for (f, s) in stats {
+            if s.skipped {
+                tracing::warn!(
+                    fleet = %sc.fleets[f].name,
+                    episode = ep,
+                    "update skipped: its loss, gradients or weights were not finite; weights unchanged"
+                );
+            }
             rows[f].update = Some(s);
         }
         for (f, t) in trainers.iter_mut().enumerate() {

@@ -243,6 +243,9 @@ pub struct UpdateStats {
     pub clip_frac: f64,
     /// Wall time, milliseconds.
     pub ms: f64,
+    /// The update was skipped: its loss, gradients or new weights were not finite, so the
+    /// weights and optimizer state stayed as they were (the version still advanced).
+    pub skipped: bool,
 }
 
 /// One fleet's trainable policy: network, optimizer, version.
@@ -284,6 +287,18 @@ impl Trainer {
         }
     }
 
+    /// An update that changed nothing: the version advances (lockstep campaigns and policy-lag
+    /// accounting wait for it) with the weights as they were.
+    fn skip(&mut self, batch: &Batch, start: Instant) -> UpdateStats {
+        self.version += 1;
+        UpdateStats {
+            samples: batch.len(),
+            skipped: true,
+            ms: start.elapsed().as_secs_f64() * 1e3,
+            ..UpdateStats::default()
+        }
+    }
+
     /// What [`Trainer::update`] reports, from per-minibatch sums of the five statistics.
     fn finish(
         &mut self,
@@ -302,6 +317,7 @@ impl Trainer {
             approx_kl: mean(3),
             clip_frac: mean(4),
             ms: start.elapsed().as_secs_f64() * 1e3,
+            skipped: false,
         }
     }
 
@@ -328,6 +344,7 @@ impl Trainer {
         let mut mb = Minibatch::default();
         let mut sums = [0.0f64; 5];
         let seed = seed::minibatch_order(self.seed, self.version);
+        let t0 = self.adam.t;
         let (cfg, adam) = (self.cfg, &mut self.adam);
         let count = for_each_minibatch(batch.len(), &cfg, seed, |chunk| {
             mb.clear();
@@ -358,6 +375,12 @@ impl Trainer {
             }
             .step(&mut params, &grad, adam);
         });
+        // Nothing is written back until the whole update is known to be finite.
+        let finite = |x: &[f32]| x.iter().all(|v| v.is_finite());
+        if !(sums.iter().all(|s| s.is_finite()) && finite(&params) && finite(&m) && finite(&v)) {
+            self.adam.t = t0;
+            return self.skip(batch, start);
+        }
         tch::no_grad(|| {
             self.net.flat.copy_(&Tensor::from_slice(&params));
             self.adam.m.copy_(&Tensor::from_slice(&m));
@@ -390,6 +413,15 @@ impl Trainer {
         let ret = Tensor::from_slice(&batch.ret).to_device(dev);
         let c = self.cfg.clip;
         let mut sums = Tensor::zeros([5], (Kind::Float, dev));
+        // Restored if the update turns out not to be finite (the steps below are in place).
+        let backup = tch::no_grad(|| {
+            (
+                self.net.flat.copy(),
+                self.adam.m.copy(),
+                self.adam.v.copy(),
+                self.adam.t,
+            )
+        });
         let params = self.net.params();
         let seed = seed::minibatch_order(self.seed, self.version);
         let cfg = self.cfg;
@@ -463,6 +495,21 @@ impl Trainer {
         });
         let s: Vec<f32> = crate::net::tensor_to_vec(&sums);
         let sums: [f64; 5] = std::array::from_fn(|i| s[i] as f64);
+        let finite = |t: &Tensor| crate::net::tensor_to_vec(t).iter().all(|v| v.is_finite());
+        if !(sums.iter().all(|s| s.is_finite())
+            && finite(&self.net.flat)
+            && finite(&self.adam.m)
+            && finite(&self.adam.v))
+        {
+            let (flat, m, v, t) = backup;
+            tch::no_grad(|| {
+                self.net.flat.copy_(&flat);
+                self.adam.m.copy_(&m);
+                self.adam.v.copy_(&v);
+            });
+            self.adam.t = t;
+            return self.skip(batch, start);
+        }
         self.finish(batch, sums, count, start)
     }
 }

@@ -89,6 +89,7 @@ pub struct LearnerMetrics {
     transitions: Counter,
     version: Gauge,
     queued: Gauge,
+    skipped: Counter,
     lag: Histogram,
     update_ms: Histogram,
 }
@@ -106,6 +107,7 @@ impl LearnerMetrics {
             transitions: Counter::default(),
             version: Gauge::default(),
             queued: Gauge::default(),
+            skipped: Counter::default(),
         }
     }
 
@@ -141,6 +143,11 @@ impl LearnerMetrics {
             "queued_episodes",
             "Committed, not yet trained",
             self.queued.clone(),
+        );
+        sub.register(
+            "updates_skipped",
+            "Updates skipped as not finite (weights unchanged)",
+            self.skipped.clone(),
         );
         sub.register(
             "policy_lag",
@@ -187,6 +194,7 @@ struct Shared {
     rejected: AtomicU64,
     transitions: AtomicU64,
     queued: AtomicU64,
+    skipped: AtomicU64,
     seen: Mutex<SeenIds>,
     queue: mpsc::Sender<(String, Transitions)>,
     updates: Mutex<Vec<UpdateRecord>>,
@@ -248,6 +256,7 @@ impl LearnerService {
             rejected: AtomicU64::new(0),
             transitions: AtomicU64::new(0),
             queued: AtomicU64::new(0),
+            skipped: AtomicU64::new(0),
             seen: Mutex::new(SeenIds::default()),
             queue: qtx,
             updates: Mutex::new(Vec::new()),
@@ -280,6 +289,16 @@ impl LearnerService {
                 .await
                 .map_err(|e| format!("update task: {e}"))?;
                 sh.metrics.update_ms.observe(stats.ms);
+                if stats.skipped {
+                    sh.skipped.fetch_add(1, Ordering::Relaxed);
+                    sh.metrics.skipped.inc();
+                    tracing::warn!(
+                        fleet = %sh.settings.fleet,
+                        episode = %id,
+                        version = t.version,
+                        "update skipped: its loss, gradients or weights were not finite; weights unchanged"
+                    );
+                }
                 if let Ok(mut u) = sh.updates.lock()
                     && u.len() < UPDATE_LOG_CAP
                 {
@@ -354,6 +373,7 @@ impl LearnerService {
             transitions_accepted: s.transitions.load(Ordering::Relaxed),
             device: s.info.2.clone(),
             queued: s.queued.load(Ordering::SeqCst),
+            updates_skipped: s.skipped.load(Ordering::Relaxed),
         }
     }
 

@@ -118,3 +118,39 @@ fn binaries_link_libtorch_cuda_when_libtorch_has_it() {
         lib.display()
     );
 }
+
+#[test]
+fn a_non_finite_update_is_skipped_and_leaves_the_weights_as_they_were() {
+    tch::set_num_threads(1);
+    for fused in [true, false] {
+        let mut t = Trainer::new(NetSpec::default(), cfg(), 5, Device::Cpu);
+        t.update(&batch(1));
+        let (w, m, steps) = (
+            tensor_to_vec(&t.net.flat),
+            tensor_to_vec(&t.adam.m),
+            t.adam.t,
+        );
+        // Finite but extreme rewards (what once turned 25,684 of a policy's weights into NaN).
+        let mut bad = batch(2).transitions;
+        bad.reward.iter_mut().for_each(|r| *r = 3e38);
+        let bad = Batch::new(bad, &t.cfg);
+        let s = if fused {
+            t.update_fused(&bad)
+        } else {
+            t.update_autograd(&bad)
+        };
+        assert!(s.skipped, "fused={fused}: {s:?}");
+        assert_eq!(t.version, 2, "the version still advances");
+        assert_eq!(
+            tensor_to_vec(&t.net.flat),
+            w,
+            "fused={fused}: weights changed"
+        );
+        assert_eq!(tensor_to_vec(&t.adam.m), m);
+        assert_eq!(t.adam.t, steps);
+        // Training goes on from the good weights.
+        let s = t.update(&batch(3));
+        assert!(!s.skipped && s.value_loss.is_finite());
+        assert!(tensor_to_vec(&t.net.flat).iter().all(|x| x.is_finite()));
+    }
+}

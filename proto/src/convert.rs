@@ -64,6 +64,20 @@ pub enum WireError {
         /// The limit.
         max: u32,
     },
+    /// A finite value outside its column's documented range.
+    #[error("transitions.{column}[{index}] = {value} is outside [{min}, {max}]")]
+    Range {
+        /// Column name.
+        column: &'static str,
+        /// Index in the column.
+        index: usize,
+        /// The value.
+        value: f32,
+        /// Least value allowed.
+        min: f32,
+        /// Largest value allowed.
+        max: f32,
+    },
     /// Flight numbers go back: a flight's rows must be contiguous, across chunks too.
     #[error(
         "transitions.flight[{index}] = {value} after flight {previous}: flights must be contiguous and in order"
@@ -82,6 +96,15 @@ pub enum WireError {
 /// follower slot; this leaves room for larger layouts).
 pub const MAX_INTRUDERS: u32 = 256;
 
+/// Range of every ownship and intruder feature (normalised to about [-1, 1]).
+pub const FEATURE_RANGE: (f32, f32) = (-64.0, 64.0);
+/// Range of `logp`: a log-probability, and not so small that exp(logp_new − logp) overflows.
+pub const LOGP_RANGE: (f32, f32) = (-80.0, 0.0);
+/// Range of `value`.
+pub const VALUE_RANGE: (f32, f32) = (-1e4, 1e4);
+/// Range of `reward` (a step's terms sum to about [-2, 0.2]).
+pub const REWARD_RANGE: (f32, f32) = (-100.0, 100.0);
+
 impl From<Transitions> for v1::Transitions {
     fn from(t: Transitions) -> Self {
         v1::Transitions {
@@ -98,7 +121,7 @@ impl From<Transitions> for v1::Transitions {
 }
 
 /// The checks every receiver applies: column lengths, intruder counts, action range,
-/// finiteness, and flights in order within the message.
+/// finiteness, each column's documented range, and flights in order within the message.
 impl TryFrom<v1::Transitions> for Transitions {
     type Error = WireError;
 
@@ -132,11 +155,19 @@ impl TryFrom<v1::Transitions> for Transitions {
                 previous: t.flight[index],
             });
         }
-        check_finite("own", &t.own)?;
-        check_finite("intruders", &t.intruders)?;
-        check_finite("logp", &t.logp)?;
-        check_finite("value", &t.value)?;
-        check_finite("reward", &t.reward)?;
+        let columns = [
+            ("own", &t.own, FEATURE_RANGE),
+            ("intruders", &t.intruders, FEATURE_RANGE),
+            ("logp", &t.logp, LOGP_RANGE),
+            ("value", &t.value, VALUE_RANGE),
+            ("reward", &t.reward, REWARD_RANGE),
+        ];
+        for (column, v, _) in columns {
+            check_finite(column, v)?;
+        }
+        for (column, v, range) in columns {
+            check_range(column, v, range)?;
+        }
         Ok(Transitions {
             flight: t.flight,
             own: t.own,
@@ -193,6 +224,19 @@ fn check_finite(column: &'static str, v: &[f32]) -> Result<(), WireError> {
             column,
             index,
             value: v[index],
+        }),
+    }
+}
+
+fn check_range(column: &'static str, v: &[f32], (min, max): (f32, f32)) -> Result<(), WireError> {
+    match v.iter().position(|x| !(min..=max).contains(x)) {
+        None => Ok(()),
+        Some(index) => Err(WireError::Range {
+            column,
+            index,
+            value: v[index],
+            min,
+            max,
         }),
     }
 }
@@ -404,10 +448,10 @@ mod tests {
         let mut t = Transitions::default();
         for f in 0..3u32 {
             for k in 0..400usize {
-                let x = [k as f32; FEATURES];
+                let x = [k as f32 / 400.0; FEATURES];
                 t.push(
                     f,
-                    &[f as f32, k as f32, 0.5, -0.5],
+                    &[f as f32, k as f32 / 400.0, 0.5, -0.5],
                     &vec![x; k % 3],
                     (k % 3) as u8,
                     -1.0,
@@ -499,9 +543,83 @@ mod tests {
                 previous: 1
             })
         ));
-        let mut t = base;
+        let mut t = base.clone();
         t.intruder_counts[0] = 1_000_000;
         assert!(matches!(dec(4, &t), Err(WireError::Intruders { .. })));
+        // Finite but out of range: the episode that once made a policy NaN.
+        for (column, index, value) in [
+            ("reward", 7, 3e38),
+            ("own", 1, -1e9),
+            ("intruders", 2, 65.0),
+            ("logp", 4, 0.5),
+            ("logp", 5, -81.0),
+            ("value", 6, 2e4),
+        ] {
+            let mut t = base.clone();
+            match column {
+                "reward" => t.reward[index] = value,
+                "own" => t.own[index] = value,
+                "intruders" => t.intruders[index] = value,
+                "logp" => t.logp[index] = value,
+                _ => t.value[index] = value,
+            }
+            match dec(4, &t) {
+                Err(WireError::Range {
+                    column: c,
+                    index: i,
+                    ..
+                }) => {
+                    assert_eq!((c, i), (column, index))
+                }
+                other => panic!("{column}[{index}] = {value}: {other:?}"),
+            }
+        }
+        // The bounds themselves are inside.
+        let mut t = base;
+        t.reward[0] = REWARD_RANGE.0;
+        t.logp[0] = LOGP_RANGE.0;
+        t.logp[1] = 0.0;
+        t.own[0] = FEATURE_RANGE.1;
+        assert!(dec(4, &t).is_ok());
+    }
+
+    #[test]
+    fn real_rollouts_pass_every_wire_check() {
+        use skysep_sim::model::{NetSpec, random_weights, to_safetensors};
+        use skysep_sim::policy::{ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights};
+        use std::sync::Arc;
+        // The built-in layout, and the one ./run.sh trains on (follower and pending-follower
+        // slots, whose distances reach farther than the front intruders').
+        let pending = include_str!("../../docs/experiments/frisco-follower-pending.toml");
+        for sc in [
+            skysep_sim::Scenario::frisco(),
+            skysep_sim::Scenario::from_toml_str(pending, "pending").unwrap(),
+        ] {
+            let sc = Arc::new(sc);
+            let cfgs = vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];
+            let mut env = skysep_sim::Env::new(Arc::clone(&sc), cfgs);
+            let mut runner = skysep_sim::rollout::Runner::default();
+            for e in 0..12u64 {
+                let bytes = to_safetensors(&random_weights(NetSpec::default(), e), 0).unwrap();
+                let w = Arc::new(Ppoa2cWeights::from_safetensors(&bytes).unwrap());
+                let mode = if e % 2 == 0 {
+                    ActionMode::Sample
+                } else {
+                    ActionMode::Greedy
+                };
+                let mut ps: Vec<Box<dyn Policy>> = (0..2)
+                    .map(|_| Box::new(Ppoa2cPolicy::new(Arc::clone(&w), mode)) as Box<dyn Policy>)
+                    .collect();
+                let seed = skysep_sim::seed::train_episode(0, e);
+                let (_, out) = runner.run_recording(&mut env, &mut ps, &[true, true], e, seed);
+                for t in &out {
+                    assert!(!t.is_empty());
+                    let back = decode_all(chunks("A", "e", 0, t))
+                        .unwrap_or_else(|err| panic!("{}: episode {e}: {err}", sc.name));
+                    assert_eq!(&back, t);
+                }
+            }
+        }
     }
 
     #[test]
