@@ -139,6 +139,9 @@ async fn run_async(
     let mut seen = 0;
     while !svc.is_finished() {
         tokio::time::sleep(Duration::from_millis(200)).await;
+        if let Some(why) = svc.fatal() {
+            anyhow::bail!("coordinator: {why}");
+        }
         let n = svc.finished_len();
         for _ in seen..n {
             progress.inc();

@@ -88,5 +88,8 @@ async fn main() -> anyhow::Result<()> {
     }
     shutdown.cancel();
     n.done.await??;
+    if let Some(why) = svc.fatal() {
+        anyhow::bail!("{why}");
+    }
     Ok(())
 }

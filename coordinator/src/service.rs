@@ -83,6 +83,7 @@ struct Inner {
     metrics: Metrics,
     shutdown: CancellationToken,
     journal: Mutex<Option<Journal>>,
+    fatal: Mutex<Option<String>>,
 }
 
 /// The coordinator; clones share one state.
@@ -115,8 +116,18 @@ impl CoordinatorService {
         );
         let mut journal = None;
         if let Some(dir) = &settings.out {
-            let (j, records) = Journal::open(dir)?;
-            let n = campaign.resume(records);
+            let (j, rec) = Journal::open(dir).map_err(std::io::Error::other)?;
+            if rec.cut_bytes > 0 {
+                tracing::warn!(
+                    path = %j.path().display(),
+                    cut_bytes = rec.cut_bytes,
+                    cut_lines = rec.cut_lines,
+                    reason = rec.reason.as_deref().unwrap_or(""),
+                    kept = rec.records.len(),
+                    "journal: cut a torn or corrupt tail back to the last good record; those episodes run again"
+                );
+            }
+            let n = campaign.resume(rec.records);
             if n > 0 {
                 tracing::info!(episodes = n, "resumed finished episodes");
             }
@@ -166,6 +177,7 @@ impl CoordinatorService {
                 metrics,
                 shutdown,
                 journal: Mutex::new(journal),
+                fatal: Mutex::new(None),
             }),
         })
     }
@@ -206,6 +218,20 @@ impl CoordinatorService {
                 _ = self.inner.shutdown.cancelled() => return,
             }
         }
+    }
+
+    /// Why the coordinator stopped on its own (a journal that cannot be written), if it did.
+    pub fn fatal(&self) -> Option<String> {
+        self.inner.fatal.lock().ok().and_then(|f| f.clone())
+    }
+
+    /// Stops the coordinator for `why`: logged at once, kept for [`CoordinatorService::fatal`].
+    fn fail(&self, why: String) {
+        tracing::error!("{why}");
+        if let Ok(mut f) = self.inner.fatal.lock() {
+            f.get_or_insert(why);
+        }
+        self.inner.shutdown.cancel();
     }
 
     fn bump(&self) {
@@ -350,7 +376,11 @@ impl CoordinatorService {
             && let Some(j) = j.as_mut()
             && let Err(e) = j.append(f)
         {
-            tracing::warn!(path = %j.path().display(), error = %e, "journal write failed");
+            // The campaign's record of what is done can no longer be trusted to survive a
+            // restart: stop now and say why, rather than run on and lose it.
+            drop(s);
+            self.fail(format!("journal write failed, stopping: {e}"));
+            return Err(Status::unavailable("coordinator journal failed"));
         }
         let (n, total) = (s.campaign.done(), s.campaign.target());
         drop(s);

@@ -411,6 +411,16 @@ pub fn record(
     }
     let mut events = Vec::with_capacity(r.nmac_events.len());
     for e in &r.nmac_events {
+        if ![e.t_s, e.distance_m, e.x, e.y]
+            .iter()
+            .all(|v| v.is_finite())
+            || e.distance_m < 0.0
+        {
+            return bad(format!(
+                "NMAC event at t = {} s: time, distance and position must be finite, distance >= 0",
+                e.t_s
+            ));
+        }
         if e.fleet_a as usize >= fleets || e.fleet_b as usize >= fleets {
             return bad(format!(
                 "NMAC event names fleet {}/{}",
@@ -683,5 +693,14 @@ mod tests {
         let back = record(&r, 2, 3, 3).unwrap();
         assert_eq!(back, rec);
         assert!(record(&r, 3, 6, 3).is_err());
+        // A value the journal could not write back exactly is refused at the door.
+        for bad in [f64::NAN, f64::INFINITY, -1.0] {
+            let mut r = r.clone();
+            r.nmac_events[0].distance_m = bad;
+            assert!(record(&r, 2, 3, 3).unwrap_err().0.contains("NMAC event"));
+        }
+        let mut r = r;
+        r.nmac_events[0].x = f64::NAN;
+        assert!(record(&r, 2, 3, 3).is_err());
     }
 }
