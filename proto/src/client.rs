@@ -30,7 +30,9 @@ pub fn request<T>(msg: T) -> tonic::Request<T> {
     r
 }
 
-/// Exponential backoff: 100 ms doubling to 5 s.
+/// Exponential backoff with jitter: a ceiling of 100 ms doubling to 5 s, each wait drawn
+/// uniformly from [ceiling / 2, ceiling], so peers that lost the same server at the same
+/// moment (a restart) do not come back in lockstep.
 #[derive(Debug, Clone)]
 pub struct Backoff {
     next: Duration,
@@ -45,11 +47,12 @@ impl Default for Backoff {
 }
 
 impl Backoff {
-    /// The wait before the next attempt; each call doubles it up to 5 s.
+    /// The wait before the next attempt; each call doubles the ceiling up to 5 s.
     pub fn next_delay(&mut self) -> Duration {
-        let d = self.next;
+        use rand::Rng;
+        let ceiling = self.next;
         self.next = (self.next * 2).min(Duration::from_secs(5));
-        d
+        ceiling.mul_f64(rand::rng().random_range(0.5..=1.0))
     }
 
     /// Back to the first delay after a success.
@@ -63,11 +66,20 @@ mod tests {
     use super::*;
 
     #[test]
-    fn backoff_doubles_to_a_cap_and_resets() {
+    fn backoff_doubles_to_a_cap_with_jitter_and_resets() {
+        let ceilings = [100, 200, 400, 800, 1600, 3200, 5000, 5000];
         let mut b = Backoff::default();
-        let d: Vec<u64> = (0..8).map(|_| b.next_delay().as_millis() as u64).collect();
-        assert_eq!(d, vec![100, 200, 400, 800, 1600, 3200, 5000, 5000]);
+        for c in ceilings {
+            let d = b.next_delay().as_secs_f64() * 1e3;
+            assert!(
+                (c as f64 / 2.0..=c as f64).contains(&d),
+                "{d} ms for ceiling {c}"
+            );
+        }
+        // Two peers that fail together wait differently (40 draws all equal: never).
+        let waits: Vec<Duration> = (0..40).map(|_| b.next_delay()).collect();
+        assert!(waits.iter().any(|w| *w != waits[0]), "no jitter: {waits:?}");
         b.reset();
-        assert_eq!(b.next_delay(), Duration::from_millis(100));
+        assert!(b.next_delay() <= Duration::from_millis(100));
     }
 }
