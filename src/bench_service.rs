@@ -37,8 +37,11 @@ pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<
         accept(episodes).await?;
         publish_latency(versions).await?;
         for n in [1, 2] {
-            actors(n, actor_episodes).await?;
+            actors(n, actor_episodes, false).await?;
         }
+        // The same two actors with the coordinator journaling every episode (one write and
+        // one fdatasync per record): the cost of a crash-consistent journal.
+        actors(2, actor_episodes, true).await?;
         Ok(())
     })
 }
@@ -47,6 +50,7 @@ pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<
 async fn coordinator(
     episodes: u64,
     b: PolicyKind,
+    out: Option<std::path::PathBuf>,
     stop: &CancellationToken,
 ) -> anyhow::Result<skysep_coordinator::node::CoordinatorNode> {
     let exp = CampaignSpec {
@@ -69,7 +73,7 @@ async fn coordinator(
             },
         ],
     };
-    skysep_coordinator::node::start_local(exp, Arc::new(Scenario::frisco()), None, stop.clone())
+    skysep_coordinator::node::start_local(exp, Arc::new(Scenario::frisco()), out, stop.clone())
         .await
 }
 
@@ -179,7 +183,7 @@ async fn publish_latency(versions: u32) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     // Episodes would be assigned to our listening sessions; a campaign of 0 episodes has none.
-    let coord = coordinator(0, PolicyKind::RuleBased, &stop).await?;
+    let coord = coordinator(0, PolicyKind::RuleBased, None, &stop).await?;
     let caddr = format!("http://{}", coord.addr);
     let l = start_learner("A", true, Some(caddr.clone()), &stop).await?;
     let laddr = format!("http://{}", l.addr);
@@ -287,10 +291,13 @@ fn actor_binary() -> anyhow::Result<PathBuf> {
     Ok(p)
 }
 
-async fn actors(n: u32, episodes: u64) -> anyhow::Result<()> {
+async fn actors(n: u32, episodes: u64, journal: bool) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
-    let coord = coordinator(episodes, PolicyKind::Ppoa2c, &stop).await?;
+    let dir = std::env::temp_dir().join(format!("skysep-bench-journal-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = journal.then(|| dir.clone());
+    let coord = coordinator(episodes, PolicyKind::Ppoa2c, out, &stop).await?;
     let caddr = format!("http://{}", coord.addr);
     // Learners accept and count but do not train, so the figure is the actors'.
     let _la = start_learner("A", false, Some(caddr.clone()), &stop).await?;
@@ -331,8 +338,14 @@ async fn actors(n: u32, episodes: u64) -> anyhow::Result<()> {
                 .sum::<u64>()
         })
         .sum();
+    let _ = std::fs::remove_dir_all(&dir);
+    let with = if journal {
+        ", journal fsync'd per episode"
+    } else {
+        ""
+    };
     println!(
-        "service actors: {n} actor process(es), 1 slot each: {:.1} episodes/s, {:.0} transitions/s streamed ({episodes} episodes of untrained PPOA2C(X)+PPOA2C(Y), {:.0} aircraft-steps each, {dt:.1} s)",
+        "service actors: {n} actor process(es), 1 slot each{with}: {:.1} episodes/s, {:.0} transitions/s streamed ({episodes} episodes of untrained PPOA2C(X)+PPOA2C(Y), {:.0} aircraft-steps each, {dt:.1} s)",
         episodes as f64 / dt,
         steps as f64 / dt,
         steps as f64 / episodes.max(1) as f64
