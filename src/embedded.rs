@@ -142,6 +142,15 @@ async fn run_async(
         if let Some(why) = svc.fatal() {
             anyhow::bail!("coordinator: {why}");
         }
+        // A service that failed cancels the run's token; its own error says why.
+        if shutdown.is_cancelled() {
+            for (f, l) in learners {
+                if let Ok(Err(e)) = l.done.await {
+                    anyhow::bail!("learner {f}: {e}");
+                }
+            }
+            anyhow::bail!("a service stopped before the campaign finished");
+        }
         let n = svc.finished_len();
         for _ in seen..n {
             progress.inc();

@@ -43,7 +43,12 @@ pub struct NodeAddrs {
     pub metrics: Option<SocketAddr>,
 }
 
-/// Starts a learner; it runs until `shutdown`.
+/// How long a learner whose training stopped keeps answering (NOT_SERVING) before it exits,
+/// so health checks and operators see why.
+pub const FAIL_GRACE: Duration = Duration::from_secs(2);
+
+/// Starts a learner; it runs until `shutdown`, or until its training stops on an error, when
+/// it reports NOT_SERVING, cancels `shutdown` after [`FAIL_GRACE`] and its `done` fails.
 pub async fn start(
     trainer: Trainer,
     settings: LearnerSettings,
@@ -76,13 +81,41 @@ pub async fn start(
         ));
     }
     let sd = shutdown.clone();
+    let failing = CancellationToken::new();
+    let server = tokio::spawn(skysep_proto::server::serve_with_health::<
+        LearnerServer<LearnerService>,
+    >(listener, routes, sd.clone(), failing.clone()));
+    let who = fleet.clone();
     let done = tokio::spawn(async move {
-        skysep_proto::server::serve::<LearnerServer<LearnerService>>(listener, routes, sd).await?;
-        task.handle
+        // The training task ends at shutdown; ending before it is a failure the process must
+        // not hide: say why at once, report NOT_SERVING, and stop after a short grace.
+        let trained = task.handle.await;
+        let failure = match trained {
+            Ok(Ok(())) if sd.is_cancelled() => None,
+            Ok(Ok(())) => Some("the training task ended".to_string()),
+            Ok(Err(e)) => Some(e),
+            Err(e) => Some(format!("the training task panicked: {e}")),
+        };
+        if let Some(why) = &failure {
+            tracing::error!(
+                fleet = %who,
+                "training stopped: {why}; health NOT_SERVING, exiting in {} s",
+                FAIL_GRACE.as_secs()
+            );
+            failing.cancel();
+            tokio::select! {
+                _ = tokio::time::sleep(FAIL_GRACE) => {}
+                _ = sd.cancelled() => {}
+            }
+            sd.cancel();
+        }
+        server
             .await
-            .map_err(|e| anyhow::anyhow!("trainer task: {e}"))?
-            .map_err(anyhow::Error::msg)?;
-        Ok(())
+            .map_err(|e| anyhow::anyhow!("server task: {e}"))??;
+        match failure {
+            Some(why) => Err(anyhow::anyhow!("learner {who}: training stopped: {why}")),
+            None => Ok(()),
+        }
     });
     tracing::info!(%fleet, %addr, "learner serving");
     Ok(LearnerNode {

@@ -93,3 +93,80 @@ async fn cancelled_pushes_waiting_on_a_full_queue_leave_no_queued_count_behind()
     );
     assert_eq!(l.service.version(), trained as u64);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learner_whose_checkpoints_fail_reports_not_serving_and_stops_with_the_reason() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+    tch::set_num_threads(1);
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let trainer = Trainer::new(NetSpec::default(), PpoConfig::default(), 0, Device::Cpu);
+    // A path under /dev/null cannot be created, for root too: every checkpoint fails, as on
+    // a full or lost volume.
+    let settings = LearnerSettings {
+        fleet: "A".into(),
+        checkpoint: Some("/dev/null/A.safetensors".into()),
+        checkpoint_every: 1,
+        max_policy_lag: u64::MAX / 2,
+        ..Default::default()
+    };
+    let addrs = NodeAddrs {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        advertise: None,
+        coordinator: None,
+        metrics: None,
+    };
+    let l = node::start(trainer, settings, addrs, stop.clone())
+        .await
+        .unwrap();
+    let addr = format!("http://{}", l.addr);
+    let ch = skysep_proto::client::channel(&addr).unwrap();
+    let status = |ch| async move {
+        HealthClient::new(ch)
+            .check(HealthCheckRequest {
+                service: String::new(),
+            })
+            .await
+            .map(|r| r.into_inner().status)
+    };
+    assert_eq!(
+        status(ch.clone()).await.unwrap(),
+        ServingStatus::Serving as i32
+    );
+    let mut c = LearnerClient::new(ch.clone());
+    c.push_episode(tokio_stream::iter(convert::chunks(
+        "A",
+        "e0",
+        0,
+        &episode(600),
+    )))
+    .await
+    .unwrap();
+    // The first update's checkpoint fails: health says so while the process still answers.
+    let t0 = Instant::now();
+    loop {
+        match status(ch.clone()).await {
+            Ok(s) if s == ServingStatus::NotServing as i32 => break,
+            Ok(_) => {}
+            Err(e) => panic!("health stopped answering before it said NOT_SERVING: {e}"),
+        }
+        assert!(t0.elapsed() < Duration::from_secs(20), "never NOT_SERVING");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // Then it stops on its own, with the reason, within the grace.
+    let done = tokio::time::timeout(Duration::from_secs(20), l.done).await;
+    let err = done
+        .expect("no exit 20 s after the failure")
+        .unwrap()
+        .unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains("training stopped") && msg.contains("dev/null"),
+        "{msg}"
+    );
+    assert!(
+        stop.is_cancelled(),
+        "the process-wide token must stop the rest"
+    );
+}

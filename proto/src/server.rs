@@ -41,6 +41,17 @@ pub async fn serve<S: NamedService>(
     routes: Routes,
     shutdown: CancellationToken,
 ) -> Result<(), ServeError> {
+    serve_with_health::<S>(listener, routes, shutdown, CancellationToken::new()).await
+}
+
+/// [`serve`], with gRPC health turning to NOT_SERVING (for `S` and the whole server) once
+/// `failing` fires: the process still answers, and says it is broken.
+pub async fn serve_with_health<S: NamedService>(
+    listener: TcpListener,
+    routes: Routes,
+    shutdown: CancellationToken,
+    failing: CancellationToken,
+) -> Result<(), ServeError> {
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter
         .set_service_status(S::NAME, tonic_health::ServingStatus::Serving)
@@ -48,6 +59,19 @@ pub async fn serve<S: NamedService>(
     reporter
         .set_service_status("", tonic_health::ServingStatus::Serving)
         .await;
+    let watch = shutdown.clone();
+    tokio::spawn(async move {
+        tokio::select! {
+            _ = failing.cancelled() => {
+                for name in [S::NAME, ""] {
+                    reporter
+                        .set_service_status(name, tonic_health::ServingStatus::NotServing)
+                        .await;
+                }
+            }
+            _ = watch.cancelled() => {}
+        }
+    });
     // Both reflection versions: grpcurl and other tools ask for v1 or fall back to v1alpha.
     let builder = || {
         tonic_reflection::server::Builder::configure()
