@@ -60,6 +60,7 @@ async fn coordinator(
         seed: 0,
         pairing: Pairing::Fixed,
         lockstep: false,
+        lease_s: skysep_coordinator::spec::DEFAULT_LEASE_S,
         fleets: vec![
             Company {
                 name: "A".into(),

@@ -71,6 +71,7 @@ async fn run_async(
         seed: plan.seed,
         pairing: Pairing::Fixed,
         lockstep: layout.lockstep,
+        lease_s: skysep_coordinator::spec::DEFAULT_LEASE_S,
         fleets,
     };
     campaign.check(sc, "embedded run")?;

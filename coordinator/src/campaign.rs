@@ -8,6 +8,7 @@
 //! with exactly its target of completed episodes, none of them partial.
 
 use std::collections::{HashMap, HashSet, VecDeque};
+use std::time::Duration;
 
 use skysep_proto::v1;
 use skysep_sim::metrics::EpisodeRecord;
@@ -132,6 +133,8 @@ struct Outstanding {
     phase: Phase,
     index: u64,
     fleets: Vec<String>,
+    /// When the lease runs out (time since the campaign started).
+    deadline: Duration,
 }
 
 /// One campaign's state; see the module doc.
@@ -207,9 +210,15 @@ impl Campaign {
             .collect()
     }
 
-    /// The next episode for `actor`, given each learning company's current learner
-    /// (`learner(name)`, `None` while it has none or no weights yet).
-    pub fn take(&mut self, actor: &str, learner: impl Fn(&str) -> Option<LearnerView>) -> Next {
+    /// The next episode for `actor` at time `now` (since the campaign started), given each
+    /// learning company's current learner (`learner(name)`, `None` while it has none or no
+    /// weights yet). The assignment is a lease of `lease_s` seconds ([`Campaign::expire`]).
+    pub fn take(
+        &mut self,
+        actor: &str,
+        now: Duration,
+        learner: impl Fn(&str) -> Option<LearnerView>,
+    ) -> Next {
         let lockstep = self.spec.lockstep;
         if lockstep && !self.train.complete() {
             let behind = self
@@ -289,6 +298,7 @@ impl Campaign {
                     .iter()
                     .map(|f| f.policy.as_ref().map_or(String::new(), |p| p.fleet.clone()))
                     .collect(),
+                deadline: now + Duration::from_secs(self.spec.lease_s),
             },
         );
         Next::Assign(v1::Assignment {
@@ -322,6 +332,20 @@ impl Campaign {
         }
         self.lost += n;
         n
+    }
+
+    /// Takes back every episode whose lease ran out by `now`: they count as lost and are
+    /// re-issued; a report under their old ids is ignored. Returns the expired ids.
+    pub fn expire(&mut self, now: Duration) -> Vec<String> {
+        let mut ids: Vec<String> = self
+            .outstanding
+            .iter()
+            .filter(|(_, o)| o.deadline <= now)
+            .map(|(id, _)| id.clone())
+            .collect();
+        ids.sort();
+        self.lose(ids.clone());
+        ids
     }
 
     /// Records `actor`'s report of an episode (already checked against the scenario and
@@ -411,6 +435,7 @@ mod tests {
             seed: 3,
             pairing: Pairing::Fixed,
             lockstep,
+            lease_s: 10,
             fleets: vec![
                 Company {
                     name: "A".into(),
@@ -437,7 +462,7 @@ mod tests {
     }
 
     fn assign(c: &mut Campaign, actor: &str, version: u64) -> v1::Assignment {
-        match c.take(actor, view(version, 1)) {
+        match c.take(actor, Duration::ZERO, view(version, 1)) {
             Next::Assign(a) => a,
             other => panic!("expected an assignment, got {other:?}"),
         }
@@ -482,10 +507,14 @@ mod tests {
     fn lockstep_waits_for_the_learner_to_publish_each_update() {
         let mut c = Campaign::new(spec(true, 3, 0), 2, "n".into());
         let a = assign(&mut c, "x", 0);
-        assert_eq!(c.take("y", view(0, 1)), Next::Wait, "one episode at a time");
+        assert_eq!(
+            c.take("y", Duration::ZERO, view(0, 1)),
+            Next::Wait,
+            "one episode at a time"
+        );
         finish(&mut c, "x", &a, 0);
         assert_eq!(
-            c.take("x", view(0, 1)),
+            c.take("x", Duration::ZERO, view(0, 1)),
             Next::Wait,
             "version 1 not published yet"
         );
@@ -511,6 +540,27 @@ mod tests {
     }
 
     #[test]
+    fn an_episode_held_past_its_lease_is_taken_back_and_reissued() {
+        let mut c = Campaign::new(spec(false, 2, 0), 2, "n".into());
+        let a = assign(&mut c, "stuck", 0); // at t = 0, lease 10 s
+        assert!(c.expire(Duration::from_secs(9)).is_empty());
+        assert_eq!(
+            c.expire(Duration::from_secs(10)),
+            vec![a.episode_id.clone()]
+        );
+        assert_eq!(c.lost(), 1);
+        let again = assign(&mut c, "other", 0);
+        assert_eq!(again.episode, a.episode);
+        // The stuck actor's late report counts for nothing; the re-issued one counts once.
+        assert_eq!(
+            c.complete("stuck", &report(&a, 0), record(&a), 11.0),
+            Ok(None)
+        );
+        finish(&mut c, "other", &again, 0);
+        assert_eq!(c.done(), 1);
+    }
+
+    #[test]
     fn a_report_from_the_wrong_actor_is_refused_and_changes_nothing() {
         let mut c = Campaign::new(spec(false, 1, 0), 2, "n".into());
         let a = assign(&mut c, "x", 0);
@@ -527,9 +577,9 @@ mod tests {
         let mut c = Campaign::new(spec(false, 1, 2), 2, "n".into());
         let a = assign(&mut c, "x", 0);
         finish(&mut c, "x", &a, 0);
-        assert_eq!(c.take("x", view(1, 1)), Next::CheckLearners);
+        assert_eq!(c.take("x", Duration::ZERO, view(1, 1)), Next::CheckLearners);
         assert_eq!(
-            c.take("x", view(1, 1)),
+            c.take("x", Duration::ZERO, view(1, 1)),
             Next::Wait,
             "the check is asked for once"
         );
@@ -542,7 +592,7 @@ mod tests {
     #[test]
     fn no_learner_means_the_episode_waits_at_the_front_of_the_queue() {
         let mut c = Campaign::new(spec(false, 2, 0), 2, "n".into());
-        assert_eq!(c.take("x", |_| None), Next::Wait);
+        assert_eq!(c.take("x", Duration::ZERO, |_| None), Next::Wait);
         assert_eq!(assign(&mut c, "x", 0).episode, 0);
     }
 
@@ -556,13 +606,13 @@ mod tests {
         assert_eq!(d.resume(journal.iter().cloned().chain(journal.clone())), 1);
         let next: Vec<u64> = (0..2).map(|_| assign(&mut d, "x", 0).episode).collect();
         assert_eq!(next, vec![1, 2]);
-        assert_eq!(d.take("x", view(0, 1)), Next::Wait);
+        assert_eq!(d.take("x", Duration::ZERO, view(0, 1)), Next::Wait);
     }
 
     #[test]
     fn assignments_carry_the_current_learner_generation() {
         let mut c = Campaign::new(spec(true, 2, 0), 2, "n".into());
-        let a = match c.take("x", view(0, 7)) {
+        let a = match c.take("x", Duration::ZERO, view(0, 7)) {
             Next::Assign(a) => a,
             n => panic!("{n:?}"),
         };
@@ -570,9 +620,9 @@ mod tests {
         assert_eq!(a.fleets[1].learner_generation, 0, "fixed policies take any");
         finish(&mut c, "x", &a, 0);
         // Swapped: the new learner restarts at version 0; lockstep must not wait for 1.
-        assert_eq!(c.take("x", view(0, 8)), Next::Wait);
+        assert_eq!(c.take("x", Duration::ZERO, view(0, 8)), Next::Wait);
         c.learner_replaced("A");
-        let b = match c.take("x", view(0, 8)) {
+        let b = match c.take("x", Duration::ZERO, view(0, 8)) {
             Next::Assign(b) => b,
             n => panic!("{n:?}"),
         };

@@ -277,7 +277,7 @@ impl CoordinatorService {
                 weights_version: weights.get(f)?.version,
             })
         };
-        match s.campaign.take(actor, view) {
+        match s.campaign.take(actor, self.inner.started.elapsed(), view) {
             Next::Assign(a) => Some(a),
             Next::Wait => None,
             Next::CheckLearners => {
@@ -348,6 +348,24 @@ impl CoordinatorService {
         drop(s);
         if n > 0 {
             self.inner.metrics.lost.inc_by(n);
+            self.bump();
+        }
+    }
+
+    /// Takes back episodes held past their lease; they are re-issued.
+    fn expire_leases(&self) {
+        let Ok(mut s) = self.inner.state.lock() else {
+            return;
+        };
+        let ids = s.campaign.expire(self.inner.started.elapsed());
+        drop(s);
+        if !ids.is_empty() {
+            tracing::warn!(
+                episodes = ids.len(),
+                first = %ids[0],
+                "episodes held past their lease; taken back and re-issued"
+            );
+            self.inner.metrics.lost.inc_by(ids.len() as u64);
             self.bump();
         }
     }
@@ -651,6 +669,7 @@ impl CoordinatorService {
                 },
                 r = work.changed() => if r.is_err() { break },
                 _ = hb.tick() => {
+                    self.expire_leases();
                     if last_heard.elapsed() > inner.settings.session_timeout {
                         tracing::warn!(%actor, "actor silent past the session timeout; dropping it");
                         break;

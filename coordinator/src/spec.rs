@@ -73,12 +73,24 @@ pub struct CampaignSpec {
     /// learners' policy lag.
     #[serde(default)]
     pub lockstep: bool,
+    /// Seconds an actor may hold an assigned episode before it is taken back and re-issued
+    /// (a stuck or silent actor cannot freeze the campaign; its late report is ignored).
+    #[serde(default = "default_lease_s")]
+    pub lease_s: u64,
     /// The companies.
     pub fleets: Vec<Company>,
 }
 
 fn default_episodes() -> u64 {
     2500
+}
+
+/// Default seconds of an assignment's lease: an episode takes about a second to roll out
+/// here, so this only fires for an actor that is stuck.
+pub const DEFAULT_LEASE_S: u64 = 300;
+
+fn default_lease_s() -> u64 {
+    DEFAULT_LEASE_S
 }
 
 /// A problem with a campaign file, naming the field.
@@ -175,6 +187,9 @@ impl CampaignSpec {
             })
         };
         let slots = sc.fleets.len();
+        if self.lease_s == 0 {
+            return bad("lease_s".into(), "must be at least 1 second".into());
+        }
         if self.fleets.is_empty() {
             return bad("fleets".into(), "at least one company is needed".into());
         }
