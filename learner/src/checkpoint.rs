@@ -1,10 +1,14 @@
 //! Learner checkpoints: weights, optimizer state, version and seed in one safetensors file,
 //! written atomically (temp file, fsync, rename), so a crash never leaves a torn checkpoint
 //! and PyTorch can read the weights from it too.
+//!
+//! [`save_rotating`] keeps the last N (`A.safetensors` newest, then `A.1.safetensors`, ...);
+//! [`load_newest_good`] resumes from the newest one that loads and reports the ones it
+//! skipped. A checkpoint with a non-finite value is never written.
 
 use std::collections::HashMap;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use safetensors::{Dtype, SafeTensors};
 use skysep_sim::model::{NetSpec, VERSION_KEY, WeightsError};
@@ -36,6 +40,14 @@ pub enum CheckpointError {
         path: String,
         /// What is wrong.
         message: String,
+    },
+    /// The trainer holds a non-finite value; it is not written.
+    #[error("checkpoint {path}: `{tensor}` holds a non-finite value; not written")]
+    NonFinite {
+        /// The path.
+        path: String,
+        /// Which tensor.
+        tensor: String,
     },
     /// Its weights are not a valid network.
     #[error("checkpoint {path}: {source}")]
@@ -76,23 +88,25 @@ pub fn save(
         path: path.display().to_string(),
         source,
     };
-    let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = trainer
-        .net
-        .export()
+    let mut floats: Vec<(String, Vec<usize>, Vec<f32>)> = trainer.net.export();
+    let numel = trainer.net.numel() as usize;
+    floats.push(("adam.m".into(), vec![numel], tensor_to_vec(&trainer.adam.m)));
+    floats.push(("adam.v".into(), vec![numel], tensor_to_vec(&trainer.adam.v)));
+    // The last line of defence: a checkpoint that would not load must not replace one that
+    // does.
+    if let Some((n, _, _)) = floats
+        .iter()
+        .find(|(_, _, d)| d.iter().any(|x| !x.is_finite()))
+    {
+        return Err(CheckpointError::NonFinite {
+            path: path.display().to_string(),
+            tensor: n.clone(),
+        });
+    }
+    let tensors: Vec<(String, Vec<usize>, Vec<u8>)> = floats
         .into_iter()
         .map(|(n, s, d)| (n, s, bytes_of(&d)))
         .collect();
-    let numel = trainer.net.numel() as usize;
-    tensors.push((
-        "adam.m".into(),
-        vec![numel],
-        bytes_of(&tensor_to_vec(&trainer.adam.m)),
-    ));
-    tensors.push((
-        "adam.v".into(),
-        vec![numel],
-        bytes_of(&tensor_to_vec(&trainer.adam.v)),
-    ));
     let mut meta: HashMap<String, String> = labels
         .iter()
         .map(|(k, v)| (format!("label.{k}"), v.clone()))
@@ -131,6 +145,74 @@ pub fn save(
     f.write_all(&bytes).map_err(io)?;
     f.sync_all().map_err(io)?;
     std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// The path of the `k`-th older checkpoint beside `path` (`k` = 0 is `path` itself):
+/// `runs/A.safetensors` → `runs/A.1.safetensors`.
+pub fn older(path: &Path, k: usize) -> PathBuf {
+    if k == 0 {
+        return path.to_path_buf();
+    }
+    let stem = path
+        .file_stem()
+        .map_or_else(String::new, |s| s.to_string_lossy().into_owned());
+    let name = match path.extension() {
+        Some(ext) => format!("{stem}.{k}.{}", ext.to_string_lossy()),
+        None => format!("{stem}.{k}"),
+    };
+    path.with_file_name(name)
+}
+
+/// [`save`], keeping the `keep` newest checkpoints: the one at `path` moves to
+/// [`older`]`(path, 1)` and so on, the oldest beyond `keep` is removed. `keep` ≤ 1 is
+/// [`save`] alone.
+pub fn save_rotating(
+    trainer: &Trainer,
+    labels: &HashMap<String, String>,
+    path: &Path,
+    keep: usize,
+) -> Result<(), CheckpointError> {
+    // Written to a temp file first: a failed write rotates nothing.
+    let fresh = path.with_extension("new.safetensors");
+    save(trainer, labels, &fresh)?;
+    let io = |p: &Path, source| CheckpointError::Io {
+        path: p.display().to_string(),
+        source,
+    };
+    for k in (1..keep.max(1)).rev() {
+        let from = older(path, k - 1);
+        if from.exists() {
+            std::fs::rename(&from, older(path, k)).map_err(|e| io(&from, e))?;
+        }
+    }
+    std::fs::rename(&fresh, path).map_err(|e| io(path, e))
+}
+
+/// The newest checkpoint among `path`, [`older`]`(path, 1)`, ... (up to `keep` of them) that
+/// loads, with its path and, for each newer one that did not, why. `Ok(None)` when none
+/// exists; an error when some exist and none loads.
+#[allow(clippy::type_complexity)]
+pub fn load_newest_good(
+    path: &Path,
+    keep: usize,
+    device: Device,
+) -> Result<Option<(Trainer, Checkpoint, PathBuf, Vec<CheckpointError>)>, Vec<CheckpointError>> {
+    let mut skipped = Vec::new();
+    for k in 0..keep.max(1) {
+        let p = older(path, k);
+        if !p.exists() {
+            continue;
+        }
+        match load(&p, device) {
+            Ok((t, c)) => return Ok(Some((t, c, p, skipped))),
+            Err(e) => skipped.push(e),
+        }
+    }
+    if skipped.is_empty() {
+        Ok(None)
+    } else {
+        Err(skipped)
+    }
 }
 
 /// Reads a checkpoint into a trainer on `device`.

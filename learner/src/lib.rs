@@ -15,7 +15,8 @@ pub mod ppo;
 pub mod service;
 
 pub use checkpoint::{
-    Checkpoint, CheckpointError, load as load_checkpoint, save as save_checkpoint,
+    Checkpoint, CheckpointError, load as load_checkpoint, load_newest_good,
+    save as save_checkpoint, save_rotating,
 };
 pub use net::Ppoa2cNet;
 pub use ppo::{Batch, PpoConfig, Trainer, UpdateStats};

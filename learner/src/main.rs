@@ -10,7 +10,7 @@ use clap::Parser;
 use skysep_learner::device::DeviceChoice;
 use skysep_learner::node::{self, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
-use skysep_learner::{PpoConfig, Trainer, load_checkpoint};
+use skysep_learner::{PpoConfig, Trainer, load_checkpoint, load_newest_good};
 use skysep_proto::telemetry::{LogFormat, init_logs};
 use skysep_sim::model::NetSpec;
 use tokio_util::sync::CancellationToken;
@@ -44,6 +44,10 @@ struct Args {
     /// Updates between checkpoints.
     #[arg(long, default_value_t = 50)]
     checkpoint_every: u64,
+    /// Checkpoints kept (the newest at --checkpoint, older ones as NAME.1.safetensors, ...);
+    /// a resume starts from the newest one that loads.
+    #[arg(long, default_value_t = 3)]
+    keep_checkpoints: usize,
     /// Start from these weights and optimizer state but checkpoint to --checkpoint.
     #[arg(long)]
     init_from: Option<PathBuf>,
@@ -93,14 +97,44 @@ async fn main() -> anyhow::Result<()> {
         }
         None => PpoConfig::default(),
     };
-    let resume = a
-        .init_from
-        .clone()
-        .or_else(|| a.checkpoint.clone().filter(|p| p.exists()));
-    let trainer = match &resume {
-        Some(p) => {
-            let (t, c) = load_checkpoint(p, device)
-                .with_context(|| format!("checkpoint {}", p.display()))?;
+    if a.keep_checkpoints == 0 {
+        anyhow::bail!("--keep-checkpoints: must be at least 1");
+    }
+    // --init-from is loaded as given; --checkpoint resumes from its newest good file.
+    let resumed = match (&a.init_from, &a.checkpoint) {
+        (Some(p), _) => Some(
+            load_checkpoint(p, device).with_context(|| format!("--init-from {}", p.display()))?,
+        ),
+        (None, Some(p)) => match load_newest_good(p, a.keep_checkpoints, device) {
+            Ok(None) => None,
+            Ok(Some((t, c, used, skipped))) => {
+                for e in &skipped {
+                    tracing::warn!(error = %e, "checkpoint skipped");
+                }
+                if !skipped.is_empty() {
+                    tracing::warn!(
+                        path = %used.display(),
+                        version = c.version,
+                        "resuming from an older checkpoint: the newer ones did not load"
+                    );
+                }
+                Some((t, c))
+            }
+            Err(all) => {
+                let why: Vec<String> = all.iter().map(|e| e.to_string()).collect();
+                anyhow::bail!(
+                    "--checkpoint {}: no checkpoint loads ({}); move them away to start fresh",
+                    p.display(),
+                    why.join("; ")
+                );
+            }
+        },
+        (None, None) => None,
+    };
+    let resume = a.init_from.clone().or_else(|| a.checkpoint.clone());
+    let trainer = match resumed {
+        Some((t, c)) => {
+            let p = resume.as_ref().map_or_else(PathBuf::new, PathBuf::clone);
             if let Some(f) = c.labels.get("fleet").filter(|f| **f != a.fleet) {
                 anyhow::bail!(
                     "--fleet {}: checkpoint {} belongs to fleet {f}",
@@ -132,6 +166,7 @@ async fn main() -> anyhow::Result<()> {
         max_policy_lag: a.max_policy_lag,
         checkpoint: a.checkpoint.clone(),
         checkpoint_every: a.checkpoint_every,
+        keep_checkpoints: a.keep_checkpoints,
         ..Default::default()
     };
     let shutdown = CancellationToken::new();

@@ -55,6 +55,8 @@ pub struct LearnerSettings {
     pub checkpoint: Option<PathBuf>,
     /// Checkpoint every this many updates (and at shutdown).
     pub checkpoint_every: u64,
+    /// Checkpoints kept, newest first (see [`crate::checkpoint::save_rotating`]).
+    pub keep_checkpoints: usize,
     /// Committed episodes waiting for training, at most.
     pub queue: usize,
     /// Labels written into checkpoints (fleet and config are always there).
@@ -73,6 +75,7 @@ impl Default for LearnerSettings {
             max_episode_transitions: 200_000,
             checkpoint: None,
             checkpoint_every: 50,
+            keep_checkpoints: 3,
             queue: 8,
             labels: HashMap::new(),
             train: true,
@@ -541,7 +544,7 @@ impl Drop for QueuedSlot<'_> {
 
 fn checkpoint(s: &LearnerSettings, t: &Trainer) -> Result<(), String> {
     if let Some(p) = &s.checkpoint {
-        crate::save_checkpoint(t, &labels(s), p).map_err(|e| e.to_string())?;
+        crate::save_rotating(t, &labels(s), p, s.keep_checkpoints).map_err(|e| e.to_string())?;
     }
     Ok(())
 }

@@ -154,3 +154,63 @@ fn a_non_finite_update_is_skipped_and_leaves_the_weights_as_they_were() {
         assert!(tensor_to_vec(&t.net.flat).iter().all(|x| x.is_finite()));
     }
 }
+
+#[test]
+fn the_newest_good_of_the_kept_checkpoints_is_resumed_and_the_bad_one_reported() {
+    use skysep_learner::checkpoint::older;
+    use skysep_learner::{load_newest_good, save_rotating};
+    tch::set_num_threads(1);
+    let dir = std::env::temp_dir().join(format!("skysep-keep-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("A.safetensors");
+    let labels = HashMap::new();
+    let mut t = Trainer::new(NetSpec::default(), cfg(), 9, Device::Cpu);
+    for v in 0..4 {
+        t.update(&batch(v));
+        save_rotating(&t, &labels, &path, 3).unwrap();
+    }
+    // Three kept, newest first: versions 4, 3, 2; the fourth was removed.
+    let versions: Vec<u64> = (0..3)
+        .map(|k| {
+            load_checkpoint(&older(&path, k), Device::Cpu)
+                .unwrap()
+                .1
+                .version
+        })
+        .collect();
+    assert_eq!(versions, vec![4, 3, 2]);
+    assert!(!older(&path, 3).exists());
+    // The newest is damaged (a torn copy, a disk error): the next one resumes, and says why.
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+    let (r, c, used, skipped) = load_newest_good(&path, 3, Device::Cpu).unwrap().unwrap();
+    assert_eq!((c.version, r.version, used), (3, 3, older(&path, 1)));
+    assert_eq!(skipped.len(), 1);
+    assert!(
+        skipped[0].to_string().contains("A.safetensors"),
+        "{}",
+        skipped[0]
+    );
+    // None loads: an error listing each, not a silent fresh start.
+    for k in 1..3 {
+        std::fs::write(older(&path, k), b"garbage").unwrap();
+    }
+    assert_eq!(
+        load_newest_good(&path, 3, Device::Cpu).unwrap_err().len(),
+        3
+    );
+    assert!(
+        load_newest_good(&dir.join("none.safetensors"), 3, Device::Cpu)
+            .unwrap()
+            .is_none()
+    );
+    // A trainer holding a non-finite value is never written over a good checkpoint.
+    let _ = tch::no_grad(|| t.net.flat.get(0).fill_(f64::NAN));
+    assert!(skysep_learner::save_checkpoint(&t, &labels, &path).is_err());
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        bytes[..bytes.len() / 2].to_vec()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
