@@ -3,7 +3,8 @@
 #   docker-compose -f deploy/docker-compose.yml up
 # Swap company B's learner without touching A:
 #   docker-compose -f deploy/docker-compose.yml --profile swap up -d learner-b2
-#   docker-compose -f deploy/docker-compose.yml stop learner-b
+#   (learner-b2 owns B from its registration on; learner-b stops registering, "superseded")
+#   docker-compose -f deploy/docker-compose.yml stop learner-b    # when convenient
 # Results land in deploy/runs/ (episodes.jsonl, checkpoints).
 version: "3.9"
 

@@ -236,6 +236,7 @@ async fn coordinator_refuses_bad_registrations_and_sessions() {
     let reg = |fleet: &str, address: &str| v1::RegisterLearnerRequest {
         fleet: fleet.into(),
         address: address.into(),
+        started_unix_ms: 0,
     };
     let e = cc.register_learner(reg("Z", &la.grpc)).await.unwrap_err();
     assert_eq!(e.code(), Code::NotFound, "{e:?}");

@@ -61,6 +61,8 @@ struct LearnerEntry {
     address: String,
     generation: u64,
     registered_ms: u64,
+    /// When the learner process started (0: not said).
+    started_ms: u64,
     stop: CancellationToken,
 }
 
@@ -415,6 +417,7 @@ impl CoordinatorService {
         &self,
         fleet: &str,
         address: &str,
+        started_ms: u64,
     ) -> Result<v1::RegisterLearnerResponse, Status> {
         let e = &self.inner.settings.campaign;
         let Some(co) = e.fleets.iter().find(|c| c.name == fleet) else {
@@ -436,14 +439,23 @@ impl CoordinatorService {
             )));
         }
         {
-            let s = self.inner.state.lock().map_err(lock_err)?;
-            if let Some(l) = s.learners.get(fleet)
-                && l.address == address
-            {
-                return Ok(v1::RegisterLearnerResponse {
-                    generation: l.generation,
-                    info: None,
-                });
+            let mut s = self.inner.state.lock().map_err(lock_err)?;
+            if let Some(l) = s.learners.get_mut(fleet) {
+                if l.address == address {
+                    l.started_ms = l.started_ms.max(started_ms);
+                    return Ok(v1::RegisterLearnerResponse {
+                        generation: l.generation,
+                        info: None,
+                    });
+                }
+                // A swap has one owner: the learner started later. The older one learns it
+                // here, before anything is dialled, and stops registering.
+                if started_ms > 0 && l.started_ms > 0 && started_ms < l.started_ms {
+                    return Err(Status::failed_precondition(format!(
+                        "superseded: fleet `{fleet}` is owned by the learner at {} (started later; generation {})",
+                        l.address, l.generation
+                    )));
+                }
             }
         }
         // A new learner: check that it is who it says before routing episodes to it.
@@ -475,6 +487,17 @@ impl CoordinatorService {
         let stop = CancellationToken::new();
         let generation = {
             let mut s = self.inner.state.lock().map_err(lock_err)?;
+            // Checked again under the lock: a later learner may have registered meanwhile.
+            if let Some(l) = s.learners.get(fleet)
+                && l.address != address
+                && started_ms > 0
+                && started_ms < l.started_ms
+            {
+                return Err(Status::failed_precondition(format!(
+                    "superseded: fleet `{fleet}` is owned by the learner at {} (started later; generation {})",
+                    l.address, l.generation
+                )));
+            }
             let g = s.generations.entry(fleet.to_string()).or_insert(0);
             *g += 1;
             let g = *g;
@@ -484,6 +507,7 @@ impl CoordinatorService {
                     address: address.to_string(),
                     generation: g,
                     registered_ms: unix_ms(),
+                    started_ms,
                     stop: stop.clone(),
                 },
             ) {
@@ -700,7 +724,9 @@ impl Coordinator for CoordinatorService {
         req: Request<v1::RegisterLearnerRequest>,
     ) -> Result<Response<v1::RegisterLearnerResponse>, Status> {
         let r = req.into_inner();
-        self.register(&r.fleet, &r.address).await.map(Response::new)
+        self.register(&r.fleet, &r.address, r.started_unix_ms)
+            .await
+            .map(Response::new)
     }
 
     type ActorSessionStream = SessionStream;

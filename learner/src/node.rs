@@ -77,6 +77,7 @@ pub async fn start(
             c,
             fleet.clone(),
             advertise,
+            service.clone(),
             shutdown.clone(),
         ));
     }
@@ -127,13 +128,20 @@ pub async fn start(
 }
 
 /// Registers `fleet` at `advertise` with the coordinator every [`REGISTER_EVERY`], backing
-/// off while it is unreachable, until `shutdown`.
+/// off while it is unreachable, until `shutdown`, or until the coordinator answers that a
+/// learner started later owns the fleet (a swap): then it says so and stops registering, and
+/// `service` reports [`LearnerService::superseded`]. It keeps serving: actors finish the
+/// episodes they were assigned with it, and no new ones come.
 pub async fn keep_registered(
     coordinator: String,
     fleet: String,
     advertise: String,
+    service: LearnerService,
     shutdown: CancellationToken,
 ) {
+    let started_unix_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64);
     let mut backoff = Backoff::default();
     let mut announced = false;
     loop {
@@ -142,11 +150,26 @@ pub async fn keep_registered(
             c.register_learner(request(skysep_proto::v1::RegisterLearnerRequest {
                 fleet: fleet.clone(),
                 address: advertise.clone(),
+                started_unix_ms,
             }))
             .await
             .map_err(anyhow::Error::from)
         }
         .await;
+        if let Err(e) = &r
+            && let Some(st) = e.downcast_ref::<tonic::Status>()
+            && st.code() == tonic::Code::FailedPrecondition
+            && st.message().starts_with("superseded")
+        {
+            tracing::warn!(
+                %fleet,
+                reason = st.message(),
+                "superseded by a newer learner of this fleet; no longer registering. \
+                 Episodes already assigned to this learner still finish here; stop it when its queue is empty"
+            );
+            service.mark_superseded();
+            return;
+        }
         let wait = match r {
             Ok(resp) => {
                 if !announced {

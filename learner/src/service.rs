@@ -198,6 +198,7 @@ struct Shared {
     transitions: AtomicU64,
     queued: AtomicU64,
     skipped: AtomicU64,
+    superseded: std::sync::atomic::AtomicBool,
     seen: Mutex<SeenIds>,
     queue: mpsc::Sender<(String, Transitions)>,
     updates: Mutex<Vec<UpdateRecord>>,
@@ -260,6 +261,7 @@ impl LearnerService {
             transitions: AtomicU64::new(0),
             queued: AtomicU64::new(0),
             skipped: AtomicU64::new(0),
+            superseded: std::sync::atomic::AtomicBool::new(false),
             seen: Mutex::new(SeenIds::default()),
             queue: qtx,
             updates: Mutex::new(Vec::new()),
@@ -352,6 +354,17 @@ impl LearnerService {
     /// Committed episodes whose update is not yet published.
     pub fn queued(&self) -> u64 {
         self.shared.queued.load(Ordering::SeqCst)
+    }
+
+    /// A learner started later owns this learner's fleet now (see
+    /// `node::keep_registered`).
+    pub fn superseded(&self) -> bool {
+        self.shared.superseded.load(Ordering::SeqCst)
+    }
+
+    /// Records that a newer learner owns the fleet.
+    pub fn mark_superseded(&self) {
+        self.shared.superseded.store(true, Ordering::SeqCst);
     }
 
     /// The current policy version.

@@ -170,3 +170,103 @@ async fn a_learner_whose_checkpoints_fail_reports_not_serving_and_stops_with_the
         "the process-wide token must stop the rest"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_swapped_in_learner_owns_its_fleet_and_the_old_one_stops_registering() {
+    use skysep_coordinator::{CampaignSpec, Company, Pairing};
+    use skysep_proto::v1::coordinator_client::CoordinatorClient;
+    use skysep_sim::policy::PolicyKind;
+    tch::set_num_threads(1);
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let company = |name: &str, policy, config: &str| Company {
+        name: name.into(),
+        policy,
+        config: config.into(),
+    };
+    let campaign = CampaignSpec {
+        scenario: None,
+        episodes: 0,
+        eval_episodes: 0,
+        seed: 0,
+        pairing: Pairing::Fixed,
+        lockstep: false,
+        lease_s: 60,
+        fleets: vec![
+            company("A", PolicyKind::RuleBased, "X"),
+            company("B", PolicyKind::Ppoa2c, "Y"),
+        ],
+    };
+    let sc = std::sync::Arc::new(skysep_sim::Scenario::frisco());
+    let coord = skysep_coordinator::node::start_local(campaign, sc, None, stop.clone())
+        .await
+        .unwrap();
+    let caddr = format!("http://{}", coord.addr);
+    let learner = |stop: CancellationToken| {
+        let caddr = caddr.clone();
+        async move {
+            let t = Trainer::new(NetSpec::default(), PpoConfig::default(), 0, Device::Cpu);
+            let settings = LearnerSettings {
+                fleet: "B".into(),
+                config: "Y".into(),
+                ..Default::default()
+            };
+            let addrs = NodeAddrs {
+                listen: "127.0.0.1:0".parse().unwrap(),
+                advertise: None,
+                coordinator: Some(caddr),
+                metrics: None,
+            };
+            node::start(t, settings, addrs, stop).await.unwrap()
+        }
+    };
+    let owner = |caddr: String| async move {
+        let mut c = CoordinatorClient::new(skysep_proto::client::channel(&caddr).unwrap());
+        let st = c
+            .status(skysep_proto::v1::StatusRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        st.learners
+            .into_iter()
+            .find(|l| l.fleet == "B")
+            .map(|l| (l.address, l.generation))
+    };
+    let wait_owner = |want: String| {
+        let caddr = caddr.clone();
+        async move {
+            let t0 = Instant::now();
+            loop {
+                if let Some((a, g)) = owner(caddr.clone()).await
+                    && a == want
+                {
+                    return g;
+                }
+                assert!(
+                    t0.elapsed() < Duration::from_secs(20),
+                    "{want} never owned B"
+                );
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+    };
+    let old = learner(stop.clone()).await;
+    wait_owner(format!("http://{}", old.addr)).await;
+    // The swap: a new learner of B starts while the old one still runs (and re-registers
+    // every 2 s).
+    let new = learner(stop.clone()).await;
+    let new_addr = format!("http://{}", new.addr);
+    let g = wait_owner(new_addr.clone()).await;
+    let t0 = Instant::now();
+    while !old.service.superseded() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the old learner never learned it"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // Past two more registration periods the owner has not flipped back.
+    tokio::time::sleep(node::REGISTER_EVERY * 2 + Duration::from_millis(500)).await;
+    assert_eq!(owner(caddr.clone()).await, Some((new_addr, g)));
+    assert!(!new.service.superseded());
+}
