@@ -33,6 +33,25 @@ fn episode(n: usize) -> Transitions {
     t
 }
 
+/// A fresh fleet learner on an ephemeral loopback port, registering with `coordinator` if
+/// given.
+async fn start(
+    settings: LearnerSettings,
+    coordinator: Option<String>,
+    stop: &CancellationToken,
+) -> node::LearnerNode {
+    let trainer = Trainer::new(NetSpec::default(), PpoConfig::default(), 0, Device::Cpu);
+    let addrs = NodeAddrs {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        advertise: None,
+        coordinator,
+        metrics: None,
+    };
+    node::start(trainer, settings, addrs, stop.clone())
+        .await
+        .unwrap()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cancelled_pushes_waiting_on_a_full_queue_leave_no_queued_count_behind() {
     tch::set_num_threads(1);
@@ -202,23 +221,10 @@ async fn a_swapped_in_learner_owns_its_fleet_and_the_old_one_stops_registering()
         .await
         .unwrap();
     let caddr = format!("http://{}", coord.addr);
-    let learner = |stop: CancellationToken| {
-        let caddr = caddr.clone();
-        async move {
-            let t = Trainer::new(NetSpec::default(), PpoConfig::default(), 0, Device::Cpu);
-            let settings = LearnerSettings {
-                fleet: "B".into(),
-                config: "Y".into(),
-                ..Default::default()
-            };
-            let addrs = NodeAddrs {
-                listen: "127.0.0.1:0".parse().unwrap(),
-                advertise: None,
-                coordinator: Some(caddr),
-                metrics: None,
-            };
-            node::start(t, settings, addrs, stop).await.unwrap()
-        }
+    let b = || LearnerSettings {
+        fleet: "B".into(),
+        config: "Y".into(),
+        ..Default::default()
     };
     let owner = |caddr: String| async move {
         let mut c = CoordinatorClient::new(skysep_proto::client::channel(&caddr).unwrap());
@@ -250,11 +256,11 @@ async fn a_swapped_in_learner_owns_its_fleet_and_the_old_one_stops_registering()
             }
         }
     };
-    let old = learner(stop.clone()).await;
+    let old = start(b(), Some(caddr.clone()), &stop).await;
     wait_owner(format!("http://{}", old.addr)).await;
     // The swap: a new learner of B starts while the old one still runs (and re-registers
     // every 2 s).
-    let new = learner(stop.clone()).await;
+    let new = start(b(), Some(caddr.clone()), &stop).await;
     let new_addr = format!("http://{}", new.addr);
     let g = wait_owner(new_addr.clone()).await;
     let t0 = Instant::now();
