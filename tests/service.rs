@@ -283,6 +283,73 @@ async fn coordinator_refuses_bad_registrations_and_sessions() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_actor_that_heartbeats_but_stops_reading_is_dropped_and_its_episodes_rerun() {
+    let dir = tmpdir("noread");
+    let exp = campaign(&dir, 12, 0, "rule-based:X", "rule-based:Y");
+    let c = coordinator(
+        &dir,
+        &exp,
+        "127.0.0.1:0",
+        &["--session-timeout-s", "1", "--heartbeat-ms", "20"],
+    );
+    // A 1 KiB HTTP/2 window and a stream never read: what the coordinator sends piles up.
+    let ch = tonic::transport::Endpoint::from_shared(c.grpc.clone())
+        .unwrap()
+        .initial_stream_window_size(Some(1024))
+        .initial_connection_window_size(Some(1024))
+        .connect()
+        .await
+        .unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let hello = v1::ActorMessage {
+        msg: Some(v1::actor_message::Msg::Hello(v1::ActorHello {
+            actor_id: "stuck".into(),
+            slots: 256,
+        })),
+    };
+    tx.send(hello).await.unwrap();
+    // It keeps heartbeating, so only the stalled sends can tell it is gone.
+    let beating = tokio::spawn(async move {
+        loop {
+            let hb = v1::ActorMessage {
+                msg: Some(v1::actor_message::Msg::Heartbeat(v1::Heartbeat {
+                    unix_ms: 0,
+                })),
+            };
+            if tx.send(hb).await.is_err() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    });
+    let _unread = v1::coordinator_client::CoordinatorClient::new(ch)
+        .actor_session(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap();
+    until(T, "the stuck actor holds the whole campaign", || async {
+        status(&c.grpc)
+            .await
+            .is_some_and(|s| s.actors == 1 && s.episodes_done == 0)
+    })
+    .await;
+    until(T, "the stuck actor is dropped", || async {
+        status(&c.grpc).await.is_some_and(|s| s.actors == 0)
+    })
+    .await;
+    assert!(
+        !beating.is_finished(),
+        "the stuck actor was still heartbeating"
+    );
+    assert!(c.log_text().contains("stopped reading"), "{}", c.log_text());
+    // Its episodes go to the next actor; the campaign ends with exactly its target.
+    let _a = actor(&dir, "a1", &c.grpc, 2);
+    let (c, exit) = wait_exit_async(c).await;
+    assert!(exit.is_some_and(|s| s.success()), "{}", c.log_text());
+    assert_eq!(finished(&dir).len(), 12);
+    beating.abort();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killed_actor_loses_only_its_episode() {
     let dir = tmpdir("kill");
     // Long enough that a1 always has an episode running when it is killed.

@@ -39,6 +39,9 @@ struct Args {
     /// Drop actors silent for this many seconds.
     #[arg(long, default_value_t = 10)]
     session_timeout_s: u64,
+    /// Heartbeat to actors (and lease check) every this many milliseconds.
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(10..=60_000))]
+    heartbeat_ms: u64,
     /// Keep serving after the campaign is done (for status queries).
     #[arg(long)]
     stay: bool,
@@ -65,7 +68,7 @@ async fn main() -> anyhow::Result<()> {
             scenario: Arc::new(sc),
             out: a.out.clone(),
             session_timeout: Duration::from_secs(a.session_timeout_s.max(1)),
-            heartbeat: Duration::from_secs(1),
+            heartbeat: Duration::from_millis(a.heartbeat_ms),
         },
         a.listen,
         a.metrics_listen,

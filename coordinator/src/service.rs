@@ -604,12 +604,21 @@ impl CoordinatorService {
         let inner = Arc::clone(&self.inner);
         let actor = hello.actor_id.clone();
         let slots = hello.slots.clamp(1, 256) as usize;
+        // A peer that stops reading fills the session's channel; the send then waits at most
+        // the session timeout, so a reader that has gone quiet is dropped like a silent one.
+        let send_timeout = inner.settings.session_timeout;
         let send = |m: Out| {
             let tx = tx.clone();
+            let actor = actor.clone();
             async move {
-                tx.send(Ok(v1::CoordinatorMessage { msg: Some(m) }))
-                    .await
-                    .is_ok()
+                let msg = Ok(v1::CoordinatorMessage { msg: Some(m) });
+                match tokio::time::timeout(send_timeout, tx.send(msg)).await {
+                    Ok(r) => r.is_ok(),
+                    Err(_) => {
+                        tracing::warn!(%actor, "actor stopped reading past the session timeout; dropping it");
+                        false
+                    }
+                }
             }
         };
         if let Ok(mut s) = inner.state.lock() {
@@ -666,7 +675,7 @@ impl CoordinatorService {
                                 Ok(_) => { running.remove(&r.episode_id); }
                                 Err(st) => {
                                     tracing::warn!(%actor, error = %st.message(), "bad report; closing session");
-                                    let _ = tx.send(Err(st)).await;
+                                    let _ = tx.try_send(Err(st));
                                     break;
                                 }
                             },
@@ -678,7 +687,7 @@ impl CoordinatorService {
                         }
                     }
                     Ok(Some(_)) => {
-                        let _ = tx.send(Err(Status::invalid_argument("empty actor message"))).await;
+                        let _ = tx.try_send(Err(Status::invalid_argument("empty actor message")));
                         break;
                     }
                     Ok(None) | Err(_) => break,
@@ -714,6 +723,9 @@ impl CoordinatorService {
         tracing::info!(%actor, "actor disconnected");
     }
 }
+
+/// Messages queued to one actor before a send waits (and, past the session timeout, drops it).
+const SESSION_BUFFER: usize = 16;
 
 type SessionStream = Pin<Box<dyn Stream<Item = Result<v1::CoordinatorMessage, Status>> + Send>>;
 
@@ -767,7 +779,7 @@ impl Coordinator for CoordinatorService {
                 hello.actor_id
             )));
         }
-        let (tx, rx) = mpsc::channel(64);
+        let (tx, rx) = mpsc::channel(SESSION_BUFFER);
         tokio::spawn(self.clone().session(hello, inbound, tx));
         Ok(Response::new(Box::pin(
             tokio_stream::wrappers::ReceiverStream::new(rx),
