@@ -131,6 +131,7 @@ async fn session(
     });
     let learners: Arc<Mutex<HashMap<String, LearnerClient<tonic::transport::Channel>>>> =
         Arc::default();
+    let failures: Arc<Mutex<Backoff>> = Arc::default();
     let mut running = tokio::task::JoinSet::new();
     let mut finished = false;
     loop {
@@ -158,6 +159,7 @@ async fn session(
                             learners: Arc::clone(&learners),
                             out: out_tx.clone(),
                             stats: Arc::clone(stats),
+                            failures: Arc::clone(&failures),
                             stop: session_end.clone(),
                         };
                         running.spawn(job.run());
@@ -188,11 +190,25 @@ struct Job {
     learners: Arc<Mutex<HashMap<String, LearnerClient<tonic::transport::Channel>>>>,
     out: mpsc::Sender<v1::ActorMessage>,
     stats: Arc<WorkerStats>,
+    /// Shared by the session's jobs: consecutive failed episodes back off.
+    failures: Arc<Mutex<Backoff>>,
     stop: CancellationToken,
 }
 
 /// Deadline of one episode's PushEpisode stream.
 const PUSH_DEADLINE: Duration = Duration::from_secs(60);
+
+/// How long a push to an unreachable learner is retried before the episode fails.
+const PUSH_RETRY_BUDGET: Duration = Duration::from_secs(20);
+
+/// Whether a failed push may succeed if tried again unchanged: the learner was unreachable,
+/// not refusing.
+fn push_retryable(code: tonic::Code) -> bool {
+    matches!(
+        code,
+        tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled
+    )
+}
 
 /// How long an assignment waits for weights it needs.
 const WEIGHTS_WAIT: Duration = Duration::from_secs(10);
@@ -203,11 +219,25 @@ impl Job {
         let msg = match self.execute().await {
             Ok(report) => {
                 self.stats.episodes.fetch_add(1, Ordering::Relaxed);
+                if let Ok(mut b) = self.failures.lock() {
+                    b.reset();
+                }
                 Out::Report(report)
             }
             Err(e) => {
                 self.stats.failed.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!(episode = %id, error = %e, "episode failed");
+                // Failures in a row back off before the slot is handed back (the coordinator
+                // refills it at once), so a fault costs a few episodes, not a retry storm.
+                let delay = self
+                    .failures
+                    .lock()
+                    .map(|mut b| b.next_delay())
+                    .unwrap_or_default();
+                tokio::select! {
+                    _ = tokio::time::sleep(delay) => {}
+                    _ = self.stop.cancelled() => {}
+                }
                 Out::Failed(v1::EpisodeFailed {
                     episode_id: id,
                     reason: e.to_string(),
@@ -299,27 +329,16 @@ impl Job {
                 continue;
             }
             let chunks = convert::chunks(&names[f], &a.episode_id, versions[f], &flights[f]);
-            let mut client = self.learner(&fa.learner_address)?;
-            let mut req = tonic::Request::new(tokio_stream::iter(chunks));
-            // Generous: a learner with a full queue holds the stream open (back-pressure).
-            req.set_timeout(PUSH_DEADLINE);
-            let resp = client
-                .push_episode(req)
-                .await
-                .map_err(|s| {
-                    anyhow::anyhow!(
-                        "learner {} ({}): {:?}: {}",
-                        names[f],
-                        fa.learner_address,
-                        s.code(),
-                        s.message()
-                    )
-                })?
-                .into_inner();
-            committed[f] = resp.transitions;
-            self.stats
-                .transitions
-                .fetch_add(resp.transitions, Ordering::Relaxed);
+            let n = self
+                .push(
+                    &names[f],
+                    &fa.learner_address,
+                    fa.learner_generation,
+                    chunks,
+                )
+                .await?;
+            committed[f] = n;
+            self.stats.transitions.fetch_add(n, Ordering::Relaxed);
         }
         Ok(convert::report(
             &rec,
@@ -328,6 +347,73 @@ impl Job {
             &versions,
             &committed,
         ))
+    }
+
+    /// Pushes one fleet's episode to its learner; returns the transitions it committed. A
+    /// learner that is unreachable (restarting, or a connection that broke) is tried again
+    /// with backoff until [`PUSH_RETRY_BUDGET`] has passed or weights arrive from a newer
+    /// registration of the fleet, holding the slot meanwhile, so a learner restart costs a
+    /// wait, not a storm of failed episodes. A refusal (stale, bad input, wrong fleet) is
+    /// final: the coordinator re-issues the episode.
+    async fn push(
+        &self,
+        fleet: &str,
+        addr: &str,
+        generation: u64,
+        chunks: Vec<v1::TrajectoryChunk>,
+    ) -> anyhow::Result<u64> {
+        let n: u64 = chunks
+            .iter()
+            .map(|c| c.transitions.as_ref().map_or(0, |t| t.actions.len() as u64))
+            .sum();
+        let deadline = tokio::time::Instant::now() + PUSH_RETRY_BUDGET;
+        let mut backoff = Backoff::default();
+        let mut attempt = 0u32;
+        loop {
+            let mut client = self.learner(addr)?;
+            let mut req = tonic::Request::new(tokio_stream::iter(chunks.clone()));
+            // Generous: a learner with a full queue holds the stream open (back-pressure).
+            req.set_timeout(PUSH_DEADLINE);
+            let st = match client.push_episode(req).await {
+                Ok(r) => return Ok(r.into_inner().transitions),
+                Err(st) => st,
+            };
+            // A retry of a push whose answer was lost: the learner has the episode.
+            if attempt > 0 && st.code() == tonic::Code::AlreadyExists {
+                return Ok(n);
+            }
+            // Weights from a newer registration of this fleet: the learner was replaced (a
+            // restart elsewhere, a swap) and this episode's is gone for good.
+            let replaced = generation != 0
+                && self
+                    .cache
+                    .lock()
+                    .ok()
+                    .and_then(|c| c.get(fleet).map(|(g, _)| *g > generation))
+                    .unwrap_or(false);
+            let delay = backoff.next_delay();
+            if !push_retryable(st.code())
+                || replaced
+                || tokio::time::Instant::now() + delay > deadline
+            {
+                anyhow::bail!(
+                    "learner {fleet} ({addr}): {:?}: {}{}",
+                    st.code(),
+                    st.message(),
+                    if attempt > 0 {
+                        format!(" (after {} attempts)", attempt + 1)
+                    } else {
+                        String::new()
+                    }
+                );
+            }
+            tracing::debug!(%fleet, %addr, code = ?st.code(), attempt, "push failed; retrying");
+            attempt += 1;
+            tokio::select! {
+                _ = tokio::time::sleep(delay) => {}
+                _ = self.stop.cancelled() => anyhow::bail!("session ended"),
+            }
+        }
     }
 
     fn learner(&self, addr: &str) -> anyhow::Result<LearnerClient<tonic::transport::Channel>> {

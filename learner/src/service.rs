@@ -187,6 +187,12 @@ impl SeenIds {
         }
         true
     }
+
+    /// Forgets `id` (its push was cancelled before the episode reached the queue), so a retry
+    /// of the same push is taken, not refused as already committed.
+    fn forget(&mut self, id: &str) {
+        self.set.remove(id);
+    }
 }
 
 struct Shared {
@@ -501,7 +507,7 @@ impl LearnerService {
         }
         let n = steps.len() as u64;
         if n > 0 && s.settings.train {
-            let slot = QueuedSlot::enter(s);
+            let slot = QueuedSlot::enter(s, &id);
             // Back-pressure: a full queue holds the actor's stream open until there is room.
             // A push cancelled while it waits drops `slot`, which uncounts the episode.
             s.queue
@@ -524,19 +530,22 @@ impl LearnerService {
 
 /// An episode counted in `queued` on its way into the training queue. Once handed over, the
 /// training task uncounts it when its update is published; dropped before (the push was
-/// cancelled or the queue closed), it uncounts itself, so no fault leaves a count behind for
-/// the coordinator's evaluation barrier to wait on.
+/// cancelled or the queue closed), it uncounts itself and forgets the episode id, so no fault
+/// leaves a count behind for the coordinator's evaluation barrier to wait on, and a retry of
+/// the same push is trained on rather than refused as a duplicate.
 struct QueuedSlot<'a> {
     shared: &'a Shared,
+    id: &'a str,
     handed_over: bool,
 }
 
 impl<'a> QueuedSlot<'a> {
-    fn enter(shared: &'a Shared) -> Self {
+    fn enter(shared: &'a Shared, id: &'a str) -> Self {
         shared.queued.fetch_add(1, Ordering::SeqCst);
         shared.metrics.queued.inc();
         Self {
             shared,
+            id,
             handed_over: false,
         }
     }
@@ -551,6 +560,9 @@ impl Drop for QueuedSlot<'_> {
         if !self.handed_over {
             self.shared.queued.fetch_sub(1, Ordering::SeqCst);
             self.shared.metrics.queued.dec();
+            if let Ok(mut seen) = self.shared.seen.lock() {
+                seen.forget(self.id);
+            }
         }
     }
 }
