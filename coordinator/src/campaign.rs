@@ -82,7 +82,8 @@ pub enum Next {
 /// Why a report was refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ReportError {
-    /// The report names an episode held by another actor, or another index.
+    /// The report names an episode held by another actor, or another index, seed or
+    /// company in a slot.
     #[error("report for episode {0} does not match its assignment")]
     Mismatch(String),
 }
@@ -132,6 +133,7 @@ struct Outstanding {
     actor: String,
     phase: Phase,
     index: u64,
+    seed: u64,
     fleets: Vec<String>,
     /// When the lease runs out (time since the campaign started).
     deadline: Duration,
@@ -294,6 +296,7 @@ impl Campaign {
                 actor: actor.to_string(),
                 phase,
                 index,
+                seed,
                 fleets: fleets
                     .iter()
                     .map(|f| f.policy.as_ref().map_or(String::new(), |p| p.fleet.clone()))
@@ -360,7 +363,15 @@ impl Campaign {
     ) -> Result<Option<&Finished>, ReportError> {
         match self.outstanding.get(&r.episode_id) {
             None => return Ok(None),
-            Some(o) if o.actor != actor || o.index != r.episode => {
+            // A report must be the episode that was assigned: same actor, index, seed and
+            // companies in each slot, or it is not a real episode of this campaign.
+            Some(o)
+                if o.actor != actor
+                    || o.index != r.episode
+                    || o.seed != record.seed
+                    || o.fleets.len() != r.fleets.len()
+                    || o.fleets.iter().zip(&r.fleets).any(|(a, b)| *a != b.fleet) =>
+            {
                 return Err(ReportError::Mismatch(r.episode_id.clone()));
             }
             Some(_) => {}
@@ -570,6 +581,23 @@ mod tests {
         assert_eq!(e, ReportError::Mismatch(a.episode_id.clone()));
         assert_eq!(c.done(), 0);
         finish(&mut c, "x", &a, 0);
+    }
+
+    #[test]
+    fn a_report_of_another_seed_or_company_is_refused_and_changes_nothing() {
+        let mut c = Campaign::new(spec(false, 1, 0), 2, "n".into());
+        let a = assign(&mut c, "x", 0);
+        let mut other_seed = record(&a);
+        other_seed.seed ^= 1;
+        let e = c.complete("x", &report(&a, 0), other_seed, 0.0);
+        assert_eq!(e, Err(ReportError::Mismatch(a.episode_id.clone())));
+        let mut swapped = report(&a, 0);
+        swapped.fleets.swap(0, 1);
+        let e = c.complete("x", &swapped, record(&a), 0.0);
+        assert_eq!(e, Err(ReportError::Mismatch(a.episode_id.clone())));
+        assert_eq!(c.done(), 0);
+        finish(&mut c, "x", &a, 0);
+        assert_eq!(c.done(), 1);
     }
 
     #[test]
