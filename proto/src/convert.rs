@@ -16,6 +16,15 @@ use skysep_sim::trajectory::Transitions;
 pub const CHUNK_TRANSITIONS: usize = 512;
 
 /// Why a trajectory chunk was refused.
+/// `v` as people read it: 3e38 rather than 39 digits.
+fn readable(v: f32) -> String {
+    if v != 0.0 && !(1e-3..1e6).contains(&v.abs()) {
+        format!("{v:e}")
+    } else {
+        format!("{v}")
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum WireError {
     /// The feature width is not this version's.
@@ -65,7 +74,7 @@ pub enum WireError {
         max: u32,
     },
     /// A finite value outside its column's documented range.
-    #[error("transitions.{column}[{index}] = {value} is outside [{min}, {max}]")]
+    #[error("transitions.{column}[{index}] = {} is outside [{min}, {max}]", readable(*.value))]
     Range {
         /// Column name.
         column: &'static str,
@@ -584,6 +593,11 @@ mod tests {
                 other => panic!("{column}[{index}] = {value}: {other:?}"),
             }
         }
+        // The message names the column, the index and the value as written.
+        let mut t = base.clone();
+        t.reward[7] = 3e38;
+        let msg = dec(4, &t).unwrap_err().to_string();
+        assert_eq!(msg, "transitions.reward[7] = 3e38 is outside [-100, 100]");
         // The bounds themselves are inside.
         let mut t = base;
         t.reward[0] = REWARD_RANGE.0;
