@@ -37,6 +37,59 @@ pub enum Command {
     /// Measure speed.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Run a campaign of the real binaries through seeded kill -9s, restarts, a learner swap
+    /// and an extreme episode, then check it ended with exactly its target
+    /// (docs/service.md#the-chaos-test).
+    Chaos(ChaosArgs),
+}
+
+/// `skysep chaos`: the defaults are the short form CI runs; `--long` the one run by hand.
+#[derive(Args, Debug, Clone)]
+pub struct ChaosArgs {
+    /// Seed of the fault schedule and of the campaign.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Training episodes of the campaign.
+    #[arg(long, default_value_t = 300)]
+    pub episodes: u64,
+    /// Evaluation episodes of the campaign.
+    #[arg(long, default_value_t = 20)]
+    pub eval_episodes: u64,
+    /// kill -9 and restart of an actor, this many times.
+    #[arg(long, default_value_t = 2)]
+    pub actor_kills: u32,
+    /// kill -9 and restart of fleet A's learner (from its checkpoint), this many times.
+    #[arg(long, default_value_t = 1)]
+    pub learner_kills: u32,
+    /// kill -9 and restart of the coordinator (same port and journal), this many times.
+    #[arg(long, default_value_t = 2)]
+    pub coordinator_kills: u32,
+    /// Swap fleet B's learner (the old one left running).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub swap: bool,
+    /// Give up (and fail) after this many seconds.
+    #[arg(long, default_value_t = 600)]
+    pub timeout_s: u64,
+    /// Directory for logs, journal, checkpoints and summary.json (default runs/chaos/seed-N).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// The long form: 3,000 + 100 episodes, 6 actor, 3 learner and 6 coordinator kills, a
+    /// 30-minute limit (in place of those flags).
+    #[arg(long)]
+    pub long: bool,
+}
+
+impl ChaosArgs {
+    /// The long form's settings.
+    pub fn long_form(mut self) -> Self {
+        self.episodes = 3000;
+        self.eval_episodes = 100;
+        self.actor_kills = 6;
+        self.learner_kills = 3;
+        self.coordinator_kills = 6;
+        self.timeout_s = 1800;
+        self
+    }
 }
 
 #[derive(Args, Debug)]

@@ -7,6 +7,7 @@
 
 mod bench;
 mod bench_service;
+mod chaos;
 mod cli;
 mod embedded;
 mod eval;
@@ -39,5 +40,6 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Service(args)) => {
             bench_service::run(args.episodes, args.versions, args.actor_episodes)
         }
+        Command::Chaos(args) => chaos::run(args),
     }
 }

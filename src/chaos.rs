@@ -1,0 +1,621 @@
+//! `skysep chaos`: a campaign of the real binaries (a coordinator, two learners, two actors,
+//! each its own process on 127.0.0.1) run through a seeded schedule of faults — `kill -9`
+//! and restart of actors, a learner and the coordinator, a swap of fleet B's learner with the
+//! old one left running, and one push of an extreme episode — then checked: exactly the
+//! target episodes, each a real episode of the campaign, no NaN weights, within a deadline
+//! (docs/service.md#the-chaos-test).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail, ensure};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use skysep_proto::convert;
+use skysep_proto::v1;
+use skysep_proto::v1::coordinator_client::CoordinatorClient;
+use skysep_proto::v1::learner_client::LearnerClient;
+use skysep_sim::policy::Ppoa2cWeights;
+use skysep_sim::seed;
+use skysep_sim::trajectory::Transitions;
+
+use crate::cli::ChaosArgs;
+
+/// One fault of the schedule.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+enum Fault {
+    /// kill -9 actor `i`, restart it under the same id.
+    KillActor(usize),
+    /// kill -9 fleet A's learner, restart it from its checkpoint.
+    KillLearner,
+    /// kill -9 the coordinator, restart it on the same port and journal.
+    KillCoordinator,
+    /// Start a second learner for fleet B; the first keeps running.
+    SwapLearner,
+    /// Push fleet A's learner one episode whose rewards are 3e38.
+    ExtremePush,
+}
+
+/// What one run did and how it ended; written as `summary.json`.
+#[derive(Debug, Default, Serialize)]
+pub struct Summary {
+    seed: u64,
+    episodes: u64,
+    eval_episodes: u64,
+    actor_kills: u32,
+    learner_kills: u32,
+    coordinator_kills: u32,
+    swaps: u32,
+    extreme_pushes: u32,
+    /// The status the extreme push got.
+    extreme_push_status: String,
+    /// Journal records at the end (train, eval).
+    records_train: u64,
+    records_eval: u64,
+    /// Episodes lost (with a killed actor, a failed push or a lease) and re-run, summed over
+    /// the coordinator's lives.
+    episodes_lost: u64,
+    /// Seconds from start to the last check.
+    wall_s: f64,
+    /// Each learner still up at the end: fleet, address, version, updates skipped.
+    learners: Vec<(String, String, u64, u64)>,
+}
+
+/// A child process of the run, killed when dropped.
+struct Proc {
+    child: Child,
+    grpc: String,
+}
+
+impl Proc {
+    /// Starts `bin` with `args`, its log in `log`; with `addr`, reads the address line.
+    fn start(bin: &Path, args: &[String], log: &Path, addr: bool) -> anyhow::Result<Proc> {
+        let logf = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .with_context(|| format!("open {}", log.display()))?;
+        let mut child = Command::new(bin)
+            .args(args)
+            .env(
+                "RUST_LOG",
+                std::env::var("RUST_LOG").unwrap_or("info".into()),
+            )
+            .stdout(if addr { Stdio::piped() } else { Stdio::null() })
+            .stderr(logf)
+            .spawn()
+            .with_context(|| format!("start {}", bin.display()))?;
+        let mut grpc = String::new();
+        if addr {
+            let out = child.stdout.take().context("stdout")?;
+            let mut line = String::new();
+            BufReader::new(out).read_line(&mut line)?;
+            let v: serde_json::Value = serde_json::from_str(line.trim()).with_context(|| {
+                format!("{}: no address line (see {})", bin.display(), log.display())
+            })?;
+            grpc = format!("http://{}", v["grpc"].as_str().unwrap_or_default());
+        }
+        Ok(Proc { child, grpc })
+    }
+
+    fn kill9(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// The exit status if it has exited.
+    fn exited(&mut self) -> Option<std::process::ExitStatus> {
+        self.child.try_wait().ok().flatten()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.kill9();
+    }
+}
+
+/// The run's processes and how to (re)start each.
+struct Cluster {
+    dir: PathBuf,
+    bins: PathBuf,
+    port: u16,
+    coordinator: Option<Proc>,
+    learner_a: Option<Proc>,
+    learner_b: Option<Proc>,
+    learner_b2: Option<Proc>,
+    actors: Vec<Option<Proc>>,
+}
+
+impl Cluster {
+    fn bin(&self, name: &str) -> PathBuf {
+        self.bins.join(name)
+    }
+
+    fn coord_url(&self) -> String {
+        format!("http://127.0.0.1:{}", self.port)
+    }
+
+    fn start_coordinator(&mut self) -> anyhow::Result<()> {
+        let args = [
+            "--campaign".into(),
+            self.dir.join("campaign.toml").display().to_string(),
+            "--listen".into(),
+            format!("127.0.0.1:{}", self.port),
+            "--out".into(),
+            self.dir.join("out").display().to_string(),
+            "--session-timeout-s".into(),
+            "5".into(),
+        ];
+        let log = self.dir.join("coordinator.log");
+        self.coordinator = Some(Proc::start(
+            &self.bin("skysep-coordinator"),
+            &args,
+            &log,
+            true,
+        )?);
+        Ok(())
+    }
+
+    fn start_learner(&self, fleet: &str, config: &str, tag: &str) -> anyhow::Result<Proc> {
+        let args = [
+            "--fleet".into(),
+            fleet.into(),
+            "--config".into(),
+            config.into(),
+            "--listen".into(),
+            "127.0.0.1:0".into(),
+            "--coordinator".into(),
+            self.coord_url(),
+            "--device".into(),
+            "cpu".into(),
+            "--threads".into(),
+            "1".into(),
+            "--checkpoint".into(),
+            self.dir
+                .join(format!("{tag}.safetensors"))
+                .display()
+                .to_string(),
+            "--checkpoint-every".into(),
+            "5".into(),
+        ];
+        Proc::start(
+            &self.bin("skysep-learner"),
+            &args,
+            &self.dir.join(format!("{tag}.log")),
+            true,
+        )
+    }
+
+    fn start_actor(&mut self, i: usize) -> anyhow::Result<()> {
+        let args = [
+            "--coordinator".into(),
+            self.coord_url(),
+            "--id".into(),
+            format!("a{i}"),
+            "--slots".into(),
+            "2".into(),
+        ];
+        let log = self.dir.join(format!("a{i}.log"));
+        self.actors[i] = Some(Proc::start(&self.bin("skysep-actor"), &args, &log, false)?);
+        Ok(())
+    }
+
+    /// A process that died without being killed by the schedule ends the run.
+    fn check_alive(&mut self) -> anyhow::Result<()> {
+        let mut procs: Vec<(String, &mut Option<Proc>)> = vec![
+            ("learner A".into(), &mut self.learner_a),
+            ("learner B".into(), &mut self.learner_b),
+            ("learner B2".into(), &mut self.learner_b2),
+        ];
+        for (i, a) in self.actors.iter_mut().enumerate() {
+            procs.push((format!("actor a{i}"), a));
+        }
+        for (name, p) in procs {
+            // An actor exits 0 once told the campaign is finished; anything else is a failure.
+            if let Some(p) = p
+                && let Some(st) = p.exited()
+                && !(st.success() && name.starts_with("actor"))
+            {
+                bail!(
+                    "{name} exited by itself ({st}); see its log in {}",
+                    self.dir.display()
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Runs the chaos test; an error says which check failed.
+pub fn run(args: ChaosArgs) -> anyhow::Result<()> {
+    let args = if args.long { args.long_form() } else { args };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let summary = rt.block_on(campaign(&args))?;
+    let dir = out_dir(&args);
+    std::fs::write(
+        dir.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?,
+    )?;
+    println!("{}", serde_json::to_string(&summary)?);
+    eprintln!(
+        "chaos seed {}: {} + {} episodes exactly, {} lost and re-run; kills: {} actor, {} learner, \
+         {} coordinator; {} swap; extreme push: {}; {:.1} s ({})",
+        summary.seed,
+        summary.records_train,
+        summary.records_eval,
+        summary.episodes_lost,
+        summary.actor_kills,
+        summary.learner_kills,
+        summary.coordinator_kills,
+        summary.swaps,
+        summary.extreme_push_status,
+        summary.wall_s,
+        dir.display()
+    );
+    Ok(())
+}
+
+fn out_dir(args: &ChaosArgs) -> PathBuf {
+    args.out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/chaos/seed-{}", args.seed)))
+}
+
+/// The schedule: each fault at a training-episode count drawn from the seed.
+fn schedule(args: &ChaosArgs) -> Vec<(u64, Fault)> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed::derive(args.seed, 0xC4A05));
+    let mut faults = Vec::new();
+    for k in 0..args.actor_kills {
+        faults.push(Fault::KillActor(k as usize % 2));
+    }
+    faults.extend(std::iter::repeat_n(
+        Fault::KillLearner,
+        args.learner_kills as usize,
+    ));
+    faults.extend(std::iter::repeat_n(
+        Fault::KillCoordinator,
+        args.coordinator_kills as usize,
+    ));
+    if args.swap {
+        faults.push(Fault::SwapLearner);
+    }
+    faults.push(Fault::ExtremePush);
+    faults.shuffle(&mut rng);
+    let (lo, hi) = (args.episodes / 20, args.episodes * 17 / 20);
+    let mut at: Vec<u64> = faults
+        .iter()
+        .map(|_| rng.random_range(lo..=hi.max(lo)))
+        .collect();
+    at.sort_unstable();
+    at.into_iter().zip(faults).collect()
+}
+
+async fn coordinator_status(url: &str) -> Option<v1::CoordinatorStatus> {
+    let ch = skysep_proto::client::channel(url).ok()?;
+    let mut c = CoordinatorClient::new(ch);
+    let mut req = tonic::Request::new(v1::StatusRequest {});
+    req.set_timeout(Duration::from_secs(2));
+    c.status(req).await.ok().map(|r| r.into_inner())
+}
+
+fn learner_client(url: &str) -> anyhow::Result<LearnerClient<tonic::transport::Channel>> {
+    Ok(LearnerClient::new(skysep_proto::client::channel(url)?)
+        .max_decoding_message_size(skysep_proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES))
+}
+
+/// Pushes learner `url` one well-formed episode of fleet A whose rewards are 3e38 (finite,
+/// far outside the reward range); returns the status it got.
+async fn extreme_push(url: &str) -> anyhow::Result<tonic::Status> {
+    let mut c = learner_client(url)?;
+    let version = c.info(v1::InfoRequest {}).await?.into_inner().version;
+    let mut t = Transitions::default();
+    for f in 0..4u32 {
+        for k in 0..20usize {
+            let own = [0.5, 0.1 * f as f32, 0.0, 0.0];
+            t.push(
+                f,
+                &own,
+                &vec![[0.3, 0.2, 0.1, 0.0]; k % 3],
+                1,
+                -1.1,
+                0.0,
+                3e38,
+            );
+        }
+    }
+    let chunks = convert::chunks("A", "chaos-extreme", version, &t);
+    match c.push_episode(tokio_stream::iter(chunks)).await {
+        Ok(_) => bail!("learner A committed an episode with rewards of 3e38"),
+        Err(st) => Ok(st),
+    }
+}
+
+/// Fetches a learner's weights and checks every one is finite (parsing checks it).
+async fn check_weights(url: &str) -> anyhow::Result<(String, u64, u64)> {
+    let mut c = learner_client(url)?;
+    let info = c.info(v1::InfoRequest {}).await?.into_inner();
+    let w = c.get_weights(v1::GetWeightsRequest {}).await?.into_inner();
+    let p = Ppoa2cWeights::from_safetensors(&w.safetensors)
+        .with_context(|| format!("learner {} ({url}) weights", info.fleet))?;
+    Ok((info.fleet, p.version, info.updates_skipped))
+}
+
+async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
+    ensure!(args.episodes >= 20, "--episodes: at least 20");
+    let t0 = Instant::now();
+    let dir = out_dir(args);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).with_context(|| format!("create {}", dir.display()))?;
+    let dir = dir.canonicalize()?;
+    std::fs::write(
+        dir.join("campaign.toml"),
+        format!(
+            "episodes = {}\neval_episodes = {}\nseed = {}\nlease_s = 30\n\
+             [[fleets]]\nname = \"A\"\npolicy = \"ppoa2c\"\nconfig = \"X\"\n\
+             [[fleets]]\nname = \"B\"\npolicy = \"ppoa2c\"\nconfig = \"Y\"\n",
+            args.episodes, args.eval_episodes, args.seed
+        ),
+    )?;
+    let bins = std::env::current_exe()?
+        .parent()
+        .context("executable directory")?
+        .to_path_buf();
+    for b in ["skysep-coordinator", "skysep-learner", "skysep-actor"] {
+        ensure!(
+            bins.join(b).exists(),
+            "{} is missing beside skysep: build every binary (`cargo build --release --workspace --bins`, as ./run.sh does)",
+            bins.join(b).display()
+        );
+    }
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let mut c = Cluster {
+        dir: dir.clone(),
+        bins,
+        port,
+        coordinator: None,
+        learner_a: None,
+        learner_b: None,
+        learner_b2: None,
+        actors: vec![None, None],
+    };
+    c.start_coordinator()?;
+    c.learner_a = Some(c.start_learner("A", "X", "learner-a")?);
+    c.learner_b = Some(c.start_learner("B", "Y", "learner-b")?);
+    for i in 0..2 {
+        c.start_actor(i)?;
+    }
+    let plan = schedule(args);
+    tracing::info!(?plan, "chaos schedule (training episodes done → fault)");
+    let mut rng = ChaCha8Rng::seed_from_u64(seed::derive(args.seed, 0xDE1A7));
+    let mut s = Summary {
+        seed: args.seed,
+        episodes: args.episodes,
+        eval_episodes: args.eval_episodes,
+        ..Summary::default()
+    };
+    let deadline = t0 + Duration::from_secs(args.timeout_s);
+    let mut next = 0usize;
+    let mut last_log = Instant::now();
+    let mut lost_this_life = 0u64;
+    let mut done = 0u64;
+    loop {
+        if Instant::now() > deadline {
+            bail!(
+                "campaign not finished within {} s: {done}/{} training episodes done, {} of {} faults run (logs in {})",
+                args.timeout_s,
+                args.episodes,
+                next,
+                plan.len(),
+                dir.display()
+            );
+        }
+        c.check_alive()?;
+        if let Some(p) = c.coordinator.as_mut()
+            && let Some(st) = p.exited()
+        {
+            ensure!(
+                st.success(),
+                "the coordinator failed ({st}); see {}",
+                dir.join("coordinator.log").display()
+            );
+            break;
+        }
+        if let Some(st) = coordinator_status(&c.coord_url()).await {
+            done = st.episodes_done.min(args.episodes);
+            lost_this_life = st.episodes_lost;
+        }
+        if last_log.elapsed() > Duration::from_secs(5) {
+            tracing::info!(
+                done,
+                target = args.episodes,
+                faults = next,
+                of = plan.len(),
+                "chaos"
+            );
+            last_log = Instant::now();
+        }
+        if next < plan.len() && done >= plan[next].0 {
+            let fault = plan[next].1;
+            next += 1;
+            let pause = Duration::from_millis(rng.random_range(100..1500));
+            tracing::info!(?fault, done, "chaos: fault");
+            match fault {
+                Fault::KillActor(i) => {
+                    if let Some(mut p) = c.actors[i].take() {
+                        p.kill9();
+                    }
+                    tokio::time::sleep(pause).await;
+                    c.start_actor(i)?;
+                    s.actor_kills += 1;
+                }
+                Fault::KillLearner => {
+                    if let Some(mut p) = c.learner_a.take() {
+                        p.kill9();
+                    }
+                    tokio::time::sleep(pause).await;
+                    c.learner_a = Some(c.start_learner("A", "X", "learner-a")?);
+                    s.learner_kills += 1;
+                }
+                Fault::KillCoordinator => {
+                    if let Some(mut p) = c.coordinator.take() {
+                        p.kill9();
+                    }
+                    s.episodes_lost += lost_this_life;
+                    lost_this_life = 0;
+                    tokio::time::sleep(pause).await;
+                    c.start_coordinator()?;
+                    s.coordinator_kills += 1;
+                }
+                Fault::SwapLearner => {
+                    c.learner_b2 = Some(c.start_learner("B", "Y", "learner-b2")?);
+                    s.swaps += 1;
+                }
+                Fault::ExtremePush => {
+                    let url = c
+                        .learner_a
+                        .as_ref()
+                        .map(|p| p.grpc.clone())
+                        .unwrap_or_default();
+                    let st = extreme_push(&url).await?;
+                    ensure!(
+                        st.code() == tonic::Code::InvalidArgument,
+                        "the extreme episode got {:?} ({}), not INVALID_ARGUMENT",
+                        st.code(),
+                        st.message()
+                    );
+                    s.extreme_push_status = format!("{:?}: {}", st.code(), st.message());
+                    s.extreme_pushes += 1;
+                }
+            }
+            continue;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    s.episodes_lost += lost_this_life;
+    ensure!(
+        next == plan.len(),
+        "the campaign ended with {} of {} faults run: lower the fault window or raise --episodes",
+        next,
+        plan.len()
+    );
+    verify_journal(&dir, args, &mut s)?;
+    for p in [&c.learner_a, &c.learner_b, &c.learner_b2]
+        .into_iter()
+        .flatten()
+    {
+        let (fleet, version, skipped) = check_weights(&p.grpc).await?;
+        s.learners.push((fleet, p.grpc.clone(), version, skipped));
+    }
+    s.wall_s = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+/// The journal holds exactly the target: one record per campaign index in each phase, each
+/// with the seed the campaign derives for that index.
+fn verify_journal(dir: &Path, args: &ChaosArgs, s: &mut Summary) -> anyhow::Result<()> {
+    let path = dir.join("out/episodes.jsonl");
+    let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
+    let mut train = std::collections::BTreeSet::new();
+    let mut eval = std::collections::BTreeSet::new();
+    for (n, line) in text.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{}:{}: not a record", path.display(), n + 1))?;
+        let idx = v["record"]["episode"].as_u64().context("record.episode")?;
+        let sd = v["record"]["seed"].as_u64().context("record.seed")?;
+        let steps = v["record"]["steps"].as_u64().unwrap_or(0);
+        ensure!(
+            steps > 0,
+            "{}:{}: an episode of 0 steps",
+            path.display(),
+            n + 1
+        );
+        let (set, want, target) = match v["phase"].as_str() {
+            Some("train") => (
+                &mut train,
+                seed::train_episode(args.seed, idx),
+                args.episodes,
+            ),
+            Some("eval") => (
+                &mut eval,
+                seed::eval_episode(args.seed, idx),
+                args.eval_episodes,
+            ),
+            p => bail!("{}:{}: phase {p:?}", path.display(), n + 1),
+        };
+        ensure!(
+            idx < target,
+            "{}:{}: index {idx} ≥ target {target}",
+            path.display(),
+            n + 1
+        );
+        ensure!(
+            sd == want,
+            "{}:{}: seed {sd} is not episode {idx}'s ({want})",
+            path.display(),
+            n + 1
+        );
+        ensure!(
+            set.insert(idx),
+            "{}:{}: episode {idx} recorded twice",
+            path.display(),
+            n + 1
+        );
+    }
+    s.records_train = train.len() as u64;
+    s.records_eval = eval.len() as u64;
+    ensure!(
+        s.records_train == args.episodes && s.records_eval == args.eval_episodes,
+        "journal has {} + {} episodes, want {} + {}",
+        s.records_train,
+        s.records_eval,
+        args.episodes,
+        args.eval_episodes
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(seed: u64) -> ChaosArgs {
+        ChaosArgs {
+            seed,
+            episodes: 200,
+            eval_episodes: 10,
+            actor_kills: 2,
+            learner_kills: 1,
+            coordinator_kills: 2,
+            swap: true,
+            timeout_s: 600,
+            out: None,
+            long: false,
+        }
+    }
+
+    #[test]
+    fn the_schedule_is_seeded_complete_and_inside_the_fault_window() {
+        let a = schedule(&args(3));
+        assert_eq!(a, schedule(&args(3)), "same seed, same schedule");
+        assert_ne!(a, schedule(&args(4)), "another seed, another schedule");
+        assert_eq!(a.len(), 2 + 1 + 2 + 1 + 1);
+        assert!(a.windows(2).all(|w| w[0].0 <= w[1].0), "in order: {a:?}");
+        assert!(a.iter().all(|(at, _)| (10..=170).contains(at)), "{a:?}");
+        let count = |f: Fault| a.iter().filter(|(_, g)| *g == f).count();
+        assert_eq!(count(Fault::KillCoordinator), 2);
+        assert_eq!(count(Fault::SwapLearner), 1);
+        assert_eq!(count(Fault::ExtremePush), 1);
+    }
+}
