@@ -350,6 +350,29 @@ async fn an_actor_that_heartbeats_but_stops_reading_is_dropped_and_its_episodes_
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learner_restarted_at_the_same_address_gets_a_new_generation() {
+    let dir = tmpdir("samaddr");
+    let exp = campaign(&dir, 4, 0, "ppoa2c:X", "rule-based:Y");
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
+    let la = learner(&dir, "la", "A", None, &[]);
+    let mut cc = coord_client(&c.grpc).await;
+    let reg = |started_unix_ms: u64| v1::RegisterLearnerRequest {
+        fleet: "A".into(),
+        address: la.grpc.clone(),
+        started_unix_ms,
+    };
+    let g = |r: tonic::Response<v1::RegisterLearnerResponse>| r.into_inner().generation;
+    assert_eq!(g(cc.register_learner(reg(1_000)).await.unwrap()), 1);
+    // The same process refreshing its registration keeps its generation...
+    assert_eq!(g(cc.register_learner(reg(1_000)).await.unwrap()), 1);
+    // ...a process started later at the same address is a new learner...
+    assert_eq!(g(cc.register_learner(reg(2_000)).await.unwrap()), 2);
+    assert_eq!(g(cc.register_learner(reg(2_000)).await.unwrap()), 2);
+    // ...and an earlier start time at that address is not a restart.
+    assert_eq!(g(cc.register_learner(reg(1_500)).await.unwrap()), 2);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killed_actor_loses_only_its_episode() {
     let dir = tmpdir("kill");
     // Long enough that a1 always has an episode running when it is killed.

@@ -441,7 +441,12 @@ impl CoordinatorService {
         {
             let mut s = self.inner.state.lock().map_err(lock_err)?;
             if let Some(l) = s.learners.get_mut(fleet) {
-                if l.address == address {
+                // The same process again is a refresh. A process started later at the same
+                // address (restarted in place, as under compose) is a new learner: its
+                // versions may have gone back to its checkpoint's, so it gets a new
+                // generation and actors wait for its weights.
+                let restarted = l.started_ms > 0 && started_ms > l.started_ms;
+                if l.address == address && !restarted {
                     l.started_ms = l.started_ms.max(started_ms);
                     return Ok(v1::RegisterLearnerResponse {
                         generation: l.generation,
