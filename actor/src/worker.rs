@@ -323,20 +323,32 @@ impl Job {
             Runner::default().run_recording(&mut env, &mut policies, &rec_mask, episode, seed)
         })
         .await?;
+        // Each learning fleet's half goes to its learner at once, side by side: one learner
+        // being retried (restarting) must not hold the other's half back until it is stale.
+        let (this, names_ref, flights_ref) = (&*self, &names, &flights);
+        let pushes = a
+            .fleets
+            .iter()
+            .enumerate()
+            .filter(|(f, _)| record[*f])
+            .map(|(f, fa)| {
+                let chunks =
+                    convert::chunks(&names_ref[f], &a.episode_id, versions[f], &flights_ref[f]);
+                async move {
+                    let n = this
+                        .push(
+                            &names_ref[f],
+                            &fa.learner_address,
+                            fa.learner_generation,
+                            chunks,
+                        )
+                        .await?;
+                    anyhow::Ok((f, n))
+                }
+            });
         let mut committed = vec![0u64; a.fleets.len()];
-        for (f, fa) in a.fleets.iter().enumerate() {
-            if !record[f] {
-                continue;
-            }
-            let chunks = convert::chunks(&names[f], &a.episode_id, versions[f], &flights[f]);
-            let n = self
-                .push(
-                    &names[f],
-                    &fa.learner_address,
-                    fa.learner_generation,
-                    chunks,
-                )
-                .await?;
+        for r in futures::future::join_all(pushes).await {
+            let (f, n) = r?;
             committed[f] = n;
             self.stats.transitions.fetch_add(n, Ordering::Relaxed);
         }
