@@ -31,7 +31,7 @@ use crate::cli::ChaosArgs;
 enum Fault {
     /// kill -9 actor `i`, restart it under the same id.
     KillActor(usize),
-    /// kill -9 fleet A's learner, restart it from its checkpoint.
+    /// kill -9 fleet A's learner, restart it from its checkpoint on the same port.
     KillLearner,
     /// kill -9 the coordinator, restart it on the same port and journal.
     KillCoordinator,
@@ -125,6 +125,8 @@ struct Cluster {
     dir: PathBuf,
     bins: PathBuf,
     port: u16,
+    /// A's learner comes back on the same port, as under compose: a restart in place.
+    port_a: u16,
     coordinator: Option<Proc>,
     learner_a: Option<Proc>,
     learner_b: Option<Proc>,
@@ -162,14 +164,21 @@ impl Cluster {
         Ok(())
     }
 
-    fn start_learner(&self, fleet: &str, config: &str, tag: &str) -> anyhow::Result<Proc> {
+    /// Starts a learner on `port` (0: any free one).
+    fn start_learner(
+        &self,
+        fleet: &str,
+        config: &str,
+        tag: &str,
+        port: u16,
+    ) -> anyhow::Result<Proc> {
         let args = [
             "--fleet".into(),
             fleet.into(),
             "--config".into(),
             config.into(),
             "--listen".into(),
-            "127.0.0.1:0".into(),
+            format!("127.0.0.1:{port}"),
             "--coordinator".into(),
             self.coord_url(),
             "--device".into(),
@@ -377,13 +386,17 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
             bins.join(b).display()
         );
     }
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port();
+    let free = || -> anyhow::Result<u16> {
+        Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port())
+    };
+    let (port, port_a) = (free()?, free()?);
     let mut c = Cluster {
         dir: dir.clone(),
         bins,
         port,
+        port_a,
         coordinator: None,
         learner_a: None,
         learner_b: None,
@@ -391,8 +404,8 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
         actors: vec![None, None],
     };
     c.start_coordinator()?;
-    c.learner_a = Some(c.start_learner("A", "X", "learner-a")?);
-    c.learner_b = Some(c.start_learner("B", "Y", "learner-b")?);
+    c.learner_a = Some(c.start_learner("A", "X", "learner-a", port_a)?);
+    c.learner_b = Some(c.start_learner("B", "Y", "learner-b", 0)?);
     for i in 0..2 {
         c.start_actor(i)?;
     }
@@ -465,7 +478,7 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
                         p.kill9();
                     }
                     tokio::time::sleep(pause).await;
-                    c.learner_a = Some(c.start_learner("A", "X", "learner-a")?);
+                    c.learner_a = Some(c.start_learner("A", "X", "learner-a", c.port_a)?);
                     s.learner_kills += 1;
                 }
                 Fault::KillCoordinator => {
@@ -479,7 +492,7 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
                     s.coordinator_kills += 1;
                 }
                 Fault::SwapLearner => {
-                    c.learner_b2 = Some(c.start_learner("B", "Y", "learner-b2")?);
+                    c.learner_b2 = Some(c.start_learner("B", "Y", "learner-b2", 0)?);
                     s.swaps += 1;
                 }
                 Fault::ExtremePush => {

@@ -15,7 +15,6 @@ use skysep_sim::trajectory::Transitions;
 /// Transitions per chunk: ~40 KiB of protobuf, well under any message limit.
 pub const CHUNK_TRANSITIONS: usize = 512;
 
-/// Why a trajectory chunk was refused.
 /// `v` as people read it: 3e38 rather than 39 digits.
 fn readable(v: f32) -> String {
     if v != 0.0 && !(1e-3..1e6).contains(&v.abs()) {
@@ -25,6 +24,7 @@ fn readable(v: f32) -> String {
     }
 }
 
+/// Why a trajectory chunk was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum WireError {
     /// The feature width is not this version's.
