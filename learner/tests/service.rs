@@ -57,22 +57,13 @@ async fn cancelled_pushes_waiting_on_a_full_queue_leave_no_queued_count_behind()
     tch::set_num_threads(1);
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
-    let trainer = Trainer::new(NetSpec::default(), PpoConfig::default(), 0, Device::Cpu);
     let settings = LearnerSettings {
         fleet: "A".into(),
         queue: 1,
         max_policy_lag: u64::MAX / 2,
         ..Default::default()
     };
-    let addrs = NodeAddrs {
-        listen: "127.0.0.1:0".parse().unwrap(),
-        advertise: None,
-        coordinator: None,
-        metrics: None,
-    };
-    let l = node::start(trainer, settings, addrs, stop.clone())
-        .await
-        .unwrap();
+    let l = start(settings, None, &stop).await;
     let addr = format!("http://{}", l.addr);
     // Eight large episodes at once: one trains, one waits in the queue (capacity 1), the rest
     // wait for room, holding their streams open; then every client gives up.
@@ -120,7 +111,6 @@ async fn a_learner_whose_checkpoints_fail_reports_not_serving_and_stops_with_the
     tch::set_num_threads(1);
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
-    let trainer = Trainer::new(NetSpec::default(), PpoConfig::default(), 0, Device::Cpu);
     // A path under /dev/null cannot be created, for root too: every checkpoint fails, as on
     // a full or lost volume.
     let settings = LearnerSettings {
@@ -130,15 +120,7 @@ async fn a_learner_whose_checkpoints_fail_reports_not_serving_and_stops_with_the
         max_policy_lag: u64::MAX / 2,
         ..Default::default()
     };
-    let addrs = NodeAddrs {
-        listen: "127.0.0.1:0".parse().unwrap(),
-        advertise: None,
-        coordinator: None,
-        metrics: None,
-    };
-    let l = node::start(trainer, settings, addrs, stop.clone())
-        .await
-        .unwrap();
+    let l = start(settings, None, &stop).await;
     let addr = format!("http://{}", l.addr);
     let ch = skysep_proto::client::channel(&addr).unwrap();
     let status = |ch| async move {
