@@ -193,7 +193,7 @@ impl TryFrom<v1::Transitions> for Transitions {
 
 /// Encodes one fleet's transitions of an episode as chunks of at most
 /// [`CHUNK_TRANSITIONS`] rows; the last has `last = true` (an episode with no transitions is
-/// one empty last chunk).
+/// one empty last chunk). The caller puts the ticket, if any, on the first.
 pub fn chunks(
     fleet: &str,
     episode_id: &str,
@@ -213,6 +213,7 @@ pub fn chunks(
                 last: seq + 1 == count,
                 features: FEATURES as u32,
                 transitions: Some(t.slice(rows).into()),
+                ticket: None,
             }
         })
         .collect()

@@ -4,12 +4,18 @@
 //! tonic-prost-build (never edited by hand); `convert` maps it to and from the domain types
 //! of `skysep-sim`, with the checks every receiver applies. Around it: how servers are served
 //! (health, reflection, graceful drain), how clients connect (deadlines, keepalives,
-//! backoff), and the logs and Prometheus endpoint each process exposes.
+//! backoff), who peers are and what they may call (`identity`, `tls`, `authz`, `ticket`,
+//! `pki`; docs/security.md), and the logs and Prometheus endpoint each process exposes.
 
+pub mod authz;
 pub mod client;
 pub mod convert;
+pub mod identity;
+pub mod pki;
 pub mod server;
 pub mod telemetry;
+pub mod ticket;
+pub mod tls;
 
 /// Package `skysep.v1`: learner and coordinator services and every message between processes.
 #[allow(missing_docs, clippy::all, clippy::unwrap_used)]

@@ -1,14 +1,51 @@
 //! Serving a gRPC service the skysep way: on a bound listener (so tests can use port 0), with
-//! gRPC health and reflection beside it, and a drain deadline at shutdown.
+//! gRPC health and reflection beside it, mutual TLS and the authorization layer in front of
+//! it, bounded streams per connection, and a drain deadline at shutdown.
 
 use std::net::SocketAddr;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 use tonic::server::NamedService;
 use tonic::service::Routes;
+use tonic::transport::server::TcpIncoming;
+
+use crate::authz::{AuthzLayer, CallLimits, Rules};
+use crate::tls::Transport;
+
+/// How a server is guarded.
+#[derive(Debug)]
+pub struct Guard {
+    /// TLS or plaintext.
+    pub transport: Transport,
+    /// Who may call what (ignored under plaintext).
+    pub rules: Rules,
+    /// Concurrent HTTP/2 streams one connection may open (`--max-streams-per-connection`).
+    pub streams_per_connection: u32,
+    /// Per-caller bounds of the authorization layer.
+    pub calls: CallLimits,
+}
+
+/// Default of [`Guard::streams_per_connection`].
+pub const STREAMS_PER_CONNECTION: u32 = 256;
+
+impl Guard {
+    /// Plaintext, every call allowed, default bounds: the embedded run on loopback and tests.
+    pub fn insecure() -> Self {
+        Self::new(Transport::Insecure, Rules::default())
+    }
+
+    /// `transport` with `rules` and the default bounds.
+    pub fn new(transport: Transport, rules: Rules) -> Self {
+        Self {
+            transport,
+            rules,
+            streams_per_connection: STREAMS_PER_CONNECTION,
+            calls: CallLimits::default(),
+        }
+    }
+}
 
 /// How long in-flight calls get to finish after shutdown is requested.
 pub const DRAIN_DEADLINE: Duration = Duration::from_secs(5);
@@ -25,6 +62,9 @@ pub enum ServeError {
     /// The listener failed.
     #[error("listener: {0}")]
     Io(#[from] std::io::Error),
+    /// The TLS configuration was refused.
+    #[error("tls: {0}")]
+    Tls(String),
 }
 
 /// Binds `addr` (port 0 picks a free one) and returns the listener and its real address.
@@ -40,8 +80,9 @@ pub async fn serve<S: NamedService>(
     listener: TcpListener,
     routes: Routes,
     shutdown: CancellationToken,
+    guard: Guard,
 ) -> Result<(), ServeError> {
-    serve_with_health::<S>(listener, routes, shutdown, CancellationToken::new()).await
+    serve_with_health::<S>(listener, routes, shutdown, CancellationToken::new(), guard).await
 }
 
 /// [`serve`], with gRPC health turning to NOT_SERVING (for `S` and the whole server) once
@@ -51,6 +92,7 @@ pub async fn serve_with_health<S: NamedService>(
     routes: Routes,
     shutdown: CancellationToken,
     failing: CancellationToken,
+    guard: Guard,
 ) -> Result<(), ServeError> {
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter
@@ -82,12 +124,23 @@ pub async fn serve_with_health<S: NamedService>(
         .add_service(health)
         .add_service(builder().build_v1()?)
         .add_service(builder().build_v1alpha()?);
-    let incoming = TcpListenerStream::new(listener);
+    // Nagle off on every accepted socket: `Server::tcp_nodelay` applies only to listeners
+    // tonic binds itself, and with Nagle on a small trailing frame waits for the peer's
+    // delayed ACK (~40 ms: the weights broadcast's tail).
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     let drain = shutdown.clone();
-    let server = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
         .http2_keepalive_timeout(Some(Duration::from_secs(20)))
-        .tcp_nodelay(true)
+        .max_concurrent_streams(guard.streams_per_connection);
+    if let Some(tls) = guard.transport.server_config() {
+        builder = builder
+            .tls_config(tls)
+            .map_err(|e| ServeError::Tls(e.to_string()))?;
+    }
+    let authz = AuthzLayer::new(S::NAME, guard.transport.is_tls(), guard.rules, guard.calls);
+    let server = builder
+        .layer(authz)
         .add_routes(routes)
         .serve_with_incoming_shutdown(incoming, async move { drain.cancelled().await });
     tokio::pin!(server);
