@@ -1,6 +1,7 @@
 //! `skysep bench service`: what the distributed service carries over loopback — transitions
 //! per second one learner accepts, latency from a learner publishing weights to 10 actor
-//! sessions holding them, and episodes per second with 1 and 2 actor processes.
+//! sessions holding them, and episodes per second with 1 and 2 actor processes — plaintext
+//! and with mutual TLS (certificates made for the run), in one run.
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -14,6 +15,8 @@ use skysep_learner::node::{self as learner_node, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
 use skysep_learner::{PpoConfig, Trainer};
 use skysep_proto::convert;
+use skysep_proto::identity::Identity;
+use skysep_proto::tls::{TlsFiles, Transport};
 use skysep_proto::v1;
 use skysep_proto::v1::coordinator_client::CoordinatorClient;
 use skysep_proto::v1::learner_client::LearnerClient;
@@ -26,28 +29,83 @@ use tokio_util::sync::CancellationToken;
 const LOOPBACK: SocketAddr =
     SocketAddr::new(std::net::IpAddr::V4(std::net::Ipv4Addr::LOCALHOST), 0);
 
-/// Runs the three service benchmarks and prints one line each.
+/// Plaintext, or mutual TLS with every identity's directory under one PKI folder.
+#[derive(Debug, Clone)]
+struct Sec {
+    pki: Option<PathBuf>,
+}
+
+impl Sec {
+    fn name(&self) -> &'static str {
+        if self.pki.is_some() {
+            "tls"
+        } else {
+            "plaintext"
+        }
+    }
+
+    fn transport(&self, who: &Identity) -> anyhow::Result<Transport> {
+        Ok(match &self.pki {
+            None => Transport::Insecure,
+            Some(d) => Transport::Tls(Arc::new(TlsFiles::load(&d.join(who.dir_name()))?)),
+        })
+    }
+
+    /// The flags an actor process gets for identity `id`.
+    fn actor_flags(&self, id: &str) -> Vec<String> {
+        match &self.pki {
+            None => vec!["--insecure".into()],
+            Some(d) => vec![
+                "--tls-dir".into(),
+                d.join(Identity::actor(id).dir_name()).display().to_string(),
+            ],
+        }
+    }
+}
+
+/// Actor identities the benchmark uses.
+fn bench_actor(i: u32) -> String {
+    format!("bench-actor-{i}")
+}
+
+/// Runs the three service benchmarks, plaintext and then TLS, and prints one line each.
 pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<()> {
     tch::set_num_threads(1);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()?;
-    rt.block_on(async {
-        accept(episodes).await?;
-        publish_latency(versions).await?;
-        for n in [1, 2] {
-            actors(n, actor_episodes, false).await?;
+    let pki = std::env::temp_dir().join(format!("skysep-bench-pki-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&pki);
+    let actors_ids: Vec<String> = (0..10).map(bench_actor).collect();
+    skysep_proto::pki::dev(&pki, &["A".into(), "B".into()], &actors_ids, 1)?;
+    let r = rt.block_on(async {
+        for sec in [
+            Sec { pki: None },
+            Sec {
+                pki: Some(pki.clone()),
+            },
+        ] {
+            accept(&sec, episodes).await?;
+            publish_latency(&sec, versions).await?;
+            for n in [1, 2] {
+                actors(&sec, n, actor_episodes, false).await?;
+            }
+            if sec.pki.is_none() {
+                // The same two actors with the coordinator journaling every episode (one
+                // write and one fdatasync per record): the cost of a crash-consistent journal.
+                actors(&sec, 2, actor_episodes, true).await?;
+            }
         }
-        // The same two actors with the coordinator journaling every episode (one write and
-        // one fdatasync per record): the cost of a crash-consistent journal.
-        actors(2, actor_episodes, true).await?;
-        Ok(())
-    })
+        anyhow::Ok(())
+    });
+    let _ = std::fs::remove_dir_all(&pki);
+    r
 }
 
 /// A coordinator on loopback for A = PPOA2C(X) and B = `b`(Y), fixed pairing.
 async fn coordinator(
+    sec: &Sec,
     episodes: u64,
     b: PolicyKind,
     out: Option<std::path::PathBuf>,
@@ -74,8 +132,23 @@ async fn coordinator(
             },
         ],
     };
-    skysep_coordinator::node::start_local(exp, Arc::new(Scenario::frisco()), out, stop.clone())
-        .await
+    skysep_coordinator::node::start(
+        skysep_coordinator::CoordinatorSettings {
+            campaign: exp,
+            scenario: Arc::new(Scenario::frisco()),
+            out,
+            session_timeout: Duration::from_secs(30),
+            heartbeat: Duration::from_secs(1),
+            transport: sec.transport(&Identity::Coordinator)?,
+            max_actor_sessions: skysep_coordinator::service::MAX_ACTOR_SESSIONS,
+            calls_per_identity: skysep_proto::authz::CallLimits::default().per_identity,
+            streams_per_connection: skysep_proto::server::STREAMS_PER_CONNECTION,
+        },
+        LOOPBACK,
+        None,
+        stop.clone(),
+    )
+    .await
 }
 
 fn trainer() -> Trainer {
@@ -88,6 +161,7 @@ fn trainer() -> Trainer {
 }
 
 async fn start_learner(
+    sec: &Sec,
     fleet: &str,
     train: bool,
     coordinator: Option<String>,
@@ -107,6 +181,7 @@ async fn start_learner(
             advertise: None,
             coordinator,
             metrics: None,
+            transport: sec.transport(&Identity::learner(fleet))?,
         },
         stop.clone(),
     )
@@ -137,10 +212,12 @@ fn sample_transitions() -> Transitions {
     t
 }
 
-async fn accept(episodes: u64) -> anyhow::Result<()> {
+async fn accept(sec: &Sec, episodes: u64) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
-    let l = start_learner("A", false, None, &stop).await?;
+    // No coordinator, so no tickets: the figure is the transport's and the learner's checks.
+    let l = start_learner(sec, "A", false, None, &stop).await?;
+    let client = sec.transport(&Identity::actor(&bench_actor(0)))?;
     let addr = format!("http://{}", l.addr);
     let flights = sample_transitions();
     let per = flights.len() as u64;
@@ -151,11 +228,12 @@ async fn accept(episodes: u64) -> anyhow::Result<()> {
     let t0 = Instant::now();
     for s in 0..streams {
         let addr = addr.clone();
+        let client = client.clone();
         let eps: Vec<Vec<v1::TrajectoryChunk>> = (0..episodes / streams)
             .map(|e| convert::chunks("A", &format!("bench-{s}-{e}"), 0, &flights))
             .collect();
         tasks.push(tokio::spawn(async move {
-            let mut c = LearnerClient::new(skysep_proto::client::channel(&addr)?);
+            let mut c = LearnerClient::new(client.channel(&addr, &Identity::learner("A"))?);
             let mut n = 0u64;
             for ep in eps {
                 n += c
@@ -173,38 +251,50 @@ async fn accept(episodes: u64) -> anyhow::Result<()> {
     }
     let dt = t0.elapsed().as_secs_f64();
     println!(
-        "service accept: {:.0} transitions/s into one learner over loopback ({total} transitions, {} episodes of {per}, 4 streams, {dt:.2} s; target >= 200,000/s)",
+        "service accept [{}]: {:.0} transitions/s into one learner over loopback ({total} transitions, {} episodes of {per}, 4 streams, {dt:.2} s; target >= 200,000/s)",
+        sec.name(),
         total as f64 / dt,
         episodes / streams * streams
     );
     Ok(())
 }
 
-async fn publish_latency(versions: u32) -> anyhow::Result<()> {
+async fn publish_latency(sec: &Sec, versions: u32) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     // Episodes would be assigned to our listening sessions; a campaign of 0 episodes has none.
-    let coord = coordinator(0, PolicyKind::RuleBased, None, &stop).await?;
+    let coord = coordinator(sec, 0, PolicyKind::RuleBased, None, &stop).await?;
     let caddr = format!("http://{}", coord.addr);
-    let l = start_learner("A", true, Some(caddr.clone()), &stop).await?;
+    // The learner registers by our hand (with its own identity), not by itself, so it asks no
+    // tickets of the benchmark's pushes.
+    let l = start_learner(sec, "A", true, None, &stop).await?;
     let laddr = format!("http://{}", l.addr);
+    let as_learner = sec.transport(&Identity::learner("A"))?;
+    CoordinatorClient::new(as_learner.channel(&caddr, &Identity::Coordinator)?)
+        .register_learner(v1::RegisterLearnerRequest {
+            fleet: "A".into(),
+            address: as_learner.url(&laddr)?,
+            started_unix_ms: 1,
+        })
+        .await?;
     // Ten actor sessions that record when each version arrives, parsed as actors parse it.
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(u64, Instant)>();
     for i in 0..10 {
         let caddr = caddr.clone();
         let tx = tx.clone();
         let stop = stop.clone();
+        let t = sec.transport(&Identity::actor(&bench_actor(i)))?;
         tokio::spawn(async move {
             let (otx, orx) = tokio::sync::mpsc::channel(8);
             let _ = otx
                 .send(v1::ActorMessage {
                     msg: Some(v1::actor_message::Msg::Hello(v1::ActorHello {
-                        actor_id: format!("bench-{i}"),
+                        actor_id: bench_actor(i),
                         slots: 1,
                     })),
                 })
                 .await;
-            let Ok(ch) = skysep_proto::client::channel(&caddr) else {
+            let Ok(ch) = t.channel(&caddr, &Identity::Coordinator) else {
                 return;
             };
             let Ok(resp) = CoordinatorClient::new(ch)
@@ -245,7 +335,8 @@ async fn publish_latency(versions: u32) -> anyhow::Result<()> {
     own.borrow_and_update();
     let small = sample_transitions().slice(0..20);
     let mut lat = Vec::new();
-    let mut c = LearnerClient::new(skysep_proto::client::channel(&laddr)?);
+    let pusher = sec.transport(&Identity::actor(&bench_actor(0)))?;
+    let mut c = LearnerClient::new(pusher.channel(&laddr, &Identity::learner("A"))?);
     for k in 0..versions {
         c.push_episode(tokio_stream::iter(convert::chunks(
             "A",
@@ -272,7 +363,8 @@ async fn publish_latency(versions: u32) -> anyhow::Result<()> {
     }
     lat.sort_by(f64::total_cmp);
     println!(
-        "service publish: learner publishes -> 10 actor sessions hold it: median {:.2} ms, p90 {:.2} ms, max {:.2} ms over {} versions (target <= 50 ms)",
+        "service publish [{}]: learner publishes -> 10 actor sessions hold it: median {:.2} ms, p90 {:.2} ms, max {:.2} ms over {} versions (target: p90 < 10 ms)",
+        sec.name(),
         lat[lat.len() / 2],
         lat[lat.len() * 9 / 10],
         lat[lat.len() - 1],
@@ -292,17 +384,17 @@ fn actor_binary() -> anyhow::Result<PathBuf> {
     Ok(p)
 }
 
-async fn actors(n: u32, episodes: u64, journal: bool) -> anyhow::Result<()> {
+async fn actors(sec: &Sec, n: u32, episodes: u64, journal: bool) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     let dir = std::env::temp_dir().join(format!("skysep-bench-journal-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let out = journal.then(|| dir.clone());
-    let coord = coordinator(episodes, PolicyKind::Ppoa2c, out, &stop).await?;
+    let coord = coordinator(sec, episodes, PolicyKind::Ppoa2c, out, &stop).await?;
     let caddr = format!("http://{}", coord.addr);
     // Learners accept and count but do not train, so the figure is the actors'.
-    let _la = start_learner("A", false, Some(caddr.clone()), &stop).await?;
-    let _lb = start_learner("B", false, Some(caddr.clone()), &stop).await?;
+    let _la = start_learner(sec, "A", false, Some(caddr.clone()), &stop).await?;
+    let _lb = start_learner(sec, "B", false, Some(caddr.clone()), &stop).await?;
     let bin = actor_binary()?;
     let t0 = Instant::now();
     let mut kids = Vec::new();
@@ -313,10 +405,11 @@ async fn actors(n: u32, episodes: u64, journal: bool) -> anyhow::Result<()> {
                     "--coordinator",
                     &caddr,
                     "--id",
-                    &format!("bench-actor-{i}"),
+                    &bench_actor(i),
                     "--slots",
                     "1",
                 ])
+                .args(sec.actor_flags(&bench_actor(i)))
                 .env("RUST_LOG", "warn")
                 .kill_on_drop(true)
                 .spawn()?,
@@ -346,7 +439,8 @@ async fn actors(n: u32, episodes: u64, journal: bool) -> anyhow::Result<()> {
         ""
     };
     println!(
-        "service actors: {n} actor process(es), 1 slot each{with}: {:.1} episodes/s, {:.0} transitions/s streamed ({episodes} episodes of untrained PPOA2C(X)+PPOA2C(Y), {:.0} aircraft-steps each, {dt:.1} s)",
+        "service actors [{}]: {n} actor process(es), 1 slot each{with}: {:.1} episodes/s, {:.0} transitions/s streamed ({episodes} episodes of untrained PPOA2C(X)+PPOA2C(Y), {:.0} aircraft-steps each, {dt:.1} s)",
+        sec.name(),
         episodes as f64 / dt,
         steps as f64 / dt,
         steps as f64 / episodes.max(1) as f64

@@ -153,6 +153,7 @@ impl Cluster {
             self.dir.join("out").display().to_string(),
             "--session-timeout-s".into(),
             "5".into(),
+            "--insecure".into(),
         ];
         let log = self.dir.join("coordinator.log");
         self.coordinator = Some(Proc::start(
@@ -192,6 +193,7 @@ impl Cluster {
                 .to_string(),
             "--checkpoint-every".into(),
             "5".into(),
+            "--insecure".into(),
         ];
         Proc::start(
             &self.bin("skysep-learner"),
@@ -209,6 +211,7 @@ impl Cluster {
             format!("a{i}"),
             "--slots".into(),
             "2".into(),
+            "--insecure".into(),
         ];
         let log = self.dir.join(format!("a{i}.log"));
         self.actors[i] = Some(Proc::start(&self.bin("skysep-actor"), &args, &log, false)?);

@@ -41,6 +41,84 @@ pub enum Command {
     /// and an extreme episode, then check it ended with exactly its target
     /// (docs/service.md#the-chaos-test).
     Chaos(ChaosArgs),
+    /// Certificates for a deployment: a CA, and each identity's TLS directory (ca.pem,
+    /// cert.pem, key.pem) that the binaries read with --tls-dir (docs/security.md).
+    #[command(subcommand)]
+    Pki(PkiCommand),
+}
+
+/// `skysep pki ...`.
+#[derive(Subcommand, Debug)]
+pub enum PkiCommand {
+    /// Make a CA (ca.pem, ca.key) in DIR.
+    Init {
+        /// Where the CA goes.
+        #[arg(long, default_value = "pki/ca")]
+        out: PathBuf,
+        /// Validity in days.
+        #[arg(long, default_value_t = 3650)]
+        days: u32,
+        /// Replace an existing CA (every certificate it issued stops being trusted).
+        #[arg(long)]
+        force: bool,
+    },
+    /// Issue one identity's certificate and key, signed by the CA.
+    Issue(PkiIssueArgs),
+    /// Everything a local deployment needs under DIR, keeping what exists: the CA, the
+    /// coordinator, each company's learner and operator, the actors and an operator `ops`.
+    Dev {
+        /// The PKI folder.
+        #[arg(long, default_value = "pki")]
+        out: PathBuf,
+        /// Companies (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "A,B")]
+        companies: Vec<String>,
+        /// Actor ids (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "actor-1,actor-2")]
+        actors: Vec<String>,
+        /// Validity of the certificates in days (the CA's is ten times this).
+        #[arg(long, default_value_t = 365)]
+        days: u32,
+    },
+}
+
+/// `skysep pki issue`.
+#[derive(Args, Debug)]
+pub struct PkiIssueArgs {
+    /// The role: coordinator, learner, actor or operator.
+    pub role: PkiRole,
+    /// The company (learner; operator of one company).
+    #[arg(long)]
+    pub company: Option<String>,
+    /// The id (actor) or name (operator).
+    #[arg(long)]
+    pub id: Option<String>,
+    /// The CA's directory.
+    #[arg(long, default_value = "pki/ca")]
+    pub ca: PathBuf,
+    /// Output directory (default pki/<role-name>, e.g. pki/learner-a).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// More DNS names for a server certificate (clients check the role's own name, e.g.
+    /// learner.a.skysep; extra names serve other tools).
+    #[arg(long)]
+    pub dns: Vec<String>,
+    /// Validity in days.
+    #[arg(long, default_value_t = 365)]
+    pub days: u32,
+}
+
+/// A role `skysep pki issue` makes a certificate for.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PkiRole {
+    /// The coordinator.
+    Coordinator,
+    /// A company's learner (--company).
+    Learner,
+    /// A rollout worker (--id).
+    Actor,
+    /// An operator (--id NAME; --company for one company's).
+    Operator,
 }
 
 /// `skysep chaos`: the defaults are the short form CI runs; `--long` the one run by hand.

@@ -115,6 +115,7 @@ async fn run_async(
                 advertise: None,
                 coordinator: Some(coord_addr.clone()),
                 metrics: None,
+                transport: skysep_proto::tls::Transport::Insecure,
             },
             shutdown.clone(),
         )
@@ -130,6 +131,8 @@ async fn run_async(
                 actor_id: format!("embedded-{i}"),
                 slots: layout.slots.max(1),
                 exit_when_finished: true,
+                // One process on loopback: plaintext (docs/security.md#the-embedded-run).
+                transport: skysep_proto::tls::Transport::Insecure,
             },
             Arc::clone(&stats),
             shutdown.clone(),

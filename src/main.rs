@@ -13,6 +13,7 @@ mod embedded;
 mod eval;
 mod experiment;
 mod jobs;
+mod pki;
 mod plot;
 mod request;
 mod train;
@@ -41,5 +42,6 @@ fn main() -> anyhow::Result<()> {
             bench_service::run(args.episodes, args.versions, args.actor_episodes)
         }
         Command::Chaos(args) => chaos::run(args),
+        Command::Pki(cmd) => pki::run(cmd),
     }
 }

@@ -37,6 +37,13 @@ struct Args {
     /// Log format.
     #[arg(long, env = "SKYSEP_LOG_FORMAT", default_value = "text")]
     log_format: LogFormat,
+    /// This actor's TLS directory (ca.pem, cert.pem, key.pem; `skysep pki`). Its id is the
+    /// certificate's unless --id says the same.
+    #[arg(long, env = "SKYSEP_TLS_DIR")]
+    tls_dir: Option<std::path::PathBuf>,
+    /// Plaintext gRPC, nobody authenticated (only on a trusted network).
+    #[arg(long, env = "SKYSEP_INSECURE", conflicts_with = "tls_dir")]
+    insecure: bool,
 }
 
 #[derive(Debug)]
@@ -87,6 +94,21 @@ async fn main() -> anyhow::Result<()> {
     }
     skysep_proto::client::endpoint(&a.coordinator)
         .map_err(|e| anyhow::anyhow!("--coordinator `{}`: {e}", a.coordinator))?;
+    let transport =
+        skysep_proto::tls::Transport::for_role(a.tls_dir.as_deref(), a.insecure, "an actor", |i| {
+            matches!(i, skysep_proto::identity::Identity::Actor { .. })
+        })
+        .map_err(|e| anyhow::anyhow!("--tls-dir: {e}"))?;
+    // Under TLS the actor is who its certificate says.
+    let cert_id = match transport.identity() {
+        Some(skysep_proto::identity::Identity::Actor { id }) => Some(id.clone()),
+        _ => None,
+    };
+    if let (Some(c), Some(given)) = (&cert_id, &a.id)
+        && c != given
+    {
+        anyhow::bail!("--id `{given}`: the certificate in --tls-dir is actor `{c}`");
+    }
     let slots = match a.slots {
         Some(0) => anyhow::bail!("--slots: must be at least 1"),
         Some(n) => n,
@@ -103,11 +125,12 @@ async fn main() -> anyhow::Result<()> {
     }
     let settings = WorkerSettings {
         coordinator: a.coordinator,
-        actor_id: a
-            .id
+        actor_id: cert_id
+            .or(a.id)
             .unwrap_or_else(|| format!("actor-{}", std::process::id())),
         slots,
         exit_when_finished: !a.stay,
+        transport,
     };
     let run = worker::run(settings, Arc::clone(&stats), shutdown.clone());
     tokio::select! {

@@ -9,7 +9,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use skysep_proto::client::{Backoff, channel, endpoint};
+use skysep_proto::client::Backoff;
+use skysep_proto::identity::Identity;
+use skysep_proto::tls::Transport;
 use skysep_proto::v1::{
     self, actor_message::Msg as Out, coordinator_client::CoordinatorClient,
     coordinator_message::Msg as In, learner_client::LearnerClient,
@@ -33,7 +35,13 @@ pub struct WorkerSettings {
     pub slots: u32,
     /// Leave when the coordinator says the campaign is finished.
     pub exit_when_finished: bool,
+    /// TLS (with this actor's identity; its id must be `actor_id`) or plaintext.
+    pub transport: Transport,
 }
+
+/// Learner clients by (fleet, address): under TLS a channel checks one fleet's learner.
+type LearnerClients =
+    Arc<Mutex<HashMap<(String, String), LearnerClient<tonic::transport::Channel>>>>;
 
 /// What an actor did.
 #[derive(Debug, Default)]
@@ -77,7 +85,11 @@ async fn session(
     shutdown: &CancellationToken,
     backoff: &mut Backoff,
 ) -> anyhow::Result<bool> {
-    let ch = endpoint(&settings.coordinator)?.connect().await?;
+    let ch = settings
+        .transport
+        .endpoint(&settings.coordinator, &Identity::Coordinator)?
+        .connect()
+        .await?;
     let mut client =
         CoordinatorClient::new(ch).max_decoding_message_size(skysep_proto::MAX_MESSAGE_BYTES);
     let (out_tx, out_rx) = mpsc::channel::<v1::ActorMessage>(64);
@@ -129,8 +141,7 @@ async fn session(
             }
         }
     });
-    let learners: Arc<Mutex<HashMap<String, LearnerClient<tonic::transport::Channel>>>> =
-        Arc::default();
+    let learners: LearnerClients = Arc::default();
     let failures: Arc<Mutex<Backoff>> = Arc::default();
     let mut running = tokio::task::JoinSet::new();
     let mut finished = false;
@@ -157,6 +168,7 @@ async fn session(
                             cache: Arc::clone(&cache),
                             changed: changed_rx.clone(),
                             learners: Arc::clone(&learners),
+                            transport: settings.transport.clone(),
                             out: out_tx.clone(),
                             stats: Arc::clone(stats),
                             failures: Arc::clone(&failures),
@@ -187,7 +199,8 @@ struct Job {
     rule: RuleParams,
     cache: WeightsCache,
     changed: watch::Receiver<u64>,
-    learners: Arc<Mutex<HashMap<String, LearnerClient<tonic::transport::Channel>>>>,
+    learners: LearnerClients,
+    transport: Transport,
     out: mpsc::Sender<v1::ActorMessage>,
     stats: Arc<WorkerStats>,
     /// Shared by the session's jobs: consecutive failed episodes back off.
@@ -332,8 +345,12 @@ impl Job {
             .enumerate()
             .filter(|(f, _)| record[*f])
             .map(|(f, fa)| {
-                let chunks =
+                let mut chunks =
                     convert::chunks(&names_ref[f], &a.episode_id, versions[f], &flights_ref[f]);
+                // The coordinator's ticket for this fleet's part goes with the first chunk.
+                if let Some(c) = chunks.first_mut() {
+                    c.ticket = fa.ticket.clone();
+                }
                 async move {
                     let n = this
                         .push(
@@ -382,7 +399,7 @@ impl Job {
         let mut backoff = Backoff::default();
         let mut attempt = 0u32;
         loop {
-            let mut client = self.learner(addr)?;
+            let mut client = self.learner(fleet, addr)?;
             let mut req = tonic::Request::new(tokio_stream::iter(chunks.clone()));
             // Generous: a learner with a full queue holds the stream open (back-pressure).
             req.set_timeout(PUSH_DEADLINE);
@@ -428,14 +445,19 @@ impl Job {
         }
     }
 
-    fn learner(&self, addr: &str) -> anyhow::Result<LearnerClient<tonic::transport::Channel>> {
+    fn learner(
+        &self,
+        fleet: &str,
+        addr: &str,
+    ) -> anyhow::Result<LearnerClient<tonic::transport::Channel>> {
         let mut m = self.learners.lock().map_err(|_| anyhow::anyhow!("lock"))?;
-        if let Some(c) = m.get(addr) {
+        let key = (fleet.to_string(), addr.to_string());
+        if let Some(c) = m.get(&key) {
             return Ok(c.clone());
         }
-        let c = LearnerClient::new(channel(addr)?)
-            .max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES);
-        m.insert(addr.to_string(), c.clone());
+        let ch = self.transport.channel(addr, &Identity::learner(fleet))?;
+        let c = LearnerClient::new(ch).max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES);
+        m.insert(key, c.clone());
         Ok(c)
     }
 }

@@ -281,6 +281,8 @@ impl Campaign {
                 sample: phase == Phase::Train,
                 min_version,
                 learner_generation,
+                // Signed by the service for the actor that takes it.
+                ticket: None,
             });
         }
         self.attempts += 1;

@@ -48,12 +48,34 @@ struct Args {
     /// Log format.
     #[arg(long, env = "SKYSEP_LOG_FORMAT", default_value = "text")]
     log_format: LogFormat,
+    /// This coordinator's TLS directory (ca.pem, cert.pem, key.pem; `skysep pki`).
+    #[arg(long, env = "SKYSEP_TLS_DIR")]
+    tls_dir: Option<PathBuf>,
+    /// Plaintext gRPC, nobody authenticated (only on a trusted network).
+    #[arg(long, env = "SKYSEP_INSECURE", conflicts_with = "tls_dir")]
+    insecure: bool,
+    /// Actor sessions open at once, at most.
+    #[arg(long, default_value_t = skysep_coordinator::service::MAX_ACTOR_SESSIONS)]
+    max_actor_sessions: usize,
+    /// Calls one identity (one IP under --insecure) may have open, at most.
+    #[arg(long, default_value_t = skysep_proto::authz::CallLimits::default().per_identity)]
+    max_calls_per_identity: usize,
+    /// HTTP/2 streams one connection may open, at most.
+    #[arg(long, default_value_t = skysep_proto::server::STREAMS_PER_CONNECTION)]
+    max_streams_per_connection: u32,
 }
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     init_logs(a.log_format);
+    let transport = skysep_proto::tls::Transport::for_role(
+        a.tls_dir.as_deref(),
+        a.insecure,
+        "the coordinator",
+        |i| *i == skysep_proto::identity::Identity::Coordinator,
+    )
+    .context("--tls-dir")?;
     let (mut e, sc) = CampaignSpec::from_path(&a.campaign).context("--campaign")?;
     if let Some(n) = a.episodes {
         e.episodes = n;
@@ -69,6 +91,10 @@ async fn main() -> anyhow::Result<()> {
             out: a.out.clone(),
             session_timeout: Duration::from_secs(a.session_timeout_s.max(1)),
             heartbeat: Duration::from_millis(a.heartbeat_ms),
+            transport,
+            max_actor_sessions: a.max_actor_sessions.max(1),
+            calls_per_identity: a.max_calls_per_identity,
+            streams_per_connection: a.max_streams_per_connection,
         },
         a.listen,
         a.metrics_listen,

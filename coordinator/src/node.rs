@@ -5,6 +5,9 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 
 use prometheus_client::registry::Registry;
+use skysep_proto::authz::{Rule, Rules};
+use skysep_proto::identity::Identity;
+use skysep_proto::server::Guard;
 use skysep_proto::v1::coordinator_server::CoordinatorServer;
 use tokio_util::sync::CancellationToken;
 
@@ -22,6 +25,31 @@ pub struct CoordinatorNode {
     pub done: tokio::task::JoinHandle<anyhow::Result<()>>,
 }
 
+/// The coordinator's rule table (docs/security.md#authorization). The fleet of a
+/// registration and the id of a session are checked against the caller in the handlers.
+pub fn rules() -> Rules {
+    const S: &str = "/skysep.v1.Coordinator/";
+    Rules::default()
+        .allow(
+            &format!("{S}RegisterLearner"),
+            Rule::new("a company's learner, for its own company", |i| {
+                matches!(i, Identity::Learner { .. })
+            }),
+        )
+        .allow(
+            &format!("{S}ActorSession"),
+            Rule::new("actors, under their own id", |i| {
+                matches!(i, Identity::Actor { .. })
+            }),
+        )
+        .allow(
+            &format!("{S}Status"),
+            Rule::new("operators (of the platform or of any company)", |i| {
+                matches!(i, Identity::Operator { .. })
+            }),
+        )
+}
+
 /// Starts a coordinator on `listen`; it runs until `shutdown`.
 pub async fn start(
     settings: CoordinatorSettings,
@@ -30,6 +58,9 @@ pub async fn start(
     shutdown: CancellationToken,
 ) -> anyhow::Result<CoordinatorNode> {
     let mut registry = Registry::default();
+    let mut guard = Guard::new(settings.transport.clone(), rules());
+    guard.calls.per_identity = settings.calls_per_identity.max(1);
+    guard.streams_per_connection = settings.streams_per_connection.max(1);
     let service = CoordinatorService::new(settings, &mut registry, shutdown.clone())?;
     let (listener, addr) = skysep_proto::server::bind(listen).await?;
     let metrics_addr = match metrics {
@@ -45,7 +76,7 @@ pub async fn start(
     );
     let done = tokio::spawn(async move {
         skysep_proto::server::serve::<CoordinatorServer<CoordinatorService>>(
-            listener, routes, shutdown,
+            listener, routes, shutdown, guard,
         )
         .await?;
         Ok(())
@@ -60,7 +91,8 @@ pub async fn start(
 }
 
 /// Starts a coordinator for `campaign` on a free loopback port with the default session
-/// timeout (30 s) and heartbeat (1 s): the embedded run's and the benchmarks' coordinator.
+/// timeout (30 s) and heartbeat (1 s), plaintext: the embedded run's and the benchmarks'
+/// coordinator (one process on loopback; docs/security.md#the-embedded-run).
 pub async fn start_local(
     campaign: crate::CampaignSpec,
     scenario: Arc<skysep_sim::Scenario>,
@@ -74,6 +106,10 @@ pub async fn start_local(
             out,
             session_timeout: std::time::Duration::from_secs(30),
             heartbeat: std::time::Duration::from_secs(1),
+            transport: skysep_proto::tls::Transport::Insecure,
+            max_actor_sessions: crate::service::MAX_ACTOR_SESSIONS,
+            calls_per_identity: skysep_proto::authz::CallLimits::default().per_identity,
+            streams_per_connection: skysep_proto::server::STREAMS_PER_CONNECTION,
         },
         SocketAddr::from(([127, 0, 0, 1], 0)),
         None,

@@ -14,8 +14,12 @@ use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::registry::Registry;
-use skysep_proto::client::{Backoff, channel, request};
+use skysep_proto::authz::require_company;
+use skysep_proto::client::{Backoff, request};
 use skysep_proto::convert;
+use skysep_proto::identity::{Identity, Peer, peer_of};
+use skysep_proto::ticket::TicketSigner;
+use skysep_proto::tls::Transport;
 use skysep_proto::v1::{self, coordinator_server::Coordinator, learner_client::LearnerClient};
 use skysep_sim::Scenario;
 use skysep_sim::metrics::pair_names;
@@ -41,7 +45,22 @@ pub struct CoordinatorSettings {
     pub session_timeout: Duration,
     /// Heartbeat interval to actors.
     pub heartbeat: Duration,
+    /// TLS (with this coordinator's identity) or plaintext, for its server and its channels.
+    pub transport: Transport,
+    /// Actor sessions open at once, at most (`--max-actor-sessions`).
+    pub max_actor_sessions: usize,
+    /// Calls one identity (one IP under plaintext) may have open (`--max-calls-per-identity`).
+    pub calls_per_identity: usize,
+    /// HTTP/2 streams one connection may open (`--max-streams-per-connection`).
+    pub streams_per_connection: u32,
 }
+
+/// Default of [`CoordinatorSettings::max_actor_sessions`].
+pub const MAX_ACTOR_SESSIONS: usize = 1024;
+
+/// How long past its lease a ticket stays valid: the actor's push retries (20 s) and the
+/// learner's queue wait fit in it.
+const TICKET_GRACE: Duration = Duration::from_secs(60);
 
 #[derive(Debug, Clone, PartialEq, Eq, Hash, EncodeLabelSet)]
 struct FleetLabel {
@@ -71,6 +90,8 @@ struct State {
     learners: HashMap<String, LearnerEntry>,
     generations: HashMap<String, u64>,
     weights: HashMap<String, Arc<v1::Weights>>,
+    /// Highest weights version relayed per fleet, over all its learners.
+    max_relayed: HashMap<String, u64>,
     actors: HashMap<String, u32>,
     campaign: Campaign,
 }
@@ -86,6 +107,8 @@ struct Inner {
     shutdown: CancellationToken,
     journal: Mutex<Option<Journal>>,
     fatal: Mutex<Option<String>>,
+    /// Signs assignments' tickets under TLS.
+    tickets: Option<TicketSigner>,
 }
 
 /// The coordinator; clones share one state.
@@ -139,6 +162,7 @@ impl CoordinatorService {
             learners: HashMap::new(),
             generations: HashMap::new(),
             weights: HashMap::new(),
+            max_relayed: HashMap::new(),
             actors: HashMap::new(),
             campaign,
         };
@@ -168,6 +192,11 @@ impl CoordinatorService {
         let (work, _) = watch::channel(0);
         let (weights_tx, _) = broadcast::channel(64);
         let scenario_toml = settings.scenario.to_toml();
+        let tickets = if settings.transport.is_tls() {
+            Some(TicketSigner::generate().map_err(std::io::Error::other)?)
+        } else {
+            None
+        };
         Ok(Self {
             inner: Arc::new(Inner {
                 settings,
@@ -180,6 +209,7 @@ impl CoordinatorService {
                 shutdown,
                 journal: Mutex::new(journal),
                 fatal: Mutex::new(None),
+                tickets,
             }),
         })
     }
@@ -266,8 +296,52 @@ impl CoordinatorService {
         })
     }
 
+    /// A channel to `fleet`'s learner at `address` (under TLS it must present that learner's
+    /// certificate).
+    fn learner_channel(
+        &self,
+        fleet: &str,
+        address: &str,
+    ) -> Result<tonic::transport::Channel, Status> {
+        self.inner
+            .settings
+            .transport
+            .channel(address, &Identity::learner(fleet))
+            .map_err(|e| Status::invalid_argument(e.to_string()))
+    }
+
+    /// Signs a ticket for each learning fleet of `a`, held by `actor` (under TLS).
+    fn sign_tickets(&self, actor: &str, a: &mut v1::Assignment) {
+        let Some(signer) = &self.inner.tickets else {
+            return;
+        };
+        let expires = unix_ms()
+            + (Duration::from_secs(self.inner.settings.campaign.lease_s) + TICKET_GRACE).as_millis()
+                as u64;
+        for fa in &mut a.fleets {
+            let (Some(p), false) = (&fa.policy, fa.learner_address.is_empty()) else {
+                continue;
+            };
+            fa.ticket = Some(signer.sign(v1::TicketClaims {
+                episode_id: a.episode_id.clone(),
+                fleet: p.fleet.clone(),
+                learner_generation: fa.learner_generation,
+                seed: a.seed,
+                actor_id: actor.to_string(),
+                expires_unix_ms: expires,
+                key_id: Vec::new(),
+            }));
+        }
+    }
+
     /// The next assignment for `actor`, if any episode can run now.
     fn take_assignment(&self, actor: &str) -> Option<v1::Assignment> {
+        let mut a = self.take_unsigned(actor)?;
+        self.sign_tickets(actor, &mut a);
+        Some(a)
+    }
+
+    fn take_unsigned(&self, actor: &str) -> Option<v1::Assignment> {
         let mut guard = self.inner.state.lock().ok()?;
         let s = &mut *guard;
         let (learners, weights) = (&s.learners, &s.weights);
@@ -310,13 +384,13 @@ impl CoordinatorService {
                     ready = false;
                     break;
                 };
-                let info = match channel(&addr) {
+                let info = match self.learner_channel(fleet, &addr) {
                     Ok(ch) => {
                         LearnerClient::new(ch)
                             .info(request(v1::InfoRequest {}))
                             .await
                     }
-                    Err(e) => Err(Status::unavailable(e.to_string())),
+                    Err(e) => Err(e),
                 };
                 match info {
                     Ok(i) if i.get_ref().queued == 0 && cached == Some(i.get_ref().version) => {}
@@ -384,6 +458,19 @@ impl CoordinatorService {
         .map_err(|e| Status::invalid_argument(e.to_string()))?;
         let t_s = self.inner.started.elapsed().as_secs_f64();
         let mut s = self.inner.state.lock().map_err(lock_err)?;
+        // Actors act with the weights this coordinator relayed, so no report can name a
+        // version above the highest it relayed for that fleet, in any generation (a
+        // fabricated 10^12 is refused).
+        for fr in &r.fleets {
+            if let Some(&top) = s.max_relayed.get(&fr.fleet)
+                && fr.policy_version > top
+            {
+                return Err(Status::invalid_argument(format!(
+                    "report {}: fleet {} policy_version {} is above any version relayed for it ({top})",
+                    r.episode_id, fr.fleet, fr.policy_version
+                )));
+            }
+        }
         let done = s
             .campaign
             .complete(actor, r, rec, t_s)
@@ -415,10 +502,28 @@ impl CoordinatorService {
     /// Registers (or refreshes, or swaps) fleet `fleet`'s learner at `address`.
     async fn register(
         &self,
+        peer: &Peer,
         fleet: &str,
         address: &str,
         started_ms: u64,
     ) -> Result<v1::RegisterLearnerResponse, Status> {
+        // Only company F's learner may register (and so swap) F's learner.
+        if let Peer::Verified(id) = peer
+            && *id != Identity::learner(fleet)
+        {
+            require_company(peer, fleet, "register a learner")?;
+            if !matches!(id, Identity::Learner { .. }) {
+                return Err(Status::permission_denied(format!(
+                    "{id} may not register a learner for company `{fleet}`: rule `only company {fleet}'s learner`"
+                )));
+            }
+        }
+        let ticket_key = self
+            .inner
+            .tickets
+            .as_ref()
+            .map(TicketSigner::public_key)
+            .unwrap_or_default();
         let e = &self.inner.settings.campaign;
         let Some(co) = e.fleets.iter().find(|c| c.name == fleet) else {
             let known: Vec<&str> = e.fleets.iter().map(|c| c.name.as_str()).collect();
@@ -451,6 +556,7 @@ impl CoordinatorService {
                     return Ok(v1::RegisterLearnerResponse {
                         generation: l.generation,
                         info: None,
+                        ticket_key,
                     });
                 }
                 // A swap has one owner: the learner started later. The older one learns it
@@ -463,9 +569,9 @@ impl CoordinatorService {
                 }
             }
         }
-        // A new learner: check that it is who it says before routing episodes to it.
-        let ch = channel(address)
-            .map_err(|e| Status::invalid_argument(format!("address `{address}`: {e}")))?;
+        // A new learner: check that it is who it says before routing episodes to it (under
+        // TLS its server certificate must be F's learner's, too).
+        let ch = self.learner_channel(fleet, address)?;
         let info = LearnerClient::new(ch)
             .info(request(v1::InfoRequest {}))
             .await
@@ -523,7 +629,17 @@ impl CoordinatorService {
             s.campaign.learner_replaced(fleet);
             g
         };
-        tracing::info!(%fleet, %address, generation, version = info.version, "learner registered");
+        tracing::info!(
+            target: "skysep::audit",
+            event = "registered",
+            peer = %peer,
+            %fleet,
+            %address,
+            generation,
+            version = info.version,
+            swap = generation > 1,
+            "learner registered"
+        );
         tokio::spawn(
             self.clone()
                 .follow(fleet.to_string(), address.to_string(), generation, stop),
@@ -532,6 +648,7 @@ impl CoordinatorService {
         Ok(v1::RegisterLearnerResponse {
             generation,
             info: Some(info),
+            ticket_key,
         })
     }
 
@@ -547,7 +664,7 @@ impl CoordinatorService {
         let token = self.inner.shutdown.child_token();
         loop {
             let r: Result<(), Status> = async {
-                let ch = channel(&address).map_err(|e| Status::unavailable(e.to_string()))?;
+                let ch = self.learner_channel(&fleet, &address)?;
                 let mut s = LearnerClient::new(ch)
                     .watch_weights(v1::WatchWeightsRequest {})
                     .await?
@@ -571,6 +688,8 @@ impl CoordinatorService {
                             return Ok(());
                         }
                         st.weights.insert(fleet.clone(), Arc::clone(&w));
+                        let top = st.max_relayed.entry(fleet.clone()).or_insert(0);
+                        *top = (*top).max(w.version);
                         // Broadcast inside the same critical section as the generation check:
                         // a swapped-out learner's last weights then can't reach actors after
                         // its successor's (the actor keeps the last weights it is sent).
@@ -685,9 +804,14 @@ impl CoordinatorService {
                                 }
                             },
                             In::Failed(f) => {
-                                tracing::warn!(%actor, episode = %f.episode_id, reason = %f.reason, "episode failed");
-                                running.remove(&f.episode_id);
-                                self.lose([f.episode_id]);
+                                // Only the episodes this session holds: an actor can't cancel
+                                // another's.
+                                if running.remove(&f.episode_id) {
+                                    tracing::warn!(%actor, episode = %f.episode_id, reason = %f.reason, "episode failed");
+                                    self.lose([f.episode_id]);
+                                } else {
+                                    tracing::warn!(target: "skysep::audit", event = "refused", %actor, episode = %f.episode_id, "failure for an episode this actor does not hold; ignored");
+                                }
                             }
                         }
                     }
@@ -740,8 +864,9 @@ impl Coordinator for CoordinatorService {
         &self,
         req: Request<v1::RegisterLearnerRequest>,
     ) -> Result<Response<v1::RegisterLearnerResponse>, Status> {
+        let peer = peer_of(&req);
         let r = req.into_inner();
-        self.register(&r.fleet, &r.address, r.started_unix_ms)
+        self.register(&peer, &r.fleet, &r.address, r.started_unix_ms)
             .await
             .map(Response::new)
     }
@@ -752,6 +877,7 @@ impl Coordinator for CoordinatorService {
         &self,
         req: Request<Streaming<v1::ActorMessage>>,
     ) -> Result<Response<SessionStream>, Status> {
+        let peer = peer_of(&req);
         let mut inbound = req.into_inner();
         let first = tokio::time::timeout(self.inner.settings.session_timeout, inbound.message())
             .await
@@ -771,18 +897,30 @@ impl Coordinator for CoordinatorService {
                 "hello.actor_id: 1 to 128 bytes required",
             ));
         }
-        if self
-            .inner
-            .state
-            .lock()
-            .map_err(lock_err)?
-            .actors
-            .contains_key(&hello.actor_id)
+        // Under TLS an actor is the id its certificate names.
+        if let Peer::Verified(id) = &peer
+            && *id != Identity::actor(&hello.actor_id)
         {
-            return Err(Status::already_exists(format!(
-                "actor `{}` already has a session",
+            return Err(Status::permission_denied(format!(
+                "{id} may not open a session as actor `{}`: rule `an actor's session carries its certificate's id`",
                 hello.actor_id
             )));
+        }
+        {
+            let s = self.inner.state.lock().map_err(lock_err)?;
+            if s.actors.contains_key(&hello.actor_id) {
+                return Err(Status::already_exists(format!(
+                    "actor `{}` already has a session",
+                    hello.actor_id
+                )));
+            }
+            let max = self.inner.settings.max_actor_sessions;
+            if s.actors.len() >= max {
+                tracing::warn!(target: "skysep::audit", event = "limit", limit = "actor_sessions", value = max, actor = %hello.actor_id, "session refused");
+                return Err(Status::resource_exhausted(format!(
+                    "{max} actor sessions are open (the limit, --max-actor-sessions)"
+                )));
+            }
         }
         let (tx, rx) = mpsc::channel(SESSION_BUFFER);
         tokio::spawn(self.clone().session(hello, inbound, tx));

@@ -9,7 +9,7 @@ use anyhow::Context;
 use clap::Parser;
 use skysep_learner::device::DeviceChoice;
 use skysep_learner::node::{self, NodeAddrs};
-use skysep_learner::service::LearnerSettings;
+use skysep_learner::service::{LearnerLimits, LearnerSettings};
 use skysep_learner::{PpoConfig, Trainer, load_checkpoint, load_newest_good};
 use skysep_proto::telemetry::{LogFormat, init_logs};
 use skysep_sim::model::NetSpec;
@@ -75,12 +75,52 @@ struct Args {
     /// Log format.
     #[arg(long, env = "SKYSEP_LOG_FORMAT", default_value = "text")]
     log_format: LogFormat,
+    /// This learner's TLS directory (ca.pem, cert.pem, key.pem of company FLEET's learner;
+    /// `skysep pki`).
+    #[arg(long, env = "SKYSEP_TLS_DIR")]
+    tls_dir: Option<PathBuf>,
+    /// Plaintext gRPC, nobody authenticated (only on a trusted network).
+    #[arg(long, env = "SKYSEP_INSECURE", conflicts_with = "tls_dir")]
+    insecure: bool,
+    /// PushEpisode streams open at once, at most.
+    #[arg(long, default_value_t = LearnerLimits::default().inflight_pushes)]
+    max_inflight_pushes: usize,
+    /// Bytes of transitions open pushes may hold before they are committed.
+    #[arg(long, default_value_t = LearnerLimits::default().inflight_bytes)]
+    max_inflight_bytes: usize,
+    /// Drop a push that sends no chunk for this many seconds.
+    #[arg(long, default_value_t = LearnerLimits::default().stream_idle.as_secs())]
+    stream_idle_s: u64,
+    /// WatchWeights streams open at once, at most.
+    #[arg(long, default_value_t = LearnerLimits::default().weight_watchers)]
+    max_weight_watchers: usize,
+    /// Committed episode ids remembered (to refuse duplicates), at most.
+    #[arg(long, default_value_t = LearnerLimits::default().remembered_ids)]
+    remember_episodes: usize,
+    /// Calls one identity (one IP under --insecure) may have open, at most.
+    #[arg(long, default_value_t = LearnerLimits::default().calls_per_identity)]
+    max_calls_per_identity: usize,
+    /// HTTP/2 streams one connection may open, at most.
+    #[arg(long, default_value_t = LearnerLimits::default().streams_per_connection)]
+    max_streams_per_connection: u32,
+    /// Transitions one episode may carry, at most.
+    #[arg(long, default_value_t = LearnerSettings::default().max_episode_transitions)]
+    max_episode_transitions: usize,
 }
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     init_logs(a.log_format);
+    skysep_proto::identity::check_name("company", &a.fleet).context("--fleet")?;
+    let fleet = a.fleet.clone();
+    let transport = skysep_proto::tls::Transport::for_role(
+        a.tls_dir.as_deref(),
+        a.insecure,
+        &format!("company {}'s learner", a.fleet),
+        move |i| *i == skysep_proto::identity::Identity::learner(&fleet),
+    )
+    .context("--tls-dir")?;
     if let Some(t) = a.threads {
         tch::set_num_threads(t.max(1));
     }
@@ -167,6 +207,16 @@ async fn main() -> anyhow::Result<()> {
         checkpoint: a.checkpoint.clone(),
         checkpoint_every: a.checkpoint_every,
         keep_checkpoints: a.keep_checkpoints,
+        max_episode_transitions: a.max_episode_transitions.max(1),
+        limits: LearnerLimits {
+            inflight_pushes: a.max_inflight_pushes.max(1),
+            inflight_bytes: a.max_inflight_bytes.max(1024),
+            stream_idle: std::time::Duration::from_secs(a.stream_idle_s.max(1)),
+            weight_watchers: a.max_weight_watchers.max(1),
+            remembered_ids: a.remember_episodes.max(1),
+            calls_per_identity: a.max_calls_per_identity,
+            streams_per_connection: a.max_streams_per_connection,
+        },
         ..Default::default()
     };
     let shutdown = CancellationToken::new();
@@ -178,6 +228,7 @@ async fn main() -> anyhow::Result<()> {
             advertise: a.advertise.clone(),
             coordinator: a.coordinator.clone(),
             metrics: a.metrics_listen,
+            transport,
         },
         shutdown.clone(),
     )

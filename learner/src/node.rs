@@ -7,7 +7,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use prometheus_client::registry::Registry;
-use skysep_proto::client::{Backoff, channel, request};
+use skysep_proto::authz::{Rule, Rules};
+use skysep_proto::client::{Backoff, request};
+use skysep_proto::identity::Identity;
+use skysep_proto::server::Guard;
+use skysep_proto::tls::Transport;
 use skysep_proto::v1::coordinator_client::CoordinatorClient;
 use skysep_proto::v1::learner_server::LearnerServer;
 use tokio_util::sync::CancellationToken;
@@ -41,6 +45,58 @@ pub struct NodeAddrs {
     pub coordinator: Option<String>,
     /// Prometheus listen address.
     pub metrics: Option<SocketAddr>,
+    /// TLS (with this learner's identity) or plaintext, for its server and its channel to
+    /// the coordinator.
+    pub transport: Transport,
+}
+
+/// The rule table of company `fleet`'s learner (docs/security.md#authorization). That chunks
+/// are of this fleet, and carry a ticket of the pushing actor, is checked in the handler.
+pub fn rules(fleet: &str) -> Rules {
+    const S: &str = "/skysep.v1.Learner/";
+    let own = |f: &str| {
+        let f = f.to_string();
+        move |i: &Identity| i.company() == Some(f.as_str())
+    };
+    let is_own = own(fleet);
+    let weights = move |i: &Identity| {
+        *i == Identity::Coordinator || matches!(i, Identity::Operator { .. }) && is_own(i)
+    };
+    let is_own = own(fleet);
+    let info = move |i: &Identity| {
+        matches!(
+            i,
+            Identity::Coordinator | Identity::Operator { company: None, .. }
+        ) || is_own(i)
+    };
+    Rules::default()
+        .allow(
+            &format!("{S}PushEpisode"),
+            Rule::new("actors (with a ticket for this fleet)", |i| {
+                matches!(i, Identity::Actor { .. })
+            }),
+        )
+        .allow(
+            &format!("{S}GetWeights"),
+            Rule::new(
+                format!("the coordinator and company {fleet}'s operators"),
+                weights.clone(),
+            ),
+        )
+        .allow(
+            &format!("{S}WatchWeights"),
+            Rule::new(
+                format!("the coordinator and company {fleet}'s operators"),
+                weights,
+            ),
+        )
+        .allow(
+            &format!("{S}Info"),
+            Rule::new(
+                format!("the coordinator, platform operators and company {fleet}'s own identities"),
+                info,
+            ),
+        )
 }
 
 /// How long a learner whose training stopped keeps answering (NOT_SERVING) before it exits,
@@ -57,6 +113,7 @@ pub async fn start(
 ) -> anyhow::Result<LearnerNode> {
     let mut registry = Registry::default();
     let fleet = settings.fleet.clone();
+    let limits = settings.limits;
     let (service, task) = LearnerService::start(trainer, settings, &mut registry, shutdown.clone())
         .map_err(anyhow::Error::msg)?;
     let (listener, addr) = skysep_proto::server::bind(addrs.listen).await?;
@@ -71,9 +128,20 @@ pub async fn start(
             .max_decoding_message_size(skysep_proto::MAX_MESSAGE_BYTES)
             .max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES),
     );
-    let advertise = addrs.advertise.unwrap_or_else(|| format!("http://{addr}"));
+    let scheme = if addrs.transport.is_tls() {
+        "https"
+    } else {
+        "http"
+    };
+    let advertise = addrs
+        .advertise
+        .unwrap_or_else(|| format!("{scheme}://{addr}"));
     if let Some(c) = addrs.coordinator {
+        if addrs.transport.is_tls() {
+            service.require_tickets();
+        }
         tokio::spawn(keep_registered(
+            addrs.transport.clone(),
             c,
             fleet.clone(),
             advertise,
@@ -81,11 +149,14 @@ pub async fn start(
             shutdown.clone(),
         ));
     }
+    let mut guard = Guard::new(addrs.transport.clone(), rules(&fleet));
+    guard.calls.per_identity = limits.calls_per_identity.max(1);
+    guard.streams_per_connection = limits.streams_per_connection.max(1);
     let sd = shutdown.clone();
     let failing = CancellationToken::new();
     let server = tokio::spawn(skysep_proto::server::serve_with_health::<
         LearnerServer<LearnerService>,
-    >(listener, routes, sd.clone(), failing.clone()));
+    >(listener, routes, sd.clone(), failing.clone(), guard));
     let who = fleet.clone();
     let done = tokio::spawn(async move {
         // The training task ends at shutdown; ending before it is a failure the process must
@@ -133,6 +204,7 @@ pub async fn start(
 /// `service` reports [`LearnerService::superseded`]. It keeps serving: actors finish the
 /// episodes they were assigned with it, and no new ones come.
 pub async fn keep_registered(
+    transport: Transport,
     coordinator: String,
     fleet: String,
     advertise: String,
@@ -146,7 +218,8 @@ pub async fn keep_registered(
     let mut announced = false;
     loop {
         let r = async {
-            let mut c = CoordinatorClient::new(channel(&coordinator)?);
+            let mut c =
+                CoordinatorClient::new(transport.channel(&coordinator, &Identity::Coordinator)?);
             c.register_learner(request(skysep_proto::v1::RegisterLearnerRequest {
                 fleet: fleet.clone(),
                 address: advertise.clone(),
@@ -172,6 +245,7 @@ pub async fn keep_registered(
         }
         let wait = match r {
             Ok(resp) => {
+                service.registered(&resp.get_ref().ticket_key, resp.get_ref().generation);
                 if !announced {
                     tracing::info!(%fleet, generation = resp.get_ref().generation, "registered with coordinator");
                     announced = true;

@@ -8,9 +8,9 @@
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::path::PathBuf;
 use std::pin::Pin;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use futures::{Stream, StreamExt};
 use prometheus_client::metrics::counter::Counter;
@@ -18,9 +18,11 @@ use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::registry::Registry;
 use skysep_proto::convert;
+use skysep_proto::identity::{Identity, Peer, peer_of};
+use skysep_proto::ticket::{self, TicketKeys};
 use skysep_proto::v1::{self, learner_server::Learner};
 use skysep_sim::trajectory::Transitions;
-use tokio::sync::{mpsc, watch};
+use tokio::sync::{Semaphore, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
@@ -64,6 +66,46 @@ pub struct LearnerSettings {
     /// False: accept, check and count episodes but do not train on them (benchmarks, dry
     /// runs); the weights stay at their version.
     pub train: bool,
+    /// What one caller, and all of them, may cost this learner.
+    pub limits: LearnerLimits,
+}
+
+/// Bounds on what pushes and watchers may cost a learner (each a `skysep-learner` flag;
+/// docs/security.md#bounded-resources).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LearnerLimits {
+    /// `PushEpisode` streams open at once (`--max-inflight-pushes`); more are refused with
+    /// RESOURCE_EXHAUSTED.
+    pub inflight_pushes: usize,
+    /// Bytes of transitions all open pushes may hold before they are committed
+    /// (`--max-inflight-bytes`); a chunk that does not fit within `stream_idle` is refused.
+    pub inflight_bytes: usize,
+    /// A push that sends no chunk for this long is dropped (`--stream-idle-s`).
+    pub stream_idle: Duration,
+    /// `WatchWeights` streams open at once (`--max-weight-watchers`).
+    pub weight_watchers: usize,
+    /// Committed episode ids remembered to refuse duplicates (`--remember-episodes`); under
+    /// tickets an id is also forgotten once its ticket has expired (a replay is then refused
+    /// as expired).
+    pub remembered_ids: usize,
+    /// Calls one identity (one IP under plaintext) may have open (`--max-calls-per-identity`).
+    pub calls_per_identity: usize,
+    /// HTTP/2 streams one connection may open (`--max-streams-per-connection`).
+    pub streams_per_connection: u32,
+}
+
+impl Default for LearnerLimits {
+    fn default() -> Self {
+        Self {
+            inflight_pushes: 64,
+            inflight_bytes: 256 << 20,
+            stream_idle: Duration::from_secs(10),
+            weight_watchers: 16,
+            remembered_ids: 100_000,
+            calls_per_identity: skysep_proto::authz::CallLimits::default().per_identity,
+            streams_per_connection: skysep_proto::server::STREAMS_PER_CONNECTION,
+        }
+    }
 }
 
 impl Default for LearnerSettings {
@@ -79,6 +121,7 @@ impl Default for LearnerSettings {
             queue: 8,
             labels: HashMap::new(),
             train: true,
+            limits: LearnerLimits::default(),
         }
     }
 }
@@ -165,27 +208,47 @@ impl LearnerMetrics {
     }
 }
 
-/// Episode ids already committed, remembered up to a bound.
-#[derive(Debug, Default)]
+/// Episode ids already committed, remembered up to `cap` (oldest forgotten first) and, for
+/// ticketed episodes, until their ticket expires: after that a replay fails the ticket check.
+#[derive(Debug)]
 struct SeenIds {
     set: HashSet<String>,
-    order: VecDeque<String>,
+    /// Insertion order with each id's expiry (Unix ms; `u64::MAX` without a ticket).
+    order: VecDeque<(String, u64)>,
+    cap: usize,
 }
 
 impl SeenIds {
-    const CAP: usize = 1_000_000;
+    fn new(cap: usize) -> Self {
+        Self {
+            set: HashSet::new(),
+            order: VecDeque::new(),
+            cap: cap.max(1),
+        }
+    }
 
-    fn insert(&mut self, id: &str) -> bool {
+    fn contains(&self, id: &str) -> bool {
+        self.set.contains(id)
+    }
+
+    fn insert(&mut self, id: &str, expires_ms: u64, now_ms: u64) -> bool {
+        // Tickets are issued with expiries in the order they are committed, give or take a
+        // lease, so expired ids gather at the front.
+        while let Some((old, exp)) = self.order.front()
+            && (*exp < now_ms || self.order.len() >= self.cap)
+        {
+            self.set.remove(old);
+            self.order.pop_front();
+        }
         if !self.set.insert(id.to_string()) {
             return false;
         }
-        self.order.push_back(id.to_string());
-        if self.order.len() > Self::CAP
-            && let Some(old) = self.order.pop_front()
-        {
-            self.set.remove(&old);
-        }
+        self.order.push_back((id.to_string(), expires_ms));
         true
+    }
+
+    fn len(&self) -> usize {
+        self.set.len()
     }
 
     /// Forgets `id` (its push was cancelled before the episode reached the queue), so a retry
@@ -206,6 +269,12 @@ struct Shared {
     skipped: AtomicU64,
     superseded: std::sync::atomic::AtomicBool,
     seen: Mutex<SeenIds>,
+    /// Tickets: required once [`LearnerService::require_tickets`] is called (TLS with a
+    /// coordinator), checked against these keys and this generation.
+    tickets: Mutex<Option<(TicketKeys, u64)>>,
+    pushes: Arc<Semaphore>,
+    push_bytes: Arc<Semaphore>,
+    watchers: Arc<AtomicUsize>,
     queue: mpsc::Sender<(String, Transitions)>,
     updates: Mutex<Vec<UpdateRecord>>,
     weights: watch::Receiver<Arc<v1::Weights>>,
@@ -268,7 +337,13 @@ impl LearnerService {
             queued: AtomicU64::new(0),
             skipped: AtomicU64::new(0),
             superseded: std::sync::atomic::AtomicBool::new(false),
-            seen: Mutex::new(SeenIds::default()),
+            seen: Mutex::new(SeenIds::new(settings.limits.remembered_ids)),
+            tickets: Mutex::new(None),
+            pushes: Arc::new(Semaphore::new(settings.limits.inflight_pushes.max(1))),
+            push_bytes: Arc::new(Semaphore::new(
+                (settings.limits.inflight_bytes / 1024).clamp(1, Semaphore::MAX_PERMITS),
+            )),
+            watchers: Arc::new(AtomicUsize::new(0)),
             queue: qtx,
             updates: Mutex::new(Vec::new()),
             weights: wrx,
@@ -341,6 +416,33 @@ impl LearnerService {
             Ok(())
         });
         Ok((Self { shared }, TrainerTask { handle }))
+    }
+
+    /// From now on every episode needs a valid ticket (docs/security.md#tickets); called by
+    /// the node under TLS with a coordinator. Until a key is learned pushes are refused
+    /// UNAVAILABLE (actors retry them).
+    pub fn require_tickets(&self) {
+        if let Ok(mut t) = self.shared.tickets.lock() {
+            t.get_or_insert_with(|| (TicketKeys::default(), 0));
+        }
+    }
+
+    /// What the coordinator answered a registration: its ticket key and this learner's
+    /// generation.
+    pub fn registered(&self, ticket_key: &[u8], generation: u64) {
+        if let Ok(mut t) = self.shared.tickets.lock()
+            && let Some((keys, g)) = t.as_mut()
+        {
+            if !ticket_key.is_empty() && !keys.learn(ticket_key) {
+                tracing::warn!("the coordinator's ticket key is not an Ed25519 key; ignored");
+            }
+            *g = generation;
+        }
+    }
+
+    /// Episode ids remembered now.
+    pub fn remembered_ids(&self) -> usize {
+        self.shared.seen.lock().map_or(0, |s| s.len())
     }
 
     /// The updates so far (the first [`UPDATE_LOG_CAP`]), in order.
@@ -417,16 +519,94 @@ impl LearnerService {
         Ok(lag)
     }
 
+    /// Checks the ticket of an episode's first chunk (when tickets are required); its expiry.
+    fn check_ticket(&self, peer: &Peer, chunk: &v1::TrajectoryChunk) -> Result<u64, Status> {
+        let t = self
+            .shared
+            .tickets
+            .lock()
+            .map_err(|_| Status::internal("lock"))?;
+        let Some((keys, generation)) = t.as_ref() else {
+            return Ok(u64::MAX);
+        };
+        if keys.is_empty() {
+            return Err(Status::unavailable(
+                "this learner has not registered with its coordinator yet; retry",
+            ));
+        }
+        let actor_id = match peer.identity() {
+            Some(Identity::Actor { id }) => id.as_str(),
+            _ => return Err(Status::permission_denied("only actors push episodes")),
+        };
+        let c = ticket::check(
+            keys,
+            chunk.ticket.as_ref(),
+            ticket::Expect {
+                episode_id: &chunk.episode_id,
+                fleet: &self.shared.settings.fleet,
+                generation: *generation,
+                actor_id,
+                now_ms: unix_ms(),
+            },
+        );
+        match c {
+            Ok(c) => Ok(c.expires_unix_ms),
+            // A key not learned yet: the coordinator restarted and this learner has not
+            // re-registered; the actor's retry will find it.
+            Err(e @ ticket::TicketError::UnknownKey) => Err(Status::unavailable(e.to_string())),
+            Err(e) => {
+                tracing::warn!(target: "skysep::audit", event = "refused", peer = %peer, episode = %chunk.episode_id, reason = %e, "episode refused: ticket");
+                Err(Status::permission_denied(e.to_string()))
+            }
+        }
+    }
+
     async fn receive(
         &self,
+        peer: &Peer,
         mut stream: Streaming<v1::TrajectoryChunk>,
     ) -> Result<v1::PushEpisodeResponse, Status> {
         let s = &self.shared;
+        let limits = s.settings.limits;
+        let _push = Arc::clone(&s.pushes).try_acquire_owned().map_err(|_| {
+            tracing::warn!(target: "skysep::audit", event = "limit", limit = "inflight_pushes", value = limits.inflight_pushes, peer = %peer, "push refused");
+            Status::resource_exhausted(format!(
+                "{} pushes are in flight on this learner (the limit, --max-inflight-pushes)",
+                limits.inflight_pushes
+            ))
+        })?;
+        // Memory the open pushes hold, in KiB, released when this push ends.
+        let mut held = Vec::new();
         let mut steps = Transitions::default();
         let mut head: Option<(String, u64)> = None;
+        let mut expires_ms = u64::MAX;
         let mut done = false;
         let mut next_seq = 0u32;
-        while let Some(chunk) = stream.message().await? {
+        loop {
+            let next = tokio::time::timeout(limits.stream_idle, stream.message())
+                .await
+                .map_err(|_| {
+                    Status::deadline_exceeded(format!(
+                        "no chunk for {} s (--stream-idle-s); episode dropped",
+                        limits.stream_idle.as_secs_f64()
+                    ))
+                })??;
+            let Some(chunk) = next else { break };
+            let kib = (prost::Message::encoded_len(&chunk) / 1024 + 1) as u32;
+            let permit = tokio::time::timeout(
+                limits.stream_idle,
+                Arc::clone(&s.push_bytes).acquire_many_owned(kib),
+            )
+            .await
+            .map_err(|_| {
+                tracing::warn!(target: "skysep::audit", event = "limit", limit = "inflight_bytes", value = limits.inflight_bytes, peer = %peer, "push refused");
+                Status::resource_exhausted(format!(
+                    "open pushes hold {} MiB (the limit, --max-inflight-bytes); episode dropped",
+                    limits.inflight_bytes >> 20
+                ))
+            })?
+            .map_err(|_| Status::unavailable("learner is shutting down"))?;
+            held.push(permit);
             if done {
                 return Err(Status::invalid_argument("chunk after the last chunk"));
             }
@@ -443,10 +623,10 @@ impl LearnerService {
             }
             match &head {
                 None => {
+                    expires_ms = self.check_ticket(peer, &chunk)?;
                     if s.seen
                         .lock()
                         .map_err(|_| Status::internal("lock"))?
-                        .set
                         .contains(&chunk.episode_id)
                     {
                         return Err(Status::already_exists(format!(
@@ -499,7 +679,7 @@ impl LearnerService {
             .seen
             .lock()
             .map_err(|_| Status::internal("lock"))?
-            .insert(&id)
+            .insert(&id, expires_ms, unix_ms())
         {
             return Err(Status::already_exists(format!(
                 "episode {id} was already committed"
@@ -576,6 +756,21 @@ fn checkpoint(s: &LearnerSettings, t: &Trainer) -> Result<(), String> {
 
 type WeightsStream = Pin<Box<dyn Stream<Item = Result<v1::Weights, Status>> + Send>>;
 
+/// One open `WatchWeights` stream, uncounted when the stream is dropped.
+struct WatcherSlot(Arc<AtomicUsize>);
+
+impl Drop for WatcherSlot {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
 #[tonic::async_trait]
 impl Learner for LearnerService {
     async fn push_episode(
@@ -583,7 +778,8 @@ impl Learner for LearnerService {
         req: Request<Streaming<v1::TrajectoryChunk>>,
     ) -> Result<Response<v1::PushEpisodeResponse>, Status> {
         let t0 = Instant::now();
-        let r = self.receive(req.into_inner()).await;
+        let peer = peer_of(&req);
+        let r = self.receive(&peer, req.into_inner()).await;
         match &r {
             Ok(ok) => tracing::trace!(
                 n = ok.transitions,
@@ -610,10 +806,23 @@ impl Learner for LearnerService {
         &self,
         _req: Request<v1::WatchWeightsRequest>,
     ) -> Result<Response<WeightsStream>, Status> {
+        let max = self.shared.settings.limits.weight_watchers;
+        let n = Arc::clone(&self.shared.watchers);
+        if n.fetch_add(1, Ordering::SeqCst) >= max {
+            n.fetch_sub(1, Ordering::SeqCst);
+            tracing::warn!(target: "skysep::audit", event = "limit", limit = "weight_watchers", value = max, "WatchWeights refused");
+            return Err(Status::resource_exhausted(format!(
+                "{max} WatchWeights streams are open (the limit, --max-weight-watchers)"
+            )));
+        }
+        let guard = WatcherSlot(n);
         let rx = self.shared.weights.clone();
         let stop = self.shared.shutdown.clone().cancelled_owned();
         let s = tokio_stream::wrappers::WatchStream::new(rx)
-            .map(|w| Ok((*w).clone()))
+            .map(move |w| {
+                let _held = &guard;
+                Ok((*w).clone())
+            })
             .take_until(stop);
         Ok(Response::new(Box::pin(s)))
     }
