@@ -464,6 +464,7 @@ async fn restarted_learner_resumes_at_its_version() {
             "cpu",
             "--checkpoint",
             &ck_s,
+            "--insecure",
         ])
         .output()
         .unwrap();

@@ -46,6 +46,7 @@ async fn start(
         advertise: None,
         coordinator,
         metrics: None,
+        transport: skysep_proto::tls::Transport::Insecure,
     };
     node::start(trainer, settings, addrs, stop.clone())
         .await
@@ -257,4 +258,190 @@ async fn a_swapped_in_learner_owns_its_fleet_and_the_old_one_stops_registering()
     tokio::time::sleep(node::REGISTER_EVERY * 2 + Duration::from_millis(500)).await;
     assert_eq!(owner(caddr.clone()).await, Some((new_addr, g)));
     assert!(!new.service.superseded());
+}
+
+/// Opens a push of `chunks` that then neither sends more nor ends.
+fn hanging_push(
+    addr: &str,
+    chunks: Vec<skysep_proto::v1::TrajectoryChunk>,
+) -> (
+    tokio::task::JoinHandle<Result<(), tonic::Status>>,
+    tokio::sync::mpsc::Sender<skysep_proto::v1::TrajectoryChunk>,
+) {
+    let (tx, rx) = tokio::sync::mpsc::channel(chunks.len().max(1));
+    for c in chunks {
+        tx.try_send(c).unwrap();
+    }
+    let addr = addr.to_string();
+    let h = tokio::spawn(async move {
+        let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap())
+            .max_encoding_message_size(64 << 20);
+        c.push_episode(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .map(|_| ())
+    });
+    (h, tx)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_never_finishing_pushes_is_bounded_and_dropped_and_real_pushes_still_land() {
+    use skysep_learner::service::LearnerLimits;
+    tch::set_num_threads(1);
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let settings = LearnerSettings {
+        fleet: "A".into(),
+        max_policy_lag: u64::MAX / 2,
+        limits: LearnerLimits {
+            inflight_pushes: 8,
+            stream_idle: Duration::from_secs(1),
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let l = start(settings, None, &stop).await;
+    let addr = format!("http://{}", l.addr);
+    let ep = episode(400);
+    // 40 pushes that send their first chunk and then hang.
+    let mut flood = Vec::new();
+    for e in 0..40 {
+        let mut chunks = convert::chunks("A", &format!("flood-{e}"), 0, &ep);
+        chunks.truncate(1);
+        chunks[0].last = false;
+        flood.push(hanging_push(&addr, chunks));
+        // Let the first eight take the slots before the rest arrive.
+        if e < 8 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    let t0 = Instant::now();
+    let mut codes = Vec::new();
+    for (h, _tx) in flood {
+        let r = tokio::time::timeout(Duration::from_secs(10), h).await;
+        codes.push(
+            r.expect("a flooding push was never answered")
+                .unwrap()
+                .unwrap_err()
+                .code(),
+        );
+    }
+    let exhausted = codes
+        .iter()
+        .filter(|c| **c == tonic::Code::ResourceExhausted)
+        .count();
+    let idle = codes
+        .iter()
+        .filter(|c| **c == tonic::Code::DeadlineExceeded)
+        .count();
+    assert_eq!((exhausted, idle), (32, 8), "{codes:?}");
+    assert!(
+        t0.elapsed() < Duration::from_secs(5),
+        "idle pushes held on past the timeout"
+    );
+    // The slots are free again: a real episode is committed and trained on.
+    let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+    let r = c
+        .push_episode(tokio_stream::iter(convert::chunks("A", "real", 0, &ep)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.transitions, 400);
+    let info = c
+        .info(skysep_proto::v1::InfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.episodes_accepted, 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn open_pushes_hold_at_most_the_memory_budget_and_watchers_and_ids_are_bounded() {
+    use skysep_learner::service::LearnerLimits;
+    tch::set_num_threads(1);
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let settings = LearnerSettings {
+        fleet: "A".into(),
+        max_policy_lag: u64::MAX / 2,
+        limits: LearnerLimits {
+            inflight_bytes: 1 << 20,
+            stream_idle: Duration::from_secs(1),
+            weight_watchers: 2,
+            remembered_ids: 5,
+            ..Default::default()
+        },
+        train: false,
+        ..Default::default()
+    };
+    let l = start(settings, None, &stop).await;
+    let addr = format!("http://{}", l.addr);
+    // ~2.6 MiB of chunks in one push that never ends: past 1 MiB the next chunk waits for
+    // room, and then the push is refused.
+    let mut chunks = convert::chunks("A", "big", 0, &episode(48_000));
+    chunks.last_mut().unwrap().last = false;
+    let (h, _tx) = hanging_push(&addr, chunks);
+    let st = tokio::time::timeout(Duration::from_secs(10), h)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap_err();
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted, "{st:?}");
+    assert!(
+        st.message().contains("--max-inflight-bytes"),
+        "{}",
+        st.message()
+    );
+    // Its memory is released: a real episode fits.
+    let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+    c.push_episode(tokio_stream::iter(convert::chunks(
+        "A",
+        "small",
+        0,
+        &episode(100),
+    )))
+    .await
+    .unwrap();
+    // Two watchers at most; a third is refused until one leaves.
+    let w1 = c
+        .watch_weights(skysep_proto::v1::WatchWeightsRequest {})
+        .await
+        .unwrap();
+    let w2 = c
+        .watch_weights(skysep_proto::v1::WatchWeightsRequest {})
+        .await
+        .unwrap();
+    let third = c
+        .watch_weights(skysep_proto::v1::WatchWeightsRequest {})
+        .await;
+    assert_eq!(third.unwrap_err().code(), tonic::Code::ResourceExhausted);
+    drop(w1);
+    let mut ok = false;
+    for _ in 0..100 {
+        if c.watch_weights(skysep_proto::v1::WatchWeightsRequest {})
+            .await
+            .is_ok()
+        {
+            ok = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(ok, "a watcher slot was not given back");
+    drop(w2);
+    // Remembered ids stay within their bound.
+    for e in 0..12 {
+        c.push_episode(tokio_stream::iter(convert::chunks(
+            "A",
+            &format!("id-{e}"),
+            0,
+            &episode(8),
+        )))
+        .await
+        .unwrap();
+    }
+    assert!(
+        l.service.remembered_ids() <= 5,
+        "{}",
+        l.service.remembered_ids()
+    );
 }

@@ -55,7 +55,12 @@ impl Proc {
     /// when `wait_addr`.
     pub fn start(name: &str, args: &[String], dir: &Path, tag: &str, wait_addr: bool) -> Proc {
         let log = dir.join(format!("{tag}.log"));
-        let mut child = Command::new(bin(name))
+        let mut cmd = Command::new(bin(name));
+        // Plaintext unless the test gives certificates (the binaries refuse to guess).
+        if !args.iter().any(|a| a == "--tls-dir") {
+            cmd.env("SKYSEP_INSECURE", "true");
+        }
+        let mut child = cmd
             .args(args)
             .env("RUST_LOG", "info")
             .stdout(Stdio::piped())

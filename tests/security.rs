@@ -1,0 +1,312 @@
+//! Trust between companies on real processes: a campaign over mutual TLS with tickets, then
+//! every identity against every RPC (docs/security.md#authorization), refused ones changing
+//! nothing.
+
+mod common;
+
+use std::path::Path;
+use std::time::Duration;
+
+use common::*;
+use skysep_proto::identity::Identity;
+use skysep_proto::tls::{TlsFiles, Transport};
+use skysep_proto::v1;
+use skysep_proto::v1::coordinator_client::CoordinatorClient;
+use skysep_proto::v1::learner_client::LearnerClient;
+use tonic::Code;
+use tonic::transport::Channel;
+
+fn tls(pki: &Path, who: &str) -> Transport {
+    Transport::Tls(std::sync::Arc::new(TlsFiles::load(&pki.join(who)).unwrap()))
+}
+
+/// A TLS channel that trusts the CA but shows no client certificate.
+fn no_cert(pki: &Path, addr: &str, server: &Identity) -> Channel {
+    let ca = std::fs::read(pki.join("ca/ca.pem")).unwrap();
+    let url = addr.replace("http://", "https://");
+    skysep_proto::client::endpoint(&url)
+        .unwrap()
+        .tls_config(
+            tonic::transport::ClientTlsConfig::new()
+                .ca_certificate(tonic::transport::Certificate::from_pem(ca))
+                .domain_name(server.server_name().unwrap()),
+        )
+        .unwrap()
+        .connect_lazy()
+}
+
+fn tls_dir_args(pki: &Path, who: &str) -> Vec<String> {
+    vec![s("--tls-dir"), pki.join(who).display().to_string()]
+}
+
+/// What a call got: allowed (any answer but the two refusals), or refused with this code.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Got {
+    Allowed,
+    Unauthenticated,
+    Denied,
+}
+
+fn got<T>(r: &Result<T, tonic::Status>) -> Got {
+    match r {
+        Err(s) if s.code() == Code::Unauthenticated => Got::Unauthenticated,
+        Err(s) if s.code() == Code::PermissionDenied => Got::Denied,
+        _ => Got::Allowed,
+    }
+}
+
+/// One episode chunk of fleet A with no ticket.
+fn fabricated(id: &str) -> Vec<v1::TrajectoryChunk> {
+    let mut t = skysep_sim::trajectory::Transitions::default();
+    t.push(0, &[0.5, 0.1, 0.0, 0.0], &[], 1, -1.1, 0.0, -0.01);
+    skysep_proto::convert::chunks("A", id, 0, &t)
+}
+
+/// Calls every RPC of the coordinator and of A's learner over `coord`/`la`; the outcomes in
+/// the order of [`RPCS`].
+async fn calls(coord: Channel, la: Channel, la_addr: &str, actor_id: &str) -> Vec<Got> {
+    let mut c = CoordinatorClient::new(coord);
+    let mut l = LearnerClient::new(la);
+    let reg = c
+        .register_learner(v1::RegisterLearnerRequest {
+            fleet: "A".into(),
+            address: la_addr.into(),
+            started_unix_ms: 0,
+        })
+        .await;
+    let hello = v1::ActorMessage {
+        msg: Some(v1::actor_message::Msg::Hello(v1::ActorHello {
+            actor_id: actor_id.into(),
+            slots: 1,
+        })),
+    };
+    // A session is allowed once it starts (its first message comes back).
+    let session = match c.actor_session(tokio_stream::iter(vec![hello])).await {
+        Ok(r) => r.into_inner().message().await.map(|_| ()),
+        Err(e) => Err(e),
+    };
+    let status = c.status(v1::StatusRequest {}).await;
+    let push = l
+        .push_episode(tokio_stream::iter(fabricated(&format!(
+            "forged-{actor_id}"
+        ))))
+        .await;
+    let get = l.get_weights(v1::GetWeightsRequest {}).await;
+    let watch = l.watch_weights(v1::WatchWeightsRequest {}).await;
+    let info = l.info(v1::InfoRequest {}).await;
+    vec![
+        got(&reg),
+        got(&session),
+        got(&status),
+        // An actor passes the rule, then its ticketless push is refused by the ticket check.
+        match &push {
+            Err(s) if s.code() == Code::PermissionDenied && s.message().starts_with("no ticket") => {
+                Got::Allowed
+            }
+            r => got(r),
+        },
+        got(&get),
+        got(&watch),
+        got(&info),
+    ]
+}
+
+const RPCS: [&str; 7] = [
+    "RegisterLearner(A)",
+    "ActorSession",
+    "Status",
+    "PushEpisode on A",
+    "GetWeights on A",
+    "WatchWeights on A",
+    "Info on A",
+];
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rights() {
+    let dir = tmpdir("security");
+    let pki = dir.join("pki");
+    let o = skysep(&[
+        "pki",
+        "dev",
+        "--out",
+        &pki.display().to_string(),
+        "--companies",
+        "A,B",
+        "--actors",
+        "a1,rogue",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let exp = campaign(&dir, 12, 4, "ppoa2c:X", "ppoa2c:Y");
+    let mut cargs = tls_dir_args(&pki, "coordinator");
+    cargs.push(s("--stay"));
+    let cargs: Vec<&str> = cargs.iter().map(String::as_str).collect();
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &cargs);
+    let la_tls = tls_dir_args(&pki, "learner-a");
+    let lb_tls = tls_dir_args(&pki, "learner-b");
+    let la = learner(
+        &dir,
+        "la",
+        "A",
+        Some(&c.grpc),
+        &[&la_tls[0], &la_tls[1], "--config", "X"],
+    );
+    let lb = learner(
+        &dir,
+        "lb",
+        "B",
+        Some(&c.grpc),
+        &[&lb_tls[0], &lb_tls[1], "--config", "Y"],
+    );
+    let a1_tls = tls_dir_args(&pki, "actor-a1");
+    let a1 = Proc::start(
+        "skysep-actor",
+        &[
+            s("--coordinator"),
+            c.grpc.clone(),
+            s("--slots"),
+            s("2"),
+            a1_tls[0].clone(),
+            a1_tls[1].clone(),
+        ],
+        &dir,
+        "a1",
+        false,
+    );
+    let ops = tls(&pki, "operator-ops");
+    let ops_status = || {
+        let ch = ops.channel(&c.grpc, &Identity::Coordinator).unwrap();
+        async move {
+            CoordinatorClient::new(ch)
+                .status(v1::StatusRequest {})
+                .await
+                .map(|r| r.into_inner())
+        }
+    };
+    // The whole campaign runs over TLS with tickets: exactly its episodes.
+    until(
+        Duration::from_secs(240),
+        "the TLS campaign to finish",
+        || async { ops_status().await.is_ok_and(|s| s.finished) },
+    )
+    .await;
+    drop(a1);
+    let eps = finished(&dir);
+    assert_eq!(eps.iter().filter(|e| e["phase"] == "train").count(), 12);
+    assert_eq!(eps.iter().filter(|e| e["phase"] == "eval").count(), 4);
+    assert!(eps.iter().all(|e| e["actor"] == "a1"));
+    let op_a = tls(&pki, "operator-a-ops");
+    let info_a = || {
+        let ch = op_a.channel(&la.grpc, &Identity::learner("A")).unwrap();
+        async move {
+            LearnerClient::new(ch)
+                .info(v1::InfoRequest {})
+                .await
+                .unwrap()
+                .into_inner()
+        }
+    };
+    let before = info_a().await;
+    assert!(before.episodes_accepted >= 12, "{before:?}");
+    let status_before = ops_status().await.unwrap();
+
+    // Every identity against every RPC.
+    let a = Identity::learner("A");
+    let co = Identity::Coordinator;
+    use Got::{Allowed as Y, Denied as N};
+    let who: [(&str, [Got; 7]); 8] = [
+        ("coordinator", [N, N, N, N, Y, Y, Y]),
+        ("learner-a", [Y, N, N, N, N, N, Y]),
+        ("learner-b", [N, N, N, N, N, N, N]),
+        ("operator-a-ops", [N, N, Y, N, Y, Y, Y]),
+        ("operator-b-ops", [N, N, Y, N, N, N, N]),
+        ("operator-ops", [N, N, Y, N, N, N, Y]),
+        ("actor-a1", [N, Y, N, Y, N, N, N]),
+        ("actor-rogue", [N, N, N, Y, N, N, N]),
+    ];
+    for (name, want) in who {
+        let t = tls(&pki, name);
+        let actor_id = name.strip_prefix("actor-").unwrap_or("a1");
+        let g = calls(
+            t.channel(&c.grpc, &co).unwrap(),
+            t.channel(&la.grpc, &a).unwrap(),
+            &la.grpc.replace("http://", "https://"),
+            // The rogue says hello as a1: refused, its certificate says rogue.
+            if name == "actor-rogue" {
+                "a1"
+            } else {
+                actor_id
+            },
+        )
+        .await;
+        for (i, rpc) in RPCS.iter().enumerate() {
+            assert_eq!(g[i], want[i], "{name} calling {rpc}");
+        }
+    }
+    let anon = calls(
+        no_cert(&pki, &c.grpc, &co),
+        no_cert(&pki, &la.grpc, &a),
+        &la.grpc,
+        "a1",
+    )
+    .await;
+    assert!(
+        anon.iter().all(|g| *g == Got::Unauthenticated),
+        "no certificate: {anon:?}"
+    );
+
+    // Refusals name the identity and the rule.
+    let e = LearnerClient::new(tls(&pki, "actor-a1").channel(&la.grpc, &a).unwrap())
+        .get_weights(v1::GetWeightsRequest {})
+        .await
+        .unwrap_err();
+    assert!(
+        e.message().contains("spiffe://skysep/actor/a1") && e.message().contains("rule `"),
+        "{}",
+        e.message()
+    );
+    let e = CoordinatorClient::new(tls(&pki, "learner-b").channel(&c.grpc, &co).unwrap())
+        .register_learner(v1::RegisterLearnerRequest {
+            fleet: "A".into(),
+            address: lb.grpc.replace("http://", "https://"),
+            started_unix_ms: u64::MAX / 2,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::PermissionDenied, "{e:?}");
+    assert!(e.message().contains("company/B/learner"), "{}", e.message());
+
+    // A client that dials A's learner but is answered by B's refuses the server.
+    let wrong = tls(&pki, "operator-a-ops").channel(&lb.grpc, &a).unwrap();
+    assert!(
+        LearnerClient::new(wrong)
+            .info(v1::InfoRequest {})
+            .await
+            .is_err()
+    );
+    // Plaintext to a TLS server gets nowhere.
+    assert!(status(&c.grpc).await.is_none());
+
+    // Nothing changed: no registration, no generation, no episode, no version.
+    let after = info_a().await;
+    assert_eq!(
+        (
+            after.episodes_accepted,
+            after.version,
+            after.transitions_accepted
+        ),
+        (
+            before.episodes_accepted,
+            before.version,
+            before.transitions_accepted
+        )
+    );
+    let status_after = ops_status().await.unwrap();
+    assert_eq!(status_after.learners, status_before.learners);
+    assert_eq!(status_after.episodes_done, status_before.episodes_done);
+    // Refusals are in the audit log.
+    let log = la.log_text();
+    assert!(
+        log.contains("call refused") && log.contains("spiffe://skysep/actor/a1"),
+        "no audit line in A's log"
+    );
+}
