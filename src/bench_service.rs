@@ -87,7 +87,14 @@ pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<
             },
         ] {
             accept(&sec, episodes).await?;
-            publish_latency(&sec, versions).await?;
+            if sec.pki.is_none() {
+                // Where the broadcast's old ~45 ms tail came from: Nagle on the servers'
+                // accepted sockets (a small last frame waits for the peer's delayed ACK).
+                skysep_proto::server::set_tcp_nodelay(false);
+                publish_latency(&sec, versions, "Nagle on accepted sockets, as before").await?;
+                skysep_proto::server::set_tcp_nodelay(true);
+            }
+            publish_latency(&sec, versions, "TCP_NODELAY").await?;
             for n in [1, 2] {
                 actors(&sec, n, actor_episodes, false).await?;
             }
@@ -259,7 +266,7 @@ async fn accept(sec: &Sec, episodes: u64) -> anyhow::Result<()> {
     Ok(())
 }
 
-async fn publish_latency(sec: &Sec, versions: u32) -> anyhow::Result<()> {
+async fn publish_latency(sec: &Sec, versions: u32, note: &str) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     // Episodes would be assigned to our listening sessions; a campaign of 0 episodes has none.
@@ -363,7 +370,7 @@ async fn publish_latency(sec: &Sec, versions: u32) -> anyhow::Result<()> {
     }
     lat.sort_by(f64::total_cmp);
     println!(
-        "service publish [{}]: learner publishes -> 10 actor sessions hold it: median {:.2} ms, p90 {:.2} ms, max {:.2} ms over {} versions (target: p90 < 10 ms)",
+        "service publish [{}, {note}]: learner publishes -> 10 actor sessions hold it: median {:.2} ms, p90 {:.2} ms, max {:.2} ms over {} versions (target: p90 < 10 ms)",
         sec.name(),
         lat[lat.len() / 2],
         lat[lat.len() * 9 / 10],

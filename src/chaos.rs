@@ -67,14 +67,19 @@ pub struct Summary {
 }
 
 /// A child process of the run, killed when dropped.
-struct Proc {
-    child: Child,
-    grpc: String,
+pub(crate) struct Proc {
+    pub(crate) child: Child,
+    pub(crate) grpc: String,
 }
 
 impl Proc {
     /// Starts `bin` with `args`, its log in `log`; with `addr`, reads the address line.
-    fn start(bin: &Path, args: &[String], log: &Path, addr: bool) -> anyhow::Result<Proc> {
+    pub(crate) fn start(
+        bin: &Path,
+        args: &[String],
+        log: &Path,
+        addr: bool,
+    ) -> anyhow::Result<Proc> {
         let logf = std::fs::OpenOptions::new()
             .create(true)
             .append(true)

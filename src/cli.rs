@@ -212,6 +212,22 @@ pub enum BenchCommand {
     /// Service over loopback: transitions/s into a learner, weights latency to 10 actors,
     /// episodes/s with 1 and 2 actor processes.
     Service(BenchServiceArgs),
+    /// A learner process under a flood of never-finishing pushes: its RSS before, at the
+    /// peak and after, what the flood was answered, and whether a real push still lands.
+    Flood(BenchFloodArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchFloodArgs {
+    /// Never-finishing PushEpisode streams opened at once.
+    #[arg(long, default_value_t = 200)]
+    pub streams: u32,
+    /// Transitions each stream sends (and never ends).
+    #[arg(long, default_value_t = 3600)]
+    pub transitions: usize,
+    /// Intruders per transition.
+    #[arg(long, default_value_t = 256)]
+    pub intruders: usize,
 }
 
 #[derive(Args, Debug)]

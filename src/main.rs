@@ -6,6 +6,7 @@
 //! `cli` is the clap surface, `request` the train/eval requests, `jobs` what each command does.
 
 mod bench;
+mod bench_flood;
 mod bench_service;
 mod chaos;
 mod cli;
@@ -41,6 +42,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Service(args)) => {
             bench_service::run(args.episodes, args.versions, args.actor_episodes)
         }
+        Command::Bench(BenchCommand::Flood(args)) => bench_flood::run(args),
         Command::Chaos(args) => chaos::run(args),
         Command::Pki(cmd) => pki::run(cmd),
     }

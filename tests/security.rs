@@ -100,7 +100,9 @@ async fn calls(coord: Channel, la: Channel, la_addr: &str, actor_id: &str) -> Ve
         got(&status),
         // An actor passes the rule, then its ticketless push is refused by the ticket check.
         match &push {
-            Err(s) if s.code() == Code::PermissionDenied && s.message().starts_with("no ticket") => {
+            Err(s)
+                if s.code() == Code::PermissionDenied && s.message().starts_with("no ticket") =>
+            {
                 Got::Allowed
             }
             r => got(r),

@@ -12,6 +12,7 @@ fn actor(args: &[&str]) -> std::process::Output {
     let mut child = Command::new(env!("CARGO_BIN_EXE_skysep-actor"))
         .args(args)
         .env("RUST_LOG", "warn")
+        .env("SKYSEP_INSECURE", "true")
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -38,6 +39,35 @@ fn a_malformed_coordinator_address_is_refused_naming_the_flag() {
 }
 
 #[test]
+fn without_certificates_or_an_explicit_insecure_the_actor_refuses_to_start() {
+    let o = Command::new(env!("CARGO_BIN_EXE_skysep-actor"))
+        .args(["--coordinator", "http://127.0.0.1:1"])
+        .env_remove("SKYSEP_INSECURE")
+        .env_remove("SKYSEP_TLS_DIR")
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--tls-dir") && err.contains("--insecure"),
+        "{err}"
+    );
+    // A directory that is not one names the file.
+    let o = Command::new(env!("CARGO_BIN_EXE_skysep-actor"))
+        .args([
+            "--coordinator",
+            "http://127.0.0.1:1",
+            "--tls-dir",
+            "/nonexistent/tls",
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("/nonexistent/tls/ca.pem"), "{err}");
+}
+
+#[test]
 fn zero_slots_are_refused_naming_the_flag() {
     let o = actor(&["--slots", "0"]);
     assert!(!o.status.success());
@@ -50,6 +80,7 @@ fn an_actor_waiting_for_an_unreachable_coordinator_stops_on_sigterm() {
     let mut child = Command::new(env!("CARGO_BIN_EXE_skysep-actor"))
         .args(["--coordinator", "http://127.0.0.1:1", "--slots", "1"])
         .env("RUST_LOG", "warn")
+        .env("SKYSEP_INSECURE", "true")
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()

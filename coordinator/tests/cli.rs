@@ -13,6 +13,7 @@ fn run_with(text: &str, name: &str) -> (bool, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_skysep-coordinator"))
         .args(["--listen", "127.0.0.1:0", "--experiment"])
         .arg(&p)
+        .env("SKYSEP_INSECURE", "true")
         .output()
         .unwrap();
     (

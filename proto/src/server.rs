@@ -27,6 +27,15 @@ pub struct Guard {
     pub calls: CallLimits,
 }
 
+/// Whether servers started from now on turn Nagle off on accepted sockets (the default). Only
+/// `skysep bench service` turns it off, to measure what it costs.
+static TCP_NODELAY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Sets [`TCP_NODELAY`] for servers started after this call.
+pub fn set_tcp_nodelay(on: bool) {
+    TCP_NODELAY.store(on, std::sync::atomic::Ordering::SeqCst);
+}
+
 /// Default of [`Guard::streams_per_connection`].
 pub const STREAMS_PER_CONNECTION: u32 = 256;
 
@@ -127,7 +136,8 @@ pub async fn serve_with_health<S: NamedService>(
     // Nagle off on every accepted socket: `Server::tcp_nodelay` applies only to listeners
     // tonic binds itself, and with Nagle on a small trailing frame waits for the peer's
     // delayed ACK (~40 ms: the weights broadcast's tail).
-    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    let nodelay = TCP_NODELAY.load(std::sync::atomic::Ordering::SeqCst);
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(nodelay));
     let drain = shutdown.clone();
     let mut builder = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
