@@ -2,6 +2,8 @@
 //! every identity against every RPC (docs/security.md#authorization), refused ones changing
 //! nothing.
 
+#![allow(clippy::unwrap_used)]
+
 mod common;
 
 use std::path::Path;
@@ -255,6 +257,11 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
         anon.iter().all(|g| *g == Got::Unauthenticated),
         "no certificate: {anon:?}"
     );
+    let e = CoordinatorClient::new(no_cert(&pki, &c.grpc, &co))
+        .status(v1::StatusRequest {})
+        .await
+        .unwrap_err();
+    println!("no certificate, Status: {:?}: {}", e.code(), e.message());
 
     // Refusals name the identity and the rule.
     let e = LearnerClient::new(tls(&pki, "actor-a1").channel(&la.grpc, &a).unwrap())
@@ -266,6 +273,7 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
         "{}",
         e.message()
     );
+    println!("actor a1, GetWeights on A: {:?}: {}", e.code(), e.message());
     let e = CoordinatorClient::new(tls(&pki, "learner-b").channel(&c.grpc, &co).unwrap())
         .register_learner(v1::RegisterLearnerRequest {
             fleet: "A".into(),
@@ -276,6 +284,11 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
         .unwrap_err();
     assert_eq!(e.code(), Code::PermissionDenied, "{e:?}");
     assert!(e.message().contains("company/B/learner"), "{}", e.message());
+    println!(
+        "B's learner registering as A: {:?}: {}",
+        e.code(),
+        e.message()
+    );
 
     // A client that dials A's learner but is answered by B's refuses the server.
     let wrong = tls(&pki, "operator-a-ops").channel(&lb.grpc, &a).unwrap();

@@ -726,3 +726,60 @@ async fn servers_answer_health_and_reflection() {
         );
     }
 }
+
+/// Opens a session as `id` with one slot; the sender and the coordinator's messages.
+async fn fake_session(
+    addr: &str,
+    id: &str,
+) -> (
+    tokio::sync::mpsc::Sender<v1::ActorMessage>,
+    tonic::Streaming<v1::CoordinatorMessage>,
+) {
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    tx.send(v1::ActorMessage {
+        msg: Some(v1::actor_message::Msg::Hello(v1::ActorHello {
+            actor_id: id.into(),
+            slots: 1,
+        })),
+    })
+    .await
+    .unwrap();
+    let s = coord_client(addr)
+        .await
+        .actor_session(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    (tx, s)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_actor_cannot_fail_another_actors_episode() {
+    let dir = tmpdir("foreignfail");
+    let exp = campaign(&dir, 2, 0, "rule-based:X", "rule-based:Y");
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
+    let (_tx1, mut s1) = fake_session(&c.grpc, "holder").await;
+    let assignment = loop {
+        match s1.message().await.unwrap().unwrap().msg {
+            Some(v1::coordinator_message::Msg::Assignment(a)) => break a,
+            _ => continue,
+        }
+    };
+    // Another actor names the holder's episode as failed.
+    let (tx2, _s2) = fake_session(&c.grpc, "rogue").await;
+    tx2.send(v1::ActorMessage {
+        msg: Some(v1::actor_message::Msg::Failed(v1::EpisodeFailed {
+            episode_id: assignment.episode_id.clone(),
+            reason: "made up".into(),
+        })),
+    })
+    .await
+    .unwrap();
+    until(T, "the foreign failure to be logged", || async {
+        c.log_text().contains("does not hold")
+    })
+    .await;
+    // Nothing was lost: the holder still holds it, and nobody else was given it.
+    let st = status(&c.grpc).await.unwrap();
+    assert_eq!((st.episodes_lost, st.episodes_done), (0, 0), "{st:?}");
+}
