@@ -86,14 +86,16 @@ pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<
                 pki: Some(pki.clone()),
             },
         ] {
-            accept(&sec, episodes).await?;
             if sec.pki.is_none() {
                 // Where the broadcast's old ~45 ms tail came from: Nagle on the servers'
                 // accepted sockets (a small last frame waits for the peer's delayed ACK).
                 skysep_proto::server::set_tcp_nodelay(false);
-                publish_latency(&sec, versions, "Nagle on accepted sockets, as before").await?;
+                let before = "Nagle on accepted sockets, as before";
+                accept(&sec, episodes, before).await?;
+                publish_latency(&sec, versions, before).await?;
                 skysep_proto::server::set_tcp_nodelay(true);
             }
+            accept(&sec, episodes, "TCP_NODELAY").await?;
             publish_latency(&sec, versions, "TCP_NODELAY").await?;
             for n in [1, 2] {
                 actors(&sec, n, actor_episodes, false).await?;
@@ -219,7 +221,7 @@ fn sample_transitions() -> Transitions {
     t
 }
 
-async fn accept(sec: &Sec, episodes: u64) -> anyhow::Result<()> {
+async fn accept(sec: &Sec, episodes: u64, note: &str) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     // No coordinator, so no tickets: the figure is the transport's and the learner's checks.
@@ -258,7 +260,7 @@ async fn accept(sec: &Sec, episodes: u64) -> anyhow::Result<()> {
     }
     let dt = t0.elapsed().as_secs_f64();
     println!(
-        "service accept [{}]: {:.0} transitions/s into one learner over loopback ({total} transitions, {} episodes of {per}, 4 streams, {dt:.2} s; target >= 200,000/s)",
+        "service accept [{}, {note}]: {:.0} transitions/s into one learner over loopback ({total} transitions, {} episodes of {per}, 4 streams, {dt:.2} s; target >= 200,000/s)",
         sec.name(),
         total as f64 / dt,
         episodes / streams * streams

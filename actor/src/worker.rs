@@ -215,11 +215,15 @@ const PUSH_DEADLINE: Duration = Duration::from_secs(60);
 const PUSH_RETRY_BUDGET: Duration = Duration::from_secs(20);
 
 /// Whether a failed push may succeed if tried again unchanged: the learner was unreachable,
-/// not refusing.
+/// or at its bound of open pushes or their memory (docs/security.md#bounded-resources), not
+/// refusing the episode.
 fn push_retryable(code: tonic::Code) -> bool {
     matches!(
         code,
-        tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled
+        tonic::Code::Unavailable
+            | tonic::Code::Unknown
+            | tonic::Code::Cancelled
+            | tonic::Code::ResourceExhausted
     )
 }
 
