@@ -301,6 +301,49 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
     // Plaintext to a TLS server gets nowhere.
     assert!(status(&c.grpc).await.is_none());
 
+    // Rotation: new keys and certificates of the same identities are the same peers.
+    for (role, flag, value, dir) in [
+        ("actor", "--id", "a1", "a1-rotated"),
+        ("learner", "--company", "A", "learner-a-rotated"),
+    ] {
+        let o = skysep(&[
+            "pki",
+            "issue",
+            role,
+            flag,
+            value,
+            "--ca",
+            &pki.join("ca").display().to_string(),
+            "--out",
+            &pki.join(dir).display().to_string(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let rotated = calls(
+        tls(&pki, "a1-rotated").channel(&c.grpc, &co).unwrap(),
+        tls(&pki, "a1-rotated").channel(&la.grpc, &a).unwrap(),
+        &la.grpc,
+        "a1",
+    )
+    .await;
+    assert_eq!(rotated, [N, Y, N, Y, N, N, N], "a1 with a new certificate");
+    let rotated = calls(
+        tls(&pki, "learner-a-rotated")
+            .channel(&c.grpc, &co)
+            .unwrap(),
+        tls(&pki, "learner-a-rotated")
+            .channel(&la.grpc, &a)
+            .unwrap(),
+        &la.grpc.replace("http://", "https://"),
+        "a1",
+    )
+    .await;
+    assert_eq!(
+        rotated,
+        [Y, N, N, N, N, N, Y],
+        "A's learner with a new certificate"
+    );
+
     // Nothing changed: no registration, no generation, no episode, no version.
     let after = info_a().await;
     assert_eq!(

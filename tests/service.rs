@@ -783,3 +783,37 @@ async fn an_actor_cannot_fail_another_actors_episode() {
     let st = status(&c.grpc).await.unwrap();
     assert_eq!((st.episodes_lost, st.episodes_done), (0, 0), "{st:?}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn actor_sessions_beyond_the_limit_are_refused() {
+    let dir = tmpdir("maxsessions");
+    let exp = campaign(&dir, 2, 0, "rule-based:X", "rule-based:Y");
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &["--max-actor-sessions", "1"]);
+    let (_tx1, mut s1) = fake_session(&c.grpc, "first").await;
+    // The first session is up once its start message arrives.
+    s1.message().await.unwrap().unwrap();
+    until(T, "the first session to count", || async {
+        status(&c.grpc).await.is_some_and(|s| s.actors == 1)
+    })
+    .await;
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    tx.send(v1::ActorMessage {
+        msg: Some(v1::actor_message::Msg::Hello(v1::ActorHello {
+            actor_id: "second".into(),
+            slots: 1,
+        })),
+    })
+    .await
+    .unwrap();
+    let e = coord_client(&c.grpc)
+        .await
+        .actor_session(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    assert!(
+        e.message().contains("--max-actor-sessions"),
+        "{}",
+        e.message()
+    );
+}

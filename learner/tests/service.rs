@@ -445,3 +445,65 @@ async fn open_pushes_hold_at_most_the_memory_budget_and_watchers_and_ids_are_bou
         l.service.remembered_ids()
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_caller_gets_at_most_its_calls_and_a_connection_at_most_its_streams() {
+    use skysep_learner::service::LearnerLimits;
+    use skysep_proto::v1::{InfoRequest, WatchWeightsRequest};
+    tch::set_num_threads(1);
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let settings = LearnerSettings {
+        fleet: "A".into(),
+        limits: LearnerLimits {
+            calls_per_identity: 3,
+            streams_per_connection: 2,
+            ..Default::default()
+        },
+        train: false,
+        ..Default::default()
+    };
+    let l = start(settings, None, &stop).await;
+    let addr = format!("http://{}", l.addr);
+    let client = || LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+    // Two streams fill one connection; a third call on it waits for one to end.
+    let mut one = client();
+    let w1 = one.watch_weights(WatchWeightsRequest {}).await.unwrap();
+    let _w2 = one.watch_weights(WatchWeightsRequest {}).await.unwrap();
+    let mut third = one.clone();
+    let waiting = tokio::spawn(async move { third.info(InfoRequest {}).await });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert!(
+        !waiting.is_finished(),
+        "a third stream ran on a full connection"
+    );
+    drop(w1);
+    let r = tokio::time::timeout(Duration::from_secs(5), waiting)
+        .await
+        .expect("the waiting call never ran")
+        .unwrap();
+    assert!(r.is_ok(), "{r:?}");
+    // The same caller (one IP, plaintext) on other connections: with three calls open, a
+    // fourth is refused until one ends.
+    let mut other = client();
+    let _w3 = other.watch_weights(WatchWeightsRequest {}).await.unwrap();
+    let _w4 = other.watch_weights(WatchWeightsRequest {}).await.unwrap();
+    let mut other = client();
+    let refused = other.info(InfoRequest {}).await.unwrap_err();
+    assert_eq!(
+        refused.code(),
+        tonic::Code::ResourceExhausted,
+        "{refused:?}"
+    );
+    assert!(refused.message().contains("--max-calls-per-identity"));
+    drop(_w2);
+    let mut ok = false;
+    for _ in 0..100 {
+        if other.info(InfoRequest {}).await.is_ok() {
+            ok = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(ok, "the caller's call count was not given back");
+}
