@@ -260,6 +260,26 @@ async fn a_swapped_in_learner_owns_its_fleet_and_the_old_one_stops_registering()
     assert!(!new.service.superseded());
 }
 
+/// Fleet A's learner with `limits` (any policy lag accepted), its address, and the guard that
+/// stops it.
+async fn start_limited(
+    limits: skysep_learner::service::LearnerLimits,
+    train: bool,
+) -> (node::LearnerNode, String, tokio_util::sync::DropGuard) {
+    tch::set_num_threads(1);
+    let stop = CancellationToken::new();
+    let settings = LearnerSettings {
+        fleet: "A".into(),
+        max_policy_lag: u64::MAX / 2,
+        limits,
+        train,
+        ..Default::default()
+    };
+    let l = start(settings, None, &stop).await;
+    let addr = format!("http://{}", l.addr);
+    (l, addr, stop.drop_guard())
+}
+
 /// Opens a push of `chunks` that then neither sends more nor ends.
 fn hanging_push(
     addr: &str,
@@ -286,21 +306,12 @@ fn hanging_push(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flood_of_never_finishing_pushes_is_bounded_and_dropped_and_real_pushes_still_land() {
     use skysep_learner::service::LearnerLimits;
-    tch::set_num_threads(1);
-    let stop = CancellationToken::new();
-    let _g = stop.clone().drop_guard();
-    let settings = LearnerSettings {
-        fleet: "A".into(),
-        max_policy_lag: u64::MAX / 2,
-        limits: LearnerLimits {
-            inflight_pushes: 8,
-            stream_idle: Duration::from_secs(1),
-            ..Default::default()
-        },
+    let limits = LearnerLimits {
+        inflight_pushes: 8,
+        stream_idle: Duration::from_secs(1),
         ..Default::default()
     };
-    let l = start(settings, None, &stop).await;
-    let addr = format!("http://{}", l.addr);
+    let (_l, addr, _g) = start_limited(limits, true).await;
     let ep = episode(400);
     // 40 pushes that send their first chunk and then hang.
     let mut flood = Vec::new();
@@ -357,24 +368,14 @@ async fn a_flood_of_never_finishing_pushes_is_bounded_and_dropped_and_real_pushe
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn open_pushes_hold_at_most_the_memory_budget_and_watchers_and_ids_are_bounded() {
     use skysep_learner::service::LearnerLimits;
-    tch::set_num_threads(1);
-    let stop = CancellationToken::new();
-    let _g = stop.clone().drop_guard();
-    let settings = LearnerSettings {
-        fleet: "A".into(),
-        max_policy_lag: u64::MAX / 2,
-        limits: LearnerLimits {
-            inflight_bytes: 1 << 20,
-            stream_idle: Duration::from_secs(1),
-            weight_watchers: 2,
-            remembered_ids: 5,
-            ..Default::default()
-        },
-        train: false,
+    let limits = LearnerLimits {
+        inflight_bytes: 1 << 20,
+        stream_idle: Duration::from_secs(1),
+        weight_watchers: 2,
+        remembered_ids: 5,
         ..Default::default()
     };
-    let l = start(settings, None, &stop).await;
-    let addr = format!("http://{}", l.addr);
+    let (l, addr, _g) = start_limited(limits, false).await;
     // ~2.6 MiB of chunks in one push that never ends: past 1 MiB the next chunk waits for
     // room, and then the push is refused.
     let mut chunks = convert::chunks("A", "big", 0, &episode(48_000));
@@ -450,21 +451,12 @@ async fn open_pushes_hold_at_most_the_memory_budget_and_watchers_and_ids_are_bou
 async fn one_caller_gets_at_most_its_calls_and_a_connection_at_most_its_streams() {
     use skysep_learner::service::LearnerLimits;
     use skysep_proto::v1::{InfoRequest, WatchWeightsRequest};
-    tch::set_num_threads(1);
-    let stop = CancellationToken::new();
-    let _g = stop.clone().drop_guard();
-    let settings = LearnerSettings {
-        fleet: "A".into(),
-        limits: LearnerLimits {
-            calls_per_identity: 3,
-            streams_per_connection: 2,
-            ..Default::default()
-        },
-        train: false,
+    let limits = LearnerLimits {
+        calls_per_identity: 3,
+        streams_per_connection: 2,
         ..Default::default()
     };
-    let l = start(settings, None, &stop).await;
-    let addr = format!("http://{}", l.addr);
+    let (_l, addr, _g) = start_limited(limits, false).await;
     let client = || LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
     // Two streams fill one connection; a third call on it waits for one to end.
     let mut one = client();
