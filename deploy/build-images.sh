@@ -30,5 +30,5 @@ EOF
   docker build -q -t "skysep/$name:dev" "$ctx"
 done
 # Certificates for the compose file's identities (kept if they exist; docs/security.md).
-target/release/skysep pki dev --out deploy/pki --companies A,B --actors actor-1,actor-2
+target/release/skysep pki dev --out deploy/pki --companies A,B --actors node-1,node-2
 docker images 'skysep/*'

@@ -65,9 +65,9 @@ services:
   actor-1: &actor
     image: skysep/actor:dev
     command: ["--tls-dir", "/tls", "--coordinator", "https://coordinator:50050", "--slots", "1"]
-    volumes: ["./pki/actor-1:/tls:ro"]
+    volumes: ["./pki/actor-node-1:/tls:ro"]
     depends_on: [coordinator]
 
   actor-2:
     <<: *actor
-    volumes: ["./pki/actor-2:/tls:ro"]
+    volumes: ["./pki/actor-node-2:/tls:ro"]
