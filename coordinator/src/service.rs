@@ -562,6 +562,16 @@ impl CoordinatorService {
                 // A swap has one owner: the learner started later. The older one learns it
                 // here, before anything is dialled, and stops registering.
                 if started_ms > 0 && l.started_ms > 0 && started_ms < l.started_ms {
+                    tracing::info!(
+                        target: "skysep::audit",
+                        event = "superseded",
+                        peer = %peer,
+                        %fleet,
+                        %address,
+                        owner = %l.address,
+                        generation = l.generation,
+                        "registration refused: a learner started later owns the fleet"
+                    );
                     return Err(Status::failed_precondition(format!(
                         "superseded: fleet `{fleet}` is owned by the learner at {} (started later; generation {})",
                         l.address, l.generation
