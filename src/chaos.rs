@@ -16,6 +16,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use skysep_proto::convert;
+use skysep_proto::identity::Identity;
+use skysep_proto::tls::{TlsFiles, Transport};
 use skysep_proto::v1;
 use skysep_proto::v1::coordinator_client::CoordinatorClient;
 use skysep_proto::v1::learner_client::LearnerClient;
@@ -128,6 +130,8 @@ impl Drop for Proc {
 /// The run's processes and how to (re)start each.
 struct Cluster {
     dir: PathBuf,
+    /// The identities' directories under mutual TLS (`--tls`); plaintext without.
+    pki: Option<PathBuf>,
     bins: PathBuf,
     port: u16,
     /// A's learner comes back on the same port, as under compose: a restart in place.
@@ -144,6 +148,25 @@ impl Cluster {
         self.bins.join(name)
     }
 
+    /// The flags that give a process identity `id`: its TLS directory, or `--insecure`.
+    fn sec_flags(&self, id: &Identity) -> Vec<String> {
+        match &self.pki {
+            None => vec!["--insecure".into()],
+            Some(d) => vec![
+                "--tls-dir".into(),
+                d.join(id.dir_name()).display().to_string(),
+            ],
+        }
+    }
+
+    /// The harness's own transport as `id`.
+    fn transport(&self, id: &Identity) -> anyhow::Result<Transport> {
+        Ok(match &self.pki {
+            None => Transport::Insecure,
+            Some(d) => Transport::Tls(std::sync::Arc::new(TlsFiles::load(&d.join(id.dir_name()))?)),
+        })
+    }
+
     fn coord_url(&self) -> String {
         format!("http://127.0.0.1:{}", self.port)
     }
@@ -158,8 +181,8 @@ impl Cluster {
             self.dir.join("out").display().to_string(),
             "--session-timeout-s".into(),
             "5".into(),
-            "--insecure".into(),
         ];
+        let args = [&args[..], &self.sec_flags(&Identity::Coordinator)].concat();
         let log = self.dir.join("coordinator.log");
         self.coordinator = Some(Proc::start(
             &self.bin("skysep-coordinator"),
@@ -198,8 +221,8 @@ impl Cluster {
                 .to_string(),
             "--checkpoint-every".into(),
             "5".into(),
-            "--insecure".into(),
         ];
+        let args = [&args[..], &self.sec_flags(&Identity::learner(fleet))].concat();
         Proc::start(
             &self.bin("skysep-learner"),
             &args,
@@ -216,8 +239,12 @@ impl Cluster {
             format!("a{i}"),
             "--slots".into(),
             "2".into(),
-            "--insecure".into(),
         ];
+        let args = [
+            &args[..],
+            &self.sec_flags(&Identity::actor(&format!("a{i}"))),
+        ]
+        .concat();
         let log = self.dir.join(format!("a{i}.log"));
         self.actors[i] = Some(Proc::start(&self.bin("skysep-actor"), &args, &log, false)?);
         Ok(())
@@ -316,25 +343,56 @@ fn schedule(args: &ChaosArgs) -> Vec<(u64, Fault)> {
     at.into_iter().zip(faults).collect()
 }
 
-async fn coordinator_status(url: &str) -> Option<v1::CoordinatorStatus> {
-    let ch = skysep_proto::client::channel(url).ok()?;
+/// The platform operator the harness acts as.
+fn ops() -> Identity {
+    Identity::Operator {
+        company: None,
+        name: "ops".into(),
+    }
+}
+
+/// Company `fleet`'s operator.
+fn company_ops(fleet: &str) -> Identity {
+    Identity::Operator {
+        company: Some(fleet.into()),
+        name: "ops".into(),
+    }
+}
+
+async fn coordinator_status(t: &Transport, url: &str) -> Option<v1::CoordinatorStatus> {
+    let ch = t.channel(url, &Identity::Coordinator).ok()?;
     let mut c = CoordinatorClient::new(ch);
     let mut req = tonic::Request::new(v1::StatusRequest {});
     req.set_timeout(Duration::from_secs(2));
     c.status(req).await.ok().map(|r| r.into_inner())
 }
 
-fn learner_client(url: &str) -> anyhow::Result<LearnerClient<tonic::transport::Channel>> {
-    Ok(LearnerClient::new(skysep_proto::client::channel(url)?)
-        .max_decoding_message_size(skysep_proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES))
+fn learner_client(
+    t: &Transport,
+    url: &str,
+    fleet: &str,
+) -> anyhow::Result<LearnerClient<tonic::transport::Channel>> {
+    Ok(
+        LearnerClient::new(t.channel(url, &Identity::learner(fleet))?)
+            .max_decoding_message_size(skysep_proto::MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES),
+    )
 }
 
 /// Pushes learner `url` one well-formed episode of fleet A whose rewards are 3e38 (finite,
-/// far outside the reward range); returns the status it got.
-async fn extreme_push(url: &str) -> anyhow::Result<tonic::Status> {
-    let mut c = learner_client(url)?;
-    let version = c.info(v1::InfoRequest {}).await?.into_inner().version;
+/// far outside the reward range) as `pusher`; returns the status it got. (`info` reads A's
+/// version, as A's operator under TLS.)
+async fn extreme_push(
+    pusher: &Transport,
+    info: &Transport,
+    url: &str,
+) -> anyhow::Result<tonic::Status> {
+    let version = learner_client(info, url, "A")?
+        .info(v1::InfoRequest {})
+        .await?
+        .into_inner()
+        .version;
+    let mut c = learner_client(pusher, url, "A")?;
     let mut t = Transitions::default();
     for f in 0..4u32 {
         for k in 0..20usize {
@@ -357,9 +415,14 @@ async fn extreme_push(url: &str) -> anyhow::Result<tonic::Status> {
     }
 }
 
-/// Fetches a learner's weights and checks every one is finite (parsing checks it).
-async fn check_weights(url: &str) -> anyhow::Result<(String, u64, u64)> {
-    let mut c = learner_client(url)?;
+/// Fetches fleet `fleet`'s learner's weights (as `t`) and checks every one is finite
+/// (parsing checks it).
+async fn check_weights(
+    t: &Transport,
+    url: &str,
+    fleet: &str,
+) -> anyhow::Result<(String, u64, u64)> {
+    let mut c = learner_client(t, url, fleet)?;
     let info = c.info(v1::InfoRequest {}).await?.into_inner();
     let w = c.get_weights(v1::GetWeightsRequest {}).await?.into_inner();
     let p = Ppoa2cWeights::from_safetensors(&w.safetensors)
@@ -400,8 +463,21 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
             .port())
     };
     let (port, port_a) = (free()?, free()?);
+    let pki = if args.tls {
+        let p = dir.join("pki");
+        skysep_proto::pki::dev(
+            &p,
+            &["A".into(), "B".into()],
+            &["a0".into(), "a1".into()],
+            1,
+        )?;
+        Some(p)
+    } else {
+        None
+    };
     let mut c = Cluster {
         dir: dir.clone(),
+        pki,
         bins,
         port,
         port_a,
@@ -453,7 +529,7 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
             );
             break;
         }
-        if let Some(st) = coordinator_status(&c.coord_url()).await {
+        if let Some(st) = coordinator_status(&c.transport(&ops())?, &c.coord_url()).await {
             done = st.episodes_done.min(args.episodes);
             lost_this_life = st.episodes_lost;
         }
@@ -509,10 +585,18 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
                         .as_ref()
                         .map(|p| p.grpc.clone())
                         .unwrap_or_default();
-                    let st = extreme_push(&url).await?;
+                    let pusher = c.transport(&Identity::actor("a0"))?;
+                    let st = extreme_push(&pusher, &c.transport(&company_ops("A"))?, &url).await?;
+                    // Plaintext: the range check refuses it. TLS: it has no ticket, so it is
+                    // refused before a value is read.
+                    let want = if c.pki.is_some() {
+                        tonic::Code::PermissionDenied
+                    } else {
+                        tonic::Code::InvalidArgument
+                    };
                     ensure!(
-                        st.code() == tonic::Code::InvalidArgument,
-                        "the extreme episode got {:?} ({}), not INVALID_ARGUMENT",
+                        st.code() == want,
+                        "the extreme episode got {:?} ({}), not {want:?}",
                         st.code(),
                         st.message()
                     );
@@ -532,11 +616,14 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
         plan.len()
     );
     verify_journal(&dir, args, &mut s)?;
-    for p in [&c.learner_a, &c.learner_b, &c.learner_b2]
-        .into_iter()
-        .flatten()
-    {
-        let (fleet, version, skipped) = check_weights(&p.grpc).await?;
+    for (f, p) in [
+        ("A", &c.learner_a),
+        ("B", &c.learner_b),
+        ("B", &c.learner_b2),
+    ] {
+        let Some(p) = p else { continue };
+        let t = c.transport(&company_ops(f))?;
+        let (fleet, version, skipped) = check_weights(&t, &p.grpc, f).await?;
         s.learners.push((fleet, p.grpc.clone(), version, skipped));
     }
     s.wall_s = t0.elapsed().as_secs_f64();
@@ -623,6 +710,7 @@ mod tests {
             timeout_s: 600,
             out: None,
             long: false,
+            tls: false,
         }
     }
 

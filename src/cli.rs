@@ -155,6 +155,10 @@ pub struct ChaosArgs {
     /// 30-minute limit (in place of those flags).
     #[arg(long)]
     pub long: bool,
+    /// Every process over mutual TLS with its own identity (certificates made in OUT/pki):
+    /// restarts then also change the coordinator's ticket key and the learner's generation.
+    #[arg(long)]
+    pub tls: bool,
 }
 
 impl ChaosArgs {

@@ -1,6 +1,6 @@
 //! The chaos test's short form: `skysep chaos` with its defaults (a campaign of the real
 //! binaries through kill -9s of actors, a learner and the coordinator, a learner swap and an
-//! extreme episode), checked from its summary.
+//! extreme episode), in plaintext and over mutual TLS, checked from its summaries.
 
 #![allow(clippy::unwrap_used)]
 
@@ -8,24 +8,28 @@ mod common;
 
 use common::tmpdir;
 
-#[test]
-fn a_campaign_through_kills_restarts_a_swap_and_an_extreme_episode_ends_with_exactly_its_target() {
-    let dir = tmpdir("chaos");
+/// Runs the short form (with `extra` flags) and returns its summary.
+fn chaos(name: &str, extra: &[&str]) -> serde_json::Value {
+    let dir = tmpdir(name);
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_skysep"))
         .args(["chaos", "--seed", "7", "--out"])
         .arg(&dir)
+        .args(extra)
         .env("RUST_LOG", "warn")
         .output()
         .unwrap();
     assert!(
         out.status.success(),
-        "skysep chaos failed: {}\n(logs in {})",
+        "skysep chaos {extra:?} failed: {}\n(logs in {})",
         String::from_utf8_lossy(&out.stderr),
         dir.display()
     );
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
-    // Every fault of the default schedule ran...
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+/// Every fault ran, the journal holds exactly the target (the command checks each record's
+/// index and seed, and parses every learner's weights), and no update was skipped.
+fn check_exact(s: &serde_json::Value) {
     for (k, n) in [
         ("actor_kills", 2),
         ("learner_kills", 1),
@@ -35,14 +39,6 @@ fn a_campaign_through_kills_restarts_a_swap_and_an_extreme_episode_ends_with_exa
     ] {
         assert_eq!(s[k], n, "{k} in {s}");
     }
-    // ...the extreme episode was refused by the range check, not merely as stale...
-    let st = s["extreme_push_status"].as_str().unwrap();
-    assert!(
-        st.starts_with("InvalidArgument") && st.contains("reward"),
-        "{st}"
-    );
-    // ...and the journal holds exactly the target, every learner's weights finite (the
-    // command checks each record's index and seed, and parses every learner's weights).
     assert_eq!(
         (s["records_train"].clone(), s["records_eval"].clone()),
         (300.into(), 20.into())
@@ -52,4 +48,25 @@ fn a_campaign_through_kills_restarts_a_swap_and_an_extreme_episode_ends_with_exa
     for l in learners {
         assert_eq!(l[3], 0, "no update was skipped: {l}");
     }
+}
+
+#[test]
+fn a_campaign_through_kills_restarts_a_swap_and_an_extreme_episode_ends_with_exactly_its_target() {
+    // Plaintext first: the extreme episode is refused by the range check, not as stale.
+    let s = chaos("chaos", &[]);
+    check_exact(&s);
+    let st = s["extreme_push_status"].as_str().unwrap();
+    assert!(
+        st.starts_with("InvalidArgument") && st.contains("reward"),
+        "{st}"
+    );
+    // Over mutual TLS, where each coordinator restart brings a new ticket key and each learner
+    // restart a new generation: still exactly the target; the ticketless episode is refused.
+    let s = chaos("chaos-tls", &["--tls"]);
+    check_exact(&s);
+    let st = s["extreme_push_status"].as_str().unwrap();
+    assert!(
+        st.starts_with("PermissionDenied") && st.contains("no ticket"),
+        "{st}"
+    );
 }
