@@ -14,6 +14,7 @@ version: "3.9"
 x-learner: &learner
   image: skysep/learner:dev
   depends_on: [coordinator]
+  restart: on-failure
 
 services:
   coordinator:
@@ -27,6 +28,14 @@ services:
       - ./runs/coordinator:/data/coordinator
     # Published on this host's loopback only: operators reach it from here, nobody else.
     ports: ["127.0.0.1:50050:50050", "127.0.0.1:9090:9090"]
+    # It exits 0 when the campaign is done; a crash restarts it on its journal.
+    restart: on-failure
+    # The image has no shell: the binary checks its own gRPC health.
+    healthcheck:
+      test: ["CMD", "/usr/local/bin/skysep-coordinator", "--tls-dir", "/tls", "--health-check", "https://127.0.0.1:50050"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
 
   learner-a:
     <<: *learner
@@ -38,6 +47,11 @@ services:
               "--advertise", "https://learner-a:50051", "--coordinator", "https://coordinator:50050",
               "--checkpoint", "/data/A.safetensors", "--device", "${SKYSEP_DEVICE:-auto}",
               "--metrics-listen", "0.0.0.0:9091"]
+    healthcheck:
+      test: ["CMD", "/usr/local/bin/skysep-learner", "--tls-dir", "/tls", "--health-check", "https://127.0.0.1:50051"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
 
   learner-b:
     <<: *learner
@@ -49,6 +63,11 @@ services:
               "--advertise", "https://learner-b:50052", "--coordinator", "https://coordinator:50050",
               "--checkpoint", "/data/B.safetensors", "--device", "${SKYSEP_DEVICE:-auto}",
               "--metrics-listen", "0.0.0.0:9092"]
+    healthcheck:
+      test: ["CMD", "/usr/local/bin/skysep-learner", "--tls-dir", "/tls", "--health-check", "https://127.0.0.1:50052"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
 
   # Company B's replacement learner (another network size), started on demand.
   learner-b2:
@@ -65,6 +84,8 @@ services:
   actor-1: &actor
     image: skysep/actor:dev
     command: ["--tls-dir", "/tls", "--coordinator", "https://coordinator:50050", "--slots", "1"]
+    # Exits 0 when told the campaign is finished; a crash comes back under the same id.
+    restart: on-failure
     volumes: ["./pki/actor-node-1:/tls:ro"]
     depends_on: [coordinator]
 

@@ -298,6 +298,13 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
             .await
             .is_err()
     );
+    // The container health check over TLS: a learner checks itself, with its own directory.
+    let o = std::process::Command::new(bin("skysep-learner"))
+        .args(["--health-check", &la.grpc])
+        .args(&la_tls)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{o:?}");
     // Plaintext to a TLS server gets nowhere.
     assert!(status(&c.grpc).await.is_none());
 

@@ -817,3 +817,26 @@ async fn actor_sessions_beyond_the_limit_are_refused() {
         e.message()
     );
 }
+
+#[test]
+fn the_binaries_health_check_says_serving_and_fails_on_a_dead_address() {
+    let dir = tmpdir("healthcheck");
+    let exp = campaign(&dir, 1, 0, "rule-based:X", "rule-based:Y");
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &["--stay"]);
+    let l = learner(&dir, "la", "A", None, &[]);
+    let dead = format!("http://127.0.0.1:{}", free_port());
+    for (bin, addr, ok) in [
+        ("skysep-coordinator", &c.grpc, true),
+        ("skysep-learner", &l.grpc, true),
+        ("skysep-learner", &dead, false),
+    ] {
+        let o = std::process::Command::new(common::bin(bin))
+            .args(["--insecure", "--health-check", addr])
+            .output()
+            .unwrap();
+        assert_eq!(o.status.success(), ok, "{bin} --health-check {addr}: {o:?}");
+        if ok {
+            assert_eq!(String::from_utf8_lossy(&o.stdout).trim(), "SERVING");
+        }
+    }
+}

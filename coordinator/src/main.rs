@@ -19,8 +19,13 @@ use tokio_util::sync::CancellationToken;
 struct Args {
     /// Campaign TOML: companies with policy and config, pairing, episodes, evaluation
     /// (docs/service.md#the-campaign-file). `--experiment` is its older name.
-    #[arg(long, alias = "experiment", env = "SKYSEP_CAMPAIGN")]
-    campaign: PathBuf,
+    #[arg(
+        long,
+        alias = "experiment",
+        env = "SKYSEP_CAMPAIGN",
+        required_unless_present = "health_check"
+    )]
+    campaign: Option<PathBuf>,
     /// Override the campaign's training episodes.
     #[arg(long)]
     episodes: Option<u64>,
@@ -54,6 +59,10 @@ struct Args {
     /// Plaintext gRPC, nobody authenticated (only on a trusted network).
     #[arg(long, env = "SKYSEP_INSECURE", conflicts_with = "tls_dir")]
     insecure: bool,
+    /// Check the gRPC health of the coordinator at ADDR (e.g. http://127.0.0.1:50050) and
+    /// exit: 0 if it is SERVING, 1 otherwise (for container health checks).
+    #[arg(long, value_name = "ADDR")]
+    health_check: Option<String>,
     /// Actor sessions open at once, at most.
     #[arg(long, default_value_t = skysep_coordinator::service::MAX_ACTOR_SESSIONS)]
     max_actor_sessions: usize,
@@ -76,7 +85,15 @@ async fn main() -> anyhow::Result<()> {
         |i| *i == skysep_proto::identity::Identity::Coordinator,
     )
     .context("--tls-dir")?;
-    let (mut e, sc) = CampaignSpec::from_path(&a.campaign).context("--campaign")?;
+    if let Some(addr) = &a.health_check {
+        let me = skysep_proto::identity::Identity::Coordinator;
+        if !skysep_proto::client::run_health_check(&transport, addr, &me).await {
+            std::process::exit(1);
+        }
+        return Ok(());
+    }
+    let campaign = a.campaign.clone().context("--campaign: required")?;
+    let (mut e, sc) = CampaignSpec::from_path(&campaign).context("--campaign")?;
     if let Some(n) = a.episodes {
         e.episodes = n;
     }

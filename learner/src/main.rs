@@ -20,8 +20,8 @@ use tokio_util::sync::CancellationToken;
 #[command(name = "skysep-learner", version, about)]
 struct Args {
     /// Fleet (company) name; only this fleet's transitions are accepted.
-    #[arg(long, env = "SKYSEP_FLEET")]
-    fleet: String,
+    #[arg(long, env = "SKYSEP_FLEET", required_unless_present = "health_check")]
+    fleet: Option<String>,
     /// Aircraft configuration of the fleet (label reported to the coordinator).
     #[arg(long, env = "SKYSEP_CONFIG", default_value = "X")]
     config: String,
@@ -103,6 +103,11 @@ struct Args {
     /// HTTP/2 streams one connection may open, at most.
     #[arg(long, default_value_t = LearnerLimits::default().streams_per_connection)]
     max_streams_per_connection: u32,
+    /// Check the gRPC health of the learner at ADDR (e.g. http://127.0.0.1:50051) and exit:
+    /// 0 if it is SERVING, 1 otherwise (for container health checks; under TLS it expects
+    /// the identity of --tls-dir).
+    #[arg(long, value_name = "ADDR")]
+    health_check: Option<String>,
     /// Transitions one episode may carry, at most.
     #[arg(long, default_value_t = LearnerSettings::default().max_episode_transitions)]
     max_episode_transitions: usize,
@@ -112,13 +117,28 @@ struct Args {
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     init_logs(a.log_format);
-    skysep_proto::identity::check_name("company", &a.fleet).context("--fleet")?;
-    let fleet = a.fleet.clone();
+    if let Some(addr) = &a.health_check {
+        let t = skysep_proto::tls::Transport::for_role(
+            a.tls_dir.as_deref(),
+            a.insecure,
+            "a learner",
+            |i| matches!(i, skysep_proto::identity::Identity::Learner { .. }),
+        )
+        .context("--tls-dir")?;
+        let any = skysep_proto::identity::Identity::learner(a.fleet.as_deref().unwrap_or("A"));
+        if !skysep_proto::client::run_health_check(&t, addr, &any).await {
+            std::process::exit(1);
+        }
+        return Ok(());
+    }
+    let fleet = a.fleet.clone().context("--fleet: required")?;
+    skysep_proto::identity::check_name("company", &fleet).context("--fleet")?;
+    let want = fleet.clone();
     let transport = skysep_proto::tls::Transport::for_role(
         a.tls_dir.as_deref(),
         a.insecure,
-        &format!("company {}'s learner", a.fleet),
-        move |i| *i == skysep_proto::identity::Identity::learner(&fleet),
+        &format!("company {fleet}'s learner"),
+        move |i| *i == skysep_proto::identity::Identity::learner(&want),
     )
     .context("--tls-dir")?;
     if let Some(t) = a.threads {
@@ -175,10 +195,10 @@ async fn main() -> anyhow::Result<()> {
     let trainer = match resumed {
         Some((t, c)) => {
             let p = resume.as_ref().map_or_else(PathBuf::new, PathBuf::clone);
-            if let Some(f) = c.labels.get("fleet").filter(|f| **f != a.fleet) {
+            if let Some(f) = c.labels.get("fleet").filter(|f| **f != fleet) {
                 anyhow::bail!(
                     "--fleet {}: checkpoint {} belongs to fleet {f}",
-                    a.fleet,
+                    fleet,
                     p.display()
                 );
             }
@@ -201,7 +221,7 @@ async fn main() -> anyhow::Result<()> {
         ),
     };
     let settings = LearnerSettings {
-        fleet: a.fleet.clone(),
+        fleet: fleet.clone(),
         config: a.config.clone(),
         max_policy_lag: a.max_policy_lag,
         checkpoint: a.checkpoint.clone(),
