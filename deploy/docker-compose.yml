@@ -8,6 +8,8 @@
 #   docker-compose -f deploy/docker-compose.yml --profile swap up -d learner-b2
 #   (learner-b2 owns B from its registration on; learner-b stops registering, "superseded")
 #   docker-compose -f deploy/docker-compose.yml stop learner-b    # when convenient
+# Learners share this box with the actors, so they run 1 libtorch thread each
+# (docs/service.md#co-tenancy); SKYSEP_LEARNER_THREADS changes it.
 # Results land in deploy/runs/coordinator (episodes.jsonl) and deploy/runs/{A,B} (checkpoints).
 version: "3.9"
 
@@ -45,7 +47,7 @@ services:
       - ./runs/A:/data
     command: ["--tls-dir", "/tls", "--fleet", "A", "--config", "X", "--listen", "0.0.0.0:50051",
               "--advertise", "https://learner-a:50051", "--coordinator", "https://coordinator:50050",
-              "--checkpoint", "/data/A.safetensors", "--device", "${SKYSEP_DEVICE:-auto}",
+              "--checkpoint", "/data/A.safetensors", "--device", "${SKYSEP_DEVICE:-auto}", "--threads", "${SKYSEP_LEARNER_THREADS:-1}",
               "--metrics-listen", "0.0.0.0:9091"]
     healthcheck:
       test: ["CMD", "/usr/local/bin/skysep-learner", "--tls-dir", "/tls", "--health-check", "https://127.0.0.1:50051"]
@@ -61,7 +63,7 @@ services:
       - ./runs/B:/data
     command: ["--tls-dir", "/tls", "--fleet", "B", "--config", "Y", "--listen", "0.0.0.0:50052",
               "--advertise", "https://learner-b:50052", "--coordinator", "https://coordinator:50050",
-              "--checkpoint", "/data/B.safetensors", "--device", "${SKYSEP_DEVICE:-auto}",
+              "--checkpoint", "/data/B.safetensors", "--device", "${SKYSEP_DEVICE:-auto}", "--threads", "${SKYSEP_LEARNER_THREADS:-1}",
               "--metrics-listen", "0.0.0.0:9092"]
     healthcheck:
       test: ["CMD", "/usr/local/bin/skysep-learner", "--tls-dir", "/tls", "--health-check", "https://127.0.0.1:50052"]
@@ -79,7 +81,7 @@ services:
       - ./runs/B:/data
     command: ["--tls-dir", "/tls", "--fleet", "B", "--config", "Y", "--listen", "0.0.0.0:50053",
               "--advertise", "https://learner-b2:50053", "--coordinator", "https://coordinator:50050",
-              "--checkpoint", "/data/B2.safetensors", "--hidden", "256", "--device", "${SKYSEP_DEVICE:-auto}"]
+              "--checkpoint", "/data/B2.safetensors", "--hidden", "256", "--device", "${SKYSEP_DEVICE:-auto}", "--threads", "${SKYSEP_LEARNER_THREADS:-1}"]
 
   actor-1: &actor
     image: skysep/actor:dev
