@@ -152,6 +152,7 @@ async fn coordinator(
             max_actor_sessions: skysep_coordinator::service::MAX_ACTOR_SESSIONS,
             calls_per_identity: skysep_proto::authz::CallLimits::default().per_identity,
             streams_per_connection: skysep_proto::server::STREAMS_PER_CONNECTION,
+            health_listen: None,
         },
         LOOPBACK,
         None,
@@ -191,6 +192,7 @@ async fn start_learner(
             coordinator,
             metrics: None,
             transport: sec.transport(&Identity::learner(fleet))?,
+            health: None,
         },
         stop.clone(),
     )

@@ -116,6 +116,7 @@ async fn run_async(
                 coordinator: Some(coord_addr.clone()),
                 metrics: None,
                 transport: skysep_proto::tls::Transport::Insecure,
+                health: None,
             },
             shutdown.clone(),
         )

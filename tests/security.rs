@@ -146,13 +146,22 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
     let cargs: Vec<&str> = cargs.iter().map(String::as_str).collect();
     let c = coordinator(&dir, &exp, "127.0.0.1:0", &cargs);
     let la_tls = tls_dir_args(&pki, "learner-a");
+    let health_port = free_port().to_string();
+    let health_listen = format!("127.0.0.1:{health_port}");
     let lb_tls = tls_dir_args(&pki, "learner-b");
     let la = learner(
         &dir,
         "la",
         "A",
         Some(&c.grpc),
-        &[&la_tls[0], &la_tls[1], "--config", "X"],
+        &[
+            &la_tls[0],
+            &la_tls[1],
+            "--config",
+            "X",
+            "--health-listen",
+            &health_listen,
+        ],
     );
     let lb = learner(
         &dir,
@@ -305,6 +314,24 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
         .output()
         .unwrap();
     assert!(o.status.success(), "{o:?}");
+    // The plaintext health port (for Kubernetes' gRPC probes) answers health and nothing else.
+    let plain = skysep_proto::client::channel(&format!("http://{health_listen}")).unwrap();
+    let h = tonic_health::pb::health_client::HealthClient::new(plain.clone())
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        h.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    let e = LearnerClient::new(plain)
+        .info(v1::InfoRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::Unimplemented, "{e:?}");
     // Plaintext to a TLS server gets nowhere.
     assert!(status(&c.grpc).await.is_none());
 

@@ -63,6 +63,10 @@ struct Args {
     /// exit: 0 if it is SERVING, 1 otherwise (for container health checks).
     #[arg(long, value_name = "ADDR")]
     health_check: Option<String>,
+    /// Also serve gRPC health alone, in plaintext, on this address (for probes that cannot
+    /// speak TLS, such as Kubernetes' native gRPC probes).
+    #[arg(long, env = "SKYSEP_HEALTH_LISTEN")]
+    health_listen: Option<SocketAddr>,
     /// Actor sessions open at once, at most.
     #[arg(long, default_value_t = skysep_coordinator::service::MAX_ACTOR_SESSIONS)]
     max_actor_sessions: usize,
@@ -112,6 +116,7 @@ async fn main() -> anyhow::Result<()> {
             max_actor_sessions: a.max_actor_sessions.max(1),
             calls_per_identity: a.max_calls_per_identity,
             streams_per_connection: a.max_streams_per_connection,
+            health_listen: a.health_listen,
         },
         a.listen,
         a.metrics_listen,

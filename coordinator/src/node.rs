@@ -61,6 +61,9 @@ pub async fn start(
     let mut guard = Guard::new(settings.transport.clone(), rules());
     guard.calls.per_identity = settings.calls_per_identity.max(1);
     guard.streams_per_connection = settings.streams_per_connection.max(1);
+    if let Some(h) = settings.health_listen {
+        guard.health_listener = Some(skysep_proto::server::bind(h).await?.0);
+    }
     let service = CoordinatorService::new(settings, &mut registry, shutdown.clone())?;
     let (listener, addr) = skysep_proto::server::bind(listen).await?;
     let metrics_addr = match metrics {
@@ -110,6 +113,7 @@ pub async fn start_local(
             max_actor_sessions: crate::service::MAX_ACTOR_SESSIONS,
             calls_per_identity: skysep_proto::authz::CallLimits::default().per_identity,
             streams_per_connection: skysep_proto::server::STREAMS_PER_CONNECTION,
+            health_listen: None,
         },
         SocketAddr::from(([127, 0, 0, 1], 0)),
         None,

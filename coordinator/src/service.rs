@@ -53,6 +53,8 @@ pub struct CoordinatorSettings {
     pub calls_per_identity: usize,
     /// HTTP/2 streams one connection may open (`--max-streams-per-connection`).
     pub streams_per_connection: u32,
+    /// Plaintext gRPC health listener for probes (`--health-listen`).
+    pub health_listen: Option<std::net::SocketAddr>,
 }
 
 /// Default of [`CoordinatorSettings::max_actor_sessions`].

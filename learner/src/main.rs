@@ -103,6 +103,10 @@ struct Args {
     /// HTTP/2 streams one connection may open, at most.
     #[arg(long, default_value_t = LearnerLimits::default().streams_per_connection)]
     max_streams_per_connection: u32,
+    /// Also serve gRPC health alone, in plaintext, on this address (for probes that cannot
+    /// speak TLS, such as Kubernetes' native gRPC probes).
+    #[arg(long, env = "SKYSEP_HEALTH_LISTEN")]
+    health_listen: Option<SocketAddr>,
     /// Check the gRPC health of the learner at ADDR (e.g. http://127.0.0.1:50051) and exit:
     /// 0 if it is SERVING, 1 otherwise (for container health checks; under TLS it expects
     /// the identity of --tls-dir).
@@ -249,6 +253,7 @@ async fn main() -> anyhow::Result<()> {
             coordinator: a.coordinator.clone(),
             metrics: a.metrics_listen,
             transport,
+            health: a.health_listen,
         },
         shutdown.clone(),
     )

@@ -48,6 +48,8 @@ pub struct NodeAddrs {
     /// TLS (with this learner's identity) or plaintext, for its server and its channel to
     /// the coordinator.
     pub transport: Transport,
+    /// Plaintext gRPC health listener for probes (`--health-listen`).
+    pub health: Option<SocketAddr>,
 }
 
 /// The rule table of company `fleet`'s learner (docs/security.md#authorization). That chunks
@@ -152,6 +154,9 @@ pub async fn start(
     let mut guard = Guard::new(addrs.transport.clone(), rules(&fleet));
     guard.calls.per_identity = limits.calls_per_identity.max(1);
     guard.streams_per_connection = limits.streams_per_connection.max(1);
+    if let Some(h) = addrs.health {
+        guard.health_listener = Some(skysep_proto::server::bind(h).await?.0);
+    }
     let sd = shutdown.clone();
     let failing = CancellationToken::new();
     let server = tokio::spawn(skysep_proto::server::serve_with_health::<

@@ -47,6 +47,7 @@ async fn start(
         coordinator,
         metrics: None,
         transport: skysep_proto::tls::Transport::Insecure,
+        health: None,
     };
     node::start(trainer, settings, addrs, stop.clone())
         .await

@@ -25,6 +25,9 @@ pub struct Guard {
     pub streams_per_connection: u32,
     /// Per-caller bounds of the authorization layer.
     pub calls: CallLimits,
+    /// A second listener that serves only gRPC health, in plaintext, for probes that cannot
+    /// speak TLS (Kubernetes' native gRPC probes); `--health-listen`.
+    pub health_listener: Option<TcpListener>,
 }
 
 /// Whether servers started from now on turn Nagle off on accepted sockets (the default). Only
@@ -52,6 +55,7 @@ impl Guard {
             rules,
             streams_per_connection: STREAMS_PER_CONNECTION,
             calls: CallLimits::default(),
+            health_listener: None,
         }
     }
 }
@@ -101,7 +105,7 @@ pub async fn serve_with_health<S: NamedService>(
     routes: Routes,
     shutdown: CancellationToken,
     failing: CancellationToken,
-    guard: Guard,
+    mut guard: Guard,
 ) -> Result<(), ServeError> {
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter
@@ -129,6 +133,20 @@ pub async fn serve_with_health<S: NamedService>(
             .register_encoded_file_descriptor_set(crate::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
+    if let Some(l) = guard.health_listener.take() {
+        // Health only, plaintext: it says SERVING or NOT_SERVING and nothing else.
+        let plain = tonic::transport::Server::builder()
+            .add_service(health.clone())
+            .serve_with_incoming_shutdown(
+                TcpIncoming::from(l).with_nodelay(Some(true)),
+                shutdown.clone().cancelled_owned(),
+            );
+        tokio::spawn(async move {
+            if let Err(e) = plain.await {
+                tracing::warn!(error = %e, "health listener failed");
+            }
+        });
+    }
     let routes = routes
         .add_service(health)
         .add_service(builder().build_v1()?)
