@@ -564,20 +564,7 @@ impl CoordinatorService {
                 // A swap has one owner: the learner started later. The older one learns it
                 // here, before anything is dialled, and stops registering.
                 if started_ms > 0 && l.started_ms > 0 && started_ms < l.started_ms {
-                    tracing::info!(
-                        target: "skysep::audit",
-                        event = "superseded",
-                        peer = %peer,
-                        %fleet,
-                        %address,
-                        owner = %l.address,
-                        generation = l.generation,
-                        "registration refused: a learner started later owns the fleet"
-                    );
-                    return Err(Status::failed_precondition(format!(
-                        "superseded: fleet `{fleet}` is owned by the learner at {} (started later; generation {})",
-                        l.address, l.generation
-                    )));
+                    return Err(superseded(peer, fleet, address, l));
                 }
             }
         }
@@ -616,10 +603,7 @@ impl CoordinatorService {
                 && started_ms > 0
                 && started_ms < l.started_ms
             {
-                return Err(Status::failed_precondition(format!(
-                    "superseded: fleet `{fleet}` is owned by the learner at {} (started later; generation {})",
-                    l.address, l.generation
-                )));
+                return Err(superseded(peer, fleet, address, l));
             }
             let g = s.generations.entry(fleet.to_string()).or_insert(0);
             *g += 1;
@@ -863,6 +847,25 @@ impl CoordinatorService {
         }
         tracing::info!(%actor, "actor disconnected");
     }
+}
+
+/// The refusal of a registration by a learner started before `owner`, fleet's current one
+/// (written to the audit log).
+fn superseded(peer: &Peer, fleet: &str, address: &str, owner: &LearnerEntry) -> Status {
+    tracing::info!(
+        target: "skysep::audit",
+        event = "superseded",
+        peer = %peer,
+        %fleet,
+        %address,
+        owner = %owner.address,
+        generation = owner.generation,
+        "registration refused: a learner started later owns the fleet"
+    );
+    Status::failed_precondition(format!(
+        "superseded: fleet `{fleet}` is owned by the learner at {} (started later; generation {})",
+        owner.address, owner.generation
+    ))
 }
 
 /// Messages queued to one actor before a send waits (and, past the session timeout, drops it).
