@@ -180,6 +180,9 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
             s("2"),
             a1_tls[0].clone(),
             a1_tls[1].clone(),
+            // An instance of certificate a1, as a scaled deployment runs it.
+            s("--instance"),
+            s("w1"),
         ],
         &dir,
         "a1",
@@ -206,7 +209,8 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
     let eps = finished(&dir);
     assert_eq!(eps.iter().filter(|e| e["phase"] == "train").count(), 12);
     assert_eq!(eps.iter().filter(|e| e["phase"] == "eval").count(), 4);
-    assert!(eps.iter().all(|e| e["actor"] == "a1"));
+    // Every episode ran, tickets and all, under the instance session a1/w1.
+    assert!(eps.iter().all(|e| e["actor"] == "a1/w1"));
     let op_a = tls(&pki, "operator-a-ops");
     let info_a = || {
         let ch = op_a.channel(&la.grpc, &Identity::learner("A")).unwrap();
@@ -243,9 +247,9 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
             t.channel(&c.grpc, &co).unwrap(),
             t.channel(&la.grpc, &a).unwrap(),
             &la.grpc.replace("http://", "https://"),
-            // The rogue says hello as a1: refused, its certificate says rogue.
+            // The rogue says hello as an instance of a1: refused, its certificate says rogue.
             if name == "actor-rogue" {
-                "a1"
+                "a1/w9"
             } else {
                 actor_id
             },

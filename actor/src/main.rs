@@ -25,6 +25,11 @@ struct Args {
     /// Actor name (default: actor-<pid>).
     #[arg(long, env = "SKYSEP_ACTOR_ID")]
     id: Option<String>,
+    /// This process's instance name, when several share one actor certificate (a scaled
+    /// compose service, a Deployment): the session is `<id>/<instance>`. `hostname` takes the
+    /// host name (a container's id, a pod's name).
+    #[arg(long, env = "SKYSEP_ACTOR_INSTANCE")]
+    instance: Option<String>,
     /// Episodes run at once (default: the machine's cores).
     #[arg(long, env = "SKYSEP_SLOTS")]
     slots: Option<u32>,
@@ -81,6 +86,13 @@ impl prometheus_client::collector::Collector for StatsCollector {
     }
 }
 
+/// This host's name (Linux: the kernel's, as `hostname` prints it).
+fn hostname() -> std::io::Result<String> {
+    Ok(std::fs::read_to_string("/proc/sys/kernel/hostname")?
+        .trim()
+        .to_string())
+}
+
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
@@ -104,11 +116,27 @@ async fn main() -> anyhow::Result<()> {
         Some(skysep_proto::identity::Identity::Actor { id }) => Some(id.clone()),
         _ => None,
     };
-    if let (Some(c), Some(given)) = (&cert_id, &a.id)
-        && c != given
-    {
-        anyhow::bail!("--id `{given}`: the certificate in --tls-dir is actor `{c}`");
-    }
+    let base = match (cert_id, a.id) {
+        (Some(c), Some(given)) if c != given => {
+            anyhow::bail!("--id `{given}`: the certificate in --tls-dir is actor `{c}`")
+        }
+        (Some(c), _) => c,
+        (None, Some(given)) => given,
+        (None, None) => format!("actor-{}", std::process::id()),
+    };
+    let actor_id = match a.instance.as_deref() {
+        None => base,
+        Some(inst) => {
+            let inst = if inst == "hostname" {
+                hostname().map_err(|e| anyhow::anyhow!("--instance hostname: {e}"))?
+            } else {
+                inst.to_string()
+            };
+            skysep_proto::identity::check_name("instance", &inst)
+                .map_err(|e| anyhow::anyhow!("--instance: {e}"))?;
+            format!("{base}/{inst}")
+        }
+    };
     let slots = match a.slots {
         Some(0) => anyhow::bail!("--slots: must be at least 1"),
         Some(n) => n,
@@ -125,9 +153,7 @@ async fn main() -> anyhow::Result<()> {
     }
     let settings = WorkerSettings {
         coordinator: a.coordinator,
-        actor_id: cert_id
-            .or(a.id)
-            .unwrap_or_else(|| format!("actor-{}", std::process::id())),
+        actor_id,
         slots,
         exit_when_finished: !a.stay,
         transport,

@@ -912,12 +912,12 @@ impl Coordinator for CoordinatorService {
                 "hello.actor_id: 1 to 128 bytes required",
             ));
         }
-        // Under TLS an actor is the id its certificate names.
+        // Under TLS an actor is the id its certificate names (or an instance of it).
         if let Peer::Verified(id) = &peer
-            && *id != Identity::actor(&hello.actor_id)
+            && !id.owns_session(&hello.actor_id)
         {
             return Err(Status::permission_denied(format!(
-                "{id} may not open a session as actor `{}`: rule `an actor's session carries its certificate's id`",
+                "{id} may not open a session as actor `{}`: rule `an actor's session carries its certificate's id, or id/instance`",
                 hello.actor_id
             )));
         }

@@ -534,8 +534,8 @@ impl LearnerService {
                 "this learner has not registered with its coordinator yet; retry",
             ));
         }
-        let actor_id = match peer.identity() {
-            Some(Identity::Actor { id }) => id.as_str(),
+        let actor = match peer.identity() {
+            Some(i @ Identity::Actor { .. }) => i,
             _ => return Err(Status::permission_denied("only actors push episodes")),
         };
         let c = ticket::check(
@@ -545,7 +545,7 @@ impl LearnerService {
                 episode_id: &chunk.episode_id,
                 fleet: &self.shared.settings.fleet,
                 generation: *generation,
-                actor_id,
+                actor,
                 now_ms: unix_ms(),
             },
         );

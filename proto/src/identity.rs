@@ -9,6 +9,10 @@
 //! | platform operator `n` | `spiffe://skysep/operator/n` | — |
 //! | actor `i` | `spiffe://skysep/actor/i` | — |
 //!
+//! One actor certificate may serve many processes (a scaled compose service, a Deployment's
+//! pods): each opens its session as `<certificate id>/<instance>` ([`Identity::owns_session`]),
+//! so sessions stay distinct while every one of them is held to the certificate's rights.
+//!
 //! Servers are checked by the DNS name their role implies, so an address can be anything (an
 //! IP, a compose service, a pod): a client that dials "A's learner" accepts only a certificate
 //! issued for A's learner. SPIRE or a mesh can issue the same identities (a registration entry
@@ -92,6 +96,22 @@ impl Identity {
     /// Actor `id`.
     pub fn actor(id: &str) -> Self {
         Self::Actor { id: id.to_string() }
+    }
+
+    /// Whether this identity may hold the actor session `session`: an actor certificate `i`
+    /// holds `i` itself and `i/<instance>` for any instance name ([`check_name`]'s set). No
+    /// certificate id contains `/`, so no certificate can claim another's sessions.
+    pub fn owns_session(&self, session: &str) -> bool {
+        let Self::Actor { id } = self else {
+            return false;
+        };
+        match session.strip_prefix(id.as_str()) {
+            Some("") => true,
+            Some(rest) => rest
+                .strip_prefix('/')
+                .is_some_and(|inst| check_name("instance", inst).is_ok()),
+            None => false,
+        }
     }
 
     /// The SPIFFE URI.
@@ -272,6 +292,20 @@ mod tests {
         ] {
             assert!(Identity::parse(bad).is_err(), "{bad} parsed");
         }
+    }
+
+    #[test]
+    fn an_actor_certificate_owns_its_id_and_its_instances_only() {
+        let pool = Identity::actor("pool");
+        assert!(pool.owns_session("pool"));
+        assert!(pool.owns_session("pool/3f2a9c1b"));
+        assert!(pool.owns_session("pool/actor-7.node_2"));
+        for other in [
+            "poo", "pool2", "pool/", "pool/a/b", "pool/a b", "node-1", "pool.x",
+        ] {
+            assert!(!pool.owns_session(other), "{other}");
+        }
+        assert!(!Identity::learner("A").owns_session("A"));
     }
 
     #[test]

@@ -142,8 +142,9 @@ pub struct Expect<'a> {
     pub fleet: &'a str,
     /// The learner's current registration generation.
     pub generation: u64,
-    /// The pushing actor's id (from its certificate).
-    pub actor_id: &'a str,
+    /// The pushing actor's certificate identity; it must own the ticket's actor session
+    /// ([`crate::identity::Identity::owns_session`]).
+    pub actor: &'a crate::identity::Identity,
     /// Now, Unix ms.
     pub now_ms: u64,
 }
@@ -161,7 +162,7 @@ pub fn check(
     if c.fleet != e.fleet {
         return Err(TicketError::Mismatch(format!("fleet `{}`", c.fleet)));
     }
-    if c.actor_id != e.actor_id {
+    if !e.actor.owns_session(&c.actor_id) {
         return Err(TicketError::Mismatch(format!("actor `{}`", c.actor_id)));
     }
     if c.learner_generation != e.generation {
@@ -179,6 +180,7 @@ pub fn check(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::identity::Identity;
 
     fn claims() -> v1::TicketClaims {
         v1::TicketClaims {
@@ -192,12 +194,12 @@ mod tests {
         }
     }
 
-    fn expect() -> Expect<'static> {
+    fn expect(actor: &Identity) -> Expect<'_> {
         Expect {
             episode_id: "e-1",
             fleet: "A",
             generation: 3,
-            actor_id: "a1",
+            actor,
             now_ms: 5_000,
         }
     }
@@ -207,20 +209,38 @@ mod tests {
         let s = TicketSigner::generate().unwrap();
         let mut k = TicketKeys::default();
         assert!(k.learn(&s.public_key()));
-        let c = check(&k, Some(&s.sign(claims())), expect()).unwrap();
+        let c = check(&k, Some(&s.sign(claims())), expect(&Identity::actor("a1"))).unwrap();
         assert_eq!(c.seed, 9);
     }
 
     #[test]
+    fn a_ticket_for_an_instance_session_is_accepted_from_its_certificate_only() {
+        let s = TicketSigner::generate().unwrap();
+        let mut k = TicketKeys::default();
+        k.learn(&s.public_key());
+        let t = s.sign(v1::TicketClaims {
+            actor_id: "pool/pod-7".into(),
+            ..claims()
+        });
+        assert!(check(&k, Some(&t), expect(&Identity::actor("pool"))).is_ok());
+        assert!(matches!(
+            check(&k, Some(&t), expect(&Identity::actor("pod-7"))),
+            Err(TicketError::Mismatch(_))
+        ));
+    }
+
+    #[test]
     fn tickets_that_are_missing_forged_foreign_or_expired_are_refused() {
+        let a1 = Identity::actor("a1");
+        let a2 = Identity::actor("a2");
         let s = TicketSigner::generate().unwrap();
         let other = TicketSigner::generate().unwrap();
         let mut k = TicketKeys::default();
         k.learn(&s.public_key());
         let t = s.sign(claims());
-        assert_eq!(check(&k, None, expect()), Err(TicketError::Missing));
+        assert_eq!(check(&k, None, expect(&a1)), Err(TicketError::Missing));
         assert_eq!(
-            check(&k, Some(&other.sign(claims())), expect()),
+            check(&k, Some(&other.sign(claims())), expect(&a1)),
             Err(TicketError::UnknownKey)
         );
         let mut tampered = t.clone();
@@ -229,35 +249,35 @@ mod tests {
         c.key_id = k.keys[0].0.clone();
         tampered.claims = c.encode_to_vec();
         assert_eq!(
-            check(&k, Some(&tampered), expect()),
+            check(&k, Some(&tampered), expect(&a1)),
             Err(TicketError::BadSignature)
         );
         for (e, what) in [
             (
                 Expect {
                     episode_id: "e-2",
-                    ..expect()
+                    ..expect(&a1)
                 },
                 "episode",
             ),
             (
                 Expect {
                     fleet: "B",
-                    ..expect()
+                    ..expect(&a1)
                 },
                 "fleet",
             ),
             (
                 Expect {
-                    actor_id: "a2",
-                    ..expect()
+                    actor: &a2,
+                    ..expect(&a1)
                 },
                 "actor",
             ),
             (
                 Expect {
                     generation: 4,
-                    ..expect()
+                    ..expect(&a1)
                 },
                 "generation",
             ),
@@ -273,7 +293,7 @@ mod tests {
                 Some(&t),
                 Expect {
                     now_ms: 10_500,
-                    ..expect()
+                    ..expect(&a1)
                 }
             ),
             Err(TicketError::Expired(500))
@@ -290,9 +310,20 @@ mod tests {
         }
         assert!(!k.learn(&[0u8; 5]));
         assert_eq!(
-            check(&k, Some(&signers[0].sign(claims())), expect()),
+            check(
+                &k,
+                Some(&signers[0].sign(claims())),
+                expect(&Identity::actor("a1"))
+            ),
             Err(TicketError::UnknownKey)
         );
-        assert!(check(&k, Some(&signers[5].sign(claims())), expect()).is_ok());
+        assert!(
+            check(
+                &k,
+                Some(&signers[5].sign(claims())),
+                expect(&Identity::actor("a1"))
+            )
+            .is_ok()
+        );
     }
 }
