@@ -630,68 +630,36 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
     Ok(s)
 }
 
-/// The journal holds exactly the target: one record per campaign index in each phase, each
-/// with the seed the campaign derives for that index.
+/// The journal holds exactly the target ([`crate::ops::check_journal`]).
 fn verify_journal(dir: &Path, args: &ChaosArgs, s: &mut Summary) -> anyhow::Result<()> {
     let path = dir.join("out/episodes.jsonl");
     let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
-    let mut train = std::collections::BTreeSet::new();
-    let mut eval = std::collections::BTreeSet::new();
-    for (n, line) in text.lines().enumerate() {
-        let v: serde_json::Value = serde_json::from_str(line)
-            .with_context(|| format!("{}:{}: not a record", path.display(), n + 1))?;
-        let idx = v["record"]["episode"].as_u64().context("record.episode")?;
-        let sd = v["record"]["seed"].as_u64().context("record.seed")?;
-        let steps = v["record"]["steps"].as_u64().unwrap_or(0);
-        ensure!(
-            steps > 0,
-            "{}:{}: an episode of 0 steps",
-            path.display(),
-            n + 1
-        );
-        let (set, want, target) = match v["phase"].as_str() {
-            Some("train") => (
-                &mut train,
-                seed::train_episode(args.seed, idx),
-                args.episodes,
-            ),
-            Some("eval") => (
-                &mut eval,
-                seed::eval_episode(args.seed, idx),
-                args.eval_episodes,
-            ),
-            p => bail!("{}:{}: phase {p:?}", path.display(), n + 1),
-        };
-        ensure!(
-            idx < target,
-            "{}:{}: index {idx} ≥ target {target}",
-            path.display(),
-            n + 1
-        );
-        ensure!(
-            sd == want,
-            "{}:{}: seed {sd} is not episode {idx}'s ({want})",
-            path.display(),
-            n + 1
-        );
-        ensure!(
-            set.insert(idx),
-            "{}:{}: episode {idx} recorded twice",
-            path.display(),
-            n + 1
-        );
-    }
-    s.records_train = train.len() as u64;
-    s.records_eval = eval.len() as u64;
-    ensure!(
-        s.records_train == args.episodes && s.records_eval == args.eval_episodes,
-        "journal has {} + {} episodes, want {} + {}",
-        s.records_train,
-        s.records_eval,
+    let c = crate::ops::check_journal(
+        &text,
+        &path.display().to_string(),
+        args.seed,
         args.episodes,
-        args.eval_episodes
+        args.eval_episodes,
     );
-    Ok(())
+    // The counts go into the summary also when the check fails.
+    let (train, eval) = count_records(&text);
+    s.records_train = train;
+    s.records_eval = eval;
+    c.map(|_| ())
+}
+
+/// Train and eval records in a journal's text, unchecked.
+fn count_records(text: &str) -> (u64, u64) {
+    let (mut t, mut e) = (0, 0);
+    for l in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(l).unwrap_or_default();
+        match v["phase"].as_str() {
+            Some("train") => t += 1,
+            Some("eval") => e += 1,
+            _ => {}
+        }
+    }
+    (t, e)
 }
 
 #[cfg(test)]

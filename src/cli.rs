@@ -45,6 +45,56 @@ pub enum Command {
     /// cert.pem, key.pem) that the binaries read with --tls-dir (docs/security.md).
     #[command(subcommand)]
     Pki(PkiCommand),
+    /// A running deployment's state as JSON: the coordinator's campaign and each learner's
+    /// Info (as an operator; docs/deploy.md).
+    Status(StatusArgs),
+    /// Coordinator journals.
+    #[command(subcommand)]
+    Journal(JournalCommand),
+}
+
+/// `skysep status`.
+#[derive(Args, Debug)]
+pub struct StatusArgs {
+    /// The coordinator's address (http:// or https://).
+    #[arg(long)]
+    pub coordinator: Option<String>,
+    /// A learner to ask for Info, as FLEET=URL (repeatable).
+    #[arg(long)]
+    pub learner: Vec<String>,
+    /// An operator's TLS directory (a platform operator may ask every server).
+    #[arg(long, env = "SKYSEP_TLS_DIR")]
+    pub tls_dir: Option<PathBuf>,
+    /// Plaintext gRPC.
+    #[arg(long, env = "SKYSEP_INSECURE", conflicts_with = "tls_dir")]
+    pub insecure: bool,
+    /// Deadline of each call in seconds.
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout_s: f64,
+}
+
+/// `skysep journal ...`.
+#[derive(Subcommand, Debug)]
+pub enum JournalCommand {
+    /// Check that a journal (episodes.jsonl, or - for stdin) holds exactly its campaign's
+    /// episodes: each index once, with the campaign's seed for it, both phases complete.
+    Check(JournalCheckArgs),
+}
+
+/// `skysep journal check`.
+#[derive(Args, Debug)]
+pub struct JournalCheckArgs {
+    /// The journal file, or - for stdin.
+    pub journal: PathBuf,
+    /// The campaign's seed.
+    #[arg(long)]
+    pub seed: u64,
+    /// The campaign's training episodes.
+    #[arg(long)]
+    pub episodes: u64,
+    /// The campaign's evaluation episodes.
+    #[arg(long)]
+    pub eval_episodes: u64,
 }
 
 /// `skysep pki ...`.

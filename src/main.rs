@@ -14,6 +14,7 @@ mod embedded;
 mod eval;
 mod experiment;
 mod jobs;
+mod ops;
 mod pki;
 mod plot;
 mod request;
@@ -45,5 +46,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Flood(args)) => bench_flood::run(args),
         Command::Chaos(args) => chaos::run(args),
         Command::Pki(cmd) => pki::run(cmd),
+        Command::Status(args) => ops::run_status(args),
+        Command::Journal(cli::JournalCommand::Check(args)) => ops::run_journal_check(args),
     }
 }
