@@ -60,3 +60,11 @@ pub fn describe() -> String {
         tch::get_num_threads()
     )
 }
+
+/// The learner's default libtorch threads: the CPUs this process may run on, counting its
+/// cgroup CPU quota and affinity mask (`std::thread::available_parallelism`). libtorch's own
+/// default counts every core of the host, so a learner given one CPU in a container on a
+/// many-core node would run that many spinning OpenMP threads (docs/deploy.md#co-tenancy).
+pub fn default_threads() -> i32 {
+    std::thread::available_parallelism().map_or(1, |n| n.get().min(1024) as i32)
+}

@@ -66,8 +66,9 @@ struct Args {
     /// Device: cpu, cuda or auto.
     #[arg(long, env = "SKYSEP_DEVICE", default_value = "auto")]
     device: DeviceChoice,
-    /// libtorch threads (default: all cores).
-    #[arg(long)]
+    /// libtorch threads (default: the CPUs this process may use, its container's CPU quota
+    /// included; libtorch's own default counts every core of the host).
+    #[arg(long, env = "SKYSEP_THREADS", value_parser = clap::value_parser!(i32).range(1..=1024))]
     threads: Option<i32>,
     /// Refuse episodes from versions older than current − this.
     #[arg(long, default_value_t = 4)]
@@ -145,9 +146,10 @@ async fn main() -> anyhow::Result<()> {
         move |i| *i == skysep_proto::identity::Identity::learner(&want),
     )
     .context("--tls-dir")?;
-    if let Some(t) = a.threads {
-        tch::set_num_threads(t.max(1));
-    }
+    tch::set_num_threads(
+        a.threads
+            .unwrap_or_else(skysep_learner::device::default_threads),
+    );
     let device = a
         .device
         .resolve()
