@@ -1,18 +1,25 @@
 #!/usr/bin/env bash
 # Builds the three service images from this checkout's release binaries, FROM scratch (no
-# registry is needed): skysep/actor, skysep/coordinator, skysep/learner, tag `dev`.
-# The learner image carries no libtorch: docker-compose.yml mounts .libtorch/ read-only.
+# registry is needed): skysep/actor, skysep/coordinator, skysep/learner, tag `dev`, and the
+# certificates deploy/docker-compose.yml mounts (deploy/pki/, kept when they exist).
+# - actor, coordinator: the stripped binary and the few system libraries it links.
+# - learner: the same, plus the libraries of PyPI's torch wheel (libtorch and the CUDA 13
+#   libraries it links and loads), so it needs nothing from the checkout or the host: it runs
+#   on CPU anywhere and on CUDA where the host has the NVIDIA driver and container toolkit
+#   (docker-compose.gpu.yml). Sizes: docs/deploy.md#images.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/libtorch.sh
 cargo build --release --workspace --bins
+site="$LIBTORCH/.."
 for name in actor coordinator learner; do
   bin="skysep-$name"
   ctx="target/images/$name"
   rm -rf "$ctx"
-  mkdir -p "$ctx/root/usr/local/bin" "$ctx/root/tmp" "$ctx/root/data"
-  cp "target/release/$bin" "$ctx/root/usr/local/bin/"
-  # The shared libraries the binary needs, libtorch's own excepted.
+  mkdir -p "$ctx/root/usr/local/bin" "$ctx/root/tmp" "$ctx/root/data" "$ctx/lib"
+  # Debug line tables stay in target/release; the image gets the stripped binary.
+  strip -o "$ctx/root/usr/local/bin/$bin" "target/release/$bin"
+  # The system libraries the binary links (the wheel's are copied whole below).
   ldd "target/release/$bin" \
     | awk '/=> \// {print $3} /^[[:space:]]*\/lib/ {print $1}' \
     | grep -v -e '/.libtorch/' \
@@ -20,15 +27,31 @@ for name in actor coordinator learner; do
         mkdir -p "$ctx/root$(dirname "$lib")"
         cp -L "$lib" "$ctx/root$lib"
       done
-  cat > "$ctx/Dockerfile" <<EOF
+  if [ "$name" = learner ]; then
+    # The wheel's layout is kept (libtorch finds the CUDA libraries as ../../nvidia/*/lib);
+    # hard links, not copies, where the file system allows.
+    mkdir -p "$ctx/lib/libtorch/site/torch"
+    cp -al "$site/torch/lib" "$ctx/lib/libtorch/site/torch/lib" 2>/dev/null \
+      || cp -a "$site/torch/lib" "$ctx/lib/libtorch/site/torch/lib"
+    rm -f "$ctx/lib/libtorch/site/torch/lib/libtorch_python.so"
+    cp -al "$site/nvidia" "$ctx/lib/libtorch/site/nvidia" 2>/dev/null \
+      || cp -a "$site/nvidia" "$ctx/lib/libtorch/site/nvidia"
+    libs="COPY lib/ /"
+  else
+    libs=""
+  fi
+  # The large, rarely changing libraries first, so a new binary reuses their layer.
+  cat > "$ctx/Dockerfile" <<DOCKERFILE
 FROM scratch
+$libs
 COPY root/ /
 ENV LD_LIBRARY_PATH=/libtorch/site/torch/lib
 WORKDIR /data
 ENTRYPOINT ["/usr/local/bin/$bin"]
-EOF
-  docker build -q -t "skysep/$name:dev" "$ctx"
+DOCKERFILE
+  docker build -q -t "skysep/$name:dev" "$ctx" >/dev/null
 done
-# Certificates for the compose file's identities (kept if they exist; docs/security.md).
-target/release/skysep pki dev --out deploy/pki --companies A,B --actors node-1,node-2
-docker images 'skysep/*'
+# Certificates for the compose file's identities (kept if they exist; docs/security.md): one
+# pool certificate for every actor replica.
+target/release/skysep pki dev --out deploy/pki --companies A,B --actors pool
+docker images --format '{{.Repository}}:{{.Tag}}\t{{.Size}}' 'skysep/*'
