@@ -232,6 +232,11 @@ async fn accept(sec: &Sec, episodes: u64, note: &str) -> anyhow::Result<()> {
     let addr = format!("http://{}", l.addr);
     let flights = sample_transitions();
     let per = flights.len() as u64;
+    // Protobuf bytes per transition (HTTP/2 and TLS framing add a little): for sizing.
+    let wire: usize = convert::chunks("A", "bench-size", 0, &flights)
+        .iter()
+        .map(prost::Message::encoded_len)
+        .sum();
     // Four concurrent streams, as four actors would send them; chunks are built beforehand
     // so the figure is the learner's (decode, checks, commit), not the encoder's.
     let streams = 4u64;
@@ -266,6 +271,11 @@ async fn accept(sec: &Sec, episodes: u64, note: &str) -> anyhow::Result<()> {
         sec.name(),
         total as f64 / dt,
         episodes / streams * streams
+    );
+    println!(
+        "service wire [{}]: {:.1} bytes per transition on the wire (protobuf; {wire} bytes per episode of {per}, 2 intruders on average)",
+        sec.name(),
+        wire as f64 / per as f64
     );
     Ok(())
 }
