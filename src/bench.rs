@@ -125,7 +125,8 @@ fn real_transitions(samples: usize) -> Transitions {
     all
 }
 
-/// `skysep bench learner`: ms per PPO update on CPU with 1 and 2 threads, and on CUDA.
+/// `skysep bench learner`: ms per PPO update on CPU with the learner's and libtorch's default
+/// threads, 1 and 2 threads, and on CUDA.
 pub fn learner(
     updates: usize,
     samples: usize,
@@ -151,6 +152,22 @@ pub fn learner(
     // (label, device, threads, hand-written CPU pass rather than autograd)
     let mut settings: Vec<(String, tch::Device, i32, bool)> = Vec::new();
     if device != skysep_learner::device::DeviceChoice::Cuda {
+        // The learner's default (the CPUs this process may use, its CPU quota included)
+        // beside libtorch's own (every core of the host): they differ in a container.
+        let ours = skysep_learner::device::default_threads();
+        let torch = tch::get_num_threads();
+        settings.push((
+            format!("cpu fused, learner default = {ours} thread(s)"),
+            tch::Device::Cpu,
+            ours,
+            true,
+        ));
+        settings.push((
+            format!("cpu fused, libtorch default = {torch} thread(s)"),
+            tch::Device::Cpu,
+            torch,
+            true,
+        ));
         for (threads, fused) in [(1, true), (2, true), (1, false), (2, false)] {
             let path = if fused { "fused (default)" } else { "autograd" };
             let s = if threads == 1 { "" } else { "s" };

@@ -93,11 +93,7 @@ pub fn run_journal_check(a: JournalCheckArgs) -> anyhow::Result<()> {
     };
     let name = a.journal.display().to_string();
     let c = check_journal(&text, &name, a.seed, a.episodes, a.eval_episodes)?;
-    println!(
-        "{}",
-        json!({"journal": name, "train": c.train, "eval": c.eval, "exact": true})
-    );
-    Ok(())
+    print_line(&json!({"journal": name, "train": c.train, "eval": c.eval, "exact": true}))
 }
 
 /// `skysep status`: one JSON object on stdout.
@@ -153,7 +149,14 @@ pub fn run_status(a: StatusArgs) -> anyhow::Result<()> {
         }
         anyhow::Ok(out)
     })?;
-    println!("{}", serde_json::Value::Object(out));
+    print_line(&serde_json::Value::Object(out))
+}
+
+/// One JSON line on stdout; a closed pipe (`| head`) is an error, not a panic.
+fn print_line(v: &serde_json::Value) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{v}").context("write to stdout")?;
     Ok(())
 }
 
