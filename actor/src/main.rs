@@ -132,9 +132,8 @@ async fn main() -> anyhow::Result<()> {
             } else {
                 inst.to_string()
             };
-            skysep_proto::identity::check_name("instance", &inst)
-                .map_err(|e| anyhow::anyhow!("--instance: {e}"))?;
-            format!("{base}/{inst}")
+            skysep_proto::identity::instance_session(&base, &inst)
+                .map_err(|e| anyhow::anyhow!("--instance: {e}"))?
         }
     };
     let slots = match a.slots {

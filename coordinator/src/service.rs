@@ -907,10 +907,13 @@ impl Coordinator for CoordinatorService {
                 ));
             }
         };
-        if hello.actor_id.is_empty() || hello.actor_id.len() > 128 {
-            return Err(Status::invalid_argument(
-                "hello.actor_id: 1 to 128 bytes required",
-            ));
+        if hello.actor_id.is_empty()
+            || hello.actor_id.len() > skysep_proto::identity::MAX_SESSION_BYTES
+        {
+            return Err(Status::invalid_argument(format!(
+                "hello.actor_id: 1 to {} bytes required",
+                skysep_proto::identity::MAX_SESSION_BYTES
+            )));
         }
         // Under TLS an actor is the id its certificate names (or an instance of it).
         if let Peer::Verified(id) = &peer

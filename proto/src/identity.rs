@@ -47,9 +47,28 @@ pub enum Identity {
     },
 }
 
+/// The longest actor session name a coordinator takes (`ActorHello.actor_id`).
+pub const MAX_SESSION_BYTES: usize = 128;
+
+/// The session an actor process opens as instance `instance` of `base` (its certificate's id):
+/// `base/instance`, checked as [`Identity::owns_session`] and the coordinator will check it.
+pub fn instance_session(base: &str, instance: &str) -> Result<String, IdentityError> {
+    check_name("instance", instance)?;
+    let s = format!("{base}/{instance}");
+    if s.len() > MAX_SESSION_BYTES {
+        return Err(IdentityError::SessionTooLong(s));
+    }
+    Ok(s)
+}
+
 /// A name that cannot be part of an identity.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum IdentityError {
+    /// An actor session name longer than [`MAX_SESSION_BYTES`].
+    #[error(
+        "session `{0}` is longer than {MAX_SESSION_BYTES} bytes: choose a shorter instance name"
+    )]
+    SessionTooLong(String),
     /// Not a `spiffe://skysep/...` URI of a known role.
     #[error(
         "`{0}` is not a skysep identity (spiffe://skysep/coordinator, .../company/F/learner, .../company/F/operator/N, .../operator/N or .../actor/ID)"
@@ -306,6 +325,19 @@ mod tests {
             assert!(!pool.owns_session(other), "{other}");
         }
         assert!(!Identity::learner("A").owns_session("A"));
+    }
+
+    #[test]
+    fn an_instance_session_is_owned_by_its_base_and_fits_the_coordinators_limit() {
+        let s = instance_session("pool", "pod-7").unwrap();
+        assert!(Identity::actor("pool").owns_session(&s));
+        let long = "x".repeat(64);
+        assert!(matches!(
+            instance_session(&long, &long),
+            Err(IdentityError::SessionTooLong(_))
+        ));
+        assert!(instance_session("pool", "a b").is_err());
+        assert!(instance_session("pool", "").is_err());
     }
 
     #[test]
