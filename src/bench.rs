@@ -156,18 +156,22 @@ pub fn learner(
         // beside libtorch's own (every core of the host): they differ in a container.
         let ours = skysep_learner::device::default_threads();
         let torch = tch::get_num_threads();
+        let same = if ours == torch { ", = libtorch's" } else { "" };
         settings.push((
-            format!("cpu fused, learner default = {ours} thread(s)"),
+            format!("cpu fused, learner default = {ours} thread(s){same}"),
             tch::Device::Cpu,
             ours,
             true,
         ));
-        settings.push((
-            format!("cpu fused, libtorch default = {torch} thread(s)"),
-            tch::Device::Cpu,
-            torch,
-            true,
-        ));
+        // Timed again only where it differs (a CPU quota or affinity mask).
+        if ours != torch {
+            settings.push((
+                format!("cpu fused, libtorch default = {torch} thread(s)"),
+                tch::Device::Cpu,
+                torch,
+                true,
+            ));
+        }
         for (threads, fused) in [(1, true), (2, true), (1, false), (2, false)] {
             let path = if fused { "fused (default)" } else { "autograd" };
             let s = if threads == 1 { "" } else { "s" };
