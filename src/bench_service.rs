@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use skysep_coordinator::{CampaignSpec, Company, Pairing};
+use skysep_coordinator::{CampaignSpec, Company, Pairing, WeightsMode};
 use skysep_learner::node::{self as learner_node, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
 use skysep_learner::{PpoConfig, Trainer};
@@ -97,13 +97,22 @@ pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<
             }
             accept(&sec, episodes, "TCP_NODELAY").await?;
             publish_latency(&sec, versions, "TCP_NODELAY").await?;
+            act_latency(&sec, versions.max(10) * 20).await?;
             for n in [1, 2] {
-                actors(&sec, n, actor_episodes, false).await?;
+                let shared = actors(&sec, n, actor_episodes, false, false).await?;
+                let private = actors(&sec, n, actor_episodes, false, true).await?;
+                println!(
+                    "service private [{}]: {n} actor process(es): A private runs at {:.0} % of all shared ({:.1} vs {:.1} episodes/s; target >= 50 %)",
+                    sec.name(),
+                    100.0 * private / shared,
+                    private,
+                    shared
+                );
             }
             if sec.pki.is_none() {
                 // The same two actors with the coordinator journaling every episode (one
                 // write and one fdatasync per record): the cost of a crash-consistent journal.
-                actors(&sec, 2, actor_episodes, true).await?;
+                actors(&sec, 2, actor_episodes, true, false).await?;
             }
         }
         anyhow::Ok(())
@@ -112,14 +121,20 @@ pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<
     r
 }
 
-/// A coordinator on loopback for A = PPOA2C(X) and B = `b`(Y), fixed pairing.
+/// A coordinator on loopback for A = PPOA2C(X) (its weights private if `private`) and
+/// B = `b`(Y), fixed pairing.
 async fn coordinator(
     sec: &Sec,
     episodes: u64,
     b: PolicyKind,
     out: Option<std::path::PathBuf>,
+    private: bool,
     stop: &CancellationToken,
 ) -> anyhow::Result<skysep_coordinator::node::CoordinatorNode> {
+    let mut a = Company::new("A", PolicyKind::Ppoa2c, "X");
+    if private {
+        a.weights = WeightsMode::Private;
+    }
     let exp = CampaignSpec {
         scenario: None,
         episodes,
@@ -129,16 +144,8 @@ async fn coordinator(
         lockstep: false,
         lease_s: skysep_coordinator::spec::DEFAULT_LEASE_S,
         fleets: vec![
-            Company {
-                name: "A".into(),
-                policy: PolicyKind::Ppoa2c,
-                config: "X".into(),
-            },
-            Company {
-                name: "B".into(),
-                policy: b,
-                config: "Y".into(),
-            },
+            a,
+            Company::new("B", b, "Y"),
         ],
     };
     skysep_coordinator::node::start(
@@ -175,6 +182,7 @@ async fn start_learner(
     fleet: &str,
     train: bool,
     coordinator: Option<String>,
+    private: bool,
     stop: &CancellationToken,
 ) -> anyhow::Result<learner_node::LearnerNode> {
     learner_node::start(
@@ -184,6 +192,7 @@ async fn start_learner(
             train,
             queue: 64,
             max_policy_lag: u64::MAX / 2,
+            private,
             ..Default::default()
         },
         NodeAddrs {
@@ -227,7 +236,7 @@ async fn accept(sec: &Sec, episodes: u64, note: &str) -> anyhow::Result<()> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     // No coordinator, so no tickets: the figure is the transport's and the learner's checks.
-    let l = start_learner(sec, "A", false, None, &stop).await?;
+    let l = start_learner(sec, "A", false, None, false, &stop).await?;
     let client = sec.transport(&Identity::actor(&bench_actor(0)))?;
     let addr = format!("http://{}", l.addr);
     let flights = sample_transitions();
@@ -284,11 +293,11 @@ async fn publish_latency(sec: &Sec, versions: u32, note: &str) -> anyhow::Result
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     // Episodes would be assigned to our listening sessions; a campaign of 0 episodes has none.
-    let coord = coordinator(sec, 0, PolicyKind::RuleBased, None, &stop).await?;
+    let coord = coordinator(sec, 0, PolicyKind::RuleBased, None, false, &stop).await?;
     let caddr = format!("http://{}", coord.addr);
     // The learner registers by our hand (with its own identity), not by itself, so it asks no
     // tickets of the benchmark's pushes.
-    let l = start_learner(sec, "A", true, None, &stop).await?;
+    let l = start_learner(sec, "A", true, None, false, &stop).await?;
     let laddr = format!("http://{}", l.addr);
     let as_learner = sec.transport(&Identity::learner("A"))?;
     CoordinatorClient::new(as_learner.channel(&caddr, &Identity::Coordinator)?)
@@ -405,17 +414,25 @@ fn actor_binary() -> anyhow::Result<PathBuf> {
     Ok(p)
 }
 
-async fn actors(sec: &Sec, n: u32, episodes: u64, journal: bool) -> anyhow::Result<()> {
+/// Episodes per second through `n` actor processes (A's weights private if `private`).
+async fn actors(
+    sec: &Sec,
+    n: u32,
+    episodes: u64,
+    journal: bool,
+    private: bool,
+) -> anyhow::Result<f64> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     let dir = std::env::temp_dir().join(format!("skysep-bench-journal-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let out = journal.then(|| dir.clone());
-    let coord = coordinator(sec, episodes, PolicyKind::Ppoa2c, out, &stop).await?;
+    let coord = coordinator(sec, episodes, PolicyKind::Ppoa2c, out, private, &stop).await?;
     let caddr = format!("http://{}", coord.addr);
-    // Learners accept and count but do not train, so the figure is the actors'.
-    let _la = start_learner(sec, "A", false, Some(caddr.clone()), &stop).await?;
-    let _lb = start_learner(sec, "B", false, Some(caddr.clone()), &stop).await?;
+    // Learners accept and count but do not train, so the figure is the actors' (and, for a
+    // private A, its learner's Act).
+    let la = start_learner(sec, "A", false, Some(caddr.clone()), private, &stop).await?;
+    let _lb = start_learner(sec, "B", false, Some(caddr.clone()), false, &stop).await?;
     let bin = actor_binary()?;
     let t0 = Instant::now();
     let mut kids = Vec::new();
@@ -454,10 +471,10 @@ async fn actors(sec: &Sec, n: u32, episodes: u64, journal: bool) -> anyhow::Resu
         })
         .sum();
     let _ = std::fs::remove_dir_all(&dir);
-    let with = if journal {
-        ", journal fsync'd per episode"
-    } else {
-        ""
+    let with = match (journal, private) {
+        (true, _) => ", journal fsync'd per episode",
+        (false, true) => ", A private (its learner decides through Act)",
+        (false, false) => "",
     };
     println!(
         "service actors [{}]: {n} actor process(es), 1 slot each{with}: {:.1} episodes/s, {:.0} transitions/s streamed ({episodes} episodes of untrained PPOA2C(X)+PPOA2C(Y), {:.0} aircraft-steps each, {dt:.1} s)",
@@ -466,5 +483,86 @@ async fn actors(sec: &Sec, n: u32, episodes: u64, journal: bool) -> anyhow::Resu
         steps as f64 / dt,
         steps as f64 / episodes.max(1) as f64
     );
+    if private {
+        let (st, batches, rows) = la.service.act_counters();
+        let b = batches.max(1) as f64;
+        println!(
+            "service act batches [{}]: {n} actor process(es): learner A answered {st} steps in {batches} forwards: {:.2} steps ({:.1} aircraft) per forward",
+            sec.name(),
+            st as f64 / b,
+            rows as f64 / b
+        );
+    }
+    Ok(episodes as f64 / dt)
+}
+
+/// Round trips of `Act` on a quiet learner: one stream, then eight at once, each step the
+/// 10 aircraft of a typical decision.
+async fn act_latency(sec: &Sec, steps: u32) -> anyhow::Result<()> {
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let l = start_learner(sec, "A", false, None, true, &stop).await?;
+    let addr = format!("http://{}", l.addr);
+    let t = sec.transport(&Identity::actor(&bench_actor(0)))?;
+    let rows = sample_transitions().slice(0..10);
+    let step = |k: u32| v1::ActRequest {
+        msg: Some(v1::act_request::Msg::Step(v1::ActStep {
+            step: k,
+            features: skysep_sim::model::FEATURES as u32,
+            own: rows.own.clone(),
+            intruder_counts: rows.intruder_counts.clone(),
+            intruders: rows.intruders.clone(),
+        })),
+    };
+    for streams in [1usize, 8] {
+        let before = l.service.act_counters();
+        let mut tasks = Vec::new();
+        for s in 0..streams {
+            let ch = t.channel(&addr, &Identity::learner("A"))?;
+            let reqs: Vec<v1::ActRequest> = (0..steps).map(step).collect();
+            tasks.push(tokio::spawn(async move {
+                let (tx, rx) = tokio::sync::mpsc::channel(2);
+                tx.send(v1::ActRequest {
+                    msg: Some(v1::act_request::Msg::Open(v1::ActOpen {
+                        fleet: "A".into(),
+                        episode_id: format!("bench-act-{s}"),
+                        ticket: None,
+                        seed: s as u64,
+                        sample: true,
+                        min_version: 0,
+                    })),
+                })
+                .await?;
+                let mut inbound = LearnerClient::new(ch)
+                    .act(tokio_stream::wrappers::ReceiverStream::new(rx))
+                    .await?
+                    .into_inner();
+                inbound.message().await?.context("no opened")?;
+                let mut lat = Vec::with_capacity(reqs.len());
+                for r in reqs {
+                    let t0 = Instant::now();
+                    tx.send(r).await?;
+                    inbound.message().await?.context("no decision")?;
+                    lat.push(t0.elapsed().as_secs_f64() * 1e6);
+                }
+                anyhow::Ok(lat)
+            }));
+        }
+        let mut lat = Vec::new();
+        for t in tasks {
+            lat.extend(t.await??);
+        }
+        let after = l.service.act_counters();
+        lat.sort_by(f64::total_cmp);
+        let batches = (after.1 - before.1).max(1) as f64;
+        println!(
+            "service act [{}]: {streams} stream(s), 10 aircraft per step: round trip median {:.0} µs, p90 {:.0} µs over {} steps; {:.2} steps per forward",
+            sec.name(),
+            lat[lat.len() / 2],
+            lat[lat.len() * 9 / 10],
+            lat.len(),
+            (after.0 - before.0) as f64 / batches
+        );
+    }
     Ok(())
 }

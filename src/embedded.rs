@@ -58,10 +58,12 @@ async fn run_async(
         .fleets
         .iter()
         .zip(&plan.policies)
-        .map(|(f, p)| Company {
-            name: f.name.clone(),
-            policy: p.kind,
-            config: p.config.clone(),
+        .map(|(f, p)| {
+            let mut c = Company::new(f.name.clone(), p.kind, p.config.clone());
+            if plan.private.contains(&f.name) {
+                c.weights = skysep_coordinator::WeightsMode::Private;
+            }
+            c
         })
         .collect();
     let campaign = CampaignSpec {
@@ -108,6 +110,7 @@ async fn run_async(
                 checkpoint: Some(checkpoint_path(&plan.out, &name)),
                 checkpoint_every: plan.checkpoint_every,
                 labels: labels(plan, f),
+                private: plan.private.contains(&name),
                 ..Default::default()
             },
             NodeAddrs {

@@ -268,6 +268,33 @@ pub fn train_job(
         bail!("--embed/--hidden: must be at least 1");
     }
     let device = args.device.resolve().map_err(|e| anyhow::anyhow!(e))?;
+    for name in &args.private {
+        let learns = sc
+            .fleets
+            .iter()
+            .zip(&policies)
+            .any(|(f, p)| f.name == *name && p.kind == skysep_sim::policy::PolicyKind::Ppoa2c);
+        if !learns {
+            let known: Vec<&str> = sc
+                .fleets
+                .iter()
+                .zip(&policies)
+                .filter(|(_, p)| p.kind == skysep_sim::policy::PolicyKind::Ppoa2c)
+                .map(|(f, _)| f.name.as_str())
+                .collect();
+            bail!(
+                "--private {name}: not a learning fleet of this run (learning: {})",
+                if known.is_empty() {
+                    "none".to_string()
+                } else {
+                    known.join(", ")
+                }
+            );
+        }
+        if args.mode != TrainMode::Embedded {
+            bail!("--private {name}: private weights need --mode embedded (the services)");
+        }
+    }
     let combo: Vec<String> = policies
         .iter()
         .map(|p| p.label().replace(':', ""))
@@ -292,6 +319,7 @@ pub fn train_job(
         checkpoint_every: args.checkpoint_every,
         out: out.clone(),
         cores: cores.max(1),
+        private: args.private.clone(),
     };
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let config = serde_json::json!({
@@ -302,6 +330,7 @@ pub fn train_job(
         "skysep_version": env!("CARGO_PKG_VERSION"),
         "mode": format!("{:?}", args.mode).to_lowercase(), "actors": args.actors, "slots": args.slots,
         "lockstep": !args.no_lockstep, "max_policy_lag": args.max_policy_lag, "threads": cores,
+        "private": args.private,
     });
     std::fs::write(out.join("config.json"), serde_json::to_vec_pretty(&config)?)?;
     std::fs::write(out.join("scenario.toml"), sc.to_toml())?;

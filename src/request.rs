@@ -224,6 +224,10 @@ pub struct TrainRequest {
     /// value here.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Embedded: keep these companies' weights private (docs/privacy.md): their learners run
+    /// with --private and actors act through their Act (repeat or comma-separate, e.g. A).
+    #[arg(long, value_name = "FLEET", value_delimiter = ',')]
+    pub private: Vec<String>,
 }
 
 /// How `skysep train` runs.
@@ -268,6 +272,7 @@ impl Default for TrainRequest {
             no_lockstep: false,
             max_policy_lag: 4,
             threads: None,
+            private: Vec::new(),
         }
     }
 }
@@ -407,6 +412,9 @@ impl TrainRequest {
         );
         if let Some(t) = self.threads {
             arg(&mut cmd, "--threads", t);
+        }
+        if !self.private.is_empty() {
+            arg(&mut cmd, "--private", self.private.join(","));
         }
         cmd
     }

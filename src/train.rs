@@ -50,6 +50,8 @@ pub struct TrainPlan {
     pub out: PathBuf,
     /// Cores the run may use (the learners split them).
     pub cores: usize,
+    /// Companies whose weights stay with their learners (embedded runs; docs/privacy.md).
+    pub private: Vec<String>,
 }
 
 /// Per-fleet numbers of one training episode.

@@ -350,14 +350,16 @@ fn bad_ppo_config_names_the_field() {
 }
 
 #[test]
-fn embedded_services_reproduce_the_synchronous_loop() {
+fn embedded_services_reproduce_the_synchronous_loop_with_shared_or_private_weights() {
     // Same seeds, one libtorch thread per learner, lockstep with one actor slot: the run
     // through coordinator, learners and actor over loopback gRPC gives the same episodes,
-    // versions and update statistics as the plain loop (only timings differ).
+    // versions and update statistics as the plain loop (only timings differ). So does the
+    // run where A's weights stay private and its learner decides every step through Act:
+    // the same seed and weights give the same actions wherever the forward runs.
     let dir = tmpdir("modes");
-    let run = |mode: &str| {
-        let out = dir.join(mode);
-        let o = skysep(&[
+    let run = |mode: &str, private: &[&str]| {
+        let out = dir.join(format!("{mode}{}", private.len()));
+        let mut args = vec![
             "train",
             "--mode",
             mode,
@@ -369,7 +371,9 @@ fn embedded_services_reproduce_the_synchronous_loop() {
             "cpu",
             "--out",
             out.to_str().unwrap(),
-        ]);
+        ];
+        args.extend_from_slice(private);
+        let o = skysep(&args);
         assert!(o.status.success(), "{mode}: {}", stderr(&o));
         std::fs::read_to_string(out.join("episodes.csv")).unwrap()
     };
@@ -391,8 +395,12 @@ fn embedded_services_reproduce_the_synchronous_loop() {
             })
             .collect()
     };
-    let (sync, embedded) = (strip(run("sync")), strip(run("embedded")));
+    let (sync, embedded) = (strip(run("sync", &[])), strip(run("embedded", &[])));
     assert_eq!(sync.len(), 6);
     assert_eq!(sync, embedded);
-    assert!(dir.join("embedded/service/episodes.jsonl").exists());
+    assert!(dir.join("embedded0/service/episodes.jsonl").exists());
+    let private = strip(run("embedded", &["--private", "A"]));
+    assert_eq!(sync, private);
+    let config = std::fs::read_to_string(dir.join("embedded2/config.json")).unwrap();
+    assert!(config.contains("\"private\": [\n    \"A\"\n  ]"), "{config}");
 }

@@ -77,6 +77,16 @@ impl prometheus_client::collector::Collector for StatsCollector {
                 "Episodes that failed",
                 &self.0.failed,
             ),
+            (
+                "skysep_actor_act_steps",
+                "Decisions received from private fleets' learners (Act)",
+                &self.0.act.steps,
+            ),
+            (
+                "skysep_actor_act_rtt_ns",
+                "Act round trips, summed (ns)",
+                &self.0.act.rtt_ns,
+            ),
         ] {
             let c = ConstCounter::new(v.load(Ordering::Relaxed));
             let m = enc.encode_descriptor(name, help, None, c.metric_type())?;
@@ -146,6 +156,11 @@ async fn main() -> anyhow::Result<()> {
     if let Some(m) = a.metrics_listen {
         let mut r = prometheus_client::registry::Registry::default();
         r.register_collector(Box::new(StatsCollector(Arc::clone(&stats))));
+        r.register(
+            "skysep_actor_weights_received",
+            "Weights messages received per fleet (none of a private fleet)",
+            stats.weights_received.clone(),
+        );
         let bound =
             skysep_proto::telemetry::serve_metrics(m, Arc::new(r), shutdown.clone()).await?;
         tracing::info!(%bound, "metrics");

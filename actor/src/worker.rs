@@ -9,6 +9,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
 use skysep_proto::client::Backoff;
 use skysep_proto::identity::Identity;
 use skysep_proto::tls::Transport;
@@ -22,6 +25,8 @@ use tokio_util::sync::CancellationToken;
 use skysep_proto::convert;
 use skysep_sim::policy::{ActionMode, Policy, PolicyKind, PolicySpec, Ppoa2cWeights, RuleParams};
 use skysep_sim::rollout::Runner;
+
+use crate::remote::{ActCounters, RemotePolicy};
 use skysep_sim::{Env, Scenario};
 
 /// How an actor runs.
@@ -43,6 +48,13 @@ pub struct WorkerSettings {
 type LearnerClients =
     Arc<Mutex<HashMap<(String, String), LearnerClient<tonic::transport::Channel>>>>;
 
+/// A fleet, as a metrics label.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, EncodeLabelSet)]
+pub struct FleetLabel {
+    /// The fleet's name.
+    pub fleet: String,
+}
+
 /// What an actor did.
 #[derive(Debug, Default)]
 pub struct WorkerStats {
@@ -52,6 +64,10 @@ pub struct WorkerStats {
     pub transitions: AtomicU64,
     /// Episodes that failed (a learner refused or was unreachable).
     pub failed: AtomicU64,
+    /// Weights messages received, per fleet (never any of a private fleet).
+    pub weights_received: Family<FleetLabel, Counter>,
+    /// Private fleets' `Act` round trips.
+    pub act: Arc<ActCounters>,
 }
 
 /// Each fleet's latest weights, with the registration generation of the learner they came from.
@@ -155,6 +171,7 @@ async fn session(
                 Some(v1::CoordinatorMessage { msg: Some(m) }) => match m {
                     In::Weights(w) => match Ppoa2cWeights::from_safetensors(&w.safetensors) {
                         Ok(p) => {
+                            stats.weights_received.get_or_create(&FleetLabel { fleet: w.fleet.clone() }).inc();
                             if let Ok(mut c) = cache.lock() { c.insert(w.fleet.clone(), (w.learner_generation, Arc::new(p))); }
                             changed_tx.send_modify(|v| *v += 1);
                         }
@@ -226,6 +243,9 @@ fn push_retryable(code: tonic::Code) -> bool {
             | tonic::Code::ResourceExhausted
     )
 }
+
+/// Deadline of a whole `Act` stream (one episode; each round trip has its own, shorter).
+const ACT_STREAM_DEADLINE: Duration = Duration::from_secs(600);
 
 /// How long an assignment waits for weights it needs.
 const WEIGHTS_WAIT: Duration = Duration::from_secs(10);
@@ -318,6 +338,40 @@ impl Job {
                 ActionMode::Greedy
             };
             let learns = spec.kind == PolicyKind::Ppoa2c;
+            record.push(a.train && learns);
+            if learns && fa.private_weights {
+                // The fleet's weights stay with its learner: it decides every step.
+                let open = v1::ActOpen {
+                    fleet: p.fleet.clone(),
+                    episode_id: a.episode_id.clone(),
+                    ticket: fa.ticket.clone(),
+                    seed: skysep_sim::seed::policy(a.seed, policies.len()),
+                    sample: fa.sample,
+                    min_version: fa.min_version,
+                };
+                let client = self.learner(&p.fleet, &fa.learner_address)?;
+                let remote = RemotePolicy::open(
+                    client,
+                    open,
+                    ACT_STREAM_DEADLINE,
+                    self.stop.clone(),
+                    Arc::clone(&self.stats.act),
+                )
+                .await
+                .map_err(|st| {
+                    anyhow::anyhow!(
+                        "learner {} ({}): Act: {:?}: {}",
+                        p.fleet,
+                        fa.learner_address,
+                        st.code(),
+                        st.message()
+                    )
+                })?;
+                versions.push(remote.version);
+                policies.push(Box::new(remote));
+                names.push(p.fleet);
+                continue;
+            }
             let weights = if learns {
                 Some(
                     self.weights_for(&p.fleet, fa.min_version, fa.learner_generation)
@@ -328,18 +382,23 @@ impl Job {
             };
             let v = weights.as_ref().map_or(0, |w| w.version);
             let pol = spec.build(self.rule, weights.as_ref(), mode)?;
-            record.push(a.train && learns);
             policies.push(pol);
             names.push(p.fleet);
             versions.push(v);
         }
         let (episode, seed) = (a.episode, a.seed);
         let rec_mask = record.clone();
-        let (rec, flights) = tokio::task::spawn_blocking(move || {
+        let (rec, flights, failure) = tokio::task::spawn_blocking(move || {
             let mut env = Env::new(sc, configs);
-            Runner::default().run_recording(&mut env, &mut policies, &rec_mask, episode, seed)
+            let (rec, flights) =
+                Runner::default().run_recording(&mut env, &mut policies, &rec_mask, episode, seed);
+            let failure = policies.iter().find_map(|p| p.failure());
+            (rec, flights, failure)
         })
         .await?;
+        if let Some(why) = failure {
+            anyhow::bail!("episode stopped: {why}");
+        }
         // Each learning fleet's half goes to its learner at once, side by side: one learner
         // being retried (restarting) must not hold the other's half back until it is stale.
         let (this, names_ref, flights_ref) = (&*self, &names, &flights);

@@ -63,7 +63,8 @@ pub struct LearnerView {
     pub address: String,
     /// Its registration generation.
     pub generation: u64,
-    /// Version of the weights the coordinator holds from it.
+    /// Its latest policy version the coordinator knows: of the weights it relays, or for a
+    /// private company, of the learner's version notices.
     pub weights_version: u64,
 }
 
@@ -283,6 +284,7 @@ impl Campaign {
                 learner_generation,
                 // Signed by the service for the actor that takes it.
                 ticket: None,
+                private_weights: co.is_private(),
             });
         }
         self.attempts += 1;
@@ -450,16 +452,8 @@ mod tests {
             lockstep,
             lease_s: 10,
             fleets: vec![
-                Company {
-                    name: "A".into(),
-                    policy: PolicyKind::Ppoa2c,
-                    config: "X".into(),
-                },
-                Company {
-                    name: "B".into(),
-                    policy: PolicyKind::RuleBased,
-                    config: "Y".into(),
-                },
+                Company::new("A", PolicyKind::Ppoa2c, "X"),
+                Company::new("B", PolicyKind::RuleBased, "Y"),
             ],
         }
     }

@@ -16,4 +16,4 @@ pub mod spec;
 
 pub use campaign::{Campaign, Finished, Phase};
 pub use service::{CoordinatorService, CoordinatorSettings};
-pub use spec::{CampaignSpec, Company, Pairing};
+pub use spec::{CampaignSpec, Company, Pairing, WeightsMode};

@@ -75,6 +75,17 @@ struct Metrics {
     lost: Counter,
     actors: Gauge,
     versions: Family<FleetLabel, Gauge>,
+    relayed: Family<FleetLabel, Counter>,
+}
+
+/// What [`CoordinatorService::follow`] follows.
+#[derive(Debug, Clone)]
+struct Follow {
+    fleet: String,
+    address: String,
+    generation: u64,
+    /// Versions only: the fleet's weights are private.
+    private: bool,
 }
 
 #[derive(Debug)]
@@ -91,8 +102,12 @@ struct LearnerEntry {
 struct State {
     learners: HashMap<String, LearnerEntry>,
     generations: HashMap<String, u64>,
+    /// Shared fleets' latest weights, relayed to actors.
     weights: HashMap<String, Arc<v1::Weights>>,
-    /// Highest weights version relayed per fleet, over all its learners.
+    /// Every learning fleet's latest version from its current learner (a private fleet's
+    /// from its version notices: its weights never reach the coordinator).
+    versions: HashMap<String, u64>,
+    /// Highest version known per fleet, over all its learners.
     max_relayed: HashMap<String, u64>,
     actors: HashMap<String, u32>,
     campaign: Campaign,
@@ -164,6 +179,7 @@ impl CoordinatorService {
             learners: HashMap::new(),
             generations: HashMap::new(),
             weights: HashMap::new(),
+            versions: HashMap::new(),
             max_relayed: HashMap::new(),
             actors: HashMap::new(),
             campaign,
@@ -187,8 +203,13 @@ impl CoordinatorService {
         );
         sub.register(
             "weights_version",
-            "Latest weights version per fleet",
+            "Latest policy version per fleet",
             metrics.versions.clone(),
+        );
+        sub.register(
+            "weights_relayed",
+            "Weights messages received from a fleet's learner and relayed (never for a private fleet)",
+            metrics.relayed.clone(),
         );
         metrics.episodes.inc_by(st.campaign.finished().len() as u64);
         let (work, _) = watch::channel(0);
@@ -281,7 +302,7 @@ impl CoordinatorService {
                 fleet: f.clone(),
                 address: l.address.clone(),
                 generation: l.generation,
-                weights_version: s.weights.get(f).map_or(0, |w| w.version),
+                weights_version: s.versions.get(f).copied().unwrap_or(0),
                 registered_unix_ms: l.registered_ms,
             })
             .collect();
@@ -346,13 +367,13 @@ impl CoordinatorService {
     fn take_unsigned(&self, actor: &str) -> Option<v1::Assignment> {
         let mut guard = self.inner.state.lock().ok()?;
         let s = &mut *guard;
-        let (learners, weights) = (&s.learners, &s.weights);
+        let (learners, versions) = (&s.learners, &s.versions);
         let view = |f: &str| {
             let l = learners.get(f)?;
             Some(LearnerView {
                 address: l.address.clone(),
                 generation: l.generation,
-                weights_version: weights.get(f)?.version,
+                weights_version: *versions.get(f)?,
             })
         };
         match s.campaign.take(actor, self.inner.started.elapsed(), view) {
@@ -378,7 +399,7 @@ impl CoordinatorService {
                 let (addr, cached) = match self.inner.state.lock() {
                     Ok(s) => (
                         s.learners.get(fleet).map(|l| l.address.clone()),
-                        s.weights.get(fleet).map(|w| w.version),
+                        s.versions.get(fleet).copied(),
                     ),
                     Err(_) => return,
                 };
@@ -460,15 +481,15 @@ impl CoordinatorService {
         .map_err(|e| Status::invalid_argument(e.to_string()))?;
         let t_s = self.inner.started.elapsed().as_secs_f64();
         let mut s = self.inner.state.lock().map_err(lock_err)?;
-        // Actors act with the weights this coordinator relayed, so no report can name a
-        // version above the highest it relayed for that fleet, in any generation (a
-        // fabricated 10^12 is refused).
+        // Actors act with the weights this coordinator relayed (or a private learner's Act,
+        // whose versions it follows), so no report can name a version above the highest it
+        // knows for that fleet, in any generation (a fabricated 10^12 is refused).
         for fr in &r.fleets {
             if let Some(&top) = s.max_relayed.get(&fr.fleet)
                 && fr.policy_version > top
             {
                 return Err(Status::invalid_argument(format!(
-                    "report {}: fleet {} policy_version {} is above any version relayed for it ({top})",
+                    "report {}: fleet {} policy_version {} is above any version published for it ({top})",
                     r.episode_id, fr.fleet, fr.policy_version
                 )));
             }
@@ -587,6 +608,11 @@ impl CoordinatorService {
                 info.fleet
             )));
         }
+        if info.weights_private && !co.is_private() {
+            return Err(Status::failed_precondition(format!(
+                "learner at {address} keeps fleet `{fleet}`'s weights private (--private), but this campaign shares them: set weights = \"private\" for `{fleet}` in the campaign file"
+            )));
+        }
         if info.features != skysep_proto::FEATURES {
             return Err(Status::failed_precondition(format!(
                 "learner at {address} uses {} features; this coordinator {}",
@@ -620,8 +646,9 @@ impl CoordinatorService {
             ) {
                 old.stop.cancel();
             }
-            // New assignments wait for the new learner's weights.
+            // New assignments wait for the new learner's weights (or version).
             s.weights.remove(fleet);
+            s.versions.remove(fleet);
             s.campaign.learner_replaced(fleet);
             g
         };
@@ -636,10 +663,13 @@ impl CoordinatorService {
             swap = generation > 1,
             "learner registered"
         );
-        tokio::spawn(
-            self.clone()
-                .follow(fleet.to_string(), address.to_string(), generation, stop),
-        );
+        let follow = Follow {
+            fleet: fleet.to_string(),
+            address: address.to_string(),
+            generation,
+            private: co.is_private(),
+        };
+        tokio::spawn(self.clone().follow(follow, stop));
         self.bump();
         Ok(v1::RegisterLearnerResponse {
             generation,
@@ -648,61 +678,57 @@ impl CoordinatorService {
         })
     }
 
-    /// Follows a learner's weights while it is `fleet`'s current learner.
-    async fn follow(
-        self,
-        fleet: String,
-        address: String,
-        generation: u64,
-        stop: CancellationToken,
-    ) {
+    /// Follows a learner while it is `fleet`'s current learner: its weights (relayed to
+    /// actors), or for a private fleet only its versions.
+    async fn follow(self, f: Follow, stop: CancellationToken) {
         let mut backoff = Backoff::default();
         let token = self.inner.shutdown.child_token();
         loop {
             let r: Result<(), Status> = async {
-                let ch = self.learner_channel(&fleet, &address)?;
-                let mut s = LearnerClient::new(ch)
+                let ch = self.learner_channel(&f.fleet, &f.address)?;
+                let mut client = LearnerClient::new(ch);
+                if f.private {
+                    let mut s = client
+                        .watch_version(v1::WatchVersionRequest {})
+                        .await?
+                        .into_inner();
+                    backoff.reset();
+                    while let Some(v) = s.message().await? {
+                        if v.fleet != f.fleet {
+                            return Err(Status::failed_precondition("version of another fleet"));
+                        }
+                        if !self.publish(&f, v.version, None) {
+                            return Ok(());
+                        }
+                    }
+                    return Ok(());
+                }
+                let mut s = client
                     .watch_weights(v1::WatchWeightsRequest {})
                     .await?
                     .into_inner();
                 backoff.reset();
                 while let Some(w) = s.message().await? {
-                    if w.fleet != fleet {
+                    if w.fleet != f.fleet {
                         return Err(Status::failed_precondition("weights of another fleet"));
                     }
                     if let Err(e) = Ppoa2cWeights::from_safetensors(&w.safetensors) {
-                        tracing::warn!(%fleet, error = %e, "learner sent unreadable weights; ignored");
+                        tracing::warn!(fleet = %f.fleet, error = %e, "learner sent unreadable weights; ignored");
                         continue;
                     }
                     let w = Arc::new(v1::Weights {
-                        learner_generation: generation,
+                        learner_generation: f.generation,
                         ..w
                     });
-                    {
-                        let Ok(mut st) = self.inner.state.lock() else { break };
-                        if st.learners.get(&fleet).map(|l| l.generation) != Some(generation) {
-                            return Ok(());
-                        }
-                        st.weights.insert(fleet.clone(), Arc::clone(&w));
-                        let top = st.max_relayed.entry(fleet.clone()).or_insert(0);
-                        *top = (*top).max(w.version);
-                        // Broadcast inside the same critical section as the generation check:
-                        // a swapped-out learner's last weights then can't reach actors after
-                        // its successor's (the actor keeps the last weights it is sent).
-                        let _ = self.inner.weights_tx.send(Arc::clone(&w));
+                    if !self.publish(&f, w.version, Some(w)) {
+                        return Ok(());
                     }
-                    self.inner
-                        .metrics
-                        .versions
-                        .get_or_create(&FleetLabel { fleet: fleet.clone() })
-                        .set(w.version as i64);
-                    self.bump();
                 }
                 Ok(())
             }
             .await;
             if let Err(e) = r {
-                tracing::debug!(%fleet, error = %e, "weights stream ended");
+                tracing::debug!(fleet = %f.fleet, error = %e, "learner stream ended");
             }
             let delay = backoff.next_delay();
             tokio::select! {
@@ -711,6 +737,45 @@ impl CoordinatorService {
                 _ = token.cancelled() => return,
             }
         }
+    }
+
+    /// Records `f`'s new `version` (and relays its `weights`, if shared); false once its
+    /// learner is no longer the fleet's current one.
+    fn publish(&self, f: &Follow, version: u64, weights: Option<Arc<v1::Weights>>) -> bool {
+        {
+            let Ok(mut st) = self.inner.state.lock() else {
+                return false;
+            };
+            if st.learners.get(&f.fleet).map(|l| l.generation) != Some(f.generation) {
+                return false;
+            }
+            st.versions.insert(f.fleet.clone(), version);
+            let top = st.max_relayed.entry(f.fleet.clone()).or_insert(0);
+            *top = (*top).max(version);
+            if let Some(w) = weights {
+                st.weights.insert(f.fleet.clone(), Arc::clone(&w));
+                // Broadcast inside the same critical section as the generation check: a
+                // swapped-out learner's last weights then can't reach actors after its
+                // successor's (the actor keeps the last weights it is sent).
+                self.inner
+                    .metrics
+                    .relayed
+                    .get_or_create(&FleetLabel {
+                        fleet: f.fleet.clone(),
+                    })
+                    .inc();
+                let _ = self.inner.weights_tx.send(w);
+            }
+        }
+        self.inner
+            .metrics
+            .versions
+            .get_or_create(&FleetLabel {
+                fleet: f.fleet.clone(),
+            })
+            .set(version as i64);
+        self.bump();
+        true
     }
 
     async fn session(

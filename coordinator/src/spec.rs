@@ -24,6 +24,18 @@ pub enum Pairing {
     RoundRobin,
 }
 
+/// Who holds a learning company's weights (docs/privacy.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum WeightsMode {
+    /// Its learner publishes them; the coordinator relays them; actors act locally.
+    #[default]
+    Shared,
+    /// They never leave its learner: actors act through its `Act`, and the coordinator
+    /// follows its versions only (its learner runs with `--private`).
+    Private,
+}
+
 /// One company.
 #[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -34,6 +46,26 @@ pub struct Company {
     pub policy: PolicyKind,
     /// Aircraft configuration name of the scenario, e.g. `X`.
     pub config: String,
+    /// Who holds its weights (ppoa2c companies only; default shared).
+    #[serde(default)]
+    pub weights: WeightsMode,
+}
+
+impl Company {
+    /// A company with shared weights.
+    pub fn new(name: impl Into<String>, policy: PolicyKind, config: impl Into<String>) -> Self {
+        Self {
+            name: name.into(),
+            policy,
+            config: config.into(),
+            weights: WeightsMode::Shared,
+        }
+    }
+
+    /// Its weights stay with its learner.
+    pub fn is_private(&self) -> bool {
+        self.weights == WeightsMode::Private
+    }
 }
 
 impl Company {
@@ -211,6 +243,16 @@ impl CampaignSpec {
                     format!("`{}` appears twice", c.name),
                 );
             }
+            if c.is_private() && c.policy != PolicyKind::Ppoa2c {
+                return bad(
+                    format!("fleets[{i}].weights"),
+                    format!(
+                        "\"private\" is for learning (ppoa2c) companies; `{}` flies the fixed {} policy",
+                        c.name,
+                        c.policy.as_str()
+                    ),
+                );
+            }
             if sc.config(&c.config).is_none() {
                 let known: Vec<&str> = sc.configs.keys().map(String::as_str).collect();
                 return bad(
@@ -283,6 +325,27 @@ config = "Y"
             .unwrap_err()
             .to_string();
         assert!(msg.contains("bogus"), "{msg}");
+        let msg = CampaignSpec::from_toml_str(
+            &TWO.replace("config = \"Y\"", "config = \"Y\"\nweights = \"hidden\""),
+            "t",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(msg.contains("hidden") && msg.contains("weights"), "{msg}");
+        let e = CampaignSpec::from_toml_str(
+            &TWO.replace("config = \"Y\"", "config = \"Y\"\nweights = \"private\""),
+            "t",
+        )
+        .unwrap();
+        let msg = e.check(&Scenario::frisco(), "t").unwrap_err().to_string();
+        assert!(msg.contains("fleets[1].weights"), "{msg}");
+        let e = CampaignSpec::from_toml_str(
+            &TWO.replace("config = \"X\"", "config = \"X\"\nweights = \"private\""),
+            "t",
+        )
+        .unwrap();
+        assert!(e.fleets[0].is_private() && !e.fleets[1].is_private());
+        e.check(&Scenario::frisco(), "t").unwrap();
         let three =
             format!("{TWO}\n[[fleets]]\nname = \"C\"\npolicy = \"random\"\nconfig = \"X\"\n");
         let e = CampaignSpec::from_toml_str(&three, "t").unwrap();

@@ -5,6 +5,7 @@
 //! (`skysep_sim::policy::ppoa2c`) and PyTorch's `safetensors.torch.load` both read.
 //! `service` and `node` serve it over gRPC as the `skysep-learner` process.
 
+pub mod act;
 pub mod adam;
 pub mod checkpoint;
 pub mod device;

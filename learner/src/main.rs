@@ -7,6 +7,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
+use skysep_learner::act::ActLimits;
 use skysep_learner::device::DeviceChoice;
 use skysep_learner::node::{self, NodeAddrs};
 use skysep_learner::service::{LearnerLimits, LearnerSettings};
@@ -116,6 +117,26 @@ struct Args {
     /// Transitions one episode may carry, at most.
     #[arg(long, default_value_t = LearnerSettings::default().max_episode_transitions)]
     max_episode_transitions: usize,
+    /// Keep this company's weights private (docs/privacy.md): GetWeights and WatchWeights
+    /// answer only its operators, the coordinator follows versions only, and actors act
+    /// through Act. The campaign must say weights = "private" for the company.
+    #[arg(long, env = "SKYSEP_PRIVATE")]
+    private: bool,
+    /// Act streams open at once, at most.
+    #[arg(long, default_value_t = ActLimits::default().streams)]
+    max_act_streams: usize,
+    /// Aircraft one Act step may carry, at most.
+    #[arg(long, default_value_t = ActLimits::default().rows)]
+    max_act_rows: usize,
+    /// Steps one Act stream may take, at most.
+    #[arg(long, default_value_t = ActLimits::default().steps)]
+    max_act_steps: u32,
+    /// How long (µs) a batched Act forward waits for the other open streams' steps.
+    #[arg(long, default_value_t = ActLimits::default().window.as_micros() as u64, value_parser = clap::value_parser!(u64).range(0..=100_000))]
+    act_window_us: u64,
+    /// How long an Act open waits for the version it asks for.
+    #[arg(long, default_value_t = ActLimits::default().version_wait.as_secs())]
+    act_version_wait_s: u64,
 }
 
 #[tokio::main]
@@ -242,6 +263,15 @@ async fn main() -> anyhow::Result<()> {
             remembered_ids: a.remember_episodes.max(1),
             calls_per_identity: a.max_calls_per_identity,
             streams_per_connection: a.max_streams_per_connection,
+        },
+        private: a.private,
+        act: ActLimits {
+            streams: a.max_act_streams.max(1),
+            rows: a.max_act_rows.max(1),
+            steps: a.max_act_steps.max(1),
+            window: std::time::Duration::from_micros(a.act_window_us),
+            version_wait: std::time::Duration::from_secs(a.act_version_wait_s.max(1)),
+            ..ActLimits::default()
         },
         ..Default::default()
     };

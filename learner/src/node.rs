@@ -52,9 +52,11 @@ pub struct NodeAddrs {
     pub health: Option<SocketAddr>,
 }
 
-/// The rule table of company `fleet`'s learner (docs/security.md#authorization). That chunks
-/// are of this fleet, and carry a ticket of the pushing actor, is checked in the handler.
-pub fn rules(fleet: &str) -> Rules {
+/// The rule table of company `fleet`'s learner (docs/security.md#authorization); a `private`
+/// learner's weights go to its own operators only (docs/privacy.md). That chunks and Act
+/// streams are of this fleet, and carry a ticket of the calling actor, is checked in the
+/// handler.
+pub fn rules(fleet: &str, private: bool) -> Rules {
     const S: &str = "/skysep.v1.Learner/";
     let own = |f: &str| {
         let f = f.to_string();
@@ -62,7 +64,13 @@ pub fn rules(fleet: &str) -> Rules {
     };
     let is_own = own(fleet);
     let weights = move |i: &Identity| {
-        *i == Identity::Coordinator || matches!(i, Identity::Operator { .. }) && is_own(i)
+        (*i == Identity::Coordinator && !private)
+            || matches!(i, Identity::Operator { .. }) && is_own(i)
+    };
+    let weights_text = if private {
+        format!("company {fleet}'s operators (its weights are private)")
+    } else {
+        format!("the coordinator and company {fleet}'s operators")
     };
     let is_own = own(fleet);
     let info = move |i: &Identity| {
@@ -80,16 +88,23 @@ pub fn rules(fleet: &str) -> Rules {
         )
         .allow(
             &format!("{S}GetWeights"),
-            Rule::new(
-                format!("the coordinator and company {fleet}'s operators"),
-                weights.clone(),
-            ),
+            Rule::new(weights_text.clone(), weights.clone()),
         )
         .allow(
             &format!("{S}WatchWeights"),
+            Rule::new(weights_text, weights),
+        )
+        .allow(
+            &format!("{S}Act"),
+            Rule::new("actors (with a ticket for this fleet)", |i| {
+                matches!(i, Identity::Actor { .. })
+            }),
+        )
+        .allow(
+            &format!("{S}WatchVersion"),
             Rule::new(
-                format!("the coordinator and company {fleet}'s operators"),
-                weights,
+                format!("the coordinator, platform operators and company {fleet}'s own identities"),
+                info.clone(),
             ),
         )
         .allow(
@@ -116,6 +131,7 @@ pub async fn start(
     let mut registry = Registry::default();
     let fleet = settings.fleet.clone();
     let limits = settings.limits;
+    let private = settings.private;
     let (service, task) = LearnerService::start(trainer, settings, &mut registry, shutdown.clone())
         .map_err(anyhow::Error::msg)?;
     let (listener, addr) = skysep_proto::server::bind(addrs.listen).await?;
@@ -151,7 +167,7 @@ pub async fn start(
             shutdown.clone(),
         ));
     }
-    let mut guard = Guard::new(addrs.transport.clone(), rules(&fleet));
+    let mut guard = Guard::new(addrs.transport.clone(), rules(&fleet, private));
     guard.calls.per_identity = limits.calls_per_identity.max(1);
     guard.streams_per_connection = limits.streams_per_connection.max(1);
     if let Some(h) = addrs.health {

@@ -26,7 +26,9 @@ use tokio::sync::{Semaphore, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::act::{ActLimits, Batcher, Sampler};
 use crate::ppo::{Batch, Trainer, UpdateStats};
+use skysep_sim::policy::Ppoa2cWeights;
 
 /// One update: which episode it trained on and what it did.
 #[derive(Debug, Clone, PartialEq)]
@@ -68,6 +70,12 @@ pub struct LearnerSettings {
     pub train: bool,
     /// What one caller, and all of them, may cost this learner.
     pub limits: LearnerLimits,
+    /// Keep the weights private (`--private`, docs/privacy.md): GetWeights and WatchWeights
+    /// answer only this company's operators (nobody under plaintext); actors act through
+    /// `Act`.
+    pub private: bool,
+    /// Bounds and batching of `Act`.
+    pub act: ActLimits,
 }
 
 /// Bounds on what pushes and watchers may cost a learner (each a `skysep-learner` flag;
@@ -122,6 +130,8 @@ impl Default for LearnerSettings {
             labels: HashMap::new(),
             train: true,
             limits: LearnerLimits::default(),
+            private: false,
+            act: ActLimits::default(),
         }
     }
 }
@@ -138,6 +148,10 @@ pub struct LearnerMetrics {
     skipped: Counter,
     lag: Histogram,
     update_ms: Histogram,
+    weights_sent: Counter,
+    act_steps: Histogram,
+    act_rows: Histogram,
+    act_streams: Counter,
 }
 
 impl LearnerMetrics {
@@ -154,6 +168,14 @@ impl LearnerMetrics {
             version: Gauge::default(),
             queued: Gauge::default(),
             skipped: Counter::default(),
+            weights_sent: Counter::default(),
+            act_steps: Histogram::new(prometheus_client::metrics::histogram::exponential_buckets(
+                1.0, 2.0, 10,
+            )),
+            act_rows: Histogram::new(prometheus_client::metrics::histogram::exponential_buckets(
+                1.0, 2.0, 13,
+            )),
+            act_streams: Counter::default(),
         }
     }
 
@@ -204,6 +226,26 @@ impl LearnerMetrics {
             "update_ms",
             "Milliseconds per PPO update",
             self.update_ms.clone(),
+        );
+        sub.register(
+            "weights_sent",
+            "Weights messages this learner sent (GetWeights answers and WatchWeights items)",
+            self.weights_sent.clone(),
+        );
+        sub.register(
+            "act_batch_steps",
+            "Act steps (episodes) per batched forward",
+            self.act_steps.clone(),
+        );
+        sub.register(
+            "act_batch_rows",
+            "Aircraft rows per batched forward",
+            self.act_rows.clone(),
+        );
+        sub.register(
+            "act_streams",
+            "Act streams opened",
+            self.act_streams.clone(),
         );
     }
 }
@@ -278,6 +320,9 @@ struct Shared {
     queue: mpsc::Sender<(String, Transitions)>,
     updates: Mutex<Vec<UpdateRecord>>,
     weights: watch::Receiver<Arc<v1::Weights>>,
+    /// The published weights parsed for `Act`, made when a stream first needs a version.
+    act_weights: Mutex<Option<Arc<Ppoa2cWeights>>>,
+    batcher: Batcher,
     info: (u32, u32, String),
     metrics: LearnerMetrics,
     shutdown: CancellationToken,
@@ -347,6 +392,12 @@ impl LearnerService {
             queue: qtx,
             updates: Mutex::new(Vec::new()),
             weights: wrx,
+            act_weights: Mutex::new(None),
+            batcher: Batcher::start(
+                settings.act,
+                metrics.act_steps.clone(),
+                metrics.act_rows.clone(),
+            ),
             info: (
                 trainer.net.spec.embed as u32,
                 trainer.net.spec.hidden as u32,
@@ -475,6 +526,16 @@ impl LearnerService {
         self.shared.superseded.store(true, Ordering::SeqCst);
     }
 
+    /// `Act` so far: steps answered, forwards run, rows in them.
+    pub fn act_counters(&self) -> (u64, u64, u64) {
+        let c = &self.shared.batcher.counters;
+        (
+            c.steps.load(Ordering::Relaxed),
+            c.batches.load(Ordering::Relaxed),
+            c.rows.load(Ordering::Relaxed),
+        )
+    }
+
     /// The current policy version.
     pub fn version(&self) -> u64 {
         self.shared.version.load(Ordering::SeqCst)
@@ -498,6 +559,9 @@ impl LearnerService {
             device: s.info.2.clone(),
             queued: s.queued.load(Ordering::SeqCst),
             updates_skipped: s.skipped.load(Ordering::Relaxed),
+            weights_private: s.settings.private,
+            act_steps: s.batcher.counters.steps.load(Ordering::Relaxed),
+            act_batches: s.batcher.counters.batches.load(Ordering::Relaxed),
         }
     }
 
@@ -519,8 +583,14 @@ impl LearnerService {
         Ok(lag)
     }
 
-    /// Checks the ticket of an episode's first chunk (when tickets are required); its expiry.
-    fn check_ticket(&self, peer: &Peer, chunk: &v1::TrajectoryChunk) -> Result<u64, Status> {
+    /// Checks the ticket of an episode's first chunk, or of an `Act` open (when tickets are
+    /// required); its expiry.
+    fn check_ticket(
+        &self,
+        peer: &Peer,
+        episode_id: &str,
+        ticket: Option<&v1::Ticket>,
+    ) -> Result<u64, Status> {
         let t = self
             .shared
             .tickets
@@ -536,13 +606,17 @@ impl LearnerService {
         }
         let actor = match peer.identity() {
             Some(i @ Identity::Actor { .. }) => i,
-            _ => return Err(Status::permission_denied("only actors push episodes")),
+            _ => {
+                return Err(Status::permission_denied(
+                    "only actors push or act in episodes",
+                ));
+            }
         };
         let c = ticket::check(
             keys,
-            chunk.ticket.as_ref(),
+            ticket,
             ticket::Expect {
-                episode_id: &chunk.episode_id,
+                episode_id,
                 fleet: &self.shared.settings.fleet,
                 generation: *generation,
                 actor,
@@ -555,10 +629,180 @@ impl LearnerService {
             // re-registered; the actor's retry will find it.
             Err(e @ ticket::TicketError::UnknownKey) => Err(Status::unavailable(e.to_string())),
             Err(e) => {
-                tracing::warn!(target: "skysep::audit", event = "refused", peer = %peer, episode = %chunk.episode_id, reason = %e, "episode refused: ticket");
+                tracing::warn!(target: "skysep::audit", event = "refused", peer = %peer, episode = %episode_id, reason = %e, "episode refused: ticket");
                 Err(Status::permission_denied(e.to_string()))
             }
         }
+    }
+
+    /// Refuses a weights call on a private learner to anyone but its company's operators
+    /// (whom the rule table alone admits); under plaintext nobody is, so nobody gets them.
+    fn check_weights_caller(&self, peer: &Peer) -> Result<(), Status> {
+        let fleet = &self.shared.settings.fleet;
+        match peer {
+            _ if !self.shared.settings.private => Ok(()),
+            Peer::Verified(i @ Identity::Operator { .. }) if i.company() == Some(fleet) => Ok(()),
+            _ => {
+                let s = Status::permission_denied(format!(
+                    "{peer} may not have company `{fleet}`'s weights: they are private (--private) and go only to its operators, over mutual TLS"
+                ));
+                tracing::warn!(target: "skysep::audit", event = "refused", peer = %peer, reason = s.message(), "weights refused: private");
+                Err(s)
+            }
+        }
+    }
+
+    /// The weights `Act` decides with now: the published version, parsed once per version.
+    fn act_weights(&self) -> Result<Arc<Ppoa2cWeights>, Status> {
+        let published = Arc::clone(&*self.shared.weights.borrow());
+        let mut c = self
+            .shared
+            .act_weights
+            .lock()
+            .map_err(|_| Status::internal("lock"))?;
+        if let Some(w) = c.as_ref()
+            && w.version == published.version
+        {
+            return Ok(Arc::clone(w));
+        }
+        let w = Arc::new(
+            Ppoa2cWeights::from_safetensors(&published.safetensors)
+                .map_err(|e| Status::internal(format!("this learner's own weights: {e}")))?,
+        );
+        *c = Some(Arc::clone(&w));
+        Ok(w)
+    }
+
+    /// The next message of an `Act` stream, within the idle bound and until shutdown.
+    async fn act_next(
+        &self,
+        inbound: &mut Streaming<v1::ActRequest>,
+    ) -> Result<Option<v1::act_request::Msg>, Status> {
+        let idle = self.shared.settings.limits.stream_idle;
+        let m = tokio::select! {
+            m = tokio::time::timeout(idle, inbound.message()) => m.map_err(|_| {
+                Status::deadline_exceeded(format!(
+                    "no Act message for {} s (--stream-idle-s); stream ended",
+                    idle.as_secs_f64()
+                ))
+            })??,
+            _ = self.shared.shutdown.cancelled() => return Err(Status::unavailable("learner is shutting down")),
+        };
+        match m {
+            None => Ok(None),
+            Some(v1::ActRequest { msg: None }) => {
+                Err(Status::invalid_argument("empty Act message"))
+            }
+            Some(v1::ActRequest { msg: Some(m) }) => Ok(Some(m)),
+        }
+    }
+
+    /// An `Act` stream's open: checked (fleet, episode id, ticket), then the version it asks
+    /// for awaited; the weights it pins.
+    async fn act_open(
+        &self,
+        peer: &Peer,
+        inbound: &mut Streaming<v1::ActRequest>,
+    ) -> Result<(v1::ActOpen, Arc<Ppoa2cWeights>), Status> {
+        use v1::act_request::Msg;
+        let s = &self.shared;
+        let open = match self.act_next(inbound).await? {
+            Some(Msg::Open(o)) => o,
+            Some(Msg::Step(_)) => {
+                return Err(Status::invalid_argument(
+                    "the first Act message must be open, not step",
+                ));
+            }
+            None => return Err(Status::invalid_argument("Act stream ended before open")),
+        };
+        if open.fleet != s.settings.fleet {
+            return Err(Status::permission_denied(format!(
+                "this learner acts for fleet `{}` only; open names fleet `{}`",
+                s.settings.fleet, open.fleet
+            )));
+        }
+        if open.episode_id.is_empty() || open.episode_id.len() > 256 {
+            return Err(Status::invalid_argument(
+                "open.episode_id: 1 to 256 bytes required",
+            ));
+        }
+        self.check_ticket(peer, &open.episode_id, open.ticket.as_ref())?;
+        let wait = s.settings.act.version_wait;
+        let deadline = tokio::time::Instant::now() + wait;
+        let mut rx = s.weights.clone();
+        while rx.borrow_and_update().version < open.min_version {
+            tokio::select! {
+                r = rx.changed() => r.map_err(|_| Status::unavailable("learner is shutting down"))?,
+                _ = tokio::time::sleep_until(deadline) => return Err(Status::failed_precondition(format!(
+                    "open.min_version {} not reached in {} s (--act-version-wait-s); this learner is at version {}",
+                    open.min_version, wait.as_secs_f64(), self.version()
+                ))),
+                _ = s.shutdown.cancelled() => return Err(Status::unavailable("learner is shutting down")),
+            }
+        }
+        let w = self.act_weights()?;
+        Ok((open, w))
+    }
+
+    /// Serves one `Act` stream to its end: open, then one decision per step, in order.
+    async fn act_stream(
+        &self,
+        peer: &Peer,
+        mut inbound: Streaming<v1::ActRequest>,
+        tx: &mpsc::Sender<Result<v1::ActResponse, Status>>,
+    ) -> Result<(), Status> {
+        use v1::act_request::Msg;
+        use v1::act_response::Msg as Reply;
+        let s = &self.shared;
+        let limits = s.settings.act;
+        let (open, w) = self.act_open(peer, &mut inbound).await?;
+        let reply = |m| Ok(v1::ActResponse { msg: Some(m) });
+        let opened = Reply::Opened(v1::ActOpened {
+            policy_version: w.version,
+        });
+        if tx.send(reply(opened)).await.is_err() {
+            return Ok(());
+        }
+        let mut sampler = Sampler::new(open.sample, open.seed);
+        let mut next = 0u32;
+        while let Some(m) = self.act_next(&mut inbound).await? {
+            let step = match m {
+                Msg::Step(st) => st,
+                Msg::Open(_) => return Err(Status::invalid_argument("a second open")),
+            };
+            if step.step != next {
+                return Err(Status::invalid_argument(format!(
+                    "step.step {} out of order (expected {next})",
+                    step.step
+                )));
+            }
+            if next >= limits.steps {
+                return Err(Status::resource_exhausted(format!(
+                    "more than {} steps in one Act stream (--max-act-steps)",
+                    limits.steps
+                )));
+            }
+            let rows = convert::act_rows(&step, limits.rows)
+                .map_err(|e| Status::invalid_argument(e.to_string()))?;
+            let f = s
+                .batcher
+                .forward(Arc::clone(&w), rows)
+                .await
+                .map_err(Status::unavailable)?;
+            let (actions, logp) = sampler.decide(&f);
+            let d = Reply::Decision(v1::ActDecision {
+                step: next,
+                actions,
+                logp,
+                value: f.values,
+                batch_rows: f.batch_rows,
+            });
+            if tx.send(reply(d)).await.is_err() {
+                return Ok(());
+            }
+            next += 1;
+        }
+        Ok(())
     }
 
     async fn receive(
@@ -623,7 +867,8 @@ impl LearnerService {
             }
             match &head {
                 None => {
-                    expires_ms = self.check_ticket(peer, &chunk)?;
+                    expires_ms =
+                        self.check_ticket(peer, &chunk.episode_id, chunk.ticket.as_ref())?;
                     if s.seen
                         .lock()
                         .map_err(|_| Status::internal("lock"))?
@@ -755,6 +1000,8 @@ fn checkpoint(s: &LearnerSettings, t: &Trainer) -> Result<(), String> {
 }
 
 type WeightsStream = Pin<Box<dyn Stream<Item = Result<v1::Weights, Status>> + Send>>;
+type ActResponses = Pin<Box<dyn Stream<Item = Result<v1::ActResponse, Status>> + Send>>;
+type VersionStream = Pin<Box<dyn Stream<Item = Result<v1::PolicyVersion, Status>> + Send>>;
 
 /// One open `WatchWeights` stream, uncounted when the stream is dropped.
 struct WatcherSlot(Arc<AtomicUsize>);
@@ -804,8 +1051,9 @@ impl Learner for LearnerService {
 
     async fn watch_weights(
         &self,
-        _req: Request<v1::WatchWeightsRequest>,
+        req: Request<v1::WatchWeightsRequest>,
     ) -> Result<Response<WeightsStream>, Status> {
+        self.check_weights_caller(&peer_of(&req))?;
         let max = self.shared.settings.limits.weight_watchers;
         let n = Arc::clone(&self.shared.watchers);
         if n.fetch_add(1, Ordering::SeqCst) >= max {
@@ -818,9 +1066,11 @@ impl Learner for LearnerService {
         let guard = WatcherSlot(n);
         let rx = self.shared.weights.clone();
         let stop = self.shared.shutdown.clone().cancelled_owned();
+        let sent = self.shared.metrics.weights_sent.clone();
         let s = tokio_stream::wrappers::WatchStream::new(rx)
             .map(move |w| {
                 let _held = &guard;
+                sent.inc();
                 Ok((*w).clone())
             })
             .take_until(stop);
@@ -829,9 +1079,69 @@ impl Learner for LearnerService {
 
     async fn get_weights(
         &self,
-        _req: Request<v1::GetWeightsRequest>,
+        req: Request<v1::GetWeightsRequest>,
     ) -> Result<Response<v1::Weights>, Status> {
+        self.check_weights_caller(&peer_of(&req))?;
+        self.shared.metrics.weights_sent.inc();
         Ok(Response::new((**self.shared.weights.borrow()).clone()))
+    }
+
+    type ActStream = ActResponses;
+
+    async fn act(
+        &self,
+        req: Request<Streaming<v1::ActRequest>>,
+    ) -> Result<Response<ActResponses>, Status> {
+        let peer = peer_of(&req);
+        let max = self.shared.settings.act.streams;
+        let slot = self.shared.batcher.open_stream(max).ok_or_else(|| {
+            tracing::warn!(target: "skysep::audit", event = "limit", limit = "act_streams", value = max, peer = %peer, "Act refused");
+            Status::resource_exhausted(format!(
+                "{max} Act streams are open on this learner (the limit, --max-act-streams)"
+            ))
+        })?;
+        self.shared.metrics.act_streams.inc();
+        let (tx, rx) = mpsc::channel(4);
+        let this = self.clone();
+        let inbound = req.into_inner();
+        tokio::spawn(async move {
+            let _slot = slot;
+            if let Err(st) = this.act_stream(&peer, inbound, &tx).await {
+                tracing::debug!(code = ?st.code(), message = st.message(), "Act stream refused");
+                let _ = tx.send(Err(st)).await;
+            }
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+        )))
+    }
+
+    type WatchVersionStream = VersionStream;
+
+    async fn watch_version(
+        &self,
+        _req: Request<v1::WatchVersionRequest>,
+    ) -> Result<Response<VersionStream>, Status> {
+        let max = self.shared.settings.limits.weight_watchers;
+        let n = Arc::clone(&self.shared.watchers);
+        if n.fetch_add(1, Ordering::SeqCst) >= max {
+            n.fetch_sub(1, Ordering::SeqCst);
+            return Err(Status::resource_exhausted(format!(
+                "{max} WatchWeights and WatchVersion streams are open (the limit, --max-weight-watchers)"
+            )));
+        }
+        let guard = WatcherSlot(n);
+        let stop = self.shared.shutdown.clone().cancelled_owned();
+        let s = tokio_stream::wrappers::WatchStream::new(self.shared.weights.clone())
+            .map(move |w| {
+                let _held = &guard;
+                Ok(v1::PolicyVersion {
+                    fleet: w.fleet.clone(),
+                    version: w.version,
+                })
+            })
+            .take_until(stop);
+        Ok(Response::new(Box::pin(s)))
     }
 
     async fn info(

@@ -182,11 +182,7 @@ async fn a_swapped_in_learner_owns_its_fleet_and_the_old_one_stops_registering()
     tch::set_num_threads(1);
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
-    let company = |name: &str, policy, config: &str| Company {
-        name: name.into(),
-        policy,
-        config: config.into(),
-    };
+    let company = |name: &str, policy, config: &str| Company::new(name, policy, config);
     let campaign = CampaignSpec {
         scenario: None,
         episodes: 0,

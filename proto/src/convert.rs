@@ -36,7 +36,7 @@ pub enum WireError {
         want: u32,
     },
     /// A column's length does not match the transition count.
-    #[error("transitions.{column}: {got} values, expected {want}")]
+    #[error("{column}: {got} values, expected {want}")]
     Length {
         /// Column name.
         column: &'static str,
@@ -46,7 +46,7 @@ pub enum WireError {
         want: usize,
     },
     /// A value is NaN or infinite.
-    #[error("transitions.{column}[{index}] is not finite ({value})")]
+    #[error("{column}[{index}] is not finite ({value})")]
     NotFinite {
         /// Column name.
         column: &'static str,
@@ -64,8 +64,10 @@ pub enum WireError {
         value: u32,
     },
     /// A transition has more intruders than the contract allows.
-    #[error("transitions.intruder_counts[{index}] = {value}: at most {max}")]
+    #[error("{column}[{index}] = {value}: at most {max}")]
     Intruders {
+        /// Column name.
+        column: &'static str,
         /// Index in the column.
         index: usize,
         /// The value.
@@ -74,7 +76,7 @@ pub enum WireError {
         max: u32,
     },
     /// A finite value outside its column's documented range.
-    #[error("transitions.{column}[{index}] = {} is outside [{min}, {max}]", readable(*.value))]
+    #[error("{column}[{index}] = {} is outside [{min}, {max}]", readable(*.value))]
     Range {
         /// Column name.
         column: &'static str,
@@ -86,6 +88,14 @@ pub enum WireError {
         min: f32,
         /// Largest value allowed.
         max: f32,
+    },
+    /// An `Act` step with no rows or more than the learner takes.
+    #[error("step.intruder_counts: {got} rows; 1 to {max} (--max-act-rows) allowed")]
+    Rows {
+        /// Rows sent.
+        got: usize,
+        /// The limit.
+        max: usize,
     },
     /// Flight numbers go back: a flight's rows must be contiguous, across chunks too.
     #[error(
@@ -136,21 +146,22 @@ impl TryFrom<v1::Transitions> for Transitions {
 
     fn try_from(t: v1::Transitions) -> Result<Self, WireError> {
         let n = t.actions.len();
-        check_len("flight", t.flight.len(), n)?;
-        check_len("own", t.own.len(), n * FEATURES)?;
-        check_len("intruder_counts", t.intruder_counts.len(), n)?;
-        check_len("logp", t.logp.len(), n)?;
-        check_len("value", t.value.len(), n)?;
-        check_len("reward", t.reward.len(), n)?;
+        check_len("transitions.flight", t.flight.len(), n)?;
+        check_len("transitions.own", t.own.len(), n * FEATURES)?;
+        check_len("transitions.intruder_counts", t.intruder_counts.len(), n)?;
+        check_len("transitions.logp", t.logp.len(), n)?;
+        check_len("transitions.value", t.value.len(), n)?;
+        check_len("transitions.reward", t.reward.len(), n)?;
         if let Some(index) = t.intruder_counts.iter().position(|&c| c > MAX_INTRUDERS) {
             return Err(WireError::Intruders {
+                column: "transitions.intruder_counts",
                 index,
                 value: t.intruder_counts[index],
                 max: MAX_INTRUDERS,
             });
         }
         let total: usize = t.intruder_counts.iter().map(|&c| c as usize).sum();
-        check_len("intruders", t.intruders.len(), total * FEATURES)?;
+        check_len("transitions.intruders", t.intruders.len(), total * FEATURES)?;
         if let Some(index) = t.actions.iter().position(|&a| a > 2) {
             return Err(WireError::Action {
                 index,
@@ -165,11 +176,11 @@ impl TryFrom<v1::Transitions> for Transitions {
             });
         }
         let columns = [
-            ("own", &t.own, FEATURE_RANGE),
-            ("intruders", &t.intruders, FEATURE_RANGE),
-            ("logp", &t.logp, LOGP_RANGE),
-            ("value", &t.value, VALUE_RANGE),
-            ("reward", &t.reward, REWARD_RANGE),
+            ("transitions.own", &t.own, FEATURE_RANGE),
+            ("transitions.intruders", &t.intruders, FEATURE_RANGE),
+            ("transitions.logp", &t.logp, LOGP_RANGE),
+            ("transitions.value", &t.value, VALUE_RANGE),
+            ("transitions.reward", &t.reward, REWARD_RANGE),
         ];
         for (column, v, _) in columns {
             check_finite(column, v)?;
@@ -276,6 +287,79 @@ pub fn append_chunk(
     }
     episode.append(&part);
     Ok(())
+}
+
+/// One `Act` step's rows, checked: ownship features, and every row's intruders (without
+/// padding) as one flat list with each row's count.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ActRows {
+    /// Ownship features of each row.
+    pub own: Vec<[f32; FEATURES]>,
+    /// Intruders of each row, concatenated.
+    pub intruders: Vec<[f32; FEATURES]>,
+    /// Intruders of each row.
+    pub counts: Vec<u32>,
+}
+
+impl ActRows {
+    /// Rows.
+    pub fn len(&self) -> usize {
+        self.own.len()
+    }
+
+    /// No rows.
+    pub fn is_empty(&self) -> bool {
+        self.own.is_empty()
+    }
+}
+
+fn rows_of(flat: &[f32]) -> Vec<[f32; FEATURES]> {
+    flat.chunks_exact(FEATURES)
+        .map(|c| {
+            let mut r = [0.0; FEATURES];
+            r.copy_from_slice(c);
+            r
+        })
+        .collect()
+}
+
+/// Checks an `Act` step as a learner must before deciding on it: feature width, 1 to
+/// `max_rows` rows, column lengths, intruder counts, and every feature finite and within
+/// [`FEATURE_RANGE`]; errors name the field (`step.own[5]`).
+pub fn act_rows(step: &v1::ActStep, max_rows: usize) -> Result<ActRows, WireError> {
+    if step.features != FEATURES as u32 {
+        return Err(WireError::Features {
+            got: step.features,
+            want: FEATURES as u32,
+        });
+    }
+    let n = step.intruder_counts.len();
+    if n == 0 || n > max_rows {
+        return Err(WireError::Rows {
+            got: n,
+            max: max_rows,
+        });
+    }
+    check_len("step.own", step.own.len(), n * FEATURES)?;
+    if let Some(index) = step.intruder_counts.iter().position(|&c| c > MAX_INTRUDERS) {
+        return Err(WireError::Intruders {
+            column: "step.intruder_counts",
+            index,
+            value: step.intruder_counts[index],
+            max: MAX_INTRUDERS,
+        });
+    }
+    let total: usize = step.intruder_counts.iter().map(|&c| c as usize).sum();
+    check_len("step.intruders", step.intruders.len(), total * FEATURES)?;
+    for (column, v) in [("step.own", &step.own), ("step.intruders", &step.intruders)] {
+        check_finite(column, v)?;
+        check_range(column, v, FEATURE_RANGE)?;
+    }
+    Ok(ActRows {
+        own: rows_of(&step.own),
+        intruders: rows_of(&step.intruders),
+        counts: step.intruder_counts.clone(),
+    })
 }
 
 impl From<PolicyKind> for v1::PolicyKind {
@@ -516,14 +600,17 @@ mod tests {
         t.own.pop();
         assert!(matches!(
             dec(4, &t),
-            Err(WireError::Length { column: "own", .. })
+            Err(WireError::Length {
+                column: "transitions.own",
+                ..
+            })
         ));
         let mut t = base.clone();
         t.reward[3] = f32::NAN;
         assert!(matches!(
             dec(4, &t),
             Err(WireError::NotFinite {
-                column: "reward",
+                column: "transitions.reward",
                 index: 3,
                 ..
             })
@@ -533,7 +620,7 @@ mod tests {
         assert!(matches!(
             dec(4, &t),
             Err(WireError::NotFinite {
-                column: "intruders",
+                column: "transitions.intruders",
                 ..
             })
         ));
@@ -548,7 +635,7 @@ mod tests {
         assert!(matches!(
             dec(4, &t),
             Err(WireError::Length {
-                column: "intruders",
+                column: "transitions.intruders",
                 ..
             })
         ));
@@ -568,19 +655,19 @@ mod tests {
         assert!(matches!(dec(4, &t), Err(WireError::Intruders { .. })));
         // Finite but out of range: the episode that once made a policy NaN.
         for (column, index, value) in [
-            ("reward", 7, 3e38),
-            ("own", 1, -1e9),
-            ("intruders", 2, 65.0),
-            ("logp", 4, 0.5),
-            ("logp", 5, -81.0),
-            ("value", 6, 2e4),
+            ("transitions.reward", 7, 3e38),
+            ("transitions.own", 1, -1e9),
+            ("transitions.intruders", 2, 65.0),
+            ("transitions.logp", 4, 0.5),
+            ("transitions.logp", 5, -81.0),
+            ("transitions.value", 6, 2e4),
         ] {
             let mut t = base.clone();
             match column {
-                "reward" => t.reward[index] = value,
-                "own" => t.own[index] = value,
-                "intruders" => t.intruders[index] = value,
-                "logp" => t.logp[index] = value,
+                "transitions.reward" => t.reward[index] = value,
+                "transitions.own" => t.own[index] = value,
+                "transitions.intruders" => t.intruders[index] = value,
+                "transitions.logp" => t.logp[index] = value,
                 _ => t.value[index] = value,
             }
             match dec(4, &t) {
@@ -606,6 +693,63 @@ mod tests {
         t.logp[1] = 0.0;
         t.own[0] = FEATURE_RANGE.1;
         assert!(dec(4, &t).is_ok());
+    }
+
+    #[test]
+    fn an_act_step_is_checked_like_transitions_and_errors_name_the_step_field() {
+        let step = v1::ActStep {
+            step: 0,
+            features: 4,
+            own: vec![0.1; 8],
+            intruder_counts: vec![1, 0],
+            intruders: vec![0.2; 4],
+        };
+        let rows = act_rows(&step, 16).unwrap();
+        assert_eq!(
+            (rows.len(), rows.intruders.len(), rows.counts.clone()),
+            (2, 1, vec![1, 0])
+        );
+        let bad = |f: &dyn Fn(&mut v1::ActStep)| {
+            let mut s = step.clone();
+            f(&mut s);
+            act_rows(&s, 16).unwrap_err().to_string()
+        };
+        assert_eq!(
+            bad(&|s| s.own[5] = 65.0),
+            "step.own[5] = 65 is outside [-64, 64]"
+        );
+        assert_eq!(
+            bad(&|s| s.intruders[1] = f32::NAN),
+            "step.intruders[1] is not finite (NaN)"
+        );
+        assert_eq!(
+            bad(&|s| s.own.pop().map(drop).unwrap_or(())),
+            "step.own: 7 values, expected 8"
+        );
+        assert_eq!(
+            bad(&|s| s.intruder_counts[1] = 1),
+            "step.intruders: 4 values, expected 8"
+        );
+        assert!(bad(&|s| s.intruder_counts[0] = 300).starts_with("step.intruder_counts[0] = 300"));
+        assert!(bad(&|s| s.features = 5).starts_with("features: got 5"));
+        assert!(
+            bad(&|s| {
+                s.intruder_counts.clear();
+                s.own.clear();
+                s.intruders.clear();
+            })
+            .contains("0 rows")
+        );
+        let mut s = step.clone();
+        s.intruder_counts = vec![0; 17];
+        s.own = vec![0.0; 17 * 4];
+        s.intruders.clear();
+        assert!(
+            act_rows(&s, 16)
+                .unwrap_err()
+                .to_string()
+                .contains("17 rows; 1 to 16")
+        );
     }
 
     #[test]

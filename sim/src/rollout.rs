@@ -69,6 +69,13 @@ impl Runner {
                 self.out.clear();
                 self.out.resize(ids.len(), Action::Hold);
                 p.act(env, ids, &mut self.out);
+                if p.failure().is_some() {
+                    // A policy that cannot decide ends the episode; the caller sees why in
+                    // the policy and discards what ran.
+                    let rec =
+                        EpisodeRecord::from_env(env, episode, seed, &self.rewards, &self.steps);
+                    return (rec, out);
+                }
                 if record.get(f).copied().unwrap_or(false)
                     && let Some((logp, value)) = p.learning_outputs()
                 {

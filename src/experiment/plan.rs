@@ -42,6 +42,9 @@ struct ExperimentFile {
     ppo: Option<String>,
     rule_params: Option<String>,
     combinations: Vec<String>,
+    /// Companies whose weights stay private in every training cell (docs/privacy.md).
+    #[serde(default)]
+    private: Vec<String>,
 }
 
 fn default_episodes() -> u64 {
@@ -112,6 +115,8 @@ pub struct ExperimentPlan {
     pub combinations: Vec<Combination>,
     /// The experiment file's text, kept with the results.
     pub source: String,
+    /// Companies whose weights stay with their learners in training cells.
+    pub private: Vec<String>,
 }
 
 impl ExperimentPlan {
@@ -213,7 +218,21 @@ impl ExperimentPlan {
             }
             combinations.push(Combination { label, policies });
         }
+        for (i, name) in f.private.iter().enumerate() {
+            if !scenario.fleets.iter().any(|fl| fl.name == *name) {
+                bail!(
+                    "{origin}: private[{i}]: `{name}` is not a fleet of the scenario ({})",
+                    scenario
+                        .fleets
+                        .iter()
+                        .map(|f| f.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
+        }
         Ok(Self {
+            private: f.private,
             name: f.name,
             episodes: f.episodes,
             eval_episodes: f.eval_episodes,

@@ -10,6 +10,7 @@ use std::time::Instant;
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 use skysep_learner::device::DeviceChoice;
+use skysep_sim::policy::PolicyKind;
 
 use super::plan::{Combination, ExperimentPlan};
 use crate::eval::Progress;
@@ -251,6 +252,15 @@ fn run_cell(
             out: Some(cell.dir.clone()),
             // libtorch rounds differently with another thread count: pin it for the re-run.
             threads: Some(cores),
+            // Private where that company learns in this cell (a fixed policy has no weights).
+            private: plan
+                .scenario
+                .fleets
+                .iter()
+                .zip(&comb.policies)
+                .filter(|(f, p)| p.kind == PolicyKind::Ppoa2c && plan.private.contains(&f.name))
+                .map(|(f, _)| f.name.clone())
+                .collect(),
             ..TrainRequest::default()
         };
         let done = crate::jobs::train_job(&req, Some(progress), cores)?;

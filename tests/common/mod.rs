@@ -238,11 +238,14 @@ where
     panic!("timed out after {t:?} waiting for: {what}");
 }
 
-/// The coordinator's finished episodes.
+/// The coordinator's finished episodes: its journal's newline-terminated lines. A coordinator
+/// killed mid-write leaves a torn last line, which it cuts when it resumes
+/// (`coordinator::journal`), so a reader skips it too.
 pub fn finished(dir: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(dir.join("out/episodes.jsonl"))
         .unwrap_or_default()
-        .lines()
+        .split_inclusive('\n')
+        .filter_map(|l| l.strip_suffix('\n'))
         .map(|l| serde_json::from_str(l).unwrap())
         .collect()
 }

@@ -7,7 +7,7 @@ pub mod spec;
 
 use crate::{Action, Env};
 
-pub use ppoa2c::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights};
+pub use ppoa2c::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights, choose};
 pub use random::RandomPolicy;
 pub use rule::{RuleParams, RulePolicy};
 pub use spec::{PolicyKind, PolicySpec, SpecError};
@@ -26,6 +26,13 @@ pub trait Policy: Send {
     /// For learnable policies: log π(action) and V(s) of each aircraft of the last
     /// [`Policy::act`] call, which training needs; `None` for fixed policies.
     fn learning_outputs(&self) -> Option<(&[f32], &[f32])> {
+        None
+    }
+
+    /// Why this policy could not decide (a remote policy whose learner went away), once it
+    /// could not: the runner stops the episode there and its caller discards it. Local
+    /// policies never fail.
+    fn failure(&self) -> Option<String> {
         None
     }
 }

@@ -346,31 +346,41 @@ impl Policy for Ppoa2cPolicy {
         );
         self.logp.clear();
         for (k, o) in out.iter_mut().enumerate().take(ids.len()) {
-            let l = &self.logits[k * ACTIONS..(k + 1) * ACTIONS];
-            let max = l.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let z: f32 = l.iter().map(|x| (x - max).exp()).sum();
-            let a = match self.mode {
-                ActionMode::Greedy => {
-                    (0..ACTIONS).fold(0, |best, j| if l[j] > l[best] { j } else { best })
-                }
-                ActionMode::Sample => {
-                    let u: f32 = self.rng.random::<f32>() * z;
-                    let mut acc = 0.0;
-                    let mut pick = ACTIONS - 1;
-                    for (j, x) in l.iter().enumerate() {
-                        acc += (x - max).exp();
-                        if u < acc {
-                            pick = j;
-                            break;
-                        }
-                    }
-                    pick
-                }
-            };
-            self.logp.push(l[a] - max - z.ln());
+            let (a, logp) = choose(
+                &self.logits[k * ACTIONS..(k + 1) * ACTIONS],
+                self.mode,
+                &mut self.rng,
+            );
+            self.logp.push(logp);
             *o = Action::ALL[a];
         }
     }
+}
+
+/// The action `mode` takes from one aircraft's `logits` (drawing from `rng` when sampling),
+/// with its log-probability. Local inference and a learner's `Act` both decide here, so one
+/// seed and one set of weights give the same actions either way.
+pub fn choose(logits: &[f32], mode: ActionMode, rng: &mut ChaCha8Rng) -> (usize, f32) {
+    let l = logits;
+    let max = l.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let z: f32 = l.iter().map(|x| (x - max).exp()).sum();
+    let a = match mode {
+        ActionMode::Greedy => (0..l.len()).fold(0, |best, j| if l[j] > l[best] { j } else { best }),
+        ActionMode::Sample => {
+            let u: f32 = rng.random::<f32>() * z;
+            let mut acc = 0.0;
+            let mut pick = l.len() - 1;
+            for (j, x) in l.iter().enumerate() {
+                acc += (x - max).exp();
+                if u < acc {
+                    pick = j;
+                    break;
+                }
+            }
+            pick
+        }
+    };
+    (a, l[a] - max - z.ln())
 }
 
 #[cfg(test)]

@@ -1,0 +1,375 @@
+//! Private inference (docs/privacy.md): the learner decides for its own fleet's aircraft, so
+//! its weights never leave it. Each actor episode is one `Act` stream; every step's rows go
+//! to one [`Batcher`], which gathers the steps of all open streams into one forward of the
+//! pure-Rust network (`skysep_sim::policy::ppoa2c`, the actors' own inference) on a thread
+//! of its own. Sampling stays with the stream, seeded per episode, through the same
+//! [`choose`] the actors use: one seed and one set of weights give the same actions whether
+//! an episode acts locally or here.
+//!
+//! The batching window: after the first step arrives the batcher takes whatever else is
+//! queued, and waits for more only while some open stream has not sent its step yet, and at
+//! most `window`; a lone stream is answered at once.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::mpsc as std_mpsc;
+use std::time::{Duration, Instant};
+
+use prometheus_client::metrics::histogram::Histogram;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use skysep_proto::convert::ActRows;
+use skysep_sim::model::ACTIONS;
+use skysep_sim::policy::ppoa2c::Workspace;
+use skysep_sim::policy::{ActionMode, Ppoa2cWeights, choose};
+use tokio::sync::oneshot;
+
+/// Bounds and tuning of the `Act` service (each a `skysep-learner` flag).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ActLimits {
+    /// `Act` streams open at once (`--max-act-streams`); more are refused RESOURCE_EXHAUSTED.
+    pub streams: usize,
+    /// Rows (aircraft) one step may carry (`--max-act-rows`).
+    pub rows: usize,
+    /// Steps one stream may take (`--max-act-steps`); an episode of the scenario takes at
+    /// most its step limit.
+    pub steps: u32,
+    /// How long the batcher waits for the other open streams' steps (`--act-window-us`).
+    pub window: Duration,
+    /// Rows one forward takes at most; more wait for the next.
+    pub batch_rows: usize,
+    /// How long an `open` waits for the version it asks for (`--act-version-wait-s`).
+    pub version_wait: Duration,
+}
+
+impl Default for ActLimits {
+    fn default() -> Self {
+        Self {
+            streams: 256,
+            rows: 1024,
+            steps: 100_000,
+            window: Duration::from_micros(250),
+            batch_rows: 4096,
+            version_wait: Duration::from_secs(10),
+        }
+    }
+}
+
+/// One stream's step, waiting for the forward.
+struct Job {
+    weights: Arc<Ppoa2cWeights>,
+    rows: ActRows,
+    reply: oneshot::Sender<Forward>,
+}
+
+/// What the forward gave one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Forward {
+    /// `rows × 3` logits.
+    pub logits: Vec<f32>,
+    /// V(s) of each row.
+    pub values: Vec<f32>,
+    /// Rows of the forward this step was part of.
+    pub batch_rows: u32,
+}
+
+/// Counters of the batcher (also in `Info` and the metrics).
+#[derive(Debug, Default)]
+pub struct BatchCounters {
+    /// Steps answered.
+    pub steps: AtomicU64,
+    /// Forwards run.
+    pub batches: AtomicU64,
+    /// Rows of those forwards.
+    pub rows: AtomicU64,
+}
+
+/// The batching forward shared by every `Act` stream of one learner.
+#[derive(Clone)]
+pub struct Batcher {
+    tx: std_mpsc::SyncSender<Job>,
+    open: Arc<AtomicUsize>,
+    /// Steps and forwards so far.
+    pub counters: Arc<BatchCounters>,
+}
+
+/// One open `Act` stream, counted by the batcher's window while it lives.
+pub struct StreamSlot(Arc<AtomicUsize>);
+
+impl Drop for StreamSlot {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+impl Batcher {
+    /// Starts the batching thread; `steps_hist` and `rows_hist` observe each forward's
+    /// steps and rows. The thread ends when every handle is dropped.
+    pub fn start(limits: ActLimits, steps_hist: Histogram, rows_hist: Histogram) -> Self {
+        let (tx, rx) = std_mpsc::sync_channel::<Job>(limits.streams.max(1) * 2);
+        let open = Arc::new(AtomicUsize::new(0));
+        let counters = Arc::new(BatchCounters::default());
+        let (o, c) = (Arc::clone(&open), Arc::clone(&counters));
+        std::thread::Builder::new()
+            .name("act-batcher".into())
+            .spawn(move || run(rx, o, c, limits, steps_hist, rows_hist))
+            .expect("spawning the act batcher thread");
+        Self { tx, open, counters }
+    }
+
+    /// Counts a stream as open (up to `max`); `None` at the limit.
+    pub fn open_stream(&self, max: usize) -> Option<StreamSlot> {
+        let n = self.open.fetch_add(1, Ordering::SeqCst);
+        if n >= max {
+            self.open.fetch_sub(1, Ordering::SeqCst);
+            return None;
+        }
+        Some(StreamSlot(Arc::clone(&self.open)))
+    }
+
+    /// Streams open now.
+    pub fn open_streams(&self) -> usize {
+        self.open.load(Ordering::SeqCst)
+    }
+
+    /// The forward of `rows` under `weights`, batched with the other streams' steps.
+    pub async fn forward(
+        &self,
+        weights: Arc<Ppoa2cWeights>,
+        rows: ActRows,
+    ) -> Result<Forward, &'static str> {
+        let (reply, rx) = oneshot::channel();
+        let job = Job {
+            weights,
+            rows,
+            reply,
+        };
+        // The queue holds two steps per stream allowed, and a stream has one step out at a
+        // time: it is never full unless the thread is gone.
+        self.tx.try_send(job).map_err(|_| "act batcher stopped")?;
+        rx.await.map_err(|_| "act batcher stopped")
+    }
+}
+
+fn run(
+    rx: std_mpsc::Receiver<Job>,
+    open: Arc<AtomicUsize>,
+    counters: Arc<BatchCounters>,
+    limits: ActLimits,
+    steps_hist: Histogram,
+    rows_hist: Histogram,
+) {
+    let mut ws = Workspace::default();
+    let (mut own, mut logits, mut values) = (Vec::new(), Vec::new(), Vec::new());
+    let mut carry: Option<Job> = None;
+    loop {
+        let first = match carry.take() {
+            Some(j) => j,
+            None => match rx.recv() {
+                Ok(j) => j,
+                Err(_) => return,
+            },
+        };
+        let deadline = Instant::now() + limits.window;
+        let mut rows = first.rows.len();
+        let mut jobs = vec![first];
+        loop {
+            let next = match rx.try_recv() {
+                Ok(j) => Some(j),
+                Err(std_mpsc::TryRecvError::Disconnected) => break,
+                Err(std_mpsc::TryRecvError::Empty) => {
+                    // Every open stream has its step here: nothing more can come.
+                    let now = Instant::now();
+                    if jobs.len() >= open.load(Ordering::SeqCst) || now >= deadline {
+                        break;
+                    }
+                    match rx.recv_timeout(deadline - now) {
+                        Ok(j) => Some(j),
+                        Err(_) => break,
+                    }
+                }
+            };
+            let Some(j) = next else { break };
+            if rows + j.rows.len() > limits.batch_rows {
+                carry = Some(j);
+                break;
+            }
+            rows += j.rows.len();
+            jobs.push(j);
+        }
+        steps_hist.observe(jobs.len() as f64);
+        rows_hist.observe(rows as f64);
+        counters.batches.fetch_add(1, Ordering::Relaxed);
+        counters
+            .steps
+            .fetch_add(jobs.len() as u64, Ordering::Relaxed);
+        counters.rows.fetch_add(rows as u64, Ordering::Relaxed);
+        // One forward per weights version among the batch (streams pin theirs at open; all
+        // but a handful of steps around an update share one).
+        while !jobs.is_empty() {
+            let w = Arc::clone(&jobs[0].weights);
+            let (group, rest): (Vec<Job>, Vec<Job>) =
+                jobs.into_iter().partition(|j| Arc::ptr_eq(&j.weights, &w));
+            jobs = rest;
+            own.clear();
+            for j in &group {
+                own.extend_from_slice(&j.rows.own);
+            }
+            let intr = group.iter().flat_map(|j| {
+                let mut at = 0usize;
+                j.rows.counts.iter().map(move |&c| {
+                    let s = &j.rows.intruders[at..at + c as usize];
+                    at += c as usize;
+                    s
+                })
+            });
+            w.forward_iter(&own, intr, &mut ws, &mut logits, &mut values);
+            let mut r0 = 0;
+            for j in group {
+                let n = j.rows.len();
+                let _ = j.reply.send(Forward {
+                    logits: logits[r0 * ACTIONS..(r0 + n) * ACTIONS].to_vec(),
+                    values: values[r0..r0 + n].to_vec(),
+                    batch_rows: rows as u32,
+                });
+                r0 += n;
+            }
+        }
+    }
+}
+
+/// One stream's action sampling, reproducible per episode.
+pub struct Sampler {
+    mode: ActionMode,
+    rng: ChaCha8Rng,
+}
+
+impl Sampler {
+    /// Sampling (`sample`) or greedy, seeded with the episode's policy seed.
+    pub fn new(sample: bool, seed: u64) -> Self {
+        Self {
+            mode: if sample {
+                ActionMode::Sample
+            } else {
+                ActionMode::Greedy
+            },
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    /// Actions and their log-probabilities for each row of `f`.
+    pub fn decide(&mut self, f: &Forward) -> (Vec<u32>, Vec<f32>) {
+        f.logits
+            .chunks_exact(ACTIONS)
+            .map(|l| {
+                let (a, logp) = choose(l, self.mode, &mut self.rng);
+                (a as u32, logp)
+            })
+            .unzip()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use skysep_sim::model::{NetSpec, random_weights, to_safetensors};
+
+    fn weights(seed: u64) -> Arc<Ppoa2cWeights> {
+        let b = to_safetensors(&random_weights(NetSpec::default(), seed), 3).unwrap();
+        Arc::new(Ppoa2cWeights::from_safetensors(&b).unwrap())
+    }
+
+    fn rows(k: usize, x: f32) -> ActRows {
+        ActRows {
+            own: (0..k).map(|i| [x, 0.1 * i as f32, -0.2, 0.5]).collect(),
+            intruders: (0..k).map(|i| [0.3, x, 0.01 * i as f32, 0.0]).collect(),
+            counts: vec![1; k],
+        }
+    }
+
+    fn hist() -> Histogram {
+        Histogram::new([1.0, 2.0, 4.0, 8.0])
+    }
+
+    #[tokio::test]
+    async fn a_batched_step_gets_the_outputs_of_its_own_forward() {
+        let w = weights(1);
+        let b = Batcher::start(ActLimits::default(), hist(), hist());
+        // Two streams open: the window waits for both steps and runs them as one forward.
+        let (_s1, _s2) = (b.open_stream(8).unwrap(), b.open_stream(8).unwrap());
+        let (x, y) = tokio::join!(
+            b.forward(Arc::clone(&w), rows(3, 0.4)),
+            b.forward(Arc::clone(&w), rows(2, -0.7))
+        );
+        let (x, y) = (x.unwrap(), y.unwrap());
+        assert_eq!((x.batch_rows, y.batch_rows), (5, 5));
+        assert_eq!(b.counters.batches.load(Ordering::Relaxed), 1);
+        for (r, got) in [(rows(3, 0.4), &x), (rows(2, -0.7), &y)] {
+            let (mut ws, mut l, mut v) = (Workspace::default(), vec![], vec![]);
+            let intr: Vec<&[[f32; 4]]> = r.intruders.chunks(1).collect();
+            w.forward(&r.own, &intr, &mut ws, &mut l, &mut v);
+            // Equal up to float rounding: the SIMD kernel takes rows four at a time, so a
+            // row's last bits depend on where it falls in the batch.
+            for (x, y) in l.iter().chain(&v).zip(got.logits.iter().chain(&got.values)) {
+                assert!((x - y).abs() <= 1e-5 * (1.0 + x.abs()), "{x} vs {y}");
+            }
+            assert_eq!((l.len(), v.len()), (got.logits.len(), got.values.len()));
+        }
+    }
+
+    #[tokio::test]
+    async fn a_lone_stream_is_answered_without_waiting_for_the_window() {
+        let limits = ActLimits {
+            window: Duration::from_secs(30),
+            ..ActLimits::default()
+        };
+        let b = Batcher::start(limits, hist(), hist());
+        let _s = b.open_stream(8).unwrap();
+        let t = Instant::now();
+        let f = b.forward(weights(2), rows(4, 0.1)).await.unwrap();
+        assert_eq!(f.batch_rows, 4);
+        assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+    }
+
+    #[tokio::test]
+    async fn steps_under_different_versions_are_answered_by_their_own_weights() {
+        let (w1, w2) = (weights(3), weights(4));
+        let b = Batcher::start(ActLimits::default(), hist(), hist());
+        let (_s1, _s2) = (b.open_stream(8).unwrap(), b.open_stream(8).unwrap());
+        let (x, y) = tokio::join!(
+            b.forward(Arc::clone(&w1), rows(1, 0.4)),
+            b.forward(Arc::clone(&w2), rows(1, 0.4))
+        );
+        assert_ne!(x.unwrap().logits, y.unwrap().logits);
+    }
+
+    #[test]
+    fn streams_beyond_the_limit_are_refused_and_a_closed_one_frees_its_place() {
+        let b = Batcher::start(ActLimits::default(), hist(), hist());
+        let s1 = b.open_stream(2).unwrap();
+        let _s2 = b.open_stream(2).unwrap();
+        assert!(b.open_stream(2).is_none());
+        drop(s1);
+        assert!(b.open_stream(2).is_some());
+    }
+
+    #[test]
+    fn the_sampler_decides_as_local_inference_does() {
+        let f = Forward {
+            logits: vec![0.1, 0.5, -0.3, 2.0, -1.0, 0.0],
+            values: vec![0.0, 0.0],
+            batch_rows: 2,
+        };
+        let (a, lp) = Sampler::new(true, 42).decide(&f);
+        let mut rng = ChaCha8Rng::seed_from_u64(42);
+        let want: Vec<(usize, f32)> = f
+            .logits
+            .chunks(3)
+            .map(|l| choose(l, ActionMode::Sample, &mut rng))
+            .collect();
+        assert_eq!(a, want.iter().map(|x| x.0 as u32).collect::<Vec<_>>());
+        assert_eq!(lp, want.iter().map(|x| x.1).collect::<Vec<_>>());
+        let (g, _) = Sampler::new(false, 0).decide(&f);
+        assert_eq!(g, vec![1, 0]);
+    }
+}

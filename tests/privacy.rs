@@ -1,0 +1,336 @@
+//! Private inference on real processes (docs/privacy.md): a company whose weights are private
+//! trains beside a shared one, and no Weights message of it leaves its learner; its
+//! weights calls are refused to everyone but its operators; a private learner killed
+//! mid-episode costs only the episodes it was deciding.
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use common::*;
+use skysep_proto::identity::Identity;
+use skysep_proto::tls::{TlsFiles, Transport};
+use skysep_proto::v1;
+use skysep_proto::v1::coordinator_client::CoordinatorClient;
+use skysep_proto::v1::learner_client::LearnerClient;
+use tonic::Code;
+
+const T: Duration = Duration::from_secs(120);
+
+fn tls(pki: &Path, who: &str) -> Transport {
+    Transport::Tls(std::sync::Arc::new(TlsFiles::load(&pki.join(who)).unwrap()))
+}
+
+fn tls_dir(pki: &Path, who: &str) -> String {
+    pki.join(who).display().to_string()
+}
+
+/// `campaign` with company A's weights private.
+fn private_campaign(dir: &Path, episodes: u64, eval: u64, b: &str) -> PathBuf {
+    let p = campaign(dir, episodes, eval, "ppoa2c:X", b);
+    let text = std::fs::read_to_string(&p).unwrap().replacen(
+        "config = \"X\"\n",
+        "config = \"X\"\nweights = \"private\"\n",
+        1,
+    );
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// The value of the metric line starting `name` (`name{labels} value`), if there is one.
+fn metric(text: &str, name: &str) -> Option<f64> {
+    text.lines()
+        .find(|l| l.starts_with(name) && !l.starts_with('#'))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_private_companys_weights_never_leave_its_learner() {
+    let dir = tmpdir("privacy");
+    let pki = dir.join("pki");
+    let o = skysep(&[
+        "pki",
+        "dev",
+        "--out",
+        &pki.display().to_string(),
+        "--companies",
+        "A,B",
+        "--actors",
+        "a1",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let exp = private_campaign(&dir, 12, 4, "ppoa2c:Y");
+    let cmetrics = format!("127.0.0.1:{}", free_port());
+    let c = coordinator(
+        &dir,
+        &exp,
+        "127.0.0.1:0",
+        &[
+            "--tls-dir",
+            &tls_dir(&pki, "coordinator"),
+            "--stay",
+            "--metrics-listen",
+            &cmetrics,
+        ],
+    );
+    let ck = dir.join("A.safetensors");
+    let la = learner(
+        &dir,
+        "la",
+        "A",
+        Some(&c.grpc),
+        &[
+            "--tls-dir",
+            &tls_dir(&pki, "learner-a"),
+            "--private",
+            "--checkpoint",
+            &ck.display().to_string(),
+            "--checkpoint-every",
+            "4",
+            "--metrics-listen",
+            "127.0.0.1:0",
+        ],
+    );
+    let lb = learner(
+        &dir,
+        "lb",
+        "B",
+        Some(&c.grpc),
+        &[
+            "--tls-dir",
+            &tls_dir(&pki, "learner-b"),
+            "--config",
+            "Y",
+            "--metrics-listen",
+            "127.0.0.1:0",
+        ],
+    );
+    let ametrics = format!("127.0.0.1:{}", free_port());
+    let a1 = Proc::start(
+        "skysep-actor",
+        &[
+            s("--coordinator"),
+            c.grpc.clone(),
+            s("--slots"),
+            s("2"),
+            s("--tls-dir"),
+            tls_dir(&pki, "actor-a1"),
+            s("--metrics-listen"),
+            ametrics.clone(),
+            // Kept up after the campaign, for its metrics.
+            s("--stay"),
+        ],
+        &dir,
+        "a1",
+        false,
+    );
+    let ops = tls(&pki, "operator-ops");
+    let ops_status = || {
+        let ch = ops.channel(&c.grpc, &Identity::Coordinator).unwrap();
+        async move {
+            CoordinatorClient::new(ch)
+                .status(v1::StatusRequest {})
+                .await
+                .map(|r| r.into_inner())
+        }
+    };
+    until(
+        Duration::from_secs(240),
+        "the campaign with a private company to finish",
+        || async { ops_status().await.is_ok_and(|s| s.finished) },
+    )
+    .await;
+    let eps = finished(&dir);
+    assert_eq!(eps.iter().filter(|e| e["phase"] == "train").count(), 12);
+    assert_eq!(eps.iter().filter(|e| e["phase"] == "eval").count(), 4);
+    // A trained, from episodes its own learner decided.
+    let op_a = tls(&pki, "operator-a-ops");
+    let la_as = |t: &Transport| {
+        LearnerClient::new(t.channel(&la.grpc, &Identity::learner("A")).unwrap())
+    };
+    let i = la_as(&op_a)
+        .info(v1::InfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(i.weights_private, "{i:?}");
+    assert!(i.version >= 12 && i.episodes_accepted >= 12, "{i:?}");
+    assert!(i.act_steps > 0 && i.act_batches > 0, "{i:?}");
+    // The coordinator followed A's versions (lockstep and reports depend on them)...
+    let st = ops_status().await.unwrap();
+    let a_entry = st.learners.iter().find(|l| l.fleet == "A").unwrap();
+    assert_eq!(a_entry.weights_version, i.version);
+    // ...and no Weights message of A was ever sent: not by A's learner, not relayed by the
+    // coordinator, not received by the actor. B's went all the way, as before.
+    let la_m = scrape(&la.metrics);
+    let lb_m = scrape(&lb.metrics);
+    assert_eq!(
+        metric(&la_m, "skysep_learner_weights_sent_total"),
+        Some(0.0),
+        "{la_m}"
+    );
+    assert!(metric(&lb_m, "skysep_learner_weights_sent_total").unwrap() > 0.0);
+    let c_m = scrape(&cmetrics);
+    assert!(
+        metric(&c_m, "skysep_coordinator_weights_relayed_total{fleet=\"B\"}").unwrap() > 0.0,
+        "{c_m}"
+    );
+    assert!(
+        !c_m.contains("skysep_coordinator_weights_relayed_total{fleet=\"A\"}"),
+        "{c_m}"
+    );
+    let a_m = scrape(&ametrics);
+    assert!(
+        metric(&a_m, "skysep_actor_weights_received_total{fleet=\"B\"}").unwrap() > 0.0,
+        "{a_m}"
+    );
+    assert!(
+        !a_m.contains("skysep_actor_weights_received_total{fleet=\"A\"}"),
+        "{a_m}"
+    );
+    assert!(metric(&a_m, "skysep_actor_act_steps").unwrap() > 0.0);
+    drop(a1);
+    // GetWeights and WatchWeights on A: refused with the trust layer's statuses to the
+    // coordinator, the actor, B's operator and the platform operator...
+    for who in ["coordinator", "actor-a1", "operator-b-ops", "operator-ops"] {
+        let t = tls(&pki, who);
+        let get = la_as(&t).get_weights(v1::GetWeightsRequest {}).await;
+        let watch = la_as(&t).watch_weights(v1::WatchWeightsRequest {}).await;
+        for (rpc, code) in [
+            ("GetWeights", get.err().map(|e| e.code())),
+            ("WatchWeights", watch.err().map(|e| e.code())),
+        ] {
+            assert_eq!(code, Some(Code::PermissionDenied), "{who} {rpc}");
+        }
+    }
+    let e = la_as(&tls(&pki, "coordinator"))
+        .get_weights(v1::GetWeightsRequest {})
+        .await
+        .unwrap_err();
+    assert!(
+        e.message().contains("weights are private"),
+        "{}",
+        e.message()
+    );
+    // An Act stream without a ticket is refused, and an operator may not act at all.
+    let open = v1::ActRequest {
+        msg: Some(v1::act_request::Msg::Open(v1::ActOpen {
+            fleet: "A".into(),
+            episode_id: "forged".into(),
+            ticket: None,
+            seed: 0,
+            sample: true,
+            min_version: 0,
+        })),
+    };
+    let mut act = la_as(&tls(&pki, "actor-a1"))
+        .act(tokio_stream::iter(vec![open.clone()]))
+        .await
+        .unwrap()
+        .into_inner();
+    let e = act.message().await.unwrap_err();
+    assert_eq!(e.code(), Code::PermissionDenied, "{}", e.message());
+    assert!(e.message().starts_with("no ticket"), "{}", e.message());
+    let e = la_as(&op_a)
+        .act(tokio_stream::iter(vec![open]))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::PermissionDenied);
+    // Nothing was sent by any of those refusals.
+    assert_eq!(
+        metric(&scrape(&la.metrics), "skysep_learner_weights_sent_total"),
+        Some(0.0)
+    );
+    // ...and served to A's own operator (the counter counts what it sends).
+    let w = la_as(&op_a)
+        .get_weights(v1::GetWeightsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(w.version, i.version);
+    assert_eq!(
+        metric(&scrape(&la.metrics), "skysep_learner_weights_sent_total"),
+        Some(1.0)
+    );
+    // The checkpoint stays on A's side.
+    assert!(ck.exists());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_private_learner_killed_mid_episode_fails_its_episodes_and_the_campaign_stays_exact() {
+    let dir = tmpdir("privkill");
+    const EPISODES: u64 = 120;
+    let exp = private_campaign(&dir, EPISODES, 0, "rule-based:Y");
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
+    let ck = dir.join("A.safetensors").display().to_string();
+    let port = free_port();
+    let la_args = |tag: &str| {
+        Proc::start(
+            "skysep-learner",
+            &[
+                s("--fleet"),
+                s("A"),
+                s("--listen"),
+                format!("127.0.0.1:{port}"),
+                s("--device"),
+                s("cpu"),
+                s("--threads"),
+                s("1"),
+                s("--coordinator"),
+                c.grpc.clone(),
+                s("--private"),
+                s("--checkpoint"),
+                ck.clone(),
+                s("--checkpoint-every"),
+                s("5"),
+            ],
+            &dir,
+            tag,
+            true,
+        )
+    };
+    let mut la = la_args("la1");
+    // Under plaintext nobody is authenticated, so nobody gets a private learner's weights.
+    let e = learner_client(&la.grpc)
+        .await
+        .get_weights(v1::GetWeightsRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::PermissionDenied, "{}", e.message());
+    let _a1 = actor(&dir, "a1", &c.grpc, 2);
+    until(T, "some episodes", || async {
+        status(&c.grpc).await.is_some_and(|s| s.episodes_done >= 10)
+    })
+    .await;
+    // Two slots keep two Act streams open nearly all the time: the kill lands mid-episode.
+    la.kill9();
+    let before = finished(&dir).len() as u64;
+    assert!(
+        before < EPISODES,
+        "the run ended before the kill; it needs more episodes"
+    );
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let _la2 = la_args("la2");
+    let (c, exit) = wait_exit_async(c).await;
+    assert!(exit.is_some_and(|s| s.success()), "{}", c.log_text());
+    let eps = finished(&dir);
+    let mut idx: Vec<u64> = eps
+        .iter()
+        .map(|e| e["record"]["episode"].as_u64().unwrap())
+        .collect();
+    idx.sort_unstable();
+    assert_eq!(
+        idx,
+        (0..EPISODES).collect::<Vec<_>>(),
+        "every episode index exactly once ({before} done before the kill)"
+    );
+    let log = std::fs::read_to_string(dir.join("a1.log")).unwrap();
+    assert!(
+        log.contains("episode failed") && log.contains("Act"),
+        "the actor failed the episodes it was deciding through A's learner: {log}"
+    );
+}
