@@ -4,7 +4,9 @@
 # and 300 held-out evaluation episodes through the services, then the evaluation summarised
 # from the coordinator's journal, and each learner's stale refusals from its Info.
 # Usage: scripts/tls-training.sh [OUT] (default runs/tls-training); LOCKSTEP=false lets actors
-# run ahead of the learners (bounded by the policy lag), ACTORS and SLOTS set how many run.
+# run ahead of the learners (bounded by the policy lag), ACTORS and SLOTS set how many run;
+# PRIVATE=A keeps company A's weights with its learner (docs/privacy.md: its learner runs
+# with --private and decides A's aircraft through Act).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 B=target/release
@@ -14,6 +16,7 @@ EVAL=${EVAL:-300}
 LOCKSTEP=${LOCKSTEP:-true}
 ACTORS=${ACTORS:-2}
 SLOTS=${SLOTS:-1}
+PRIVATE=${PRIVATE:-}
 rm -rf "$D" && mkdir -p "$D"
 $B/skysep pki dev --out "$D/pki" --companies A,B --actors "$(seq -s, -f 'a%g' "$ACTORS")" > /dev/null
 cat > "$D/campaign.toml" <<TOML
@@ -27,6 +30,7 @@ lockstep = $LOCKSTEP
 name = "A"
 policy = "ppoa2c"
 config = "X"
+weights = "$([ "$PRIVATE" = A ] && echo private || echo shared)"
 [[fleets]]
 name = "B"
 policy = "ppoa2c"
@@ -40,7 +44,8 @@ for _ in $(seq 100); do [ -s "$D/coordinator.addr" ] && break; sleep 0.1; done
 C="https://$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["grpc"])' "$D/coordinator.addr")"
 for f in A:X:a B:Y:b; do
   IFS=: read -r fleet config low <<< "$f"
-  $B/skysep-learner --tls-dir "$D/pki/learner-$low" --fleet "$fleet" --config "$config" \
+  priv=(); [ "$PRIVATE" = "$fleet" ] && priv=(--private)
+  $B/skysep-learner "${priv[@]}" --tls-dir "$D/pki/learner-$low" --fleet "$fleet" --config "$config" \
     --listen 127.0.0.1:0 --coordinator "$C" --device cpu --threads 1 \
     --ppo docs/experiments/ppoa2c-best.toml --checkpoint "$D/$fleet.safetensors" \
     > "$D/learner-$low.addr" 2> "$D/learner-$low.log" &

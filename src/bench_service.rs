@@ -69,7 +69,12 @@ fn bench_actor(i: u32) -> String {
 }
 
 /// Runs the three service benchmarks, plaintext and then TLS, and prints one line each.
-pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<()> {
+pub fn run(
+    episodes: u64,
+    versions: u32,
+    actor_episodes: u64,
+    act_slots: u32,
+) -> anyhow::Result<()> {
     tch::set_num_threads(1);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -99,10 +104,15 @@ pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<
             publish_latency(&sec, versions, "TCP_NODELAY").await?;
             act_latency(&sec, versions.max(10) * 20).await?;
             for n in [1, 2] {
-                let shared = actors(&sec, n, actor_episodes, false, false).await?;
-                let private = actors(&sec, n, actor_episodes, false, true).await?;
+                actors(&sec, n, 1, actor_episodes, false, false).await?;
+            }
+            // Private against shared, with slots enough that an actor's other episodes
+            // simulate while one waits for its learner's decision (SEED RL's way).
+            for n in [1, 2] {
+                let shared = actors(&sec, n, act_slots, actor_episodes, false, false).await?;
+                let private = actors(&sec, n, act_slots, actor_episodes, false, true).await?;
                 println!(
-                    "service private [{}]: {n} actor process(es): A private runs at {:.0} % of all shared ({:.1} vs {:.1} episodes/s; target >= 50 %)",
+                    "service private [{}]: {n} actor process(es) x {act_slots} slots: A private runs at {:.0} % of all shared ({:.1} vs {:.1} episodes/s; target >= 50 %)",
                     sec.name(),
                     100.0 * private / shared,
                     private,
@@ -112,7 +122,7 @@ pub fn run(episodes: u64, versions: u32, actor_episodes: u64) -> anyhow::Result<
             if sec.pki.is_none() {
                 // The same two actors with the coordinator journaling every episode (one
                 // write and one fdatasync per record): the cost of a crash-consistent journal.
-                actors(&sec, 2, actor_episodes, true, false).await?;
+                actors(&sec, 2, 1, actor_episodes, true, false).await?;
             }
         }
         anyhow::Ok(())
@@ -143,10 +153,7 @@ async fn coordinator(
         pairing: Pairing::Fixed,
         lockstep: false,
         lease_s: skysep_coordinator::spec::DEFAULT_LEASE_S,
-        fleets: vec![
-            a,
-            Company::new("B", b, "Y"),
-        ],
+        fleets: vec![a, Company::new("B", b, "Y")],
     };
     skysep_coordinator::node::start(
         skysep_coordinator::CoordinatorSettings {
@@ -418,6 +425,7 @@ fn actor_binary() -> anyhow::Result<PathBuf> {
 async fn actors(
     sec: &Sec,
     n: u32,
+    slots: u32,
     episodes: u64,
     journal: bool,
     private: bool,
@@ -445,7 +453,7 @@ async fn actors(
                     "--id",
                     &bench_actor(i),
                     "--slots",
-                    "1",
+                    &slots.to_string(),
                 ])
                 .args(sec.actor_flags(&bench_actor(i)))
                 .env("RUST_LOG", "warn")
@@ -477,7 +485,7 @@ async fn actors(
         (false, false) => "",
     };
     println!(
-        "service actors [{}]: {n} actor process(es), 1 slot each{with}: {:.1} episodes/s, {:.0} transitions/s streamed ({episodes} episodes of untrained PPOA2C(X)+PPOA2C(Y), {:.0} aircraft-steps each, {dt:.1} s)",
+        "service actors [{}]: {n} actor process(es), {slots} slot(s) each{with}: {:.1} episodes/s, {:.0} transitions/s streamed ({episodes} episodes of untrained PPOA2C(X)+PPOA2C(Y), {:.0} aircraft-steps each, {dt:.1} s)",
         sec.name(),
         episodes as f64 / dt,
         steps as f64 / dt,
@@ -487,7 +495,7 @@ async fn actors(
         let (st, batches, rows) = la.service.act_counters();
         let b = batches.max(1) as f64;
         println!(
-            "service act batches [{}]: {n} actor process(es): learner A answered {st} steps in {batches} forwards: {:.2} steps ({:.1} aircraft) per forward",
+            "service act batches [{}]: {n} actor process(es) x {slots} slots: learner A answered {st} steps in {batches} forwards: {:.2} steps ({:.1} aircraft) per forward",
             sec.name(),
             st as f64 / b,
             rows as f64 / b
@@ -506,13 +514,15 @@ async fn act_latency(sec: &Sec, steps: u32) -> anyhow::Result<()> {
     let t = sec.transport(&Identity::actor(&bench_actor(0)))?;
     let rows = sample_transitions().slice(0..10);
     let step = |k: u32| v1::ActRequest {
-        msg: Some(v1::act_request::Msg::Step(v1::ActStep {
+        step: vec![v1::ActStep {
+            handle: 0,
             step: k,
             features: skysep_sim::model::FEATURES as u32,
             own: rows.own.clone(),
             intruder_counts: rows.intruder_counts.clone(),
             intruders: rows.intruders.clone(),
-        })),
+        }],
+        ..Default::default()
     };
     for streams in [1usize, 8] {
         let before = l.service.act_counters();
@@ -523,14 +533,16 @@ async fn act_latency(sec: &Sec, steps: u32) -> anyhow::Result<()> {
             tasks.push(tokio::spawn(async move {
                 let (tx, rx) = tokio::sync::mpsc::channel(2);
                 tx.send(v1::ActRequest {
-                    msg: Some(v1::act_request::Msg::Open(v1::ActOpen {
+                    open: vec![v1::ActOpen {
+                        handle: 0,
                         fleet: "A".into(),
                         episode_id: format!("bench-act-{s}"),
                         ticket: None,
                         seed: s as u64,
                         sample: true,
                         min_version: 0,
-                    })),
+                    }],
+                    ..Default::default()
                 })
                 .await?;
                 let mut inbound = LearnerClient::new(ch)
@@ -556,7 +568,7 @@ async fn act_latency(sec: &Sec, steps: u32) -> anyhow::Result<()> {
         lat.sort_by(f64::total_cmp);
         let batches = (after.1 - before.1).max(1) as f64;
         println!(
-            "service act [{}]: {streams} stream(s), 10 aircraft per step: round trip median {:.0} µs, p90 {:.0} µs over {} steps; {:.2} steps per forward",
+            "service act [{}]: {streams} stream(s) of one episode each, 10 aircraft per step: round trip median {:.0} µs, p90 {:.0} µs over {} steps; {:.2} steps per forward",
             sec.name(),
             lat[lat.len() / 2],
             lat[lat.len() * 9 / 10],

@@ -295,6 +295,9 @@ pub struct BenchServiceArgs {
     /// Episodes per actor-count setting.
     #[arg(long, default_value_t = 200)]
     pub actor_episodes: u64,
+    /// Slots per actor process for the private-against-shared figure.
+    #[arg(long, default_value_t = 8)]
+    pub act_slots: u32,
 }
 
 #[derive(Args, Debug)]

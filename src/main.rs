@@ -40,9 +40,12 @@ fn main() -> anyhow::Result<()> {
             bench::learner(args.updates, args.samples, args.device)
         }
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(args.iters),
-        Command::Bench(BenchCommand::Service(args)) => {
-            bench_service::run(args.episodes, args.versions, args.actor_episodes)
-        }
+        Command::Bench(BenchCommand::Service(args)) => bench_service::run(
+            args.episodes,
+            args.versions,
+            args.actor_episodes,
+            args.act_slots.max(1),
+        ),
         Command::Bench(BenchCommand::Flood(args)) => bench_flood::run(args),
         Command::Chaos(args) => chaos::run(args),
         Command::Pki(cmd) => pki::run(cmd),

@@ -190,6 +190,9 @@ fn learner_json(i: &v1::LearnerInfo) -> serde_json::Value {
         "transitions_accepted": i.transitions_accepted,
         "queued": i.queued,
         "updates_skipped": i.updates_skipped,
+        "weights_private": i.weights_private,
+        "act_requests": i.act_steps,
+        "act_forwards": i.act_batches,
     })
 }
 

@@ -402,5 +402,8 @@ fn embedded_services_reproduce_the_synchronous_loop_with_shared_or_private_weigh
     let private = strip(run("embedded", &["--private", "A"]));
     assert_eq!(sync, private);
     let config = std::fs::read_to_string(dir.join("embedded2/config.json")).unwrap();
-    assert!(config.contains("\"private\": [\n    \"A\"\n  ]"), "{config}");
+    assert!(
+        config.contains("\"private\": [\n    \"A\"\n  ]"),
+        "{config}"
+    );
 }

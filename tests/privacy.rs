@@ -149,9 +149,8 @@ async fn a_private_companys_weights_never_leave_its_learner() {
     assert_eq!(eps.iter().filter(|e| e["phase"] == "eval").count(), 4);
     // A trained, from episodes its own learner decided.
     let op_a = tls(&pki, "operator-a-ops");
-    let la_as = |t: &Transport| {
-        LearnerClient::new(t.channel(&la.grpc, &Identity::learner("A")).unwrap())
-    };
+    let la_as =
+        |t: &Transport| LearnerClient::new(t.channel(&la.grpc, &Identity::learner("A")).unwrap());
     let i = la_as(&op_a)
         .info(v1::InfoRequest {})
         .await
@@ -176,7 +175,12 @@ async fn a_private_companys_weights_never_leave_its_learner() {
     assert!(metric(&lb_m, "skysep_learner_weights_sent_total").unwrap() > 0.0);
     let c_m = scrape(&cmetrics);
     assert!(
-        metric(&c_m, "skysep_coordinator_weights_relayed_total{fleet=\"B\"}").unwrap() > 0.0,
+        metric(
+            &c_m,
+            "skysep_coordinator_weights_relayed_total{fleet=\"B\"}"
+        )
+        .unwrap()
+            > 0.0,
         "{c_m}"
     );
     assert!(
@@ -218,23 +222,32 @@ async fn a_private_companys_weights_never_leave_its_learner() {
     );
     // An Act stream without a ticket is refused, and an operator may not act at all.
     let open = v1::ActRequest {
-        msg: Some(v1::act_request::Msg::Open(v1::ActOpen {
+        open: vec![v1::ActOpen {
+            handle: 7,
             fleet: "A".into(),
             episode_id: "forged".into(),
             ticket: None,
             seed: 0,
             sample: true,
             min_version: 0,
-        })),
+        }],
+        ..Default::default()
     };
     let mut act = la_as(&tls(&pki, "actor-a1"))
         .act(tokio_stream::iter(vec![open.clone()]))
         .await
         .unwrap()
         .into_inner();
-    let e = act.message().await.unwrap_err();
-    assert_eq!(e.code(), Code::PermissionDenied, "{}", e.message());
-    assert!(e.message().starts_with("no ticket"), "{}", e.message());
+    let r = act.message().await.unwrap().unwrap();
+    assert!(r.opened.is_empty() && r.decision.is_empty(), "{r:?}");
+    assert_eq!(r.refused.len(), 1, "{r:?}");
+    assert_eq!(r.refused[0].handle, 7);
+    assert_eq!(Code::from(r.refused[0].code), Code::PermissionDenied);
+    assert!(
+        r.refused[0].message.starts_with("no ticket"),
+        "{}",
+        r.refused[0].message
+    );
     let e = la_as(&op_a)
         .act(tokio_stream::iter(vec![open]))
         .await

@@ -26,7 +26,7 @@ use skysep_proto::convert;
 use skysep_sim::policy::{ActionMode, Policy, PolicyKind, PolicySpec, Ppoa2cWeights, RuleParams};
 use skysep_sim::rollout::Runner;
 
-use crate::remote::{ActCounters, RemotePolicy};
+use crate::remote::{ActCounters, ActMux, RemotePolicy};
 use skysep_sim::{Env, Scenario};
 
 /// How an actor runs.
@@ -54,6 +54,9 @@ pub struct FleetLabel {
     /// The fleet's name.
     pub fleet: String,
 }
+
+/// The session's `Act` streams by (fleet, address), one per private fleet's learner.
+type Muxes = Arc<Mutex<HashMap<(String, String), ActMux>>>;
 
 /// What an actor did.
 #[derive(Debug, Default)]
@@ -158,6 +161,7 @@ async fn session(
         }
     });
     let learners: LearnerClients = Arc::default();
+    let muxes: Muxes = Arc::default();
     let failures: Arc<Mutex<Backoff>> = Arc::default();
     let mut running = tokio::task::JoinSet::new();
     let mut finished = false;
@@ -185,6 +189,7 @@ async fn session(
                             cache: Arc::clone(&cache),
                             changed: changed_rx.clone(),
                             learners: Arc::clone(&learners),
+                            muxes: Arc::clone(&muxes),
                             transport: settings.transport.clone(),
                             out: out_tx.clone(),
                             stats: Arc::clone(stats),
@@ -217,6 +222,7 @@ struct Job {
     cache: WeightsCache,
     changed: watch::Receiver<u64>,
     learners: LearnerClients,
+    muxes: Muxes,
     transport: Transport,
     out: mpsc::Sender<v1::ActorMessage>,
     stats: Arc<WorkerStats>,
@@ -243,9 +249,6 @@ fn push_retryable(code: tonic::Code) -> bool {
             | tonic::Code::ResourceExhausted
     )
 }
-
-/// Deadline of a whole `Act` stream (one episode; each round trip has its own, shorter).
-const ACT_STREAM_DEADLINE: Duration = Duration::from_secs(600);
 
 /// How long an assignment waits for weights it needs.
 const WEIGHTS_WAIT: Duration = Duration::from_secs(10);
@@ -342,6 +345,7 @@ impl Job {
             if learns && fa.private_weights {
                 // The fleet's weights stay with its learner: it decides every step.
                 let open = v1::ActOpen {
+                    handle: 0, // set by the mux
                     fleet: p.fleet.clone(),
                     episode_id: a.episode_id.clone(),
                     ticket: fa.ticket.clone(),
@@ -349,24 +353,17 @@ impl Job {
                     sample: fa.sample,
                     min_version: fa.min_version,
                 };
-                let client = self.learner(&p.fleet, &fa.learner_address)?;
-                let remote = RemotePolicy::open(
-                    client,
-                    open,
-                    ACT_STREAM_DEADLINE,
-                    self.stop.clone(),
-                    Arc::clone(&self.stats.act),
-                )
-                .await
-                .map_err(|st| {
-                    anyhow::anyhow!(
-                        "learner {} ({}): Act: {:?}: {}",
-                        p.fleet,
-                        fa.learner_address,
-                        st.code(),
-                        st.message()
-                    )
-                })?;
+                let mux = self.mux(&p.fleet, &fa.learner_address)?;
+                let remote =
+                    RemotePolicy::open(mux, open, self.stop.clone(), Arc::clone(&self.stats.act))
+                        .await
+                        .map_err(|e| {
+                            anyhow::anyhow!(
+                                "learner {} ({}): Act: {e}",
+                                p.fleet,
+                                fa.learner_address
+                            )
+                        })?;
                 versions.push(remote.version);
                 policies.push(Box::new(remote));
                 names.push(p.fleet);
@@ -506,6 +503,19 @@ impl Job {
                 _ = self.stop.cancelled() => anyhow::bail!("session ended"),
             }
         }
+    }
+
+    /// This session's `Act` stream to `fleet`'s learner at `addr`, shared by its slots.
+    fn mux(&self, fleet: &str, addr: &str) -> anyhow::Result<ActMux> {
+        let client = self.learner(fleet, addr)?;
+        let mut m = self.muxes.lock().map_err(|_| anyhow::anyhow!("lock"))?;
+        let key = (fleet.to_string(), addr.to_string());
+        if let Some(x) = m.get(&key).filter(|x| !x.is_closed()) {
+            return Ok(x.clone());
+        }
+        let x = ActMux::start(client, self.stop.clone(), Arc::clone(&self.stats.act));
+        m.insert(key, x.clone());
+        Ok(x)
     }
 
     fn learner(

@@ -27,13 +27,16 @@ use tokio::sync::oneshot;
 /// Bounds and tuning of the `Act` service (each a `skysep-learner` flag).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ActLimits {
-    /// `Act` streams open at once (`--max-act-streams`); more are refused RESOURCE_EXHAUSTED.
+    /// `Act` streams (one per actor process) open at once (`--max-act-streams`); more are
+    /// refused RESOURCE_EXHAUSTED.
     pub streams: usize,
     /// Rows (aircraft) one step may carry (`--max-act-rows`).
     pub rows: usize,
-    /// Steps one stream may take (`--max-act-steps`); an episode of the scenario takes at
+    /// Steps one episode may take (`--max-act-steps`); an episode of the scenario takes at
     /// most its step limit.
     pub steps: u32,
+    /// Episodes one stream may have open (`--max-act-episodes`).
+    pub episodes: usize,
     /// How long the batcher waits for the other open streams' steps (`--act-window-us`).
     pub window: Duration,
     /// Rows one forward takes at most; more wait for the next.
@@ -48,6 +51,7 @@ impl Default for ActLimits {
             streams: 256,
             rows: 1024,
             steps: 100_000,
+            episodes: 1024,
             window: Duration::from_micros(250),
             batch_rows: 4096,
             version_wait: Duration::from_secs(10),
@@ -106,7 +110,9 @@ impl Batcher {
     /// Starts the batching thread; `steps_hist` and `rows_hist` observe each forward's
     /// steps and rows. The thread ends when every handle is dropped.
     pub fn start(limits: ActLimits, steps_hist: Histogram, rows_hist: Histogram) -> Self {
-        let (tx, rx) = std_mpsc::sync_channel::<Job>(limits.streams.max(1) * 2);
+        // A stream has one request in the batcher at a time, of one job per weights version
+        // among its episodes (one, or two around an update).
+        let (tx, rx) = std_mpsc::sync_channel::<Job>(limits.streams.max(1) * 8);
         let open = Arc::new(AtomicUsize::new(0));
         let counters = Arc::new(BatchCounters::default());
         let (o, c) = (Arc::clone(&open), Arc::clone(&counters));
@@ -144,9 +150,10 @@ impl Batcher {
             rows,
             reply,
         };
-        // The queue holds two steps per stream allowed, and a stream has one step out at a
-        // time: it is never full unless the thread is gone.
-        self.tx.try_send(job).map_err(|_| "act batcher stopped")?;
+        self.tx.try_send(job).map_err(|e| match e {
+            std_mpsc::TrySendError::Full(_) => "act batcher queue full",
+            std_mpsc::TrySendError::Disconnected(_) => "act batcher stopped",
+        })?;
         rx.await.map_err(|_| "act batcher stopped")
     }
 }
@@ -238,7 +245,17 @@ fn run(
     }
 }
 
-/// One stream's action sampling, reproducible per episode.
+/// One open episode of an `Act` stream.
+pub struct ActEpisode {
+    /// The weights it pinned at open.
+    pub weights: Arc<Ppoa2cWeights>,
+    /// Its action sampling.
+    pub sampler: Sampler,
+    /// The step it answers next.
+    pub next: u32,
+}
+
+/// One episode's action sampling, reproducible per episode.
 pub struct Sampler {
     mode: ActionMode,
     rng: ChaCha8Rng,

@@ -128,9 +128,12 @@ struct Args {
     /// Aircraft one Act step may carry, at most.
     #[arg(long, default_value_t = ActLimits::default().rows)]
     max_act_rows: usize,
-    /// Steps one Act stream may take, at most.
+    /// Steps one episode may take through Act, at most.
     #[arg(long, default_value_t = ActLimits::default().steps)]
     max_act_steps: u32,
+    /// Episodes one Act stream (one actor) may have open, at most.
+    #[arg(long, default_value_t = ActLimits::default().episodes)]
+    max_act_episodes: usize,
     /// How long (µs) a batched Act forward waits for the other open streams' steps.
     #[arg(long, default_value_t = ActLimits::default().window.as_micros() as u64, value_parser = clap::value_parser!(u64).range(0..=100_000))]
     act_window_us: u64,
@@ -269,6 +272,7 @@ async fn main() -> anyhow::Result<()> {
             streams: a.max_act_streams.max(1),
             rows: a.max_act_rows.max(1),
             steps: a.max_act_steps.max(1),
+            episodes: a.max_act_episodes.max(1),
             window: std::time::Duration::from_micros(a.act_window_us),
             version_wait: std::time::Duration::from_secs(a.act_version_wait_s.max(1)),
             ..ActLimits::default()

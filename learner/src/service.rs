@@ -26,8 +26,9 @@ use tokio::sync::{Semaphore, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::act::{ActLimits, Batcher, Sampler};
+use crate::act::{ActEpisode, ActLimits, Batcher, Sampler};
 use crate::ppo::{Batch, Trainer, UpdateStats};
+use skysep_sim::model::ACTIONS;
 use skysep_sim::policy::Ppoa2cWeights;
 
 /// One update: which episode it trained on and what it did.
@@ -673,48 +674,44 @@ impl LearnerService {
         Ok(w)
     }
 
-    /// The next message of an `Act` stream, within the idle bound and until shutdown.
+    /// The next request of an `Act` stream, within the idle bound and until shutdown.
     async fn act_next(
         &self,
         inbound: &mut Streaming<v1::ActRequest>,
-    ) -> Result<Option<v1::act_request::Msg>, Status> {
+    ) -> Result<Option<v1::ActRequest>, Status> {
         let idle = self.shared.settings.limits.stream_idle;
-        let m = tokio::select! {
+        tokio::select! {
             m = tokio::time::timeout(idle, inbound.message()) => m.map_err(|_| {
                 Status::deadline_exceeded(format!(
-                    "no Act message for {} s (--stream-idle-s); stream ended",
+                    "no Act request for {} s (--stream-idle-s); stream ended",
                     idle.as_secs_f64()
                 ))
-            })??,
-            _ = self.shared.shutdown.cancelled() => return Err(Status::unavailable("learner is shutting down")),
-        };
-        match m {
-            None => Ok(None),
-            Some(v1::ActRequest { msg: None }) => {
-                Err(Status::invalid_argument("empty Act message"))
-            }
-            Some(v1::ActRequest { msg: Some(m) }) => Ok(Some(m)),
+            })?,
+            _ = self.shared.shutdown.cancelled() => Err(Status::unavailable("learner is shutting down")),
         }
     }
 
-    /// An `Act` stream's open: checked (fleet, episode id, ticket), then the version it asks
-    /// for awaited; the weights it pins.
+    /// Opens one episode of an `Act` stream: checked (handle, fleet, episode id, ticket),
+    /// then the version it asks for awaited; its pinned weights and sampler.
     async fn act_open(
         &self,
         peer: &Peer,
-        inbound: &mut Streaming<v1::ActRequest>,
-    ) -> Result<(v1::ActOpen, Arc<Ppoa2cWeights>), Status> {
-        use v1::act_request::Msg;
+        open: v1::ActOpen,
+        open_now: &HashMap<u32, ActEpisode>,
+    ) -> Result<ActEpisode, Status> {
         let s = &self.shared;
-        let open = match self.act_next(inbound).await? {
-            Some(Msg::Open(o)) => o,
-            Some(Msg::Step(_)) => {
-                return Err(Status::invalid_argument(
-                    "the first Act message must be open, not step",
-                ));
-            }
-            None => return Err(Status::invalid_argument("Act stream ended before open")),
-        };
+        if open_now.contains_key(&open.handle) {
+            return Err(Status::invalid_argument(format!(
+                "open.handle {} is already open",
+                open.handle
+            )));
+        }
+        if open_now.len() >= s.settings.act.episodes {
+            return Err(Status::resource_exhausted(format!(
+                "{} episodes are open on this Act stream (the limit, --max-act-episodes)",
+                s.settings.act.episodes
+            )));
+        }
         if open.fleet != s.settings.fleet {
             return Err(Status::permission_denied(format!(
                 "this learner acts for fleet `{}` only; open names fleet `{}`",
@@ -740,67 +737,140 @@ impl LearnerService {
                 _ = s.shutdown.cancelled() => return Err(Status::unavailable("learner is shutting down")),
             }
         }
-        let w = self.act_weights()?;
-        Ok((open, w))
+        Ok(ActEpisode {
+            weights: self.act_weights()?,
+            sampler: Sampler::new(open.sample, open.seed),
+            next: 0,
+        })
     }
 
-    /// Serves one `Act` stream to its end: open, then one decision per step, in order.
+    /// Checks one step of an open episode; its rows.
+    fn act_step(
+        &self,
+        step: &v1::ActStep,
+        ep: Option<&ActEpisode>,
+        twice: bool,
+    ) -> Result<convert::ActRows, Status> {
+        let limits = self.shared.settings.act;
+        let ep = ep.ok_or_else(|| {
+            Status::invalid_argument(format!("step.handle {} is not open", step.handle))
+        })?;
+        if twice {
+            return Err(Status::invalid_argument(format!(
+                "two steps of episode handle {} in one request",
+                step.handle
+            )));
+        }
+        if step.step != ep.next {
+            return Err(Status::invalid_argument(format!(
+                "step.step {} out of order (expected {})",
+                step.step, ep.next
+            )));
+        }
+        if ep.next >= limits.steps {
+            return Err(Status::resource_exhausted(format!(
+                "more than {} steps in one episode (--max-act-steps)",
+                limits.steps
+            )));
+        }
+        convert::act_rows(step, limits.rows).map_err(|e| Status::invalid_argument(e.to_string()))
+    }
+
+    /// Serves one actor's `Act` stream to its end: each request's opens, then its steps in
+    /// one batched forward per weights version, then its closes.
     async fn act_stream(
         &self,
         peer: &Peer,
         mut inbound: Streaming<v1::ActRequest>,
         tx: &mpsc::Sender<Result<v1::ActResponse, Status>>,
     ) -> Result<(), Status> {
-        use v1::act_request::Msg;
-        use v1::act_response::Msg as Reply;
         let s = &self.shared;
-        let limits = s.settings.act;
-        let (open, w) = self.act_open(peer, &mut inbound).await?;
-        let reply = |m| Ok(v1::ActResponse { msg: Some(m) });
-        let opened = Reply::Opened(v1::ActOpened {
-            policy_version: w.version,
-        });
-        if tx.send(reply(opened)).await.is_err() {
-            return Ok(());
-        }
-        let mut sampler = Sampler::new(open.sample, open.seed);
-        let mut next = 0u32;
-        while let Some(m) = self.act_next(&mut inbound).await? {
-            let step = match m {
-                Msg::Step(st) => st,
-                Msg::Open(_) => return Err(Status::invalid_argument("a second open")),
-            };
-            if step.step != next {
-                return Err(Status::invalid_argument(format!(
-                    "step.step {} out of order (expected {next})",
-                    step.step
-                )));
+        let mut open: HashMap<u32, ActEpisode> = HashMap::new();
+        let refused = |handle: u32, st: &Status| v1::ActRefused {
+            handle,
+            code: st.code() as i32,
+            message: st.message().to_string(),
+        };
+        while let Some(req) = self.act_next(&mut inbound).await? {
+            let mut resp = v1::ActResponse::default();
+            for o in req.open {
+                let handle = o.handle;
+                match self.act_open(peer, o, &open).await {
+                    Ok(ep) => {
+                        resp.opened.push(v1::ActOpened {
+                            handle,
+                            policy_version: ep.weights.version,
+                        });
+                        open.insert(handle, ep);
+                    }
+                    Err(st) => resp.refused.push(refused(handle, &st)),
+                }
             }
-            if next >= limits.steps {
-                return Err(Status::resource_exhausted(format!(
-                    "more than {} steps in one Act stream (--max-act-steps)",
-                    limits.steps
-                )));
+            // The request's good steps, grouped by the weights their episodes pinned.
+            let mut groups: Vec<StepGroup> = Vec::new();
+            let mut stepped = HashSet::new();
+            for st in &req.step {
+                let twice = !stepped.insert(st.handle);
+                match self.act_step(st, open.get(&st.handle), twice) {
+                    Ok(rows) => {
+                        let w = Arc::clone(&open[&st.handle].weights);
+                        let g = match groups.iter().position(|g| Arc::ptr_eq(&g.0, &w)) {
+                            Some(g) => g,
+                            None => {
+                                groups.push((w, Vec::new(), convert::ActRows::default()));
+                                groups.len() - 1
+                            }
+                        };
+                        let (_, items, all) = &mut groups[g];
+                        items.push((st.handle, rows.len()));
+                        all.own.extend_from_slice(&rows.own);
+                        all.intruders.extend_from_slice(&rows.intruders);
+                        all.counts.extend_from_slice(&rows.counts);
+                    }
+                    Err(e) => {
+                        // A bad step ends its episode; the stream's others go on.
+                        open.remove(&st.handle);
+                        resp.refused.push(refused(st.handle, &e));
+                    }
+                }
             }
-            let rows = convert::act_rows(&step, limits.rows)
-                .map_err(|e| Status::invalid_argument(e.to_string()))?;
-            let f = s
-                .batcher
-                .forward(Arc::clone(&w), rows)
-                .await
-                .map_err(Status::unavailable)?;
-            let (actions, logp) = sampler.decide(&f);
-            let d = Reply::Decision(v1::ActDecision {
-                step: next,
-                actions,
-                logp,
-                value: f.values,
-                batch_rows: f.batch_rows,
-            });
-            if tx.send(reply(d)).await.is_err() {
+            let forwards = futures::future::join_all(
+                groups
+                    .iter()
+                    .map(|(w, _, rows)| s.batcher.forward(Arc::clone(w), rows.clone())),
+            )
+            .await;
+            for ((_, items, _), f) in groups.iter().zip(forwards) {
+                let f = f.map_err(Status::unavailable)?;
+                let mut r0 = 0;
+                for &(handle, n) in items {
+                    let Some(ep) = open.get_mut(&handle) else {
+                        continue;
+                    };
+                    let part = crate::act::Forward {
+                        logits: f.logits[r0 * ACTIONS..(r0 + n) * ACTIONS].to_vec(),
+                        values: f.values[r0..r0 + n].to_vec(),
+                        batch_rows: f.batch_rows,
+                    };
+                    r0 += n;
+                    let (actions, logp) = ep.sampler.decide(&part);
+                    resp.decision.push(v1::ActDecision {
+                        handle,
+                        step: ep.next,
+                        actions,
+                        logp,
+                        value: part.values,
+                        batch_rows: f.batch_rows,
+                    });
+                    ep.next += 1;
+                }
+            }
+            for h in &req.close {
+                open.remove(h);
+            }
+            if tx.send(Ok(resp)).await.is_err() {
                 return Ok(());
             }
-            next += 1;
         }
         Ok(())
     }
@@ -1000,6 +1070,8 @@ fn checkpoint(s: &LearnerSettings, t: &Trainer) -> Result<(), String> {
 }
 
 type WeightsStream = Pin<Box<dyn Stream<Item = Result<v1::Weights, Status>> + Send>>;
+/// One request's steps under one weights version: (handle, rows) of each, and all rows.
+type StepGroup = (Arc<Ppoa2cWeights>, Vec<(u32, usize)>, convert::ActRows);
 type ActResponses = Pin<Box<dyn Stream<Item = Result<v1::ActResponse, Status>> + Send>>;
 type VersionStream = Pin<Box<dyn Stream<Item = Result<v1::PolicyVersion, Status>> + Send>>;
 

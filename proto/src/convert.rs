@@ -698,6 +698,7 @@ mod tests {
     #[test]
     fn an_act_step_is_checked_like_transitions_and_errors_name_the_step_field() {
         let step = v1::ActStep {
+            handle: 0,
             step: 0,
             features: 4,
             own: vec![0.1; 8],
