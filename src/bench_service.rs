@@ -492,13 +492,15 @@ async fn actors(
         steps as f64 / episodes.max(1) as f64
     );
     if private {
-        let (st, batches, rows) = la.service.act_counters();
-        let b = batches.max(1) as f64;
+        let (decisions, requests, forwards, rows) = la.service.act_counters();
+        let f = forwards.max(1) as f64;
         println!(
-            "service act batches [{}]: {n} actor process(es) x {slots} slots: learner A answered {st} steps in {batches} forwards: {:.2} steps ({:.1} aircraft) per forward",
+            "service act batches [{}]: {n} actor process(es) x {slots} slots: learner A decided {decisions} episode steps, sent in {requests} requests ({:.1} steps each), in {forwards} forwards: {:.1} steps, {:.1} aircraft per forward; a slot takes {:.0} µs per episode step (simulation and round trip)",
             sec.name(),
-            st as f64 / b,
-            rows as f64 / b
+            decisions as f64 / requests.max(1) as f64,
+            decisions as f64 / f,
+            rows as f64 / f,
+            1e6 * dt * f64::from(slots * n) / decisions.max(1) as f64
         );
     }
     Ok(episodes as f64 / dt)
@@ -566,7 +568,7 @@ async fn act_latency(sec: &Sec, steps: u32) -> anyhow::Result<()> {
         }
         let after = l.service.act_counters();
         lat.sort_by(f64::total_cmp);
-        let batches = (after.1 - before.1).max(1) as f64;
+        let batches = (after.2 - before.2).max(1) as f64;
         println!(
             "service act [{}]: {streams} stream(s) of one episode each, 10 aircraft per step: round trip median {:.0} µs, p90 {:.0} µs over {} steps; {:.2} steps per forward",
             sec.name(),

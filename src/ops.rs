@@ -191,8 +191,9 @@ fn learner_json(i: &v1::LearnerInfo) -> serde_json::Value {
         "queued": i.queued,
         "updates_skipped": i.updates_skipped,
         "weights_private": i.weights_private,
-        "act_requests": i.act_steps,
-        "act_forwards": i.act_batches,
+        "act_decisions": i.act_decisions,
+        "act_requests": i.act_requests,
+        "act_forwards": i.act_forwards,
     })
 }
 

@@ -158,7 +158,10 @@ async fn a_private_companys_weights_never_leave_its_learner() {
         .into_inner();
     assert!(i.weights_private, "{i:?}");
     assert!(i.version >= 12 && i.episodes_accepted >= 12, "{i:?}");
-    assert!(i.act_steps > 0 && i.act_batches > 0, "{i:?}");
+    assert!(
+        i.act_decisions > 0 && i.act_requests > 0 && i.act_forwards > 0,
+        "{i:?}"
+    );
     // The coordinator followed A's versions (lockstep and reports depend on them)...
     let st = ops_status().await.unwrap();
     let a_entry = st.learners.iter().find(|l| l.fleet == "A").unwrap();

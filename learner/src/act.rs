@@ -1,14 +1,15 @@
 //! Private inference (docs/privacy.md): the learner decides for its own fleet's aircraft, so
-//! its weights never leave it. Each actor episode is one `Act` stream; every step's rows go
-//! to one [`Batcher`], which gathers the steps of all open streams into one forward of the
+//! its weights never leave it. Each actor process has one `Act` stream carrying all its
+//! episodes; every request's rows go to one [`Batcher`], which gathers the requests of all
+//! open streams into one forward of the
 //! pure-Rust network (`skysep_sim::policy::ppoa2c`, the actors' own inference) on a thread
 //! of its own. Sampling stays with the stream, seeded per episode, through the same
 //! [`choose`] the actors use: one seed and one set of weights give the same actions whether
 //! an episode acts locally or here.
 //!
-//! The batching window: after the first step arrives the batcher takes whatever else is
-//! queued, and waits for more only while some open stream has not sent its step yet, and at
-//! most `window`; a lone stream is answered at once.
+//! The batching window: after the first request arrives the batcher takes whatever else is
+//! queued, and waits for more only while some open stream has not sent its request yet, and
+//! at most `window`; a lone stream is answered at once.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -80,12 +81,14 @@ pub struct Forward {
 /// Counters of the batcher (also in `Info` and the metrics).
 #[derive(Debug, Default)]
 pub struct BatchCounters {
-    /// Steps answered.
-    pub steps: AtomicU64,
+    /// Requests (one stream's steps at once) answered.
+    pub requests: AtomicU64,
     /// Forwards run.
     pub batches: AtomicU64,
     /// Rows of those forwards.
     pub rows: AtomicU64,
+    /// Episode steps decided (counted by the service).
+    pub decisions: AtomicU64,
 }
 
 /// The batching forward shared by every `Act` stream of one learner.
@@ -208,7 +211,7 @@ fn run(
         rows_hist.observe(rows as f64);
         counters.batches.fetch_add(1, Ordering::Relaxed);
         counters
-            .steps
+            .requests
             .fetch_add(jobs.len() as u64, Ordering::Relaxed);
         counters.rows.fetch_add(rows as u64, Ordering::Relaxed);
         // One forward per weights version among the batch (streams pin theirs at open; all

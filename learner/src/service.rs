@@ -527,11 +527,13 @@ impl LearnerService {
         self.shared.superseded.store(true, Ordering::SeqCst);
     }
 
-    /// `Act` so far: steps answered, forwards run, rows in them.
-    pub fn act_counters(&self) -> (u64, u64, u64) {
+    /// `Act` so far: episode steps decided, requests they came in, forwards run, rows in
+    /// those forwards.
+    pub fn act_counters(&self) -> (u64, u64, u64, u64) {
         let c = &self.shared.batcher.counters;
         (
-            c.steps.load(Ordering::Relaxed),
+            c.decisions.load(Ordering::Relaxed),
+            c.requests.load(Ordering::Relaxed),
             c.batches.load(Ordering::Relaxed),
             c.rows.load(Ordering::Relaxed),
         )
@@ -561,8 +563,9 @@ impl LearnerService {
             queued: s.queued.load(Ordering::SeqCst),
             updates_skipped: s.skipped.load(Ordering::Relaxed),
             weights_private: s.settings.private,
-            act_steps: s.batcher.counters.steps.load(Ordering::Relaxed),
-            act_batches: s.batcher.counters.batches.load(Ordering::Relaxed),
+            act_decisions: s.batcher.counters.decisions.load(Ordering::Relaxed),
+            act_forwards: s.batcher.counters.batches.load(Ordering::Relaxed),
+            act_requests: s.batcher.counters.requests.load(Ordering::Relaxed),
         }
     }
 
@@ -868,6 +871,10 @@ impl LearnerService {
             for h in &req.close {
                 open.remove(h);
             }
+            s.batcher
+                .counters
+                .decisions
+                .fetch_add(resp.decision.len() as u64, Ordering::Relaxed);
             if tx.send(Ok(resp)).await.is_err() {
                 return Ok(());
             }
