@@ -152,16 +152,10 @@ impl TryFrom<v1::Transitions> for Transitions {
         check_len("transitions.logp", t.logp.len(), n)?;
         check_len("transitions.value", t.value.len(), n)?;
         check_len("transitions.reward", t.reward.len(), n)?;
-        if let Some(index) = t.intruder_counts.iter().position(|&c| c > MAX_INTRUDERS) {
-            return Err(WireError::Intruders {
-                column: "transitions.intruder_counts",
-                index,
-                value: t.intruder_counts[index],
-                max: MAX_INTRUDERS,
-            });
-        }
-        let total: usize = t.intruder_counts.iter().map(|&c| c as usize).sum();
-        check_len("transitions.intruders", t.intruders.len(), total * FEATURES)?;
+        check_intruders(
+            ("transitions.intruder_counts", &t.intruder_counts),
+            ("transitions.intruders", t.intruders.len()),
+        )?;
         if let Some(index) = t.actions.iter().position(|&a| a > 2) {
             return Err(WireError::Action {
                 index,
@@ -236,6 +230,23 @@ fn check_len(column: &'static str, got: usize, want: usize) -> Result<(), WireEr
     } else {
         Err(WireError::Length { column, got, want })
     }
+}
+
+/// Each count at most [`MAX_INTRUDERS`], and the intruder column as long as they say.
+fn check_intruders(
+    (counts_column, counts): (&'static str, &[u32]),
+    (column, len): (&'static str, usize),
+) -> Result<(), WireError> {
+    if let Some(index) = counts.iter().position(|&c| c > MAX_INTRUDERS) {
+        return Err(WireError::Intruders {
+            column: counts_column,
+            index,
+            value: counts[index],
+            max: MAX_INTRUDERS,
+        });
+    }
+    let total: usize = counts.iter().map(|&c| c as usize).sum();
+    check_len(column, len, total * FEATURES)
 }
 
 fn check_finite(column: &'static str, v: &[f32]) -> Result<(), WireError> {
@@ -341,16 +352,10 @@ pub fn act_rows(step: &v1::ActStep, max_rows: usize) -> Result<ActRows, WireErro
         });
     }
     check_len("step.own", step.own.len(), n * FEATURES)?;
-    if let Some(index) = step.intruder_counts.iter().position(|&c| c > MAX_INTRUDERS) {
-        return Err(WireError::Intruders {
-            column: "step.intruder_counts",
-            index,
-            value: step.intruder_counts[index],
-            max: MAX_INTRUDERS,
-        });
-    }
-    let total: usize = step.intruder_counts.iter().map(|&c| c as usize).sum();
-    check_len("step.intruders", step.intruders.len(), total * FEATURES)?;
+    check_intruders(
+        ("step.intruder_counts", &step.intruder_counts),
+        ("step.intruders", step.intruders.len()),
+    )?;
     for (column, v) in [("step.own", &step.own), ("step.intruders", &step.intruders)] {
         check_finite(column, v)?;
         check_range(column, v, FEATURE_RANGE)?;

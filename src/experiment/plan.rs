@@ -183,6 +183,12 @@ impl ExperimentPlan {
         if f.combinations.is_empty() {
             bail!("{origin}: combinations: give at least one, e.g. \"ppoa2c:X+rule-based:Y\"");
         }
+        let fleet_names = scenario
+            .fleets
+            .iter()
+            .map(|f| f.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", ");
         let mut combinations: Vec<Combination> = Vec::new();
         for (i, c) in f.combinations.iter().enumerate() {
             let field = format!("{origin}: combinations[{i}]");
@@ -193,15 +199,9 @@ impl ExperimentPlan {
                 .map_err(|e| anyhow::anyhow!("{field}: {e}"))?;
             if policies.len() != scenario.fleets.len() {
                 bail!(
-                    "{field}: `{c}` names {} policies, the scenario has {} fleets ({})",
+                    "{field}: `{c}` names {} policies, the scenario has {} fleets ({fleet_names})",
                     policies.len(),
                     scenario.fleets.len(),
-                    scenario
-                        .fleets
-                        .iter()
-                        .map(|f| f.name.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", ")
                 );
             }
             for p in &policies {
@@ -221,13 +221,7 @@ impl ExperimentPlan {
         for (i, name) in f.private.iter().enumerate() {
             if !scenario.fleets.iter().any(|fl| fl.name == *name) {
                 bail!(
-                    "{origin}: private[{i}]: `{name}` is not a fleet of the scenario ({})",
-                    scenario
-                        .fleets
-                        .iter()
-                        .map(|f| f.name.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", ")
+                    "{origin}: private[{i}]: `{name}` is not a fleet of the scenario ({fleet_names})"
                 );
             }
         }
@@ -314,6 +308,10 @@ mod tests {
                 "name = \"x\"\ncombinations = [\"random:X+random:Y\", \"random:X + random:Y\"]",
                 "twice",
             ),
+            (
+                "name = \"x\"\nprivate = [\"A\", \"Q\"]\ncombinations = [\"random:X+random:Y\"]",
+                "private[1]: `Q` is not a fleet of the scenario (A, B)",
+            ),
         ];
         for (text, needle) in cases {
             let e = format!("{:#}", parse(text).unwrap_err());
@@ -327,5 +325,10 @@ mod tests {
         assert_eq!(ok.combinations[0].label, "random:X+rule-based:Y");
         assert_eq!(ok.combinations[0].dir_name(), "randomX+rule-basedY");
         assert!(!ok.combinations[0].learnable());
+        assert!(ok.private.is_empty());
+        let private =
+            parse("name = \"x\"\nprivate = [\"A\"]\ncombinations = [\"ppoa2c:X+random:Y\"]")
+                .unwrap();
+        assert_eq!(private.private, vec!["A".to_string()]);
     }
 }
