@@ -496,3 +496,105 @@ async fn one_caller_gets_at_most_its_calls_and_a_connection_at_most_its_streams(
     }
     assert!(ok, "the caller's call count was not given back");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn act_refuses_a_bad_episode_with_its_status_keeps_the_others_and_ends_a_silent_stream() {
+    use skysep_proto::v1;
+    use tonic::Code;
+    tch::set_num_threads(1);
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let settings = LearnerSettings {
+        fleet: "A".into(),
+        private: true,
+        limits: skysep_learner::service::LearnerLimits {
+            stream_idle: Duration::from_secs(1),
+            ..Default::default()
+        },
+        act: skysep_learner::act::ActLimits {
+            version_wait: Duration::from_millis(300),
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let l = start(settings, None, &stop).await;
+    let mut c = LearnerClient::connect(format!("http://{}", l.addr))
+        .await
+        .unwrap();
+    let open = |handle: u32, fleet: &str, min_version: u64| v1::ActOpen {
+        handle,
+        fleet: fleet.into(),
+        episode_id: format!("e{handle}"),
+        ticket: None,
+        seed: 1,
+        sample: true,
+        min_version,
+    };
+    let step = |handle: u32, step: u32, x: f32| v1::ActStep {
+        handle,
+        step,
+        features: 4,
+        own: vec![x, 0.1, 0.2, 0.0],
+        intruder_counts: vec![0],
+        intruders: vec![],
+    };
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut s = c
+        .act(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let codes = |r: &v1::ActResponse| -> Vec<(u32, Code)> {
+        r.refused
+            .iter()
+            .map(|x| (x.handle, Code::from(x.code)))
+            .collect()
+    };
+    // One good open; another fleet's and a version never reached are refused, each alone.
+    tx.send(v1::ActRequest {
+        open: vec![open(1, "A", 0), open(2, "B", 0), open(3, "A", 99)],
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let r = s.message().await.unwrap().unwrap();
+    assert_eq!(r.opened.len(), 1);
+    assert_eq!(r.opened[0].handle, 1);
+    assert_eq!(
+        codes(&r),
+        vec![(2, Code::PermissionDenied), (3, Code::FailedPrecondition)]
+    );
+    // A good step is decided; a step of an episode not open and an out-of-range feature
+    // refuse their episodes only.
+    tx.send(v1::ActRequest {
+        open: vec![open(4, "A", 0)],
+        step: vec![step(1, 0, 0.5), step(9, 0, 0.5)],
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let r = s.message().await.unwrap().unwrap();
+    assert_eq!(r.decision.len(), 1);
+    assert_eq!((r.decision[0].handle, r.decision[0].actions.len()), (1, 1));
+    assert_eq!(codes(&r), vec![(9, Code::InvalidArgument)]);
+    tx.send(v1::ActRequest {
+        step: vec![step(4, 0, 65.0), step(1, 5, 0.5)],
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let r = s.message().await.unwrap().unwrap();
+    assert!(r.decision.is_empty());
+    assert_eq!(
+        codes(&r),
+        vec![(4, Code::InvalidArgument), (1, Code::InvalidArgument)]
+    );
+    assert!(r.refused[0].message.contains("step.own[0] = 65"), "{r:?}");
+    assert!(r.refused[1].message.contains("out of order"), "{r:?}");
+    // A stream that goes silent is ended, not held.
+    let t0 = Instant::now();
+    let e = s.message().await.unwrap_err();
+    assert_eq!(e.code(), Code::DeadlineExceeded, "{}", e.message());
+    assert!(t0.elapsed() < Duration::from_secs(5));
+    drop(tx);
+}
