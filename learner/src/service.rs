@@ -837,13 +837,12 @@ impl LearnerService {
                     }
                 }
             }
-            let forwards = futures::future::join_all(
-                groups
-                    .iter()
-                    .map(|(w, _, rows)| s.batcher.forward(Arc::clone(w), rows.clone())),
-            )
-            .await;
-            for ((_, items, _), f) in groups.iter().zip(forwards) {
+            let (items, forwards): (Vec<_>, Vec<_>) = groups
+                .into_iter()
+                .map(|(w, items, rows)| (items, s.batcher.forward(w, rows)))
+                .unzip();
+            let forwards = futures::future::join_all(forwards).await;
+            for (items, f) in items.iter().zip(forwards) {
                 let f = f.map_err(Status::unavailable)?;
                 let mut r0 = 0;
                 for &(handle, n) in items {
