@@ -38,7 +38,7 @@ pub fn labelled_line<'a, 'b: 'a>(
     chart
         .draw_series(LineSeries::new(
             ys.iter().enumerate().map(|(i, &y)| (i as f64, y)),
-            color.stroke_width(2),
+            color.stroke_width(3),
         ))?
         .label(label)
         .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
@@ -59,6 +59,30 @@ pub fn legend<'a, 'b: 'a>(
         .label_font(("sans-serif", font))
         .draw()?;
     Ok(())
+}
+
+/// The y range of a panel whose legend (`entries` lines, top corner) sits above the data:
+/// `lo..hi` with headroom for it, so that no legend covers a curve.
+pub fn with_legend_room(lo: f64, hi: f64, entries: usize) -> (f64, f64) {
+    let span = (hi - lo).max(1e-3);
+    (lo, hi + span * (0.06 + 0.075 * entries as f64))
+}
+
+/// Tick labels of a count (arrivals, NMACs, episodes): whole numbers.
+pub fn whole(v: &f64) -> String {
+    format!("{v:.0}")
+}
+
+/// Tick labels of a continuous value: as few decimals as its span needs.
+pub fn decimals(span: f64) -> impl Fn(&f64) -> String {
+    let d = if span >= 20.0 {
+        0
+    } else if span >= 2.0 {
+        1
+    } else {
+        2
+    };
+    move |v: &f64| format!("{v:.d$}")
 }
 
 /// Trailing mean over `w` points.
@@ -91,7 +115,7 @@ pub fn learning_curve(sc: &Scenario, records: &[EpisodeRecord], path: &Path) -> 
         ("successes per fleet", |f| f.successes as f64),
         ("aircraft lost to NMACs", |f| f.nmac_losses as f64),
     ];
-    for (panel, (title, get)) in panels.iter().zip(series) {
+    for (k, (panel, (title, get))) in panels.iter().zip(series).enumerate() {
         let per_fleet: Vec<Vec<f64>> = (0..sc.fleets.len())
             .map(|f| records.iter().map(|r| get(&r.fleets[f])).collect())
             .collect();
@@ -107,27 +131,36 @@ pub fn learning_curve(sc: &Scenario, records: &[EpisodeRecord], path: &Path) -> 
             .copied()
             .fold(f64::NEG_INFINITY, f64::max)
             .max(lo + 1e-3);
+        let (lo, hi) = with_legend_room(lo, hi, sc.fleets.len());
         let mut chart = ChartBuilder::on(panel)
             .caption(title, ("sans-serif", 22))
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(56)
             .build_cartesian_2d(0f64..n.max(1.0), lo..hi)?;
+        let counts = k > 0;
+        let y_fmt = decimals(hi - lo);
         chart
             .configure_mesh()
+            .max_light_lines(1)
             .x_desc("training episode")
+            .x_label_formatter(&whole)
+            .y_label_formatter(&|v| if counts { whole(v) } else { y_fmt(v) })
             .label_style(("sans-serif", 14))
             .draw()?;
         for (f, ys) in per_fleet.iter().enumerate() {
             let c = COLORS[f % COLORS.len()];
             chart.draw_series(LineSeries::new(
                 ys.iter().enumerate().map(|(i, &y)| (i as f64, y)),
-                c.mix(0.2),
+                c.mix(0.12),
             ))?;
-            let name = format!("{} (50-episode mean)", sc.fleets[f].name);
+            let name = format!(
+                "{} (50-episode mean; faint: each episode)",
+                sc.fleets[f].name
+            );
             labelled_line(&mut chart, &moving_average(ys, 50), c, name)?;
         }
-        legend(&mut chart, SeriesLabelPosition::UpperLeft, 14)?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight, 14)?;
     }
     root.present()?;
     Ok(())

@@ -7,7 +7,9 @@ use std::path::Path;
 use plotters::prelude::*;
 use skysep_sim::Scenario;
 
-use crate::plot::{COLORS, labelled_line, legend, moving_average, register_font};
+use crate::plot::{
+    COLORS, decimals, labelled_line, legend, moving_average, register_font, whole, with_legend_room,
+};
 
 /// A smoothed curve over seeds: mean with a min–max band.
 #[derive(Debug, Clone, PartialEq)]
@@ -79,10 +81,11 @@ pub fn bands(path: &Path, panels: &[Panel], width_per_panel: u32) -> anyhow::Res
         let hi = all().fold(f64::NEG_INFINITY, f64::max);
         let (lo, hi) = if lo.is_finite() && hi.is_finite() {
             let pad = ((hi - lo) * 0.05).max(1e-3);
-            (lo - pad, hi + pad)
+            with_legend_room(lo - pad, hi, panel.bands.len())
         } else {
             (0.0, 1.0)
         };
+        let y_fmt = decimals(hi - lo);
         let mut chart = ChartBuilder::on(area)
             .caption(&panel.title, ("sans-serif", 22))
             .margin(12)
@@ -93,6 +96,8 @@ pub fn bands(path: &Path, panels: &[Panel], width_per_panel: u32) -> anyhow::Res
             .configure_mesh()
             .max_light_lines(1)
             .x_desc("training episode")
+            .x_label_formatter(&whole)
+            .y_label_formatter(&y_fmt)
             .label_style(("sans-serif", 14))
             .draw()?;
         for (k, b) in panel.bands.iter().enumerate() {
@@ -106,7 +111,7 @@ pub fn bands(path: &Path, panels: &[Panel], width_per_panel: u32) -> anyhow::Res
             chart.draw_series(std::iter::once(Polygon::new(poly, c.mix(0.18).filled())))?;
             labelled_line(&mut chart, &b.mean, c, b.name.clone())?;
         }
-        legend(&mut chart, SeriesLabelPosition::LowerRight, 14)?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight, 14)?;
     }
     root.present()?;
     Ok(())
@@ -153,6 +158,8 @@ pub fn map(
         .max_light_lines(1)
         .x_desc("east (m)")
         .y_desc("north (m)")
+        .x_label_formatter(&whole)
+        .y_label_formatter(&whole)
         .label_style(("sans-serif", 14))
         .draw()?;
     let nf = sc.fleets.len() as u32;
