@@ -167,6 +167,8 @@ async fn coordinator(
             calls_per_identity: skysep_proto::authz::CallLimits::default().per_identity,
             streams_per_connection: skysep_proto::server::STREAMS_PER_CONNECTION,
             health_listen: None,
+            tensorboard: None,
+            dashboard_listen: None,
         },
         LOOPBACK,
         None,

@@ -51,6 +51,39 @@ pub enum Command {
     /// Coordinator journals.
     #[command(subcommand)]
     Journal(JournalCommand),
+    /// One episode re-simulated and drawn: an animated GIF and a self-contained HTML player
+    /// (docs/observability.md#replays).
+    Replay(crate::replay::ReplayArgs),
+    /// Write an episode in another tool's format.
+    #[command(subcommand)]
+    Export(ExportCommand),
+}
+
+/// `skysep export ...`.
+#[derive(Subcommand, Debug)]
+pub enum ExportCommand {
+    /// The scenario and an episode's spawn schedule and speeds as a BlueSky `.scn` file
+    /// (docs/observability.md#bluesky-export).
+    Bluesky(ExportBlueskyArgs),
+}
+
+/// `skysep export bluesky`.
+#[derive(Args, Debug)]
+pub struct ExportBlueskyArgs {
+    #[command(flatten)]
+    pub episode: crate::replay::EpisodeArgs,
+    /// The `.scn` file to write (default: RUN/replays/ep<N>/episode.scn, or runs/replay/s<SEED>/episode.scn).
+    #[arg(long, value_name = "FILE")]
+    pub out: Option<PathBuf>,
+    /// BlueSky aircraft type of every aircraft.
+    #[arg(long, default_value = "M600")]
+    pub aircraft_type: String,
+    /// Flight altitude, feet (the simulator is two-dimensional).
+    #[arg(long, default_value_t = 200.0)]
+    pub altitude_ft: f64,
+    /// Leave out the speeds the policies chose (no SPD commands).
+    #[arg(long)]
+    pub no_speeds: bool,
 }
 
 /// `skysep status`.

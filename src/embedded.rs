@@ -33,6 +33,8 @@ pub struct Layout {
     pub max_policy_lag: u64,
     /// Cores this run may use (libtorch threads are split among its learners).
     pub cores: usize,
+    /// Serve the coordinator's metrics and dashboard here (port 0 picks one), if anywhere.
+    pub dashboard: Option<std::net::SocketAddr>,
 }
 
 /// Runs the training of `plan` through the services; writes what [`crate::train::run`] does.
@@ -84,9 +86,16 @@ async fn run_async(
         campaign,
         Arc::clone(sc),
         Some(service_dir),
+        skysep_coordinator::node::LocalOptions {
+            tensorboard: Some(crate::train::tensorboard_dir(&plan.out)),
+            http: layout.dashboard,
+        },
         shutdown.clone(),
     )
     .await?;
+    if let Some(a) = coord.metrics_addr {
+        tracing::info!("dashboard: http://{a}/ (metrics at http://{a}/metrics)");
+    }
     let coord_addr = format!("http://{}", coord.addr);
 
     let learnable = plan
@@ -111,6 +120,7 @@ async fn run_async(
                 checkpoint_every: plan.checkpoint_every,
                 labels: labels(plan, f),
                 private: plan.private.contains(&name),
+                tensorboard: Some(crate::train::tensorboard_dir(&plan.out).join(&name)),
                 ..Default::default()
             },
             NodeAddrs {

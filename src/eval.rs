@@ -199,7 +199,8 @@ impl Progress {
     }
 }
 
-/// Writes `episodes.csv`, `episodes.json`, `summary.json`, `summary.csv`, `table.md`.
+/// Writes `episodes.csv`, `episodes.json`, `scenario.toml`, `summary.json`, `summary.csv`,
+/// `table.md`.
 pub fn write_outputs(
     dir: &Path,
     plan: &EvalPlan,
@@ -264,6 +265,11 @@ pub fn write_outputs(
 
     let path = dir.join("episodes.json");
     std::fs::write(&path, serde_json::to_vec_pretty(records)?)?;
+    written.push(path);
+
+    // What `skysep replay --run` re-simulates in.
+    let path = dir.join("scenario.toml");
+    std::fs::write(&path, sc.to_toml())?;
     written.push(path);
 
     let meta = serde_json::json!({

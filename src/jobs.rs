@@ -354,6 +354,7 @@ pub fn train_job(
                 lockstep: !args.no_lockstep,
                 max_policy_lag: args.max_policy_lag,
                 cores,
+                dashboard: (!args.no_dashboard).then_some(args.dashboard),
             },
             progress,
         )?,
@@ -406,4 +407,39 @@ pub fn train_job(
     eval::write_outputs(&out.join("eval"), &plan, &records, &summary)?;
     job.eval_table = Some(eval::markdown_table(&plan, &summary.table_rows()));
     Ok(job)
+}
+
+/// `skysep export bluesky`: re-simulates the episode and writes its `.scn` file.
+pub fn run_export_bluesky(args: crate::cli::ExportBlueskyArgs) -> anyhow::Result<()> {
+    if !(args.altitude_ft.is_finite() && args.altitude_ft >= 0.0) {
+        bail!("--altitude-ft: must be a finite number of feet, at least 0");
+    }
+    if args.aircraft_type.is_empty() || args.aircraft_type.contains([' ', ',', '>']) {
+        bail!("--aircraft-type: one word without spaces, commas or `>`");
+    }
+    let r = crate::replay::replay_episode(&args.episode)?;
+    let path = args
+        .out
+        .clone()
+        .unwrap_or_else(|| crate::replay::default_out(&r).join("episode.scn"));
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let opts = crate::bluesky::ExportOptions {
+        aircraft_type: args.aircraft_type,
+        altitude_ft: args.altitude_ft,
+        speeds: !args.no_speeds,
+    };
+    let text = crate::bluesky::scenario_file(&r.scenario, &r.track, &opts);
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    println!(
+        "episode {} (seed {}): {} aircraft, {} NMACs; wrote {} (open it in BlueSky with IC {})",
+        r.record.episode,
+        r.record.seed,
+        r.track.aircraft.len(),
+        r.record.nmac_total,
+        path.display(),
+        path.display()
+    );
+    Ok(())
 }

@@ -8,6 +8,7 @@
 mod bench;
 mod bench_flood;
 mod bench_service;
+mod bluesky;
 mod chaos;
 mod cli;
 mod embedded;
@@ -17,6 +18,7 @@ mod jobs;
 mod ops;
 mod pki;
 mod plot;
+mod replay;
 mod request;
 mod train;
 
@@ -51,5 +53,7 @@ fn main() -> anyhow::Result<()> {
         Command::Pki(cmd) => pki::run(cmd),
         Command::Status(args) => ops::run_status(args),
         Command::Journal(cli::JournalCommand::Check(args)) => ops::run_journal_check(args),
+        Command::Replay(args) => replay::run_replay(args),
+        Command::Export(cli::ExportCommand::Bluesky(args)) => jobs::run_export_bluesky(args),
     }
 }

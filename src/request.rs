@@ -35,7 +35,7 @@ impl ScenarioArgs {
 }
 
 /// `--a`, `--b`, `--fleet`: which policy each fleet flies.
-#[derive(Args, Debug, Clone, PartialEq)]
+#[derive(Args, Debug, Clone, PartialEq, Default)]
 pub struct FleetArgs {
     /// Policy of fleet A as KIND:CONFIG (random, rule-based, ppoa2c[@CHECKPOINT]; config X or Y).
     #[arg(long = "a", value_name = "SPEC")]
@@ -228,6 +228,13 @@ pub struct TrainRequest {
     /// with --private and actors act through their Act (repeat or comma-separate, e.g. A).
     #[arg(long, value_name = "FLEET", value_delimiter = ',')]
     pub private: Vec<String>,
+    /// Embedded: serve the live dashboard and metrics on this address (port 0 picks a free
+    /// one; the URL is printed; docs/observability.md#the-dashboard).
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:0")]
+    pub dashboard: std::net::SocketAddr,
+    /// Embedded: no dashboard (and no metrics endpoint).
+    #[arg(long)]
+    pub no_dashboard: bool,
 }
 
 /// How `skysep train` runs.
@@ -273,6 +280,8 @@ impl Default for TrainRequest {
             max_policy_lag: 4,
             threads: None,
             private: Vec::new(),
+            dashboard: std::net::SocketAddr::from(([127, 0, 0, 1], 0)),
+            no_dashboard: false,
         }
     }
 }

@@ -10,6 +10,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use skysep_learner::{Batch, PpoConfig, Trainer, UpdateStats, load_checkpoint, save_checkpoint};
+use skysep_proto::tensorboard::{EventWriter, episode_scalars, write_owned};
 use skysep_sim::metrics::{EpisodeRecord, Summary};
 use skysep_sim::model::NetSpec;
 use skysep_sim::policy::{ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RuleParams};
@@ -109,6 +110,12 @@ pub(crate) fn publish(trainer: &Trainer) -> anyhow::Result<Arc<Ppoa2cWeights>> {
     Ok(Arc::new(Ppoa2cWeights::from_safetensors(&bytes)?))
 }
 
+/// TensorBoard directory of run directory `out`: one subdirectory per fleet
+/// (docs/observability.md#tensorboard).
+pub fn tensorboard_dir(out: &Path) -> PathBuf {
+    out.join("tb")
+}
+
 /// Checkpoint path of fleet `name` in run directory `out`.
 pub fn checkpoint_path(out: &Path, name: &str) -> PathBuf {
     out.join("checkpoints").join(format!("{name}.safetensors"))
@@ -143,6 +150,21 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     let mut csv = std::io::BufWriter::new(std::fs::File::create(plan.out.join("episodes.csv"))?);
     writeln!(csv, "{}", csv_header(sc).join(","))?;
 
+    // The same scalars the services write: episode outcomes (the coordinator's) and update
+    // statistics (the learner's), one directory per fleet.
+    let mut boards = Vec::new();
+    for (f, fleet) in sc.fleets.iter().enumerate() {
+        let dir = tensorboard_dir(&plan.out).join(&fleet.name);
+        boards.push(Some(EventWriter::create(&dir, "train").with_context(
+            || {
+                format!(
+                    "fleet {}: TensorBoard directory {}",
+                    sc.fleets[f].name,
+                    dir.display()
+                )
+            },
+        )?));
+    }
     let mut env = Env::new(Arc::clone(sc), plan.configs.clone());
     let mut runner = Runner::default();
     let mut records = Vec::new();
@@ -153,6 +175,11 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
             .map(|t| t.as_ref().map_or(0, |t| t.version))
             .collect();
         let (rec, mut flights) = runner.run_recording(&mut env, &mut policies, &record, ep, seed);
+        let board_flights: Vec<Option<skysep_sim::trajectory::Transitions>> = flights
+            .iter()
+            .zip(&record)
+            .map(|(fl, &r)| r.then(|| fl.clone()))
+            .collect();
 
         // Each learner trains on its own fleet's flights only, in parallel.
         let mut rows = vec![FleetRow::default(); nf];
@@ -191,6 +218,24 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
                         &checkpoint_path(&plan.out, &sc.fleets[f].name),
                     )?;
                 }
+            }
+        }
+        for (f, board) in boards.iter_mut().enumerate() {
+            let Some(w) = board else { continue };
+            let mut scalars = episode_scalars("episode", &rec.fleets[f], versions[f]);
+            scalars.push(("episode/nmac_total".into(), f64::from(rec.nmac_total)));
+            let mut ok = write_owned(w, ep, &scalars).is_ok();
+            if let (Some(u), Some(fl)) = (&rows[f].update, &board_flights[f]) {
+                ok &= w
+                    .scalars(
+                        versions[f] + 1,
+                        &skysep_learner::board::update_scalars(u, 0, fl),
+                    )
+                    .is_ok();
+            }
+            if !ok {
+                tracing::warn!(fleet = %sc.fleets[f].name, "TensorBoard file not writable; no more scalars");
+                *board = None;
             }
         }
         write_row(&mut csv, &rec, &rows)?;

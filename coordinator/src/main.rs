@@ -67,6 +67,15 @@ struct Args {
     /// speak TLS, such as Kubernetes' native gRPC probes).
     #[arg(long, env = "SKYSEP_HEALTH_LISTEN")]
     health_listen: Option<SocketAddr>,
+    /// Write each company's per-episode TensorBoard scalars (return, arrivals, NMAC losses,
+    /// truncations, mission time) into DIR/<company> (docs/observability.md#tensorboard).
+    #[arg(long, env = "SKYSEP_TENSORBOARD", value_name = "DIR")]
+    tensorboard: Option<PathBuf>,
+    /// Serve the live dashboard on this address: HTTPS for operator certificates only under
+    /// TLS, plain HTTP with --insecure (where --metrics-listen also serves it;
+    /// docs/observability.md#the-dashboard).
+    #[arg(long, env = "SKYSEP_DASHBOARD_LISTEN", value_name = "ADDR")]
+    dashboard_listen: Option<SocketAddr>,
     /// Actor sessions open at once, at most.
     #[arg(long, default_value_t = skysep_coordinator::service::MAX_ACTOR_SESSIONS)]
     max_actor_sessions: usize,
@@ -117,6 +126,8 @@ async fn main() -> anyhow::Result<()> {
             calls_per_identity: a.max_calls_per_identity,
             streams_per_connection: a.max_streams_per_connection,
             health_listen: a.health_listen,
+            tensorboard: a.tensorboard.clone(),
+            dashboard_listen: a.dashboard_listen,
         },
         a.listen,
         a.metrics_listen,
@@ -124,9 +135,10 @@ async fn main() -> anyhow::Result<()> {
     )
     .await?;
     println!(
-        "{{\"grpc\":\"{}\",\"metrics\":\"{}\"}}",
+        "{{\"grpc\":\"{}\",\"metrics\":\"{}\",\"dashboard\":\"{}\"}}",
         n.addr,
-        n.metrics_addr.map(|m| m.to_string()).unwrap_or_default()
+        n.metrics_addr.map(|m| m.to_string()).unwrap_or_default(),
+        n.dashboard_addr.map(|m| m.to_string()).unwrap_or_default()
     );
     let svc = n.service.clone();
     tokio::select! {

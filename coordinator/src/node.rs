@@ -8,17 +8,21 @@ use prometheus_client::registry::Registry;
 use skysep_proto::authz::{Rule, Rules};
 use skysep_proto::identity::Identity;
 use skysep_proto::server::Guard;
+use skysep_proto::telemetry;
+use skysep_proto::tls::Transport;
 use skysep_proto::v1::coordinator_server::CoordinatorServer;
 use tokio_util::sync::CancellationToken;
 
-use crate::service::{CoordinatorService, CoordinatorSettings};
+use crate::service::{CoordinatorService, CoordinatorSettings, dashboard};
 
 /// A started coordinator.
 pub struct CoordinatorNode {
     /// gRPC address.
     pub addr: SocketAddr,
-    /// Prometheus endpoint, if asked for.
+    /// Prometheus endpoint (and, without TLS, the dashboard), if asked for.
     pub metrics_addr: Option<SocketAddr>,
+    /// The dashboard's own listener (HTTPS for operators under TLS), if asked for.
+    pub dashboard_addr: Option<SocketAddr>,
     /// The service (for in-process callers).
     pub service: CoordinatorService,
     /// Finishes when the server has drained.
@@ -64,13 +68,38 @@ pub async fn start(
     if let Some(h) = settings.health_listen {
         guard.health_listener = Some(skysep_proto::server::bind(h).await?.0);
     }
+    let transport = settings.transport.clone();
+    let dashboard_listen = settings.dashboard_listen;
     let service = CoordinatorService::new(settings, &mut registry, shutdown.clone())?;
     let (listener, addr) = skysep_proto::server::bind(listen).await?;
+    let registry = Arc::new(registry);
+    let everything = || {
+        telemetry::metrics_router(Arc::clone(&registry)).merge(dashboard::router(service.clone()))
+    };
+    // The metrics port is plaintext: it carries the dashboard only where nothing is
+    // authenticated anyway (the embedded run, --insecure); under TLS the dashboard is on
+    // --dashboard-listen, for operators only.
     let metrics_addr = match metrics {
-        Some(m) => Some(
-            skysep_proto::telemetry::serve_metrics(m, Arc::new(registry), shutdown.clone()).await?,
-        ),
+        Some(m) => {
+            let app = if transport.is_tls() {
+                telemetry::metrics_router(Arc::clone(&registry))
+            } else {
+                everything()
+            };
+            Some(telemetry::serve_http(m, app, shutdown.clone()).await?)
+        }
         None => None,
+    };
+    let dashboard_addr = match (dashboard_listen, &transport) {
+        (None, _) => None,
+        (Some(d), Transport::Tls(files)) => Some(
+            telemetry::serve_operators(d, everything(), files, shutdown.clone())
+                .await
+                .map_err(|e| anyhow::anyhow!("--dashboard-listen {d}: {e}"))?,
+        ),
+        (Some(d), Transport::Insecure) => {
+            Some(telemetry::serve_http(d, everything(), shutdown.clone()).await?)
+        }
     };
     let routes = tonic::service::Routes::new(
         CoordinatorServer::new(service.clone())
@@ -88,9 +117,19 @@ pub async fn start(
     Ok(CoordinatorNode {
         addr,
         metrics_addr,
+        dashboard_addr,
         service,
         done,
     })
+}
+
+/// What an embedded coordinator adds to the defaults of [`start_local`].
+#[derive(Debug, Clone, Default)]
+pub struct LocalOptions {
+    /// Where to write each company's TensorBoard scalars.
+    pub tensorboard: Option<std::path::PathBuf>,
+    /// Where to serve metrics and the dashboard (port 0 picks one), if anywhere.
+    pub http: Option<SocketAddr>,
 }
 
 /// Starts a coordinator for `campaign` on a free loopback port with the default session
@@ -100,6 +139,7 @@ pub async fn start_local(
     campaign: crate::CampaignSpec,
     scenario: Arc<skysep_sim::Scenario>,
     out: Option<std::path::PathBuf>,
+    opts: LocalOptions,
     shutdown: CancellationToken,
 ) -> anyhow::Result<CoordinatorNode> {
     start(
@@ -114,9 +154,11 @@ pub async fn start_local(
             calls_per_identity: skysep_proto::authz::CallLimits::default().per_identity,
             streams_per_connection: skysep_proto::server::STREAMS_PER_CONNECTION,
             health_listen: None,
+            tensorboard: opts.tensorboard,
+            dashboard_listen: None,
         },
         SocketAddr::from(([127, 0, 0, 1], 0)),
-        None,
+        opts.http,
         shutdown,
     )
     .await

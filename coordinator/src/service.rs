@@ -1,6 +1,9 @@
 //! The coordinator service: the learner registry, actor sessions, the weights relay from
 //! learners to actors, and the tonic impl, around one [`Campaign`] (the accounting of which
-//! episode runs where, in [`crate::campaign`]) and its [`Journal`].
+//! episode runs where, in [`crate::campaign`]) and its [`Journal`]; [`dashboard`] is the
+//! live page served beside its metrics.
+
+pub mod dashboard;
 
 use std::collections::{HashMap, HashSet};
 use std::path::PathBuf;
@@ -18,6 +21,7 @@ use skysep_proto::authz::require_company;
 use skysep_proto::client::{Backoff, request};
 use skysep_proto::convert;
 use skysep_proto::identity::{Identity, Peer, peer_of};
+use skysep_proto::tensorboard::{self, EventWriter};
 use skysep_proto::ticket::TicketSigner;
 use skysep_proto::tls::Transport;
 use skysep_proto::v1::{self, coordinator_server::Coordinator, learner_client::LearnerClient};
@@ -28,7 +32,7 @@ use tokio::sync::{broadcast, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::campaign::{Campaign, Finished, LearnerView, Next};
+use crate::campaign::{Campaign, Finished, LearnerView, Next, Phase};
 use crate::journal::Journal;
 use crate::spec::CampaignSpec;
 
@@ -55,6 +59,12 @@ pub struct CoordinatorSettings {
     pub streams_per_connection: u32,
     /// Plaintext gRPC health listener for probes (`--health-listen`).
     pub health_listen: Option<std::net::SocketAddr>,
+    /// Directory to write each company's per-episode TensorBoard scalars into, one
+    /// subdirectory per company (`--tensorboard`; docs/observability.md#tensorboard).
+    pub tensorboard: Option<PathBuf>,
+    /// Serve the dashboard (and metrics) here: HTTPS for operators only under TLS, plain
+    /// HTTP otherwise (`--dashboard-listen`; docs/observability.md#the-dashboard).
+    pub dashboard_listen: Option<std::net::SocketAddr>,
 }
 
 /// Default of [`CoordinatorSettings::max_actor_sessions`].
@@ -111,6 +121,11 @@ struct State {
     max_relayed: HashMap<String, u64>,
     actors: HashMap<String, u32>,
     campaign: Campaign,
+    /// Shared fleets' last relayed weights, to re-simulate recent episodes for the dashboard.
+    weight_history: HashMap<String, std::collections::VecDeque<Arc<v1::Weights>>>,
+    /// Per learning fleet, the policy lag of its last reported training episodes: the
+    /// highest version known at the report minus the version that flew.
+    lags: HashMap<String, std::collections::VecDeque<u64>>,
 }
 
 struct Inner {
@@ -126,6 +141,10 @@ struct Inner {
     fatal: Mutex<Option<String>>,
     /// Signs assignments' tickets under TLS.
     tickets: Option<TicketSigner>,
+    /// Each company's TensorBoard file, opened at its first episode.
+    board: Mutex<HashMap<String, EventWriter>>,
+    /// What the dashboard keeps between polls.
+    dashboard: dashboard::SharedCache,
 }
 
 /// The coordinator; clones share one state.
@@ -183,6 +202,8 @@ impl CoordinatorService {
             max_relayed: HashMap::new(),
             actors: HashMap::new(),
             campaign,
+            weight_history: HashMap::new(),
+            lags: HashMap::new(),
         };
         let metrics = Metrics::default();
         let sub = registry.sub_registry_with_prefix("skysep_coordinator");
@@ -233,6 +254,8 @@ impl CoordinatorService {
                 journal: Mutex::new(journal),
                 fatal: Mutex::new(None),
                 tickets,
+                board: Mutex::new(HashMap::new()),
+                dashboard: Mutex::new(dashboard::DashboardCache::default()),
             }),
         })
     }
@@ -494,6 +517,14 @@ impl CoordinatorService {
                 )));
             }
         }
+        let lags: Vec<(String, u64)> = r
+            .fleets
+            .iter()
+            .filter_map(|fr| {
+                let top = *s.max_relayed.get(&fr.fleet)?;
+                Some((fr.fleet.clone(), top.saturating_sub(fr.policy_version)))
+            })
+            .collect();
         let done = s
             .campaign
             .complete(actor, r, rec, t_s)
@@ -512,6 +543,16 @@ impl CoordinatorService {
             self.fail(format!("journal write failed, stopping: {e}"));
             return Err(Status::unavailable("coordinator journal failed"));
         }
+        self.board(f);
+        if f.phase == Phase::Train {
+            for (fleet, lag) in lags {
+                let q = s.lags.entry(fleet).or_default();
+                q.push_back(lag);
+                if q.len() > dashboard::LAG_WINDOW {
+                    q.pop_front();
+                }
+            }
+        }
         let (n, total) = (s.campaign.done(), s.campaign.target());
         drop(s);
         if n % 100 == 0 || n == total {
@@ -520,6 +561,46 @@ impl CoordinatorService {
         self.inner.metrics.episodes.inc();
         self.bump();
         Ok(true)
+    }
+
+    /// Writes a finished episode's scalars into each of its companies' TensorBoard files.
+    fn board(&self, f: &Finished) {
+        let Some(dir) = &self.inner.settings.tensorboard else {
+            return;
+        };
+        let Ok(mut board) = self.inner.board.lock() else {
+            return;
+        };
+        let prefix = match f.phase {
+            Phase::Train => "episode",
+            Phase::Eval => "eval",
+        };
+        for (slot, company) in f.fleets.iter().enumerate() {
+            let Some(fe) = f.record.fleets.get(slot) else {
+                continue;
+            };
+            let w = match board.entry(company.clone()) {
+                std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
+                std::collections::hash_map::Entry::Vacant(v) => {
+                    match EventWriter::create(&dir.join(company), "coordinator") {
+                        Ok(w) => v.insert(w),
+                        Err(e) => {
+                            tracing::warn!(%company, error = %e, "TensorBoard file not created");
+                            continue;
+                        }
+                    }
+                }
+            };
+            let version = f.versions.get(slot).copied().unwrap_or(0);
+            let mut scalars = tensorboard::episode_scalars(prefix, fe, version);
+            scalars.push((
+                format!("{prefix}/nmac_total"),
+                f64::from(f.record.nmac_total),
+            ));
+            if let Err(e) = tensorboard::write_owned(w, f.record.episode, &scalars) {
+                tracing::warn!(%company, error = %e, "TensorBoard scalars not written");
+            }
+        }
     }
 
     /// Registers (or refreshes, or swaps) fleet `fleet`'s learner at `address`.
@@ -754,6 +835,10 @@ impl CoordinatorService {
             *top = (*top).max(version);
             if let Some(w) = weights {
                 st.weights.insert(f.fleet.clone(), Arc::clone(&w));
+                Self::keep_weights(
+                    st.weight_history.entry(f.fleet.clone()).or_default(),
+                    Arc::clone(&w),
+                );
                 // Broadcast inside the same critical section as the generation check: a
                 // swapped-out learner's last weights then can't reach actors after its
                 // successor's (the actor keeps the last weights it is sent).

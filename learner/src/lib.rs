@@ -7,6 +7,7 @@
 
 pub mod act;
 pub mod adam;
+pub mod board;
 pub mod checkpoint;
 pub mod device;
 pub mod fused;

@@ -45,6 +45,11 @@ struct Args {
     /// Updates between checkpoints.
     #[arg(long, default_value_t = 50)]
     checkpoint_every: u64,
+    /// Write TensorBoard scalars (losses, entropy, KL, clip fraction, update time, policy
+    /// lag, transitions/s, return per aircraft) into this directory after each update
+    /// (docs/observability.md#tensorboard).
+    #[arg(long, env = "SKYSEP_TENSORBOARD", value_name = "DIR")]
+    tensorboard: Option<PathBuf>,
     /// Checkpoints kept (the newest at --checkpoint, older ones as NAME.1.safetensors, ...);
     /// a resume starts from the newest one that loads.
     #[arg(long, default_value_t = 3)]
@@ -268,6 +273,7 @@ async fn main() -> anyhow::Result<()> {
             streams_per_connection: a.max_streams_per_connection,
         },
         private: a.private,
+        tensorboard: a.tensorboard.clone(),
         act: ActLimits {
             streams: a.max_act_streams.max(1),
             rows: a.max_act_rows.max(1),

@@ -28,6 +28,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::act::{ActEpisode, ActLimits, Batcher, Sampler};
 use crate::ppo::{Batch, Trainer, UpdateStats};
+use skysep_proto::tensorboard::EventWriter;
 use skysep_sim::model::ACTIONS;
 use skysep_sim::policy::Ppoa2cWeights;
 
@@ -77,6 +78,9 @@ pub struct LearnerSettings {
     pub private: bool,
     /// Bounds and batching of `Act`.
     pub act: ActLimits,
+    /// Directory to write TensorBoard scalars into after each update (`--tensorboard`;
+    /// docs/observability.md#tensorboard), if any.
+    pub tensorboard: Option<PathBuf>,
 }
 
 /// Bounds on what pushes and watchers may cost a learner (each a `skysep-learner` flag;
@@ -133,6 +137,7 @@ impl Default for LearnerSettings {
             limits: LearnerLimits::default(),
             private: false,
             act: ActLimits::default(),
+            tensorboard: None,
         }
     }
 }
@@ -318,7 +323,7 @@ struct Shared {
     pushes: Arc<Semaphore>,
     push_bytes: Arc<Semaphore>,
     watchers: Arc<AtomicUsize>,
-    queue: mpsc::Sender<(String, Transitions)>,
+    queue: mpsc::Sender<(String, u64, Transitions)>,
     updates: Mutex<Vec<UpdateRecord>>,
     weights: watch::Receiver<Arc<v1::Weights>>,
     /// The published weights parsed for `Act`, made when a stream first needs a version.
@@ -367,7 +372,14 @@ impl LearnerService {
         registry: &mut Registry,
         shutdown: CancellationToken,
     ) -> Result<(Self, TrainerTask), String> {
-        let (qtx, mut qrx) = mpsc::channel::<(String, Transitions)>(settings.queue.max(1));
+        let (qtx, mut qrx) = mpsc::channel::<(String, u64, Transitions)>(settings.queue.max(1));
+        let mut board = match &settings.tensorboard {
+            Some(dir) => Some(
+                EventWriter::create(dir, &format!("learner-{}", settings.fleet))
+                    .map_err(|e| format!("--tensorboard {}: {e}", dir.display()))?,
+            ),
+            None => None,
+        };
         let first = weights_msg(&settings.fleet, &trainer)?;
         let (wtx, wrx) = watch::channel(Arc::new(first));
         let metrics = LearnerMetrics::new();
@@ -418,14 +430,23 @@ impl LearnerService {
                     _ = sh.shutdown.cancelled() => break,
                 };
                 let Some(mut t) = trainer.take() else { break };
-                let (id, ep) = ep;
-                let (t, stats) = tokio::task::spawn_blocking(move || {
+                let (id, acted, ep) = ep;
+                let lag = t.version.saturating_sub(acted);
+                let (t, stats, scalars) = tokio::task::spawn_blocking(move || {
                     let b = Batch::new(ep, &t.cfg);
                     let s = t.update(&b);
-                    (t, s)
+                    let scalars = board_scalars(&s, lag, &b);
+                    (t, s, scalars)
                 })
                 .await
                 .map_err(|e| format!("update task: {e}"))?;
+                if let Some(w) = board.as_mut()
+                    && let Err(e) = w.scalars(t.version, &scalars)
+                {
+                    // Scalars are for looking at, not part of training: say so once, go on.
+                    tracing::warn!(fleet = %sh.settings.fleet, error = %e, "TensorBoard file not writable; no more scalars");
+                    board = None;
+                }
                 sh.metrics.update_ms.observe(stats.ms);
                 if stats.skipped {
                     sh.skipped.fetch_add(1, Ordering::Relaxed);
@@ -1012,7 +1033,7 @@ impl LearnerService {
             // Back-pressure: a full queue holds the actor's stream open until there is room.
             // A push cancelled while it waits drops `slot`, which uncounts the episode.
             s.queue
-                .send((id.clone(), steps))
+                .send((id.clone(), v, steps))
                 .await
                 .map_err(|_| Status::unavailable("learner is shutting down"))?;
             slot.hand_over();
@@ -1066,6 +1087,11 @@ impl Drop for QueuedSlot<'_> {
             }
         }
     }
+}
+
+/// The update's scalars, with the queued count left to the caller.
+fn board_scalars(s: &UpdateStats, lag: u64, b: &Batch) -> Vec<(&'static str, f64)> {
+    crate::board::update_scalars(s, lag, &b.transitions)
 }
 
 fn checkpoint(s: &LearnerSettings, t: &Trainer) -> Result<(), String> {

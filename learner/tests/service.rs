@@ -197,9 +197,10 @@ async fn a_swapped_in_learner_owns_its_fleet_and_the_old_one_stops_registering()
         ],
     };
     let sc = std::sync::Arc::new(skysep_sim::Scenario::frisco());
-    let coord = skysep_coordinator::node::start_local(campaign, sc, None, stop.clone())
-        .await
-        .unwrap();
+    let coord =
+        skysep_coordinator::node::start_local(campaign, sc, None, Default::default(), stop.clone())
+            .await
+            .unwrap();
     let caddr = format!("http://{}", coord.addr);
     let b = || LearnerSettings {
         fleet: "B".into(),

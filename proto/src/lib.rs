@@ -5,15 +5,18 @@
 //! of `skysep-sim`, with the checks every receiver applies. Around it: how servers are served
 //! (health, reflection, graceful drain), how clients connect (deadlines, keepalives,
 //! backoff), who peers are and what they may call (`identity`, `tls`, `authz`, `ticket`,
-//! `pki`; docs/security.md), and the logs and Prometheus endpoint each process exposes.
+//! `pki`; docs/security.md), the logs and Prometheus endpoint each process exposes, and the
+//! TensorBoard event files learners and coordinators write (`tensorboard`).
 
 pub mod authz;
 pub mod client;
 pub mod convert;
+pub mod https;
 pub mod identity;
 pub mod pki;
 pub mod server;
 pub mod telemetry;
+pub mod tensorboard;
 pub mod ticket;
 pub mod tls;
 

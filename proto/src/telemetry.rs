@@ -1,4 +1,5 @@
-//! Logs and metrics: tracing to stderr as text or JSON, and a Prometheus `/metrics` endpoint.
+//! Logs and metrics: tracing to stderr as text or JSON, a Prometheus `/metrics` endpoint,
+//! and the HTTP(S) serving other pages (the coordinator's dashboard) share.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -41,17 +42,10 @@ pub fn init_logs(format: LogFormat) {
     };
 }
 
-/// Serves `registry` as Prometheus text at `http://addr/metrics` until `shutdown`; returns the
-/// bound address (port 0 picks one).
-pub async fn serve_metrics(
-    addr: SocketAddr,
-    registry: Arc<Registry>,
-    shutdown: CancellationToken,
-) -> std::io::Result<SocketAddr> {
+/// The `/metrics` route: `registry` as Prometheus text.
+pub fn metrics_router(registry: Arc<Registry>) -> axum::Router {
     use axum::routing::get;
-    let listener = tokio::net::TcpListener::bind(addr).await?;
-    let bound = listener.local_addr()?;
-    let app = axum::Router::new().route(
+    axum::Router::new().route(
         "/metrics",
         get(move || {
             let r = Arc::clone(&registry);
@@ -72,13 +66,55 @@ pub async fn serve_metrics(
                 }
             }
         }),
-    );
+    )
+}
+
+/// Serves `registry` as Prometheus text at `http://addr/metrics` until `shutdown`; returns the
+/// bound address (port 0 picks one).
+pub async fn serve_metrics(
+    addr: SocketAddr,
+    registry: Arc<Registry>,
+    shutdown: CancellationToken,
+) -> std::io::Result<SocketAddr> {
+    serve_http(addr, metrics_router(registry), shutdown).await
+}
+
+/// Serves `app` in plaintext HTTP on `addr` until `shutdown`; returns the bound address.
+pub async fn serve_http(
+    addr: SocketAddr,
+    app: axum::Router,
+    shutdown: CancellationToken,
+) -> std::io::Result<SocketAddr> {
+    let listener = tokio::net::TcpListener::bind(addr).await?;
+    let bound = listener.local_addr()?;
     tokio::spawn(async move {
         let r = axum::serve(listener, app)
             .with_graceful_shutdown(async move { shutdown.cancelled().await })
             .await;
         if let Err(e) = r {
-            tracing::warn!(error = %e, "metrics endpoint stopped");
+            tracing::warn!(error = %e, "HTTP endpoint stopped");
+        }
+    });
+    Ok(bound)
+}
+
+/// Serves `app` over mutual TLS to operators only (see [`crate::https`]) on `addr` until
+/// `shutdown`; returns the bound address.
+pub async fn serve_operators(
+    addr: SocketAddr,
+    app: axum::Router,
+    files: &crate::tls::TlsFiles,
+    shutdown: CancellationToken,
+) -> Result<SocketAddr, String> {
+    use axum::serve::Listener;
+    let listener = crate::https::bind_operators(addr, files, shutdown.clone()).await?;
+    let bound = listener.local_addr().map_err(|e| e.to_string())?;
+    tokio::spawn(async move {
+        let r = axum::serve(listener, app)
+            .with_graceful_shutdown(async move { shutdown.cancelled().await })
+            .await;
+        if let Err(e) = r {
+            tracing::warn!(error = %e, "HTTPS endpoint stopped");
         }
     });
     Ok(bound)

@@ -19,7 +19,7 @@ use crate::scenario::{AircraftConfig, Scenario};
 use crate::separation::first_breach;
 
 /// How an aircraft's flight ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Outcome {
     /// Arrived within η_m of its final waypoint.

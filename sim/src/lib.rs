@@ -9,7 +9,8 @@
 //! - the fleet [`policy`]s (random, rule-based, PPOA2C inference) and the network contract
 //!   they share with the learner ([`model`]);
 //! - [`rollout`] (whole episodes), the columnar [`trajectory`] they record, the episode
-//!   [`metrics`], and every seed derivation ([`seed`]).
+//!   [`metrics`], the [`track`] of an episode (what a replay draws), and every seed
+//!   derivation ([`seed`]).
 //!
 //! The same seed gives the same episode on any machine and any number of threads. The
 //! services (`skysep-actor`, `skysep-learner`, `skysep-coordinator`) wrap this crate;
@@ -28,6 +29,7 @@ pub mod rollout;
 pub mod scenario;
 pub mod seed;
 pub mod separation;
+pub mod track;
 pub mod trajectory;
 
 pub use action::Action;

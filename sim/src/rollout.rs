@@ -3,6 +3,7 @@
 use crate::metrics::EpisodeRecord;
 use crate::policy::Policy;
 use crate::reward::RewardTerms;
+use crate::track::{Track, TrackRecorder};
 use crate::trajectory::Transitions;
 use crate::{Action, Env};
 
@@ -44,6 +45,37 @@ impl Runner {
         record: &[bool],
         episode: u64,
         seed: u64,
+    ) -> (EpisodeRecord, Vec<Transitions>) {
+        self.run_inner(env, policies, record, episode, seed, &mut |_, _| {})
+    }
+
+    /// [`Runner::run`], also recording what happened at every decision step as a
+    /// [`Track`] (for replays and exports). The record is the one [`Runner::run`] gives.
+    pub fn run_tracked(
+        &mut self,
+        env: &mut Env,
+        policies: &mut [Box<dyn Policy>],
+        episode: u64,
+        seed: u64,
+    ) -> (EpisodeRecord, Track) {
+        let mut rec = TrackRecorder::new(env);
+        let (record, _) = self.run_inner(env, policies, &[], episode, seed, &mut |env, actions| {
+            rec.frame(env, actions)
+        });
+        (record, rec.finish(env))
+    }
+
+    /// The episode loop; `observe` sees the environment and the actions decided at every
+    /// decision step, and once more after the last step (before anything is decided, with
+    /// the actions of the step before).
+    fn run_inner(
+        &mut self,
+        env: &mut Env,
+        policies: &mut [Box<dyn Policy>],
+        record: &[bool],
+        episode: u64,
+        seed: u64,
+        observe: &mut dyn FnMut(&Env, &[Action]),
     ) -> (EpisodeRecord, Vec<Transitions>) {
         let nf = env.scenario().fleets.len();
         let n = env.aircraft().len();
@@ -99,6 +131,7 @@ impl Runner {
                     self.actions[i] = a;
                 }
             }
+            observe(env, &self.actions);
             env.step(&self.actions);
             for (i, a) in env.aircraft().iter().enumerate() {
                 if !env.acted(i) {
@@ -120,6 +153,7 @@ impl Runner {
                 }
             }
         }
+        observe(env, &self.actions);
         let rec = EpisodeRecord::from_env(env, episode, seed, &self.rewards, &self.steps);
         (rec, out)
     }

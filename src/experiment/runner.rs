@@ -261,6 +261,8 @@ fn run_cell(
                 .filter(|(f, p)| p.kind == PolicyKind::Ppoa2c && plan.private.contains(&f.name))
                 .map(|(f, _)| f.name.clone())
                 .collect(),
+            // Cells run side by side in this process: one dashboard each would only confuse.
+            no_dashboard: true,
             ..TrainRequest::default()
         };
         let done = crate::jobs::train_job(&req, Some(progress), cores)?;

@@ -47,6 +47,8 @@ pub struct Proc {
     pub child: Child,
     pub grpc: String,
     pub metrics: String,
+    /// The coordinator's dashboard listener (`--dashboard-listen`), if any.
+    pub dashboard: String,
     pub log: PathBuf,
 }
 
@@ -69,6 +71,7 @@ impl Proc {
             .unwrap();
         let mut grpc = String::new();
         let mut metrics = String::new();
+        let mut dashboard = String::new();
         if wait_addr {
             let out = child.stdout.take().unwrap();
             let mut line = String::new();
@@ -81,11 +84,13 @@ impl Proc {
             });
             grpc = format!("http://{}", v["grpc"].as_str().unwrap());
             metrics = v["metrics"].as_str().unwrap_or_default().to_string();
+            dashboard = v["dashboard"].as_str().unwrap_or_default().to_string();
         }
         Proc {
             child,
             grpc,
             metrics,
+            dashboard,
             log,
         }
     }
@@ -261,16 +266,27 @@ pub fn free_port() -> u16 {
 
 /// GET http://addr/metrics, the body as text.
 pub fn scrape(addr: &str) -> String {
+    http_get(addr, "/metrics").1
+}
+
+/// GET http://addr{path} (HTTP/1.1, connection closed): the status code and the body.
+pub fn http_get(addr: &str, path: &str) -> (u16, String) {
     use std::io::{Read, Write};
     let mut s = std::net::TcpStream::connect(addr).unwrap();
     write!(
         s,
-        "GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
     )
     .unwrap();
     let mut out = String::new();
     s.read_to_string(&mut out).unwrap();
-    out
+    let (head, body) = out.split_once("\r\n\r\n").unwrap_or((&out, ""));
+    let code = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    (code, body.to_string())
 }
 
 /// Waits (off the async runtime) for `p` to exit by itself, at most two minutes.

@@ -1,0 +1,30 @@
+# Sourced by test.sh: the independent readers the tests check skysep's outputs with:
+# PyPI's tensorboard in .tools/ (git-ignored; its own event-file reader,
+# docs/observability.md#tensorboard) and a headless Chromium (the dashboard test; Debian's
+# package, installed with apt-get where it is missing). Exports SKYSEP_TEST_PYTHON and
+# SKYSEP_CHROMIUM. Idempotent; the first run downloads ~40 MB (+ Chromium).
+_skysep_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+SKYSEP_TENSORBOARD_VERSION=2.20.0
+_venv="$_skysep_root/.tools/venv"
+_stamp="$_skysep_root/.tools/installed-tensorboard-$SKYSEP_TENSORBOARD_VERSION"
+if [ ! -f "$_stamp" ] || [ ! -x "$_venv/bin/python" ]; then
+  echo "skysep: installing tensorboard $SKYSEP_TENSORBOARD_VERSION into .tools/ (test reader) ..." >&2
+  py=$(command -v python3 || command -v python) || { echo "skysep: python3 is needed for the test readers" >&2; return 1 2>/dev/null || exit 1; }
+  rm -rf "$_venv"
+  "$py" -m venv "$_venv" >&2 \
+    && "$_venv/bin/python" -m pip install --quiet --no-input --disable-pip-version-check "tensorboard==$SKYSEP_TENSORBOARD_VERSION" >&2 \
+    || { echo "skysep: installing tensorboard==$SKYSEP_TENSORBOARD_VERSION failed" >&2; return 1 2>/dev/null || exit 1; }
+  touch "$_stamp"
+fi
+export SKYSEP_TEST_PYTHON="$_venv/bin/python"
+_chromium=$(command -v chromium || command -v chromium-browser || command -v google-chrome || true)
+if [ -z "$_chromium" ]; then
+  echo "skysep: installing chromium (Debian) for the dashboard test ..." >&2
+  if [ "$(id -u)" = 0 ]; then _sudo=""; else _sudo="sudo"; fi
+  { $_sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $_sudo apt-get install -y -qq chromium; } >&2 \
+    || { echo "skysep: installing chromium failed; the dashboard test needs a headless Chromium (set SKYSEP_CHROMIUM)" >&2; return 1 2>/dev/null || exit 1; }
+  _chromium=$(command -v chromium)
+fi
+export SKYSEP_CHROMIUM="${SKYSEP_CHROMIUM:-$_chromium}"
+unset _chromium _sudo
+unset _venv _stamp
