@@ -104,13 +104,13 @@ pub fn run(
             publish_latency(&sec, versions, "TCP_NODELAY").await?;
             act_latency(&sec, versions.max(10) * 20).await?;
             for n in [1, 2] {
-                actors(&sec, n, 1, actor_episodes, false, false).await?;
+                actors(&sec, n, 1, actor_episodes, false, false, None).await?;
             }
             // Private against shared, with slots enough that an actor's other episodes
             // simulate while one waits for its learner's decision (SEED RL's way).
             for n in [1, 2] {
-                let shared = actors(&sec, n, act_slots, actor_episodes, false, false).await?;
-                let private = actors(&sec, n, act_slots, actor_episodes, false, true).await?;
+                let shared = actors(&sec, n, act_slots, actor_episodes, false, false, None).await?;
+                let private = actors(&sec, n, act_slots, actor_episodes, false, true, None).await?;
                 println!(
                     "service private [{}]: {n} actor process(es) x {act_slots} slots: A private runs at {:.0} % of all shared ({:.1} vs {:.1} episodes/s; target >= 50 %)",
                     sec.name(),
@@ -122,7 +122,7 @@ pub fn run(
             if sec.pki.is_none() {
                 // The same two actors with the coordinator journaling every episode (one
                 // write and one fdatasync per record): the cost of a crash-consistent journal.
-                actors(&sec, 2, 1, actor_episodes, true, false).await?;
+                actors(&sec, 2, 1, actor_episodes, true, false, None).await?;
             }
         }
         anyhow::Ok(())
@@ -139,6 +139,7 @@ async fn coordinator(
     b: PolicyKind,
     out: Option<std::path::PathBuf>,
     private: bool,
+    http: bool,
     stop: &CancellationToken,
 ) -> anyhow::Result<skysep_coordinator::node::CoordinatorNode> {
     let mut a = Company::new("A", PolicyKind::Ppoa2c, "X");
@@ -171,7 +172,7 @@ async fn coordinator(
             dashboard_listen: None,
         },
         LOOPBACK,
-        None,
+        http.then_some(LOOPBACK),
         stop.clone(),
     )
     .await
@@ -302,7 +303,7 @@ async fn publish_latency(sec: &Sec, versions: u32, note: &str) -> anyhow::Result
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     // Episodes would be assigned to our listening sessions; a campaign of 0 episodes has none.
-    let coord = coordinator(sec, 0, PolicyKind::RuleBased, None, false, &stop).await?;
+    let coord = coordinator(sec, 0, PolicyKind::RuleBased, None, false, false, &stop).await?;
     let caddr = format!("http://{}", coord.addr);
     // The learner registers by our hand (with its own identity), not by itself, so it asks no
     // tickets of the benchmark's pushes.
@@ -431,19 +432,27 @@ async fn actors(
     episodes: u64,
     journal: bool,
     private: bool,
+    pollers: Option<u32>,
 ) -> anyhow::Result<f64> {
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     let dir = std::env::temp_dir().join(format!("skysep-bench-journal-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let out = journal.then(|| dir.clone());
-    let coord = coordinator(sec, episodes, PolicyKind::Ppoa2c, out, private, &stop).await?;
+    let coord = coordinator(sec, episodes, PolicyKind::Ppoa2c, out, private, pollers.is_some(), &stop).await?;
     let caddr = format!("http://{}", coord.addr);
     // Learners accept and count but do not train, so the figure is the actors' (and, for a
     // private A, its learner's Act).
     let la = start_learner(sec, "A", false, Some(caddr.clone()), private, &stop).await?;
     let _lb = start_learner(sec, "B", false, Some(caddr.clone()), false, &stop).await?;
     let bin = actor_binary()?;
+    let cpu0 = process_cpu_s();
+    let polls = Arc::new(std::sync::Mutex::new(Vec::<(f64, f64)>::new()));
+    if let Some(http) = coord.metrics_addr {
+        for _ in 0..pollers.unwrap_or(0) {
+            tokio::spawn(poll_like_a_page(http, Arc::clone(&polls), stop.clone()));
+        }
+    }
     let t0 = Instant::now();
     let mut kids = Vec::new();
     for i in 0..n {
@@ -481,6 +490,32 @@ async fn actors(
         })
         .sum();
     let _ = std::fs::remove_dir_all(&dir);
+    let cpu = process_cpu_s() - cpu0;
+    match pollers {
+        None => {}
+        Some(0) => println!(
+            "service dashboard [{}]: {n} actor process(es), dashboard served, no page open: {:.1} episodes/s, coordinator process CPU {cpu:.2} s over {dt:.1} s",
+            sec.name(),
+            episodes as f64 / dt,
+        ),
+        Some(pages) => {
+            let p = polls.lock().map(|p| p.clone()).unwrap_or_default();
+            let state: Vec<f64> = p.iter().map(|x| x.0).collect();
+            let latest: Vec<f64> = p.iter().map(|x| x.1).filter(|&x| x > 0.0).collect();
+            let med = |mut v: Vec<f64>| {
+                v.sort_by(f64::total_cmp);
+                v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+            };
+            println!(
+                "service dashboard [{}]: {n} actor process(es), {pages} page(s) open (each polls /api/state every 2 s and /api/latest on a new episode): {:.1} episodes/s, coordinator process CPU {cpu:.2} s over {dt:.1} s; {} polls, /api/state median {:.1} ms, /api/latest (re-simulation) median {:.1} ms",
+                sec.name(),
+                episodes as f64 / dt,
+                state.len(),
+                med(state),
+                med(latest)
+            );
+        }
+    }
     let with = match (journal, private) {
         (true, _) => ", journal fsync'd per episode",
         (false, true) => ", A private (its learner decides through Act)",
@@ -581,4 +616,84 @@ async fn act_latency(sec: &Sec, steps: u32) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// CPU seconds (user + system) this process has used.
+fn process_cpu_s() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the parenthesised command name: utime and stime are the 12th and 13th.
+    let after = stat.rsplit(')').next().unwrap_or_default();
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(f64::NAN);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// One GET on `addr`; the time to the whole answer, milliseconds.
+async fn get_ms(addr: SocketAddr, path: &str) -> anyhow::Result<(f64, String)> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let t = Instant::now();
+    let mut s = tokio::net::TcpStream::connect(addr).await?;
+    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes())
+        .await?;
+    let mut body = Vec::new();
+    s.read_to_end(&mut body).await?;
+    Ok((t.elapsed().as_secs_f64() * 1e3, String::from_utf8_lossy(&body).into_owned()))
+}
+
+/// What an open dashboard page asks the coordinator: `/api/state` every 2 s, and
+/// `/api/latest` whenever the latest episode changed. Records (state ms, latest ms or 0).
+async fn poll_like_a_page(
+    addr: SocketAddr,
+    out: Arc<std::sync::Mutex<Vec<(f64, f64)>>>,
+    stop: CancellationToken,
+) {
+    let mut latest_id = String::new();
+    loop {
+        if let Ok((ms, body)) = get_ms(addr, "/api/state").await {
+            let v: serde_json::Value = body
+                .split_once("\r\n\r\n")
+                .and_then(|(_, b)| serde_json::from_str(b).ok())
+                .unwrap_or_default();
+            let id = v["latest_episode"]["id"].as_str().unwrap_or_default().to_string();
+            let mut latest_ms = 0.0;
+            if !id.is_empty() && id != latest_id {
+                latest_id = id;
+                latest_ms = get_ms(addr, "/api/latest").await.map_or(0.0, |r| r.0);
+            }
+            if let Ok(mut o) = out.lock() {
+                o.push((ms, latest_ms));
+            }
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(Duration::from_secs(2)) => {}
+            _ = stop.cancelled() => return,
+        }
+    }
+}
+
+/// `skysep bench dashboard`: episodes/s and the coordinator's CPU with no page and with
+/// `pages` pages open, 1 and 2 actor processes, plaintext (docs/observability.md).
+pub fn dashboard(pages: u32, episodes: u64) -> anyhow::Result<()> {
+    tch::set_num_threads(1);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        let sec = Sec { pki: None };
+        for n in [1, 2] {
+            let without = actors(&sec, n, 1, episodes, false, false, Some(0)).await?;
+            let with = actors(&sec, n, 1, episodes, false, false, Some(pages.max(1))).await?;
+            println!(
+                "service dashboard [plaintext]: {n} actor process(es): with {} page(s) open {:.1} episodes/s, without {:.1} ({:.1} % of it)",
+                pages.max(1),
+                with,
+                without,
+                100.0 * with / without
+            );
+        }
+        anyhow::Ok(())
+    })
 }

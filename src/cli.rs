@@ -299,9 +299,22 @@ pub enum BenchCommand {
     /// Service over loopback: transitions/s into a learner, weights latency to 10 actors,
     /// episodes/s with 1 and 2 actor processes.
     Service(BenchServiceArgs),
+    /// What an open dashboard page costs the coordinator: episodes/s and its process CPU with
+    /// no page and with pages open, 1 and 2 actor processes (docs/observability.md).
+    Dashboard(BenchDashboardArgs),
     /// A learner process under a flood of never-finishing pushes: its RSS before, at the
     /// peak and after, what the flood was answered, and whether a real push still lands.
     Flood(BenchFloodArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchDashboardArgs {
+    /// Pages open at once (each polls as the dashboard does).
+    #[arg(long, default_value_t = 1)]
+    pub pages: u32,
+    /// Episodes per leg.
+    #[arg(long, default_value_t = 400)]
+    pub episodes: u64,
 }
 
 #[derive(Args, Debug)]

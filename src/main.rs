@@ -49,6 +49,9 @@ fn main() -> anyhow::Result<()> {
             args.act_slots.max(1),
         ),
         Command::Bench(BenchCommand::Flood(args)) => bench_flood::run(args),
+        Command::Bench(BenchCommand::Dashboard(args)) => {
+            bench_service::dashboard(args.pages, args.episodes)
+        }
         Command::Chaos(args) => chaos::run(args),
         Command::Pki(cmd) => pki::run(cmd),
         Command::Status(args) => ops::run_status(args),

@@ -338,7 +338,8 @@ fn player_data(r: &Replayed) -> serde_json::Value {
         })).collect::<Vec<_>>(),
         "policies": r.policies.iter().map(|p| format!("{}:{}", p.kind, p.config)).collect::<Vec<_>>(),
         "episode": r.record.episode,
-        "seed": r.record.seed,
+        // A string: a u64 seed does not fit a JavaScript number.
+        "seed": r.record.seed.to_string(),
         "track": r.track,
     })
 }
