@@ -439,7 +439,16 @@ async fn actors(
     let dir = std::env::temp_dir().join(format!("skysep-bench-journal-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let out = journal.then(|| dir.clone());
-    let coord = coordinator(sec, episodes, PolicyKind::Ppoa2c, out, private, pollers.is_some(), &stop).await?;
+    let coord = coordinator(
+        sec,
+        episodes,
+        PolicyKind::Ppoa2c,
+        out,
+        private,
+        pollers.is_some(),
+        &stop,
+    )
+    .await?;
     let caddr = format!("http://{}", coord.addr);
     // Learners accept and count but do not train, so the figure is the actors' (and, for a
     // private A, its learner's Act).
@@ -626,7 +635,11 @@ fn process_cpu_s() -> f64 {
     // Fields after the parenthesised command name: utime and stime are the 12th and 13th.
     let after = stat.rsplit(')').next().unwrap_or_default();
     let f: Vec<&str> = after.split_whitespace().collect();
-    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(f64::NAN);
+    let ticks = |i: usize| {
+        f.get(i)
+            .and_then(|x| x.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
     (ticks(11) + ticks(12)) / 100.0
 }
 
@@ -635,11 +648,16 @@ async fn get_ms(addr: SocketAddr, path: &str) -> anyhow::Result<(f64, String)> {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let t = Instant::now();
     let mut s = tokio::net::TcpStream::connect(addr).await?;
-    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes())
-        .await?;
+    s.write_all(
+        format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes(),
+    )
+    .await?;
     let mut body = Vec::new();
     s.read_to_end(&mut body).await?;
-    Ok((t.elapsed().as_secs_f64() * 1e3, String::from_utf8_lossy(&body).into_owned()))
+    Ok((
+        t.elapsed().as_secs_f64() * 1e3,
+        String::from_utf8_lossy(&body).into_owned(),
+    ))
 }
 
 /// What an open dashboard page asks the coordinator: `/api/state` every 2 s, and
@@ -656,7 +674,10 @@ async fn poll_like_a_page(
                 .split_once("\r\n\r\n")
                 .and_then(|(_, b)| serde_json::from_str(b).ok())
                 .unwrap_or_default();
-            let id = v["latest_episode"]["id"].as_str().unwrap_or_default().to_string();
+            let id = v["latest_episode"]["id"]
+                .as_str()
+                .unwrap_or_default()
+                .to_string();
             let mut latest_ms = 0.0;
             if !id.is_empty() && id != latest_id {
                 latest_id = id;

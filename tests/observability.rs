@@ -473,3 +473,62 @@ fn under_tls_the_dashboard_answers_operators_only() {
     c.kill9();
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn separate_learner_and_coordinator_processes_write_one_tensorboard_run_per_company() {
+    use common::{actor, campaign, coordinator, learner};
+    let dir = tmpdir("tb-processes");
+    let tb = dir.join("tb");
+    let exp = campaign(&dir, 6, 0, "ppoa2c:X", "rule-based:Y");
+    let tb_flag = tb.display().to_string();
+    let mut c = coordinator(&dir, &exp, "127.0.0.1:0", &["--tensorboard", &tb_flag]);
+    let la_dir = tb.join("A").display().to_string();
+    let mut la = learner(
+        &dir,
+        "la",
+        "A",
+        Some(&c.grpc),
+        &["--config", "X", "--tensorboard", &la_dir],
+    );
+    let mut a = actor(&dir, "a1", &c.grpc, 1);
+    let status = c
+        .wait_exit(std::time::Duration::from_secs(120))
+        .expect("the campaign finishes");
+    assert!(status.success(), "{}", c.log_text());
+    // The learner writes each update's scalars before it publishes the update; wait for the
+    // sixth (skysep's own reader here; the check below is TensorBoard's).
+    let updates = || -> usize {
+        std::fs::read_dir(tb.join("A"))
+            .unwrap()
+            .filter_map(Result::ok)
+            .filter(|e| e.file_name().to_string_lossy().contains("learner-A"))
+            .map(|e| {
+                skysep_proto::tensorboard::read_events(&std::fs::read(e.path()).unwrap())
+                    .unwrap()
+                    .len()
+                    .saturating_sub(1)
+            })
+            .sum()
+    };
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while updates() < 6 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "learner wrote {} updates",
+            updates()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    la.term();
+    a.kill9();
+    let scalars = tensorboard_scalars(&tb);
+    let run_a = &scalars["A"];
+    // The learner's updates (one per episode) and the coordinator's episodes, in one run.
+    assert_eq!(run_a["train/policy_loss"].len(), 6, "{:?}", run_a.keys());
+    assert_eq!(run_a["episode/arrivals"].len(), 6);
+    // The fixed company has outcomes only; nobody trains it.
+    let run_b = &scalars["B"];
+    assert_eq!(run_b["episode/return_per_aircraft"].len(), 6);
+    assert!(!run_b.contains_key("train/policy_loss"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
