@@ -166,14 +166,14 @@ mod tests {
     use crate::rollout::Runner;
     use crate::{Env, Outcome, Scenario};
 
-    fn tracked(seed: u64) -> (crate::metrics::EpisodeRecord, super::Track) {
+    /// Frisco with random fleets on X and Y.
+    fn random_episode() -> (Env, Vec<Box<dyn crate::policy::Policy>>) {
         let sc = Arc::new(Scenario::frisco());
         let configs: Vec<_> = ["X", "Y"]
             .iter()
             .map(|c| sc.config(c).expect("frisco has X and Y"))
             .collect();
-        let mut env = Env::new(Arc::clone(&sc), configs);
-        let mut policies: Vec<_> = ["random:X", "random:Y"]
+        let policies = ["random:X", "random:Y"]
             .iter()
             .map(|s| {
                 s.parse::<PolicySpec>()
@@ -182,26 +182,17 @@ mod tests {
                     .expect("random builds")
             })
             .collect();
+        (Env::new(sc, configs), policies)
+    }
+
+    fn tracked(seed: u64) -> (crate::metrics::EpisodeRecord, super::Track) {
+        let (mut env, mut policies) = random_episode();
         Runner::default().run_tracked(&mut env, &mut policies, 0, seed)
     }
 
     #[test]
     fn a_tracked_episode_has_the_same_record_as_an_untracked_one() {
-        let sc = Arc::new(Scenario::frisco());
-        let configs: Vec<_> = ["X", "Y"]
-            .iter()
-            .map(|c| sc.config(c).expect("config"))
-            .collect();
-        let mut env = Env::new(Arc::clone(&sc), configs);
-        let mut policies: Vec<_> = ["random:X", "random:Y"]
-            .iter()
-            .map(|s| {
-                s.parse::<PolicySpec>()
-                    .expect("spec")
-                    .build(RuleParams::default(), None, ActionMode::Greedy)
-                    .expect("random builds")
-            })
-            .collect();
+        let (mut env, mut policies) = random_episode();
         let plain = Runner::default().run(&mut env, &mut policies, 0, 7);
         let (rec, _) = tracked(7);
         assert_eq!(plain, rec);
