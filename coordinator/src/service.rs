@@ -255,7 +255,7 @@ impl CoordinatorService {
                 fatal: Mutex::new(None),
                 tickets,
                 board: Mutex::new(HashMap::new()),
-                dashboard: Mutex::new(dashboard::DashboardCache::default()),
+                dashboard: dashboard::SharedCache::default(),
             }),
         })
     }

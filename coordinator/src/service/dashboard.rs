@@ -23,6 +23,9 @@ use skysep_sim::rollout::Runner;
 use super::CoordinatorService;
 use crate::campaign::{Finished, Phase};
 
+/// An `/api/state` answer younger than this is answered again: however many pages (or
+/// requests) come, the coordinator builds at most a few per second.
+pub const STATE_EVERY: Duration = Duration::from_millis(500);
 /// How often the dashboard asks each learner for its `Info`, at most.
 pub const INFO_EVERY: Duration = Duration::from_secs(2);
 /// Points per learning curve sent to a page (longer runs are thinned evenly).
@@ -46,6 +49,16 @@ pub struct DashboardCache {
     info: Option<(Instant, Learners, Value)>,
     /// The latest re-simulated episode: its id and the page's JSON for it.
     latest: Option<(String, Value)>,
+    /// The last `/api/state` answer and when it was made.
+    state: Option<(Instant, Arc<String>)>,
+}
+
+/// The dashboard's state in the service: the cache, and a gate so that one re-simulation
+/// runs at a time however many pages ask (the others then find it in the cache).
+#[derive(Default)]
+pub struct SharedCache {
+    cache: Mutex<DashboardCache>,
+    resim: Mutex<()>,
 }
 
 /// The routes: `/` (the page), `/api/state` (campaign, curves, learners, NMACs) and
@@ -62,7 +75,7 @@ pub fn router(svc: CoordinatorService) -> Router {
             "/api/state",
             get(move || {
                 let svc = state_svc.clone();
-                async move { json_response(svc.dashboard_state().await) }
+                async move { json_text(svc.dashboard_state_text().await) }
             }),
         )
         .route(
@@ -80,12 +93,16 @@ pub fn router(svc: CoordinatorService) -> Router {
 }
 
 fn json_response(v: Value) -> impl IntoResponse {
+    json_text(Arc::new(v.to_string()))
+}
+
+fn json_text(text: Arc<String>) -> impl IntoResponse {
     (
         [
             (header::CONTENT_TYPE, "application/json"),
             (header::CACHE_CONTROL, "no-store"),
         ],
-        v.to_string(),
+        String::clone(&text),
     )
 }
 
@@ -137,6 +154,21 @@ pub fn curves(finished: &[Finished], companies: &[String]) -> Value {
 }
 
 impl CoordinatorService {
+    /// [`CoordinatorService::dashboard_state`] as JSON text, reused for [`STATE_EVERY`].
+    pub async fn dashboard_state_text(&self) -> Arc<String> {
+        if let Ok(cache) = self.inner.dashboard.cache.lock()
+            && let Some((at, text)) = &cache.state
+            && at.elapsed() < STATE_EVERY
+        {
+            return Arc::clone(text);
+        }
+        let text = Arc::new(self.dashboard_state().await.to_string());
+        if let Ok(mut cache) = self.inner.dashboard.cache.lock() {
+            cache.state = Some((Instant::now(), Arc::clone(&text)));
+        }
+        text
+    }
+
     /// The page's view of the campaign now.
     pub async fn dashboard_state(&self) -> Value {
         let info = self.learner_info().await;
@@ -240,7 +272,7 @@ impl CoordinatorService {
         };
         learners.sort();
         // Fresh answers from the same learners are reused: pages poll, learners train.
-        if let Ok(cache) = self.inner.dashboard.lock()
+        if let Ok(cache) = self.inner.dashboard.cache.lock()
             && let Some((at, of, v)) = &cache.info
             && at.elapsed() < INFO_EVERY
             && *of == learners
@@ -272,7 +304,7 @@ impl CoordinatorService {
             };
             out.insert(fleet, v);
         }
-        if let Ok(mut cache) = self.inner.dashboard.lock() {
+        if let Ok(mut cache) = self.inner.dashboard.cache.lock() {
             cache.info = Some((Instant::now(), learners, Value::Object(out.clone())));
         }
         out
@@ -288,6 +320,8 @@ impl CoordinatorService {
 
     /// The latest finished episode's track, re-simulated and checked against its record.
     pub fn dashboard_latest(&self) -> Value {
+        // One re-simulation at a time; a page that waited here finds the result cached.
+        let _gate = self.inner.dashboard.resim.lock();
         let (f, spec, weights) = {
             let Ok(s) = self.inner.state.lock() else {
                 return json!({"error": "coordinator state lock poisoned"});
@@ -295,7 +329,7 @@ impl CoordinatorService {
             let Some(f) = s.campaign.finished().last().cloned() else {
                 return json!({"error": "no episode has finished yet"});
             };
-            if let Ok(cache) = self.inner.dashboard.lock()
+            if let Ok(cache) = self.inner.dashboard.cache.lock()
                 && let Some((id, v)) = &cache.latest
                 && *id == f.episode_id
             {
@@ -319,7 +353,7 @@ impl CoordinatorService {
                 "companies": f.fleets, "versions": f.versions, "track": track}),
             Err(why) => json!({"episode": f.record.episode, "id": f.episode_id, "error": why}),
         };
-        if let Ok(mut cache) = self.inner.dashboard.lock() {
+        if let Ok(mut cache) = self.inner.dashboard.cache.lock() {
             cache.latest = Some((f.episode_id.clone(), v.clone()));
         }
         v
@@ -375,9 +409,6 @@ impl CoordinatorService {
         Ok(track)
     }
 }
-
-/// The dashboard's state, kept in the service.
-pub type SharedCache = Mutex<DashboardCache>;
 
 #[cfg(test)]
 mod tests {
