@@ -11,12 +11,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::Action;
+use crate::disturbance::{DisturbanceState, Report};
 use crate::dynamics::{MotionInput, StepMotion, integrate};
 use crate::geometry::Vec2;
 use crate::observation::{FEATURES, Front, Kin, Normaliser, front_of};
 use crate::reward::{RewardTerms, StepFacts, terms};
-use crate::scenario::{AircraftConfig, Scenario};
-use crate::separation::first_breach;
+use crate::scenario::{AircraftConfig, Attribution, Scenario};
+use crate::separation::{first_breach, sampled_breach};
 
 /// How an aircraft's flight ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -130,6 +131,14 @@ pub struct Env {
     d2: Vec<f64>,
     /// Per route, the earliest spawn time of its aircraft not yet launched.
     next_spawn: Vec<f64>,
+    /// Commands in force this step (the decided ones unless a command delay holds them).
+    applied: Vec<Action>,
+    /// Fraction of its route each aircraft flew in the last step.
+    progress: Vec<f64>,
+    /// Step-relative detection times of the step (sampled detection only).
+    samples: Vec<f64>,
+    /// Present when the scenario has disturbances.
+    dist: Option<DisturbanceState>,
 }
 
 impl Env {
@@ -169,7 +178,6 @@ impl Env {
         let norm = Normaliser::new(&sc.observation);
         let nf = sc.fleets.len();
         Self {
-            sc,
             cfg: configs,
             norm,
             ac,
@@ -205,6 +213,12 @@ impl Env {
             alive: Vec::with_capacity(n),
             d2: vec![0.0; n * n],
             next_spawn: vec![f64::INFINITY; routes],
+            applied: vec![Action::Hold; n],
+            progress: vec![0.0; n],
+            samples: Vec::new(),
+            dist: (!sc.disturbance.is_none())
+                .then(|| DisturbanceState::new(sc.disturbance, n, routes)),
+            sc,
         }
     }
 
@@ -241,6 +255,9 @@ impl Env {
         }
         self.step = 0;
         self.t = 0.0;
+        if let Some(d) = &mut self.dist {
+            d.reset(seed);
+        }
         self.events.clear();
         self.step_events = 0..0;
         self.acted.fill(false);
@@ -298,28 +315,51 @@ impl Env {
             let cfg = &self.cfg[a.fleet];
             let accel = if t_on == 0.0 {
                 self.acted[i] = true;
-                action.accel(cfg.accel_mps2)
+                self.applied[i] = match &mut self.dist {
+                    Some(d) => d.command(i, self.step, action),
+                    None => action,
+                };
+                self.applied[i].accel(cfg.accel_mps2)
             } else {
                 0.0
             };
             let route = &sc.routes[a.route].geom;
-            self.motion[i] = integrate(
-                route,
-                MotionInput {
-                    s: a.s,
-                    v: a.v,
-                    a: accel,
-                    vmin: cfg.speed_min_mps,
-                    vmax: cfg.speed_max_mps,
-                    t_on,
-                    dt,
-                    s_arrive: route.length - sc.separation.arrival_m,
-                },
-            );
+            let wind = self.dist.as_ref().map_or(0.0, |d| d.wind(a.route));
+            let mut input = MotionInput {
+                s: a.s,
+                v: a.v,
+                a: accel,
+                vmin: cfg.speed_min_mps,
+                vmax: cfg.speed_max_mps,
+                t_on,
+                dt,
+                s_arrive: route.length - sc.separation.arrival_m,
+            };
+            if wind != 0.0 {
+                // Integrate ground speed (airspeed + wind, never below 0), then convert back.
+                input.vmin = (input.vmin + wind).max(0.0);
+                input.vmax = (input.vmax + wind).max(0.0);
+                input.v = (input.v + wind).clamp(input.vmin, input.vmax);
+            }
+            let mut m = integrate(route, input);
+            if wind != 0.0 {
+                m.v_end = (m.v_end - wind).clamp(cfg.speed_min_mps, cfg.speed_max_mps);
+            }
+            self.motion[i] = m;
             self.present.push(i);
         }
 
-        // 2. Exact separation over the step, for pairs that could come close at all.
+        // 2. Separation over the step (exactly, or at the sampling times), for pairs that
+        // could come close at all.
+        self.samples.clear();
+        if let Some(h) = sc.separation.detection_sample_s {
+            let mut k = (t0 / h + 1e-9).floor() + 1.0;
+            while k * h <= t0 + dt + 1e-9 {
+                self.samples.push(k * h - t0);
+                k += 1.0;
+            }
+        }
+        let sampled = sc.separation.detection_sample_s.is_some();
         self.breaches.clear();
         for (pi, &i) in self.present.iter().enumerate() {
             let mi = &self.motion[i];
@@ -336,7 +376,12 @@ impl Env {
                 if (self.ac[i].pos - self.ac[j].pos).norm2() >= reach * reach {
                     continue;
                 }
-                if let Some(b) = first_breach(mi.segments(), mj.segments(), nmac_m) {
+                let breach = if sampled {
+                    sampled_breach(mi.segments(), mj.segments(), nmac_m, &self.samples)
+                } else {
+                    first_breach(mi.segments(), mj.segments(), nmac_m)
+                };
+                if let Some(b) = breach {
                     self.breaches.push((b.t_entry, i, j, b));
                 }
             }
@@ -351,16 +396,21 @@ impl Env {
             }
             self.nmac_now[i] = true;
             self.nmac_now[j] = true;
-            let bottleneck = sc
-                .bottlenecks
-                .iter()
-                .enumerate()
-                .min_by(|x, y| {
-                    let dx = (sc.waypoints[x.1.waypoint].pos - b.midpoint).norm2();
-                    let dy = (sc.waypoints[y.1.waypoint].pos - b.midpoint).norm2();
-                    dx.total_cmp(&dy)
-                })
-                .map(|(k, _)| k);
+            let bottleneck = match sc.separation.attribution {
+                Attribution::Nearest => sc
+                    .bottlenecks
+                    .iter()
+                    .enumerate()
+                    .min_by(|x, y| {
+                        let dx = (sc.waypoints[x.1.waypoint].pos - b.midpoint).norm2();
+                        let dy = (sc.waypoints[y.1.waypoint].pos - b.midpoint).norm2();
+                        dx.total_cmp(&dy)
+                    })
+                    .map(|(k, _)| k),
+                Attribution::Routes => {
+                    sc.route_bottleneck[self.ac[i].route * sc.routes.len() + self.ac[j].route]
+                }
+            };
             self.events.push(NmacEvent {
                 t_s: t0 + t_entry,
                 aircraft: (i, j),
@@ -382,9 +432,10 @@ impl Env {
             if self.acted[i] {
                 self.prev[i] = a.last_action;
                 a.last_action = actions[i];
-                a.accel = actions[i].accel(self.cfg[a.fleet].accel_mps2);
+                a.accel = self.applied[i].accel(self.cfg[a.fleet].accel_mps2);
             }
             a.status = Status::Active;
+            self.progress[i] = (m.s_end - a.s) / sc.routes[a.route].geom.length;
             a.s = m.s_end;
             a.v = m.v_end;
             let geom = &sc.routes[a.route].geom;
@@ -430,6 +481,7 @@ impl Env {
                 prev_action: self.prev[i],
                 arrived: a.status == Status::Done(Outcome::Success),
                 truncated: truncate && own_alive,
+                progress: self.progress[i],
             };
             self.reward[i] = terms(&sc.reward, &sc.separation, &self.cfg[a.fleet], &facts);
         }
@@ -471,10 +523,32 @@ impl Env {
         let sc = &*self.sc;
         let n = self.ac.len();
         let k = self.k;
+        // What aircraft see of each other: the truth, or the disturbed reports.
+        let reports: Option<&[Report]> = match &mut self.dist {
+            Some(d) if !d.levels.observes_exactly() => {
+                d.report(self.step, &self.ac, sc);
+                Some(&d.reports)
+            }
+            _ => None,
+        };
+        let ac = &self.ac;
+        let seen = |j: usize| match reports {
+            Some(r) => r[j],
+            None => {
+                let b = &ac[j];
+                Report {
+                    pos: b.pos,
+                    s: b.s,
+                    leg: b.leg,
+                    v: b.v,
+                    accel: b.accel,
+                }
+            }
+        };
         for list in &mut self.fleet_active {
             list.clear();
         }
-        for (i, a) in self.ac.iter().enumerate() {
+        for (i, a) in ac.iter().enumerate() {
             if a.status == Status::Active {
                 self.fleet_active[a.fleet].push(i);
             }
@@ -483,14 +557,14 @@ impl Env {
         let pending_s = sc.observation.pending_follower_s;
         if pending_s > 0.0 {
             self.next_spawn.fill(f64::INFINITY);
-            for a in &self.ac {
+            for a in ac {
                 if a.status == Status::Pending && a.spawn_s < self.next_spawn[a.route] {
                     self.next_spawn[a.route] = a.spawn_s;
                 }
             }
         }
         for &o in &self.alive {
-            let a = &self.ac[o];
+            let a = &ac[o];
             let geom = &sc.routes[a.route].geom;
             let d_wp = geom.cum[a.leg + 1] - a.s;
             self.own[o] = self.norm.ownship(d_wp, a.v, geom.heading[a.leg], a.accel);
@@ -508,14 +582,17 @@ impl Env {
                 if j == o {
                     continue;
                 }
-                let d2 = self.d2[o * n + j];
+                let d2 = match reports {
+                    Some(r) => (a.pos - r[j].pos).norm2(),
+                    None => self.d2[o * n + j],
+                };
                 if d2 > r2 {
                     continue;
                 }
-                let b = &self.ac[j];
+                let b = seen(j);
                 let kj = Kin {
                     id: j,
-                    route: b.route,
+                    route: ac[j].route,
                     leg: b.leg,
                     s: b.s,
                 };
@@ -542,15 +619,15 @@ impl Env {
             // Closest first; ties by id keep the order deterministic.
             list.sort_unstable_by(|x, y| x.dist.total_cmp(&y.dist).then(x.id.cmp(&y.id)));
             for (slot, e) in list.iter().enumerate() {
-                let b = &self.ac[e.id];
-                let hdg = sc.routes[b.route].geom.heading[b.leg];
+                let b = seen(e.id);
+                let hdg = sc.routes[ac[e.id].route].geom.heading[b.leg];
                 self.intr[base + slot] = self.norm.intruder(e.dist, b.v, hdg, b.accel);
             }
             let mut slots = count;
             if sc.observation.include_follower && count < k {
                 if let Some(f) = follower {
-                    let b = &self.ac[f.id];
-                    let hdg = sc.routes[b.route].geom.heading[b.leg];
+                    let b = seen(f.id);
+                    let hdg = sc.routes[ac[f.id].route].geom.heading[b.leg];
                     // Negative distance: behind the ownship.
                     self.intr[base + slots] = self.norm.intruder(-f.dist, b.v, hdg, b.accel);
                     slots += 1;
@@ -572,7 +649,7 @@ impl Env {
             self.n_intr[o] = slots;
             self.follower[o] = follower;
         }
-        for (i, a) in self.ac.iter().enumerate() {
+        for (i, a) in ac.iter().enumerate() {
             if a.status != Status::Active {
                 self.n_front[i] = 0;
                 self.n_intr[i] = 0;
@@ -584,6 +661,11 @@ impl Env {
     /// The scenario.
     pub fn scenario(&self) -> &Arc<Scenario> {
         &self.sc
+    }
+
+    /// Along-track wind on route `r` this episode, m/s (0 without a wind disturbance).
+    pub fn route_wind(&self, r: usize) -> f64 {
+        self.dist.as_ref().map_or(0.0, |d| d.wind(r))
     }
 
     /// Configuration of fleet `f`.

@@ -5,7 +5,8 @@
 //!   [`Scenario`]);
 //! - the simulator: [`geometry`] of the routes, [`dynamics`] of one step, [`separation`]
 //!   (continuous NMAC detection), [`observation`] (front intruders, normalised features),
-//!   [`reward`] (facts to terms), and [`env`], which steps all of them together;
+//!   [`reward`] (facts to terms), [`disturbance`] (noise, delays and wind, off by default),
+//!   and [`env`], which steps all of them together;
 //! - the fleet [`policy`]s (random, rule-based, PPOA2C inference) and the network contract
 //!   they share with the learner ([`model`]);
 //! - [`rollout`] (whole episodes), the columnar [`trajectory`] they record, the episode
@@ -17,6 +18,7 @@
 //! docs/architecture.md shows how.
 
 pub mod action;
+pub mod disturbance;
 pub mod dynamics;
 pub mod env;
 pub mod geometry;

@@ -12,7 +12,8 @@ pub struct RewardTerms {
     pub speed: f64,
     /// Action penalty (changes and non-hold).
     pub action: f64,
-    /// Mission bonus on arrival.
+    /// Mission bonus on arrival, plus the progress shaping `psi_progress` (off in the paper)
+    /// while flying.
     pub mission: f64,
     /// Time penalty, or the truncation penalty at the horizon.
     pub time: f64,
@@ -64,6 +65,8 @@ pub struct StepFacts {
     pub arrived: bool,
     /// The step ended at the horizon with it still flying.
     pub truncated: bool,
+    /// Fraction of its route flown during the step.
+    pub progress: f64,
 }
 
 /// R_LoS for a closest distance `d` (no NMAC).
@@ -105,7 +108,7 @@ pub fn terms(
     if f.action != Action::Hold {
         action -= p.psi_action_nonhold;
     }
-    let mission = if f.arrived { p.psi_mission } else { 0.0 };
+    let mission = if f.arrived { p.psi_mission } else { 0.0 } + p.psi_progress * f.progress;
     let time = if f.truncated {
         -p.truncation_penalty
     } else {
@@ -134,6 +137,7 @@ mod tests {
             prev_action: Action::Hold,
             arrived: false,
             truncated: false,
+            progress: 0.0,
         }
     }
 

@@ -9,6 +9,7 @@ use std::collections::{BTreeMap, HashMap};
 
 use serde::{Deserialize, Serialize};
 
+use crate::disturbance::Disturbance;
 use crate::geometry::{RouteGeom, Vec2};
 
 /// The Frisco scenario file that ships inside the binary.
@@ -72,6 +73,32 @@ pub struct Separation {
     pub lowc_m: f64,
     /// η_m: an aircraft within this distance of its final waypoint has arrived.
     pub arrival_m: f64,
+    /// Left out (the default): NMACs are detected exactly, at any moment. Set: only at
+    /// episode times that are multiples of this many seconds, as a simulator that checks
+    /// sampled positions does (a crossing between two samples goes unseen).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detection_sample_s: Option<f64>,
+    /// Which bottleneck an NMAC counts for (docs/scenario.md#separation-and-nmacs).
+    #[serde(default, skip_serializing_if = "Attribution::is_nearest")]
+    pub attribution: Attribution,
+}
+
+/// Which bottleneck an NMAC is attributed to.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Attribution {
+    /// The bottleneck nearest to the pair's midpoint at the closest approach.
+    #[default]
+    Nearest,
+    /// The first bottleneck both aircraft's routes pass through (for two aircraft of one
+    /// route, its first bottleneck): the pair's conflict, wherever it happened.
+    Routes,
+}
+
+impl Attribution {
+    fn is_nearest(&self) -> bool {
+        *self == Attribution::Nearest
+    }
 }
 
 /// Spawn rule: aircraft n of a route spawns at `base_s + interval_s * k`, with k drawn without
@@ -128,6 +155,15 @@ pub struct RewardParams {
     pub psi_time: f64,
     /// Penalty on truncation at the horizon (1 in the paper).
     pub truncation_penalty: f64,
+    /// ψp, progress shaping (not in the paper; 0 turns it off): every step pays ψp times the
+    /// fraction of its route the aircraft flew, so a whole flight earns ψp at any speed but
+    /// under discounting the earlier the better (docs/learning.md).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub psi_progress: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl Default for RewardParams {
@@ -143,6 +179,7 @@ impl Default for RewardParams {
             psi_mission: 0.1,
             psi_time: 1e-4,
             truncation_penalty: 1.0,
+            psi_progress: 0.0,
         }
     }
 }
@@ -242,6 +279,8 @@ struct ScenarioFile {
     reward: RewardParams,
     #[serde(default)]
     observation: ObservationFile,
+    #[serde(default, skip_serializing_if = "Disturbance::is_none")]
+    disturbance: Disturbance,
 }
 
 /// A named waypoint.
@@ -319,6 +358,10 @@ pub struct Scenario {
     pub reward: RewardParams,
     /// Observation settings.
     pub observation: ObservationParams,
+    /// `route_bottleneck[r1 * routes + r2]`: the first bottleneck routes r1 and r2 share.
+    pub route_bottleneck: Vec<Option<usize>>,
+    /// Disturbances every episode of this scenario runs under (none by default).
+    pub disturbance: Disturbance,
     source: ScenarioFile,
 }
 
@@ -404,6 +447,12 @@ impl Scenario {
             ));
         }
         non_negative("separation.arrival_m", f.separation.arrival_m)?;
+        if let Some(h) = f.separation.detection_sample_s {
+            positive("separation.detection_sample_s", h)?;
+        }
+        f.disturbance
+            .validate()
+            .map_err(|e| invalid(format!("disturbance.{}", e.field), e.message))?;
         non_negative("spawn.base_s", f.spawn.base_s)?;
         positive("spawn.interval_s", f.spawn.interval_s)?;
         if f.spawn.slots == 0 {
@@ -660,6 +709,18 @@ impl Scenario {
                 None => 0.0,
             },
         };
+        let nr = routes.len();
+        let mut route_bottleneck = vec![None; nr * nr];
+        for (r1, a) in routes.iter().enumerate() {
+            for (r2, b) in routes.iter().enumerate() {
+                route_bottleneck[r1 * nr + r2] = a.geom.waypoints.iter().find_map(|w| {
+                    if !b.geom.waypoints.contains(w) {
+                        return None;
+                    }
+                    bottlenecks.iter().position(|x| x.waypoint == *w)
+                });
+            }
+        }
         let r = f.reward;
         for (k, v) in [
             ("alpha", r.alpha),
@@ -675,6 +736,7 @@ impl Scenario {
         ] {
             finite(&format!("reward.{k}"), v)?;
         }
+        non_negative("reward.psi_progress", r.psi_progress)?;
 
         Ok(Self {
             name: f.name.clone(),
@@ -691,8 +753,31 @@ impl Scenario {
             fleets,
             reward: f.reward,
             observation,
+            route_bottleneck,
+            disturbance: f.disturbance,
             source: f,
         })
+    }
+
+    /// This scenario under other disturbance levels (checked; recorded in [`Scenario::to_toml`]).
+    pub fn with_disturbance(&self, d: Disturbance) -> Result<Self, ScenarioError> {
+        let mut f = self.source.clone();
+        f.disturbance = d;
+        Self::compile(f)
+    }
+
+    /// This scenario with NMACs attributed to bottlenecks by `a`.
+    pub fn with_attribution(&self, a: Attribution) -> Result<Self, ScenarioError> {
+        let mut f = self.source.clone();
+        f.separation.attribution = a;
+        Self::compile(f)
+    }
+
+    /// This scenario with NMACs detected only every `sample_s` seconds (None: exactly).
+    pub fn with_detection_sample(&self, sample_s: Option<f64>) -> Result<Self, ScenarioError> {
+        let mut f = self.source.clone();
+        f.separation.detection_sample_s = sample_s;
+        Self::compile(f)
     }
 
     /// Total number of aircraft in an episode.

@@ -20,6 +20,10 @@ const TRAIN_STREAM: u64 = 0x7EA1_0000_0000_0002;
 const NET_INIT_STREAM: u64 = 0x1417;
 /// Offset of the per-fleet trainer streams of a run.
 const TRAINER_STREAM: u64 = 100;
+/// Stream of validation seeds (checkpoint selection), disjoint from training's and evaluation's.
+const VALIDATION_STREAM: u64 = 0x7A11_0000_0000_0004;
+/// Stream of an episode's disturbance draws (noise, winds).
+const DISTURBANCE_STREAM: u64 = 0xD157_0000_0000_0003;
 /// Mixed into an episode seed for the company-to-slot draw.
 const PAIRING_MIX: u64 = 0x9A1E_D0C5_0000_0001;
 
@@ -53,6 +57,17 @@ pub fn minibatch_order(trainer: u64, version: u64) -> u64 {
     derive(trainer, version)
 }
 
+/// Base seed of the validation episodes of a run with base seed `base`: validation episode
+/// `i` has seed `eval_episode(validation_base(base), i)`.
+pub fn validation_base(base: u64) -> u64 {
+    derive(base, VALIDATION_STREAM)
+}
+
+/// Seed of the disturbance draws of the episode with seed `episode`.
+pub fn disturbance(episode: u64) -> u64 {
+    derive(episode, DISTURBANCE_STREAM)
+}
+
 /// Seed of the random company-to-slot draw of the episode with seed `episode`.
 pub fn pairing(episode: u64) -> u64 {
     episode ^ PAIRING_MIX
@@ -67,6 +82,15 @@ mod tests {
         let train: std::collections::HashSet<u64> =
             (0..100_000).map(|i| train_episode(0, i)).collect();
         assert!((0..100_000).all(|i| !train.contains(&eval_episode(0, i))));
+    }
+
+    #[test]
+    fn validation_seeds_meet_neither_training_nor_evaluation_seeds() {
+        let val: std::collections::HashSet<u64> = (0..10_000)
+            .map(|i| eval_episode(validation_base(0), i))
+            .collect();
+        assert!((0..100_000).all(|i| !val.contains(&train_episode(0, i))));
+        assert!((0..100_000).all(|i| !val.contains(&eval_episode(0, i))));
     }
 
     #[test]

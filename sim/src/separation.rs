@@ -169,6 +169,34 @@ pub fn first_breach(a: &[Segment], b: &[Segment], threshold: f64) -> Option<Brea
     })
 }
 
+/// The sampled counterpart of [`first_breach`]: the pair is checked only at the given
+/// step-relative `times` (a simulator that tests sampled positions); the first sample closer
+/// than `threshold` is the breach, its distance the closest approach. Between samples nothing
+/// is seen.
+pub fn sampled_breach(
+    a: &[Segment],
+    b: &[Segment],
+    threshold: f64,
+    times: &[f64],
+) -> Option<Breach> {
+    let covering = |segs: &[Segment], t: f64| {
+        segs.iter()
+            .find(|s| s.t0 - 1e-9 <= t && t <= s.t1 + 1e-9)
+            .map(|s| s.at(t))
+    };
+    let thr2 = (threshold - NMAC_TOLERANCE_M).powi(2);
+    times.iter().find_map(|&t| {
+        let (pa, pb) = (covering(a, t)?, covering(b, t)?);
+        let d2 = (pa - pb).norm2();
+        (d2 < thr2).then(|| Breach {
+            t_entry: t,
+            t_min: t,
+            d_min: d2.sqrt(),
+            midpoint: (pa + pb) * 0.5,
+        })
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -199,6 +227,19 @@ mod tests {
         assert!(br.t_entry < br.t_min && br.t_entry > 0.0);
         let d_in = (a.at(br.t_entry) - b.at(br.t_entry)).norm();
         assert!((d_in - 100.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn sampled_detection_misses_the_crossing_between_samples_and_sees_one_at_a_sample() {
+        let v = 44.88;
+        let a = line(Vec2::new(-v, 0.0), Vec2::new(v, 0.0));
+        let b = line(Vec2::new(0.0, -2.0 * v), Vec2::new(0.0, v));
+        assert_eq!(sampled_breach(&[a], &[b], 100.0, &[0.0, 3.0]), None);
+        // Half a second in they are 71 m apart: a 0.5 s sampler sees it there.
+        let times: Vec<f64> = (1..=6).map(|k| k as f64 * 0.5).collect();
+        let br = sampled_breach(&[a], &[b], 100.0, &times).expect("seen at a sample");
+        assert_eq!(br.t_entry, 0.5);
+        assert!((br.d_min - (a.at(0.5) - b.at(0.5)).norm()).abs() < 1e-12);
     }
 
     #[test]

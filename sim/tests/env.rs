@@ -345,3 +345,31 @@ fn follower_slot_is_optional_and_negative() {
     e.stage(&[(0, 1000.0, 20.0), (1, 1300.0, 20.0)]);
     assert_eq!(e.intruder_count(1), 0);
 }
+
+#[test]
+fn route_attribution_counts_a_same_route_collision_past_wp9_for_the_routes_merge() {
+    use skysep_sim::scenario::Attribution;
+    for (a, want) in [(Attribution::Nearest, IN), (Attribution::Routes, 0)] {
+        let sc = Arc::new(Scenario::frisco().with_attribution(a).unwrap());
+        let cfg = vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];
+        let mut e = Env::new(sc, cfg);
+        let s = s_wp9(&e) + 500.0;
+        // Two aircraft of route I, 50 m apart, 500 m past WP9.
+        e.stage(&[(0, s - 50.0, 20.0), (1, s, 20.0)]);
+        hold(&mut e);
+        assert_eq!(e.step_nmacs().len(), 1);
+        assert_eq!(e.step_nmacs()[0].bottleneck, Some(want), "{a:?}");
+    }
+    // A crossing pair (route I and route IV) counts for WP9 under either rule.
+    let sc = Arc::new(
+        Scenario::frisco()
+            .with_attribution(Attribution::Routes)
+            .unwrap(),
+    );
+    assert_eq!(sc.route_bottleneck[3], Some(IN));
+    assert_eq!(
+        sc.route_bottleneck[4 + 1],
+        Some(0),
+        "routes I and II merge at WP3 (M1)"
+    );
+}
