@@ -57,6 +57,9 @@ pub enum Command {
     /// Write an episode in another tool's format.
     #[command(subcommand)]
     Export(ExportCommand),
+    /// NMACs against position noise, observation and command delay and wind, for every
+    /// policy combination given (docs/scenario.md#disturbances).
+    Robustness(crate::robustness::RobustnessArgs),
 }
 
 /// `skysep export ...`.

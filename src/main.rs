@@ -20,7 +20,9 @@ mod pki;
 mod plot;
 mod replay;
 mod request;
+mod robustness;
 mod train;
+mod validation;
 
 use clap::Parser;
 
@@ -58,5 +60,6 @@ fn main() -> anyhow::Result<()> {
         Command::Journal(cli::JournalCommand::Check(args)) => ops::run_journal_check(args),
         Command::Replay(args) => replay::run_replay(args),
         Command::Export(cli::ExportCommand::Bluesky(args)) => jobs::run_export_bluesky(args),
+        Command::Robustness(args) => robustness::run_robustness(args),
     }
 }

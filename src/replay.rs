@@ -82,13 +82,18 @@ pub struct Replayed {
     pub source: Option<(PathBuf, u64)>,
 }
 
+/// The part of an evaluation's `summary.json` that says what ran.
 #[derive(serde::Deserialize)]
-struct EvalSummary {
-    policies: std::collections::BTreeMap<String, String>,
-    ppoa2c_actions: String,
-    seed: u64,
+pub struct EvalSummary {
+    /// Policy spec per fleet name.
+    pub policies: std::collections::BTreeMap<String, String>,
+    /// `greedy` or `sample`.
+    pub ppoa2c_actions: String,
+    /// Base seed.
+    pub seed: u64,
+    /// Rule-based thresholds, where recorded.
     #[serde(default)]
-    rule_params: Option<RuleParams>,
+    pub rule_params: Option<RuleParams>,
 }
 
 /// The evaluation directory of a run directory (a train run's `eval/`, or itself).
@@ -168,6 +173,50 @@ fn build_and_run(
     Ok(Runner::default().run_tracked(&mut env, &mut built, episode, seed))
 }
 
+/// What a run directory evaluated: its records, scenario and policies (checkpoints found).
+pub struct RunPolicies {
+    /// Its `summary.json`.
+    pub summary: EvalSummary,
+    /// Its evaluation episodes.
+    pub records: Vec<EpisodeRecord>,
+    /// The scenario it evaluated in.
+    pub scenario: Arc<Scenario>,
+    /// Each fleet's policy, in scenario order.
+    pub policies: Vec<PolicySpec>,
+}
+
+/// Loads what the run directory `run` evaluated.
+pub fn run_policies(run: &Path) -> anyhow::Result<RunPolicies> {
+    let eval = eval_dir(run)?;
+    let summary: EvalSummary = serde_json::from_slice(
+        &std::fs::read(eval.join("summary.json"))
+            .with_context(|| format!("--run: cannot read {}", eval.display()))?,
+    )
+    .with_context(|| format!("--run: {}/summary.json", eval.display()))?;
+    let records: Vec<EpisodeRecord> = serde_json::from_slice(
+        &std::fs::read(eval.join("episodes.json"))
+            .with_context(|| format!("--run: cannot read {}/episodes.json", eval.display()))?,
+    )
+    .with_context(|| format!("--run: {}/episodes.json", eval.display()))?;
+    let sc = run_scenario(run, &eval)?;
+    let policies = sc
+        .fleets
+        .iter()
+        .map(|f| {
+            let spec = summary.policies.get(&f.name).with_context(|| {
+                format!("--run: no policy for fleet {} in summary.json", f.name)
+            })?;
+            run_policy(run, &f.name, spec)
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(RunPolicies {
+        summary,
+        records,
+        scenario: sc,
+        policies,
+    })
+}
+
 /// Re-simulates the episode `args` names.
 pub fn replay_episode(args: &EpisodeArgs) -> anyhow::Result<Replayed> {
     let Some(run) = &args.run else {
@@ -195,28 +244,12 @@ pub fn replay_episode(args: &EpisodeArgs) -> anyhow::Result<Replayed> {
     if args.scenario.scenario.is_some() || args.fleets != FleetArgs::default() {
         bail!("--run: the run names its scenario and policies; drop --scenario/--a/--b/--fleet");
     }
-    let eval = eval_dir(run)?;
-    let summary: EvalSummary = serde_json::from_slice(
-        &std::fs::read(eval.join("summary.json"))
-            .with_context(|| format!("--run: cannot read {}", eval.display()))?,
-    )
-    .with_context(|| format!("--run: {}/summary.json", eval.display()))?;
-    let records: Vec<EpisodeRecord> = serde_json::from_slice(
-        &std::fs::read(eval.join("episodes.json"))
-            .with_context(|| format!("--run: cannot read {}/episodes.json", eval.display()))?,
-    )
-    .with_context(|| format!("--run: {}/episodes.json", eval.display()))?;
-    let sc = run_scenario(run, &eval)?;
-    let policies = sc
-        .fleets
-        .iter()
-        .map(|f| {
-            let spec = summary.policies.get(&f.name).with_context(|| {
-                format!("--run: no policy for fleet {} in summary.json", f.name)
-            })?;
-            run_policy(run, &f.name, spec)
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
+    let RunPolicies {
+        summary,
+        records,
+        scenario: sc,
+        policies,
+    } = run_policies(run)?;
     let wanted = if args.first_nmac {
         records.iter().find(|r| r.nmac_total > 0).with_context(|| {
             format!(

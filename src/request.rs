@@ -9,6 +9,7 @@ use anyhow::{Context, bail};
 use clap::{Args, ValueEnum};
 use skysep_learner::device::DeviceChoice;
 use skysep_sim::Scenario;
+use skysep_sim::disturbance::Disturbance;
 use skysep_sim::policy::{ActionMode, PolicySpec};
 use skysep_sim::scenario::AircraftConfig;
 
@@ -31,6 +32,87 @@ impl ScenarioArgs {
             }
             None => Scenario::frisco(),
         }))
+    }
+}
+
+/// Disturbance levels for an evaluation (docs/scenario.md#disturbances); each overrides the
+/// scenario's `[disturbance]` value.
+#[derive(Args, Debug, Clone, PartialEq, Default)]
+pub struct DisturbanceArgs {
+    /// σ of every broadcast position's error per axis, metres.
+    #[arg(long, value_name = "M")]
+    pub position_noise_m: Option<f64>,
+    /// Age of what aircraft observe of each other, decision steps.
+    #[arg(long, value_name = "STEPS")]
+    pub observation_delay_steps: Option<u32>,
+    /// Decision steps between a speed command and its effect.
+    #[arg(long, value_name = "STEPS")]
+    pub command_delay_steps: Option<u32>,
+    /// Half-width of the per-route along-track wind drawn per episode, m/s.
+    #[arg(long, value_name = "MPS")]
+    pub wind_mps: Option<f64>,
+    /// Detect NMACs only at episode times that are multiples of this many seconds (as a
+    /// simulator that samples positions does); default: exactly, at any moment.
+    #[arg(long, value_name = "S")]
+    pub detection_sample_s: Option<f64>,
+    /// Which bottleneck an NMAC counts for: the nearest to where it happened, or the first
+    /// the pair's routes share (docs/scenario.md#separation-and-nmacs); default: the scenario's.
+    #[arg(long, value_enum)]
+    pub attribution: Option<AttributionArg>,
+}
+
+/// `--attribution`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AttributionArg {
+    /// The bottleneck nearest to the pair's midpoint at the closest approach.
+    Nearest,
+    /// The first bottleneck both aircraft's routes pass through.
+    Routes,
+}
+
+impl From<AttributionArg> for skysep_sim::scenario::Attribution {
+    fn from(a: AttributionArg) -> Self {
+        match a {
+            AttributionArg::Nearest => Self::Nearest,
+            AttributionArg::Routes => Self::Routes,
+        }
+    }
+}
+
+impl DisturbanceArgs {
+    /// The levels of `base` with these overrides.
+    pub fn levels(&self, base: Disturbance) -> Disturbance {
+        Disturbance {
+            position_noise_m: self.position_noise_m.unwrap_or(base.position_noise_m),
+            observation_delay_steps: self
+                .observation_delay_steps
+                .unwrap_or(base.observation_delay_steps),
+            command_delay_steps: self.command_delay_steps.unwrap_or(base.command_delay_steps),
+            wind_mps: self.wind_mps.unwrap_or(base.wind_mps),
+        }
+    }
+
+    /// `sc` under these overrides; an out-of-range level is refused naming its flag.
+    pub fn apply(&self, sc: Arc<Scenario>) -> anyhow::Result<Arc<Scenario>> {
+        if *self == Self::default() {
+            return Ok(sc);
+        }
+        let d = self.levels(sc.disturbance);
+        d.validate()
+            .map_err(|e| anyhow::anyhow!("--{}: {}", e.field.replace('_', "-"), e.message))?;
+        if let Some(h) = self.detection_sample_s
+            && !(h.is_finite() && h > 0.0)
+        {
+            bail!("--detection-sample-s: must be a number > 0, got {h}");
+        }
+        let mut out = sc.with_disturbance(d)?;
+        if self.detection_sample_s.is_some() {
+            out = out.with_detection_sample(self.detection_sample_s)?;
+        }
+        if let Some(a) = self.attribution {
+            out = out.with_attribution(a.into())?;
+        }
+        Ok(Arc::new(out))
     }
 }
 
@@ -145,6 +227,8 @@ pub struct EvalRequest {
     /// How ppoa2c policies pick actions when evaluated.
     #[arg(long, value_enum, default_value_t = ActionArg::Greedy)]
     pub ppo_actions: ActionArg,
+    #[command(flatten)]
+    pub disturbance: DisturbanceArgs,
 }
 
 /// How ppoa2c policies pick actions in an evaluation.
@@ -196,6 +280,14 @@ pub struct TrainRequest {
     /// Checkpoint every this many episodes.
     #[arg(long, default_value_t = 250)]
     pub checkpoint_every: u64,
+    /// Check the current weights on validation episodes every this many training episodes
+    /// and evaluate the best (docs/learning.md#checkpoint-selection); 0 evaluates the final
+    /// weights only.
+    #[arg(long, default_value_t = crate::validation::DEFAULT_EVERY)]
+    pub validate_every: u64,
+    /// Validation episodes per check.
+    #[arg(long, default_value_t = crate::validation::DEFAULT_EPISODES)]
+    pub validation_episodes: u64,
     /// Rule-based thresholds for fixed rule-based fleets (TOML).
     #[arg(long, value_name = "FILE")]
     pub rule_params: Option<PathBuf>,
@@ -271,6 +363,8 @@ impl Default for TrainRequest {
             embed: 64,
             hidden: 128,
             checkpoint_every: 250,
+            validate_every: crate::validation::DEFAULT_EVERY,
+            validation_episodes: crate::validation::DEFAULT_EPISODES,
             rule_params: None,
             out: None,
             mode: TrainMode::Embedded,
@@ -301,6 +395,7 @@ impl Default for EvalRequest {
             rule_params: None,
             out: None,
             ppo_actions: ActionArg::Greedy,
+            disturbance: DisturbanceArgs::default(),
         }
     }
 }
@@ -403,6 +498,18 @@ impl TrainRequest {
             self.checkpoint_every,
             d.checkpoint_every,
         );
+        arg_unless(
+            &mut cmd,
+            "--validate-every",
+            self.validate_every,
+            d.validate_every,
+        );
+        arg_unless(
+            &mut cmd,
+            "--validation-episodes",
+            self.validation_episodes,
+            d.validation_episodes,
+        );
         path_arg(&mut cmd, "--rule-params", &self.rule_params);
         path_arg(&mut cmd, "--out", &self.out);
         if self.mode != d.mode {
@@ -446,6 +553,24 @@ impl EvalRequest {
         if self.ppo_actions != d.ppo_actions {
             arg(&mut cmd, "--ppo-actions", value_name(self.ppo_actions));
         }
+        let dist = &self.disturbance;
+        let text = |v: Option<f64>| v.map(|x| x.to_string());
+        let steps = |v: Option<u32>| v.map(|x| x.to_string());
+        for (flag, v) in [
+            ("--position-noise-m", text(dist.position_noise_m)),
+            (
+                "--observation-delay-steps",
+                steps(dist.observation_delay_steps),
+            ),
+            ("--command-delay-steps", steps(dist.command_delay_steps)),
+            ("--wind-mps", text(dist.wind_mps)),
+            ("--detection-sample-s", text(dist.detection_sample_s)),
+            ("--attribution", dist.attribution.map(value_name)),
+        ] {
+            if let Some(v) = v {
+                arg(&mut cmd, flag, v);
+            }
+        }
         cmd
     }
 }
@@ -481,6 +606,8 @@ mod tests {
             ppo: Some("ppo.toml".into()),
             embed: 32,
             checkpoint_every: 10,
+            validate_every: 5,
+            validation_episodes: 7,
             out: Some("runs/cell".into()),
             mode: TrainMode::Sync,
             actors: 2,
@@ -514,6 +641,14 @@ mod tests {
             rule_params: Some("rule.toml".into()),
             out: Some("runs/e".into()),
             ppo_actions: ActionArg::Sample,
+            disturbance: DisturbanceArgs {
+                position_noise_m: Some(10.0),
+                observation_delay_steps: Some(1),
+                command_delay_steps: None,
+                wind_mps: Some(2.5),
+                detection_sample_s: Some(3.0),
+                attribution: Some(AttributionArg::Routes),
+            },
             ..EvalRequest::default()
         };
         match parse(&r.to_command_line()) {

@@ -79,19 +79,24 @@ impl Combination {
 
     /// The paper's way of writing it: `PPOA2C(X)+Rule-based(Y)`.
     pub fn display(&self) -> String {
-        self.policies
-            .iter()
-            .map(|p| {
-                let k = match p.kind {
-                    PolicyKind::Random => "Random",
-                    PolicyKind::RuleBased => "Rule-based",
-                    PolicyKind::Ppoa2c => "PPOA2C",
-                };
-                format!("{k}({})", p.config)
-            })
-            .collect::<Vec<_>>()
-            .join("+")
+        paper_name(&self.policies)
     }
+}
+
+/// The paper's way of writing a policy combination: `PPOA2C(X)+Rule-based(Y)`.
+pub fn paper_name(policies: &[PolicySpec]) -> String {
+    policies
+        .iter()
+        .map(|p| {
+            let k = match p.kind {
+                PolicyKind::Random => "Random",
+                PolicyKind::RuleBased => "Rule-based",
+                PolicyKind::Ppoa2c => "PPOA2C",
+            };
+            format!("{k}({})", p.config)
+        })
+        .collect::<Vec<_>>()
+        .join("+")
 }
 
 /// A resolved experiment.
