@@ -18,6 +18,7 @@ use crate::eval::Progress;
 use crate::train::{
     FleetRow, TrainOutcome, TrainPlan, checkpoint_path, csv_header, labels, make_trainer, write_row,
 };
+use crate::validation::Validator;
 use skysep_sim::policy::PolicyKind;
 
 /// How the embedded run is laid out.
@@ -155,6 +156,9 @@ async fn run_async(
     // Progress from the coordinator's count of finished episodes.
     let svc = coord.service.clone();
     let mut seen = 0;
+    let mut validator = (plan.validate_every > 0).then(|| {
+        crate::validation::Validator::new(plan, plan.validate_every, plan.validation_episodes)
+    });
     while !svc.is_finished() {
         tokio::time::sleep(Duration::from_millis(200)).await;
         if let Some(why) = svc.fatal() {
@@ -174,6 +178,13 @@ async fn run_async(
             progress.inc();
         }
         seen = n;
+        if let Some(v) = validator.take() {
+            validator = Some(if v.due(n as u64) {
+                validate(v, plan, &learners, n as u64).await?
+            } else {
+                v
+            });
+        }
     }
     progress.finish();
     for a in actors {
@@ -184,6 +195,14 @@ async fn run_async(
         while l.service.queued() > 0 {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
+    }
+    // The final weights are a candidate too.
+    if let Some(v) = validator.take() {
+        validator = Some(if v.checked(plan.episodes) {
+            v
+        } else {
+            validate(v, plan, &learners, plan.episodes).await?
+        });
     }
     let updates: HashMap<String, HashMap<String, skysep_learner::UpdateStats>> = learners
         .iter()
@@ -241,6 +260,32 @@ async fn run_async(
     Ok(TrainOutcome {
         records: finished.into_iter().map(|f| f.record).collect(),
         checkpoints,
+        selected: validator.as_ref().and_then(|v| v.selected()),
+        validation: validator.map(|v| v.points().to_vec()).unwrap_or_default(),
         wall_s: start.elapsed().as_secs_f64(),
     })
+}
+
+/// One validation check of the learners' current weights, off the async threads.
+async fn validate(
+    mut v: Validator,
+    plan: &TrainPlan,
+    learners: &HashMap<String, learner_node::LearnerNode>,
+    finished: u64,
+) -> anyhow::Result<Validator> {
+    let weights: Vec<Option<Vec<u8>>> = plan
+        .scenario
+        .fleets
+        .iter()
+        .map(|f| {
+            learners
+                .get(&f.name)
+                .map(|l| l.service.weights_watch().borrow().safetensors.to_vec())
+        })
+        .collect();
+    tokio::task::spawn_blocking(move || {
+        v.check(finished, &weights)?;
+        Ok(v)
+    })
+    .await?
 }

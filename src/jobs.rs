@@ -53,7 +53,7 @@ pub struct EvalJob {
 /// `skysep eval`: runs the episodes and writes the outputs, with a progress bar unless
 /// `quiet` (an experiment's cell).
 pub fn eval_job(args: &EvalRequest, quiet: bool) -> anyhow::Result<EvalJob> {
-    let sc = args.scenario.load()?;
+    let sc = args.disturbance.apply(args.scenario.load()?)?;
     let (policies, configs) = args
         .fleets
         .resolve_with_configs(&sc, skysep_sim::policy::PolicyKind::RuleBased)?;
@@ -317,6 +317,8 @@ pub fn train_job(
         },
         device,
         checkpoint_every: args.checkpoint_every,
+        validate_every: args.validate_every,
+        validation_episodes: args.validation_episodes,
         out: out.clone(),
         cores: cores.max(1),
         private: args.private.clone(),
@@ -331,6 +333,7 @@ pub fn train_job(
         "mode": format!("{:?}", args.mode).to_lowercase(), "actors": args.actors, "slots": args.slots,
         "lockstep": !args.no_lockstep, "max_policy_lag": args.max_policy_lag, "threads": cores,
         "private": args.private,
+        "validate_every": args.validate_every, "validation_episodes": args.validation_episodes,
     });
     std::fs::write(out.join("config.json"), serde_json::to_vec_pretty(&config)?)?;
     std::fs::write(out.join("scenario.toml"), sc.to_toml())?;
@@ -361,7 +364,7 @@ pub fn train_job(
     };
     let last100 = train::trailing_summary(&sc, &outcome.records, 100);
     let png = out.join("learning_curve.png");
-    match plot::learning_curve(&sc, &outcome.records, &png) {
+    match plot::learning_curve(&sc, &outcome.records, &outcome.validation, &png) {
         Ok(()) => tracing::info!("learning curve: {}", png.display()),
         Err(e) => tracing::warn!("learning curve not drawn: {e}"),
     }
@@ -374,20 +377,47 @@ pub fn train_job(
     if args.eval_episodes == 0 {
         return Ok(job);
     }
-    let eval_policies: Vec<PolicySpec> = policies
-        .iter()
-        .zip(&outcome.checkpoints)
-        .map(|(p, c)| PolicySpec {
-            checkpoint: c.clone().or_else(|| p.checkpoint.clone()),
-            ..p.clone()
-        })
-        .collect();
+    // The held-out evaluation flies the weights validation selected; the final ones also get
+    // an evaluation of their own (eval-final/) when they differ.
+    let with = |cks: &[Option<PathBuf>]| -> Vec<PolicySpec> {
+        policies
+            .iter()
+            .zip(cks)
+            .map(|(p, c)| PolicySpec {
+                checkpoint: c.clone().or_else(|| p.checkpoint.clone()),
+                ..p.clone()
+            })
+            .collect()
+    };
+    let final_policies = with(&outcome.checkpoints);
+    // The last check is of the final weights; "best so far" there means selected.
+    let final_is_selected = outcome.validation.last().is_some_and(|p| p.best);
+    let eval_policies = match &outcome.selected {
+        Some(sel) => with(sel),
+        None => final_policies.clone(),
+    };
+    if let Some(best) = outcome.validation.iter().rev().find(|p| p.best) {
+        tracing::info!(
+            episode = best.episode,
+            versions = ?best.versions,
+            nmac = best.nmac_total,
+            arrivals = best.successes,
+            "evaluating the weights validation selected"
+        );
+    }
     let weights = eval_policies
         .iter()
         .map(|p| load_weights(p, "checkpoint"))
         .collect::<anyhow::Result<Vec<_>>>()?;
+    // The held-out evaluation flies the exact airspace even when training was disturbed (a
+    // margin option): `skysep eval` with disturbance flags measures the rest.
+    let eval_sc = if sc.disturbance.is_none() {
+        Arc::clone(&sc)
+    } else {
+        Arc::new(sc.with_disturbance(Default::default())?)
+    };
     let plan = eval::EvalPlan {
-        scenario: Arc::clone(&sc),
+        scenario: Arc::clone(&eval_sc),
         policies: eval_policies,
         configs,
         rule: plan.rule,
@@ -403,9 +433,23 @@ pub fn train_job(
         None => eval::Progress::new("eval", args.eval_episodes),
     };
     let records = eval::run(&plan, &progress);
-    let summary = Summary::of(&sc, &records);
+    let summary = Summary::of(&eval_sc, &records);
     eval::write_outputs(&out.join("eval"), &plan, &records, &summary)?;
     job.eval_table = Some(eval::markdown_table(&plan, &summary.table_rows()));
+    if outcome.selected.is_some() && !final_is_selected {
+        let weights = final_policies
+            .iter()
+            .map(|p| load_weights(p, "checkpoint"))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let plan = eval::EvalPlan {
+            policies: final_policies,
+            weights,
+            ..plan
+        };
+        let records = eval::run(&plan, &eval::Progress::quiet());
+        let summary = Summary::of(&eval_sc, &records);
+        eval::write_outputs(&out.join("eval-final"), &plan, &records, &summary)?;
+    }
     Ok(job)
 }
 

@@ -100,8 +100,14 @@ pub fn moving_average(xs: &[f64], w: usize) -> Vec<f64> {
 }
 
 /// Three panels: per-fleet return per aircraft, successes, and NMAC losses per episode
-/// (faint: raw; solid: 50-episode moving average).
-pub fn learning_curve(sc: &Scenario, records: &[EpisodeRecord], path: &Path) -> anyhow::Result<()> {
+/// (faint: raw; solid: 50-episode moving average), with the validation checks (greedy, on
+/// validation episodes) as dots on the last two and the selected one ringed.
+pub fn learning_curve(
+    sc: &Scenario,
+    records: &[EpisodeRecord],
+    validation: &[crate::validation::Point],
+    path: &Path,
+) -> anyhow::Result<()> {
     register_font();
     let root = BitMapBackend::new(path, (1500, 480)).into_drawing_area();
     root.fill(&WHITE)?;
@@ -131,7 +137,8 @@ pub fn learning_curve(sc: &Scenario, records: &[EpisodeRecord], path: &Path) -> 
             .copied()
             .fold(f64::NEG_INFINITY, f64::max)
             .max(lo + 1e-3);
-        let (lo, hi) = with_legend_room(lo, hi, sc.fleets.len());
+        let entries = sc.fleets.len() + usize::from(k > 0 && !validation.is_empty());
+        let (lo, hi) = with_legend_room(lo, hi, entries);
         let mut chart = ChartBuilder::on(panel)
             .caption(title, ("sans-serif", 22))
             .margin(12)
@@ -159,6 +166,40 @@ pub fn learning_curve(sc: &Scenario, records: &[EpisodeRecord], path: &Path) -> 
                 sc.fleets[f].name
             );
             labelled_line(&mut chart, &moving_average(ys, 50), c, name)?;
+        }
+        if k > 0 && !validation.is_empty() {
+            let selected = validation.iter().rposition(|p| p.best);
+            for f in 0..sc.fleets.len() {
+                let c = COLORS[f % COLORS.len()];
+                let dots: Vec<(f64, f64)> = validation
+                    .iter()
+                    .filter_map(|p| {
+                        let v = if k == 1 {
+                            p.fleet_successes.get(f)
+                        } else {
+                            p.fleet_nmac_losses.get(f)
+                        };
+                        v.map(|&v| (p.episode as f64, v))
+                    })
+                    .collect();
+                let s = chart.draw_series(
+                    dots.iter()
+                        .map(|&p| Circle::new(p, 5, c.filled().stroke_width(1))),
+                )?;
+                if f == 0 {
+                    s.label("validation check (greedy); ringed: selected")
+                        .legend(|(x, y)| Circle::new((x + 9, y), 5, BLACK.filled()));
+                }
+                if let Some(i) = selected
+                    && let Some(&p) = dots.get(i)
+                {
+                    chart.draw_series(std::iter::once(Circle::new(
+                        p,
+                        10,
+                        BLACK.stroke_width(2),
+                    )))?;
+                }
+            }
         }
         legend(&mut chart, SeriesLabelPosition::UpperRight, 14)?;
     }

@@ -47,6 +47,10 @@ pub struct TrainPlan {
     pub device: Device,
     /// Checkpoint every this many episodes (and at the end).
     pub checkpoint_every: u64,
+    /// Validation checks every this many episodes (0: none; see [`crate::validation`]).
+    pub validate_every: u64,
+    /// Validation episodes per check.
+    pub validation_episodes: u64,
     /// Run directory.
     pub out: PathBuf,
     /// Cores the run may use (the learners split them).
@@ -70,6 +74,10 @@ pub struct TrainOutcome {
     pub records: Vec<EpisodeRecord>,
     /// Checkpoint of each learnable fleet.
     pub checkpoints: Vec<Option<PathBuf>>,
+    /// The checkpoints validation selected, if it ran.
+    pub selected: Option<Vec<Option<PathBuf>>>,
+    /// Every validation check.
+    pub validation: Vec<crate::validation::Point>,
     /// Wall time, seconds.
     pub wall_s: f64,
 }
@@ -168,6 +176,20 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     let mut env = Env::new(Arc::clone(sc), plan.configs.clone());
     let mut runner = Runner::default();
     let mut records = Vec::new();
+    let mut validator = (plan.validate_every > 0).then(|| {
+        crate::validation::Validator::new(plan, plan.validate_every, plan.validation_episodes)
+    });
+    let weights_now = |trainers: &[Option<Box<Trainer>>]| -> anyhow::Result<Vec<Option<Vec<u8>>>> {
+        trainers
+            .iter()
+            .map(|t| {
+                t.as_ref()
+                    .map(|t| t.net.to_safetensors(t.version))
+                    .transpose()
+                    .map_err(anyhow::Error::from)
+            })
+            .collect()
+    };
     for ep in 0..plan.episodes {
         let seed = skysep_sim::seed::train_episode(plan.seed, ep);
         let versions: Vec<u64> = trainers
@@ -241,6 +263,11 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
         write_row(&mut csv, &rec, &rows)?;
         records.push(rec);
         progress.inc();
+        if let Some(v) = &mut validator
+            && (v.due(ep + 1) || ep + 1 == plan.episodes)
+        {
+            v.check(ep + 1, &weights_now(&trainers)?)?;
+        }
     }
     progress.finish();
     csv.flush()?;
@@ -252,6 +279,8 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     Ok(TrainOutcome {
         records,
         checkpoints,
+        selected: validator.as_ref().and_then(|v| v.selected()),
+        validation: validator.map(|v| v.points().to_vec()).unwrap_or_default(),
         wall_s: start.elapsed().as_secs_f64(),
     })
 }
