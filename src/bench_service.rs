@@ -154,6 +154,7 @@ async fn coordinator(
         pairing: Pairing::Fixed,
         lockstep: false,
         lease_s: skysep_coordinator::spec::DEFAULT_LEASE_S,
+        fairness: 0.0,
         fleets: vec![a, Company::new("B", b, "Y")],
     };
     skysep_coordinator::node::start(

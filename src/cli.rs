@@ -60,6 +60,9 @@ pub enum Command {
     /// NMACs against position noise, observation and command delay and wind, for every
     /// policy combination given (docs/scenario.md#disturbances).
     Robustness(crate::robustness::RobustnessArgs),
+    /// Several runs' held-out evaluations side by side: a table and a trade-off figure of
+    /// fairness against NMACs and mission times.
+    Compare(crate::compare::CompareArgs),
 }
 
 /// `skysep export ...`.

@@ -77,6 +77,7 @@ async fn run_async(
         pairing: Pairing::Fixed,
         lockstep: layout.lockstep,
         lease_s: skysep_coordinator::spec::DEFAULT_LEASE_S,
+        fairness: plan.fairness,
         fleets,
     };
     campaign.check(sc, "embedded run")?;

@@ -267,6 +267,14 @@ pub fn train_job(
     if args.embed == 0 || args.hidden == 0 {
         bail!("--embed/--hidden: must be at least 1");
     }
+    if args.fairness != 0.0 && args.mode != TrainMode::Embedded {
+        bail!("--fairness: needs --mode embedded (the coordinator applies it)");
+    }
+    if args.validate_every > 0 && args.validation_episodes == 0 {
+        bail!(
+            "--validation-episodes: must be at least 1 (or turn checks off with --validate-every 0)"
+        );
+    }
     let device = args.device.resolve().map_err(|e| anyhow::anyhow!(e))?;
     for name in &args.private {
         let learns = sc
@@ -319,6 +327,7 @@ pub fn train_job(
         checkpoint_every: args.checkpoint_every,
         validate_every: args.validate_every,
         validation_episodes: args.validation_episodes,
+        fairness: args.fairness,
         out: out.clone(),
         cores: cores.max(1),
         private: args.private.clone(),
@@ -334,6 +343,7 @@ pub fn train_job(
         "lockstep": !args.no_lockstep, "max_policy_lag": args.max_policy_lag, "threads": cores,
         "private": args.private,
         "validate_every": args.validate_every, "validation_episodes": args.validation_episodes,
+        "fairness": args.fairness,
     });
     std::fs::write(out.join("config.json"), serde_json::to_vec_pretty(&config)?)?;
     std::fs::write(out.join("scenario.toml"), sc.to_toml())?;

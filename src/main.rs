@@ -11,6 +11,7 @@ mod bench_service;
 mod bluesky;
 mod chaos;
 mod cli;
+mod compare;
 mod embedded;
 mod eval;
 mod experiment;
@@ -61,5 +62,6 @@ fn main() -> anyhow::Result<()> {
         Command::Replay(args) => replay::run_replay(args),
         Command::Export(cli::ExportCommand::Bluesky(args)) => jobs::run_export_bluesky(args),
         Command::Robustness(args) => robustness::run_robustness(args),
+        Command::Compare(args) => compare::run_compare(args),
     }
 }

@@ -51,6 +51,9 @@ pub struct DisturbanceArgs {
     /// Half-width of the per-route along-track wind drawn per episode, m/s.
     #[arg(long, value_name = "MPS")]
     pub wind_mps: Option<f64>,
+    /// Aircraft extrapolate delayed reports along the route by speed × age (dead reckoning).
+    #[arg(long)]
+    pub dead_reckoning: bool,
     /// Detect NMACs only at episode times that are multiples of this many seconds (as a
     /// simulator that samples positions does); default: exactly, at any moment.
     #[arg(long, value_name = "S")]
@@ -89,6 +92,7 @@ impl DisturbanceArgs {
                 .unwrap_or(base.observation_delay_steps),
             command_delay_steps: self.command_delay_steps.unwrap_or(base.command_delay_steps),
             wind_mps: self.wind_mps.unwrap_or(base.wind_mps),
+            extrapolate: self.dead_reckoning || base.extrapolate,
         }
     }
 
@@ -288,6 +292,11 @@ pub struct TrainRequest {
     /// Validation episodes per check.
     #[arg(long, default_value_t = crate::validation::DEFAULT_EPISODES)]
     pub validation_episodes: u64,
+    /// Embedded: fairness κ — each company's progress reward is weighted by (its recent mean
+    /// mission time / the companies' mean)^κ (docs/learning.md#fairness; needs the scenario's
+    /// psi_progress > 0). 0: off.
+    #[arg(long, default_value_t = 0.0)]
+    pub fairness: f64,
     /// Rule-based thresholds for fixed rule-based fleets (TOML).
     #[arg(long, value_name = "FILE")]
     pub rule_params: Option<PathBuf>,
@@ -365,6 +374,7 @@ impl Default for TrainRequest {
             checkpoint_every: 250,
             validate_every: crate::validation::DEFAULT_EVERY,
             validation_episodes: crate::validation::DEFAULT_EPISODES,
+            fairness: 0.0,
             rule_params: None,
             out: None,
             mode: TrainMode::Embedded,
@@ -510,6 +520,9 @@ impl TrainRequest {
             self.validation_episodes,
             d.validation_episodes,
         );
+        if self.fairness != d.fairness {
+            arg(&mut cmd, "--fairness", self.fairness);
+        }
         path_arg(&mut cmd, "--rule-params", &self.rule_params);
         path_arg(&mut cmd, "--out", &self.out);
         if self.mode != d.mode {
@@ -571,6 +584,9 @@ impl EvalRequest {
                 arg(&mut cmd, flag, v);
             }
         }
+        if dist.dead_reckoning {
+            cmd.push("--dead-reckoning".into());
+        }
         cmd
     }
 }
@@ -608,6 +624,7 @@ mod tests {
             checkpoint_every: 10,
             validate_every: 5,
             validation_episodes: 7,
+            fairness: 1.5,
             out: Some("runs/cell".into()),
             mode: TrainMode::Sync,
             actors: 2,
@@ -648,6 +665,7 @@ mod tests {
                 wind_mps: Some(2.5),
                 detection_sample_s: Some(3.0),
                 attribution: Some(AttributionArg::Routes),
+                dead_reckoning: true,
             },
             ..EvalRequest::default()
         };

@@ -49,6 +49,9 @@ pub struct RobustnessArgs {
     /// Wind levels, m/s (per-route along-track wind in [−w, w]).
     #[arg(long, value_delimiter = ',', default_value = "0,2,5,10")]
     pub wind: Vec<f64>,
+    /// Every point with dead reckoning of delayed reports (docs/scenario.md#disturbances).
+    #[arg(long)]
+    pub dead_reckoning: bool,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -178,6 +181,9 @@ fn levels(args: &RobustnessArgs) -> anyhow::Result<Vec<(String, f64, Disturbance
         ..d()
     };
     pts.push(("noise10_delay1".into(), 1.0, headline));
+    for p in &mut pts {
+        p.2.extrapolate = args.dead_reckoning;
+    }
     for (axis, _, dist) in &pts {
         dist.validate()
             .map_err(|e| anyhow::anyhow!("--{axis} level: {}", e.message))?;
@@ -327,6 +333,8 @@ fn figure(points: &[Point], subjects: &[Subject], path: &Path) -> anyhow::Result
         chart
             .configure_mesh()
             .max_light_lines(1)
+            // Steps are whole numbers: one tick each.
+            .x_labels(if steps { xmax as usize + 1 } else { 10 })
             .x_desc(desc)
             .y_desc("NMACs per episode")
             .x_label_formatter(&|v| if steps { whole(v) } else { format!("{v:.0}") })

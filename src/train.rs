@@ -51,6 +51,8 @@ pub struct TrainPlan {
     pub validate_every: u64,
     /// Validation episodes per check.
     pub validation_episodes: u64,
+    /// Fairness κ of the campaign (embedded runs; 0: off).
+    pub fairness: f64,
     /// Run directory.
     pub out: PathBuf,
     /// Cores the run may use (the learners split them).

@@ -383,10 +383,19 @@ impl Job {
             names.push(p.fleet);
             versions.push(v);
         }
+        let mut scales = Vec::with_capacity(a.fleets.len());
+        for fa in &a.fleets {
+            let s = fa.progress_scale;
+            if !(s.is_finite() && (0.0..=16.0).contains(&s)) {
+                anyhow::bail!("assignment: progress_scale {s} is outside [0, 16]");
+            }
+            scales.push(if s == 0.0 { 1.0 } else { s });
+        }
         let (episode, seed) = (a.episode, a.seed);
         let rec_mask = record.clone();
         let (rec, flights, failure) = tokio::task::spawn_blocking(move || {
             let mut env = Env::new(sc, configs);
+            env.set_progress_scales(&scales);
             let (rec, flights) =
                 Runner::default().run_recording(&mut env, &mut policies, &rec_mask, episode, seed);
             let failure = policies.iter().find_map(|p| p.failure());

@@ -56,6 +56,9 @@ pub struct Finished {
     pub record: EpisodeRecord,
 }
 
+/// Training episodes the fairness rule averages mission times over.
+pub const FAIRNESS_WINDOW: usize = 100;
+
 /// What the campaign knows of a learning company's current learner when it assigns.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LearnerView {
@@ -260,6 +263,18 @@ impl Campaign {
             index,
             seed,
         );
+        let scales = if phase == Phase::Train && self.spec.fairness > 0.0 {
+            self.progress_scales()
+        } else {
+            HashMap::new()
+        };
+        if !scales.is_empty() && index.is_multiple_of(100) {
+            tracing::info!(
+                episode = index,
+                ?scales,
+                "fairness: progress-reward weights"
+            );
+        }
         let mut fleets = Vec::with_capacity(self.slots);
         for (slot, &c) in who.iter().enumerate() {
             let co = &self.spec.fleets[c];
@@ -285,6 +300,7 @@ impl Campaign {
                 // Signed by the service for the actor that takes it.
                 ticket: None,
                 private_weights: co.is_private(),
+                progress_scale: scales.get(&co.name).copied().unwrap_or(0.0),
             });
         }
         self.attempts += 1;
@@ -315,6 +331,46 @@ impl Campaign {
             fleets,
             train: phase == Phase::Train,
         })
+    }
+
+    /// Each company's progress-reward weight under the fairness rule: (T_c / T̄)^κ from the
+    /// mean mission times of the last [`FAIRNESS_WINDOW`] finished training episodes, clamped
+    /// to [1/4, 4]; empty (everyone 1) until every company has an arrival in the window.
+    pub fn progress_scales(&self) -> HashMap<String, f64> {
+        let mut sums: HashMap<&str, (f64, u64)> = HashMap::new();
+        for f in self
+            .finished
+            .iter()
+            .rev()
+            .filter(|f| f.phase == Phase::Train)
+            .take(FAIRNESS_WINDOW)
+        {
+            for (name, fl) in f.fleets.iter().zip(&f.record.fleets) {
+                let e = sums.entry(name.as_str()).or_default();
+                e.0 += fl.mission_time_sum_s;
+                e.1 += u64::from(fl.successes);
+            }
+        }
+        let times: Vec<(&str, f64)> = self
+            .spec
+            .fleets
+            .iter()
+            .filter_map(|c| {
+                let (t, n) = sums.get(c.name.as_str()).copied().unwrap_or_default();
+                (n > 0).then(|| (c.name.as_str(), t / n as f64))
+            })
+            .collect();
+        if times.len() < self.spec.fleets.len() || times.is_empty() {
+            return HashMap::new();
+        }
+        let mean = times.iter().map(|t| t.1).sum::<f64>() / times.len() as f64;
+        times
+            .into_iter()
+            .map(|(n, t)| {
+                let s = (t / mean).powf(self.spec.fairness).clamp(0.25, 4.0);
+                (n.to_string(), s)
+            })
+            .collect()
     }
 
     /// Every learner is up to date after training: evaluation may start.
@@ -451,6 +507,7 @@ mod tests {
             pairing: Pairing::Fixed,
             lockstep,
             lease_s: 10,
+            fairness: 0.0,
             fleets: vec![
                 Company::new("A", PolicyKind::Ppoa2c, "X"),
                 Company::new("B", PolicyKind::RuleBased, "Y"),
@@ -651,5 +708,36 @@ mod tests {
             n => panic!("{n:?}"),
         };
         assert_eq!(b.fleets[0].learner_generation, 8);
+    }
+
+    #[test]
+    fn the_fairness_rule_weights_the_slower_company_up_from_public_mission_times() {
+        let mut sp = spec(false, 4, 0);
+        sp.fairness = 1.0;
+        let mut c = Campaign::new(sp, 2, "f".into());
+        let a = assign(&mut c, "x", 0);
+        assert!(
+            a.fleets.iter().all(|f| f.progress_scale == 0.0),
+            "no times yet: everyone 1"
+        );
+        // A flew 2 aircraft home in 600 s in all, B 2 in 1200 s: T_A 300 s, T_B 600 s.
+        let mut rec = record(&a);
+        rec.fleets = vec![
+            skysep_sim::metrics::FleetEpisode {
+                successes: 2,
+                mission_time_sum_s: 600.0,
+                ..Default::default()
+            },
+            skysep_sim::metrics::FleetEpisode {
+                successes: 2,
+                mission_time_sum_s: 1200.0,
+                ..Default::default()
+            },
+        ];
+        c.complete("x", &report(&a, 0), rec, 0.0).unwrap();
+        let b = assign(&mut c, "x", 0);
+        let (sa, sb) = (b.fleets[0].progress_scale, b.fleets[1].progress_scale);
+        assert!((sa - 300.0 / 450.0).abs() < 1e-12, "{sa}");
+        assert!((sb - 600.0 / 450.0).abs() < 1e-12, "{sb}");
     }
 }

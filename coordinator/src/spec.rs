@@ -109,9 +109,19 @@ pub struct CampaignSpec {
     /// (a stuck or silent actor cannot freeze the campaign; its late report is ignored).
     #[serde(default = "default_lease_s")]
     pub lease_s: u64,
+    /// Fairness κ (0, the default: off; at most [`MAX_FAIRNESS`]): each company's progress
+    /// reward in a training episode is weighted by (its mean mission time over the last
+    /// [`crate::campaign::FAIRNESS_WINDOW`] training episodes / the companies' mean)^κ, so the
+    /// slower company hurries more and the faster one less (docs/learning.md#fairness). Only
+    /// public outcomes enter it; it needs the scenario's `psi_progress` > 0 to act.
+    #[serde(default)]
+    pub fairness: f64,
     /// The companies.
     pub fleets: Vec<Company>,
 }
+
+/// Largest fairness κ accepted.
+pub const MAX_FAIRNESS: f64 = 8.0;
 
 fn default_episodes() -> u64 {
     2500
@@ -221,6 +231,12 @@ impl CampaignSpec {
         let slots = sc.fleets.len();
         if self.lease_s == 0 {
             return bad("lease_s".into(), "must be at least 1 second".into());
+        }
+        if !(self.fairness.is_finite() && (0.0..=MAX_FAIRNESS).contains(&self.fairness)) {
+            return bad(
+                "fairness".into(),
+                format!("must be in [0, {MAX_FAIRNESS}], got {}", self.fairness),
+            );
         }
         if self.fleets.is_empty() {
             return bad("fleets".into(), "at least one company is needed".into());

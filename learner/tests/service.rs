@@ -191,6 +191,7 @@ async fn a_swapped_in_learner_owns_its_fleet_and_the_old_one_stops_registering()
         pairing: Pairing::Fixed,
         lockstep: false,
         lease_s: 60,
+        fairness: 0.0,
         fleets: vec![
             company("A", PolicyKind::RuleBased, "X"),
             company("B", PolicyKind::Ppoa2c, "Y"),

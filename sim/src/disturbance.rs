@@ -22,8 +22,9 @@
 //!   uniformly from [−w, w] (positive is a tailwind). Ground speed is airspeed plus wind,
 //!   never below 0 (a multirotor holds position in a headwind above its airspeed); speed
 //!   limits, the speed reward and every observed speed are airspeeds, positions are ground
-//!   truth. Routes get different winds, so aircraft that would have met at a bottleneck in
-//!   still air arrive out of step.
+//!   truth. An aircraft launches at the initial ground speed, so launches keep their
+//!   spacing. Routes get different winds, so aircraft that would have met at a bottleneck
+//!   in still air arrive out of step.
 //!
 //! NMACs, arrivals and rewards always use the true state: a disturbance changes what the
 //! aircraft know and do, never what happened.
@@ -57,6 +58,10 @@ pub struct Disturbance {
     pub command_delay_steps: u32,
     /// Half-width of the per-route along-track wind drawn per episode, m/s.
     pub wind_mps: f64,
+    /// Dead reckoning: every aircraft extrapolates each delayed report along its route by
+    /// the reported speed times the report's age (a mitigation, not a disturbance).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub extrapolate: bool,
 }
 
 /// Why a disturbance level is not usable; names the field.
@@ -70,9 +75,13 @@ pub struct DisturbanceError {
 }
 
 impl Disturbance {
-    /// Whether every level is 0 (the exact simulator).
+    /// Whether every level is 0 (the exact simulator; dead reckoning of exact reports
+    /// changes nothing).
     pub fn is_none(&self) -> bool {
-        *self == Self::default()
+        Self {
+            extrapolate: false,
+            ..*self
+        } == Self::default()
     }
 
     /// Whether aircraft observe each other exactly (no noise, no delay).
@@ -209,11 +218,17 @@ impl DisturbanceState {
             }
             let seen = step.saturating_sub(h - 1).max(self.first_seen[i]);
             let mut r = self.history[i * h as usize + (seen % h) as usize];
+            let geom = &sc.routes[a.route].geom;
+            if self.levels.extrapolate && seen < step {
+                let age_s = f64::from(step - seen) * sc.timing.dt_s;
+                r.s = (r.s + r.v * age_s).min(geom.length);
+                r.leg = geom.leg_at(r.s);
+                r.pos = geom.pos_on_leg(r.leg, r.s);
+            }
             if sigma > 0.0 {
                 let ex: f64 = self.rng.sample(StandardNormal);
                 let ey: f64 = self.rng.sample(StandardNormal);
                 let e = Vec2::new(ex * sigma, ey * sigma);
-                let geom = &sc.routes[a.route].geom;
                 let along = e.x * geom.dir[r.leg].x + e.y * geom.dir[r.leg].y;
                 r.pos = r.pos + e;
                 r.s = (r.s + along).clamp(0.0, geom.length);

@@ -139,6 +139,24 @@ pub struct Env {
     samples: Vec<f64>,
     /// Present when the scenario has disturbances.
     dist: Option<DisturbanceState>,
+    /// Per fleet, the weight of its progress reward (1: the scenario's ψp).
+    progress_scale: Vec<f64>,
+}
+
+/// Airspeed at launch: the initial speed, or in wind the airspeed that gives it as ground
+/// speed (so launches keep their spacing in ground terms).
+fn launch_speed(
+    initial: f64,
+    dist: &Option<DisturbanceState>,
+    route: usize,
+    cfg: &AircraftConfig,
+) -> f64 {
+    let w = dist.as_ref().map_or(0.0, |d| d.wind(route));
+    if w == 0.0 {
+        initial
+    } else {
+        (initial - w).clamp(cfg.speed_min_mps, cfg.speed_max_mps)
+    }
 }
 
 impl Env {
@@ -218,6 +236,7 @@ impl Env {
             samples: Vec::new(),
             dist: (!sc.disturbance.is_none())
                 .then(|| DisturbanceState::new(sc.disturbance, n, routes)),
+            progress_scale: vec![1.0; nf],
             sc,
         }
     }
@@ -240,10 +259,18 @@ impl Env {
                 }
             }
         }
+        if let Some(d) = &mut self.dist {
+            d.reset(seed);
+        }
         for a in &mut self.ac {
             a.status = Status::Pending;
             a.s = 0.0;
-            a.v = spawn.initial_speed_mps;
+            a.v = launch_speed(
+                spawn.initial_speed_mps,
+                &self.dist,
+                a.route,
+                &self.cfg[a.fleet],
+            );
             a.accel = 0.0;
             a.last_action = Action::Hold;
             a.pos = self.sc.routes[a.route].geom.points[0];
@@ -255,9 +282,6 @@ impl Env {
         }
         self.step = 0;
         self.t = 0.0;
-        if let Some(d) = &mut self.dist {
-            d.reset(seed);
-        }
         self.events.clear();
         self.step_events = 0..0;
         self.acted.fill(false);
@@ -305,7 +329,14 @@ impl Env {
                 Status::Active => 0.0,
                 Status::Pending if a.spawn_s <= t0 + dt => {
                     a.s = 0.0;
-                    a.v = sc.spawn.initial_speed_mps;
+                    // Launches keep their spacing in ground terms: in wind an aircraft
+                    // launches at the initial *ground* speed.
+                    a.v = launch_speed(
+                        sc.spawn.initial_speed_mps,
+                        &self.dist,
+                        a.route,
+                        &self.cfg[a.fleet],
+                    );
                     a.pos = sc.routes[a.route].geom.points[0];
                     a.leg = 0;
                     a.spawn_s - t0
@@ -481,7 +512,7 @@ impl Env {
                 prev_action: self.prev[i],
                 arrived: a.status == Status::Done(Outcome::Success),
                 truncated: truncate && own_alive,
-                progress: self.progress[i],
+                progress: self.progress[i] * self.progress_scale[a.fleet],
             };
             self.reward[i] = terms(&sc.reward, &sc.separation, &self.cfg[a.fleet], &facts);
         }
@@ -666,6 +697,20 @@ impl Env {
     /// Along-track wind on route `r` this episode, m/s (0 without a wind disturbance).
     pub fn route_wind(&self, r: usize) -> f64 {
         self.dist.as_ref().map_or(0.0, |d| d.wind(r))
+    }
+
+    /// Sets each fleet's progress-reward weight (the scenario's ψp times `scales[f]`) for
+    /// the following episodes: how the fairness option makes one company hurry more.
+    ///
+    /// # Panics
+    /// If `scales` does not have one entry per fleet (a caller bug).
+    pub fn set_progress_scales(&mut self, scales: &[f64]) {
+        assert_eq!(
+            scales.len(),
+            self.progress_scale.len(),
+            "one scale per fleet"
+        );
+        self.progress_scale.copy_from_slice(scales);
     }
 
     /// Configuration of fleet `f`.

@@ -48,6 +48,26 @@ fn an_observation_delay_shows_the_others_where_they_were_that_many_steps_ago() {
 }
 
 #[test]
+fn dead_reckoning_sees_a_constant_speed_intruder_where_it_is_despite_the_delay() {
+    let mut e = env_with(Disturbance {
+        observation_delay_steps: 2,
+        extrapolate: true,
+        ..Default::default()
+    });
+    e.reset(1);
+    e.stage(&[(0, 1000.0, 20.0), (1, 1600.0, 25.0)]);
+    for _ in 0..4 {
+        step_all(&mut e, Action::Hold);
+        let truth = (e.aircraft()[0].pos - e.aircraft()[1].pos).norm();
+        let seen = e.front_intruders(0)[0].dist;
+        assert!(
+            (seen - truth).abs() < 1e-6,
+            "sees {seen} m, truth {truth} m"
+        );
+    }
+}
+
+#[test]
 fn position_noise_perturbs_what_is_seen_by_about_sigma_and_repeats_per_seed() {
     let run = |seed| {
         let mut e = env_with(Disturbance {
@@ -140,6 +160,7 @@ fn disturbed_episodes_repeat_per_seed_and_differ_from_exact_ones() {
         observation_delay_steps: 1,
         command_delay_steps: 1,
         wind_mps: 3.0,
+        extrapolate: false,
     };
     let run = |d: Disturbance, seed| {
         let mut e = env_with(d);
@@ -186,4 +207,20 @@ fn disturbance_levels_out_of_range_are_refused_naming_the_field() {
     // Recorded in the scenario a run writes, and read back the same.
     let again = Scenario::from_toml_str(&sc.to_toml(), "again").unwrap();
     assert_eq!(again.disturbance, sc.disturbance);
+}
+
+#[test]
+fn in_wind_an_aircraft_launches_at_the_initial_ground_speed() {
+    let mut e = env_with(Disturbance {
+        wind_mps: 5.0,
+        ..Default::default()
+    });
+    e.reset(9);
+    let w = e.route_wind(0);
+    assert!(w != 0.0);
+    while e.aircraft()[0].status != skysep_sim::Status::Active {
+        step_all(&mut e, Action::Hold);
+    }
+    // It spawned inside the last step and has not acted: its ground speed is the launch speed.
+    assert!((e.aircraft()[0].v + w - 20.0).abs() < 1e-9);
 }
