@@ -99,6 +99,15 @@ pub fn run(plan: &EvalPlan, progress: &Progress) -> Vec<EpisodeRecord> {
     records.into_iter().flatten().collect()
 }
 
+/// Worker threads for `--threads`: the number given (at least 1), else all cores.
+pub fn threads(given: Option<usize>) -> anyhow::Result<usize> {
+    match given {
+        Some(0) => anyhow::bail!("--threads: must be at least 1"),
+        Some(t) => Ok(t),
+        None => Ok(std::thread::available_parallelism().map_or(1, |n| n.get())),
+    }
+}
+
 /// A progress bar on a terminal, periodic log lines otherwise.
 pub struct Progress {
     bar: Option<ProgressBar>,

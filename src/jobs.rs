@@ -60,11 +60,7 @@ pub fn eval_job(args: &EvalRequest, quiet: bool) -> anyhow::Result<EvalJob> {
     if args.episodes == 0 {
         bail!("--episodes: must be at least 1");
     }
-    let threads = match args.threads {
-        Some(0) => bail!("--threads: must be at least 1"),
-        Some(t) => t,
-        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
-    };
+    let threads = eval::threads(args.threads)?;
     let weights = policies
         .iter()
         .map(|p| load_weights(p, "policy"))

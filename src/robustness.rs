@@ -196,11 +196,7 @@ pub fn run_robustness(args: RobustnessArgs) -> anyhow::Result<()> {
     if args.episodes == 0 {
         bail!("--episodes: must be at least 1");
     }
-    let threads = match args.threads {
-        Some(0) => bail!("--threads: must be at least 1"),
-        Some(t) => t,
-        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
-    };
+    let threads = eval::threads(args.threads)?;
     let subjects = subjects(&args)?;
     let pts = levels(&args)?;
     let progress = Progress::shared(
