@@ -141,9 +141,9 @@ fn a_headwind_above_the_airspeed_holds_the_aircraft_in_place() {
         ..Default::default()
     });
     let r = (0..200)
-        .find_map(|seed| {
+        .find(|&seed| {
             e.reset(seed);
-            (e.route_wind(0) < -25.0).then_some(seed)
+            e.route_wind(0) < -25.0
         })
         .unwrap();
     e.reset(r);
