@@ -211,6 +211,27 @@ async fn session(
 
 /// Whether cached weights (learner generation `g`, `version`) may play an episode that asks
 /// for generation `want_g` (0: any) and at least `min_version`.
+/// Largest progress-reward weight an actor accepts; the coordinator clamps to [1/4, 4]
+/// (docs/learning.md#fairness), so anything past this is a buggy or hostile peer.
+const MAX_PROGRESS_SCALE: f64 = 16.0;
+
+/// Each fleet's progress-reward weight from its assignment (0, the proto default, means 1).
+fn progress_scales(fleets: &[v1::FleetAssignment]) -> anyhow::Result<Vec<f64>> {
+    fleets
+        .iter()
+        .map(|fa| {
+            let s = fa.progress_scale;
+            if !(s.is_finite() && (0.0..=MAX_PROGRESS_SCALE).contains(&s)) {
+                anyhow::bail!(
+                    "assignment: fleet {}: progress_scale {s} is outside [0, {MAX_PROGRESS_SCALE}]",
+                    fa.policy.as_ref().map_or("?", |p| p.fleet.as_str())
+                );
+            }
+            Ok(if s == 0.0 { 1.0 } else { s })
+        })
+        .collect()
+}
+
 fn usable(g: u64, version: u64, want_g: u64, min_version: u64) -> bool {
     (want_g == 0 || g == want_g) && version >= min_version
 }
@@ -323,6 +344,8 @@ impl Job {
                 sc.fleets.len()
             );
         }
+        // Checked before any policy opens a stream: a bad weight refuses the whole episode.
+        let scales = progress_scales(&a.fleets)?;
         let mut policies: Vec<Box<dyn Policy>> = Vec::new();
         let mut configs = Vec::new();
         let mut names = Vec::new();
@@ -382,14 +405,6 @@ impl Job {
             policies.push(pol);
             names.push(p.fleet);
             versions.push(v);
-        }
-        let mut scales = Vec::with_capacity(a.fleets.len());
-        for fa in &a.fleets {
-            let s = fa.progress_scale;
-            if !(s.is_finite() && (0.0..=16.0).contains(&s)) {
-                anyhow::bail!("assignment: progress_scale {s} is outside [0, 16]");
-            }
-            scales.push(if s == 0.0 { 1.0 } else { s });
         }
         let (episode, seed) = (a.episode, a.seed);
         let rec_mask = record.clone();
@@ -546,7 +561,28 @@ impl Job {
 
 #[cfg(test)]
 mod tests {
-    use super::usable;
+    use super::{progress_scales, usable, v1};
+
+    #[test]
+    fn progress_scales_outside_their_range_refuse_the_assignment() {
+        let fa = |s: f64| v1::FleetAssignment {
+            progress_scale: s,
+            ..Default::default()
+        };
+        assert_eq!(
+            progress_scales(&[fa(0.0), fa(2.5)]).unwrap(),
+            vec![1.0, 2.5]
+        );
+        for bad in [-0.1, 16.5, f64::NAN, f64::INFINITY] {
+            let e = progress_scales(&[fa(1.0), fa(bad)])
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("progress_scale") && e.contains("[0, 16]"),
+                "{bad}: {e}"
+            );
+        }
+    }
 
     #[test]
     fn weights_must_come_from_the_assigned_learner_generation() {

@@ -326,6 +326,23 @@ config = "Y"
     }
 
     #[test]
+    fn a_fairness_outside_its_range_is_refused_by_name() {
+        for bad in ["9.0", "-0.5", "nan"] {
+            let text = TWO.replace("seed = 3", &format!("seed = 3\nfairness = {bad}"));
+            let e = CampaignSpec::from_toml_str(&text, "t").unwrap();
+            let msg = e.check(&Scenario::frisco(), "t").unwrap_err().to_string();
+            assert!(
+                msg.contains("fairness") && msg.contains("must be in [0, 8]"),
+                "{bad}: {msg}"
+            );
+        }
+        let ok = TWO.replace("seed = 3", "seed = 3\nfairness = 4.0");
+        let e = CampaignSpec::from_toml_str(&ok, "t").unwrap();
+        e.check(&Scenario::frisco(), "t").unwrap();
+        assert_eq!(e.fairness, 4.0);
+    }
+
+    #[test]
     fn bad_fields_are_named() {
         let e = CampaignSpec::from_toml_str(&TWO.replace("\"Y\"", "\"Z\""), "t").unwrap();
         let msg = e.check(&Scenario::frisco(), "t").unwrap_err().to_string();

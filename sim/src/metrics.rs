@@ -167,7 +167,7 @@ pub struct Named {
 }
 
 /// One fleet's summary.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct FleetSummary {
     /// Fleet name.
     pub name: String,
@@ -186,7 +186,7 @@ pub struct FleetSummary {
 }
 
 /// The summary of a set of episodes: one column of the paper's Table I.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct Summary {
     /// Episodes summarised.
     pub episodes: usize,

@@ -14,10 +14,14 @@ use skysep_sim::policy::{PolicyKind, PolicySpec};
 
 /// The built-in `paper` experiment and the files it names, shipped in the binary.
 const PAPER: &str = include_str!("../../docs/experiments/paper.toml");
-const BUILTIN_FILES: [(&str, &str); 2] = [
+const BUILTIN_FILES: [(&str, &str); 3] = [
     (
         "frisco-follower-pending.toml",
         include_str!("../../docs/experiments/frisco-follower-pending.toml"),
+    ),
+    (
+        "frisco-progress.toml",
+        include_str!("../../docs/experiments/frisco-progress.toml"),
     ),
     (
         "ppoa2c-best.toml",
@@ -45,6 +49,21 @@ struct ExperimentFile {
     /// Companies whose weights stay private in every training cell (docs/privacy.md).
     #[serde(default)]
     private: Vec<String>,
+    /// Fairness κ of every training cell's campaign (docs/learning.md#fairness); 0 is off.
+    #[serde(default)]
+    fairness: f64,
+    /// Validation checks of every training cell (docs/learning.md#checkpoint-selection).
+    #[serde(default = "default_validate_every")]
+    validate_every: u64,
+    #[serde(default = "default_validation_episodes")]
+    validation_episodes: u64,
+}
+
+fn default_validate_every() -> u64 {
+    crate::validation::DEFAULT_EVERY
+}
+fn default_validation_episodes() -> u64 {
+    crate::validation::DEFAULT_EPISODES
 }
 
 fn default_episodes() -> u64 {
@@ -122,6 +141,12 @@ pub struct ExperimentPlan {
     pub source: String,
     /// Companies whose weights stay with their learners in training cells.
     pub private: Vec<String>,
+    /// Fairness κ of the training cells (0: off).
+    pub fairness: f64,
+    /// Training episodes between validation checks (0: no selection).
+    pub validate_every: u64,
+    /// Episodes per validation check.
+    pub validation_episodes: u64,
 }
 
 impl ExperimentPlan {
@@ -230,8 +255,24 @@ impl ExperimentPlan {
                 );
             }
         }
+        if !(0.0..=skysep_coordinator::spec::MAX_FAIRNESS).contains(&f.fairness) {
+            bail!(
+                "{origin}: fairness: must be in [0, {}], got {}",
+                skysep_coordinator::spec::MAX_FAIRNESS,
+                f.fairness
+            );
+        }
+        if f.validate_every > 0 && f.validation_episodes == 0 {
+            bail!(
+                "{origin}: validation_episodes: must be at least 1 while validate_every is {} (0 turns selection off)",
+                f.validate_every
+            );
+        }
         Ok(Self {
             private: f.private,
+            fairness: f.fairness,
+            validate_every: f.validate_every,
+            validation_episodes: f.validation_episodes,
             name: f.name,
             episodes: f.episodes,
             eval_episodes: f.eval_episodes,
@@ -254,6 +295,7 @@ mod tests {
         let p = ExperimentPlan::load("paper").unwrap();
         assert_eq!(p.seeds, vec![0, 1, 2, 3, 4]);
         assert_eq!((p.episodes, p.eval_episodes), (2500, 300));
+        assert_eq!((p.validate_every, p.validation_episodes), (50, 200));
         let labels: Vec<String> = p.combinations.iter().map(Combination::display).collect();
         assert_eq!(
             labels,
@@ -271,6 +313,9 @@ mod tests {
         assert!(p.scenario.observation.include_follower);
         assert_eq!(p.scenario.observation.pending_follower_s, 10.0);
         assert!(p.ppo_toml.as_deref().unwrap().contains("lr_anneal_updates"));
+        // The re-run's settings (docs/learning.md#fairness): progress shaping and κ 4.
+        assert_eq!(p.scenario.reward.psi_progress, 2.0);
+        assert_eq!(p.fairness, 4.0);
     }
 
     fn parse(text: &str) -> anyhow::Result<ExperimentPlan> {
@@ -316,6 +361,18 @@ mod tests {
             (
                 "name = \"x\"\nprivate = [\"A\", \"Q\"]\ncombinations = [\"random:X+random:Y\"]",
                 "private[1]: `Q` is not a fleet of the scenario (A, B)",
+            ),
+            (
+                "name = \"x\"\nfairness = 9\ncombinations = [\"random:X+random:Y\"]",
+                "fairness: must be in [0, 8], got 9",
+            ),
+            (
+                "name = \"x\"\nfairness = -1\ncombinations = [\"random:X+random:Y\"]",
+                "fairness: must be in [0, 8], got -1",
+            ),
+            (
+                "name = \"x\"\nvalidation_episodes = 0\ncombinations = [\"random:X+random:Y\"]",
+                "validation_episodes: must be at least 1",
             ),
         ];
         for (text, needle) in cases {

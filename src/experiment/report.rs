@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use skysep_sim::Scenario;
 
 use super::figures::{self, Band, Panel};
-use super::plan::ExperimentPlan;
+use super::plan::{Combination, ExperimentPlan};
 use super::results::{self, CellData};
 use super::table::{self, Column, PaperTable};
 
@@ -318,6 +318,29 @@ fn report_text(
             ""
         }
     );
+    // The options that are not the paper's (docs/learning.md), said where they are on.
+    let mut options = Vec::new();
+    if sc.reward.psi_progress != 0.0 {
+        options.push(format!(
+            "progress shaping ψ_p = {} (docs/learning.md#progress-shaping-an-option-not-the-papers)",
+            sc.reward.psi_progress
+        ));
+    }
+    if plan.fairness != 0.0 {
+        options.push(format!(
+            "fairness κ = {} (docs/learning.md#fairness)",
+            plan.fairness
+        ));
+    }
+    if plan.combinations.iter().any(Combination::learnable) {
+        options.push(
+            "checkpoint selection on validation episodes (docs/learning.md#checkpoint-selection)"
+                .to_string(),
+        );
+    }
+    if !options.is_empty() {
+        let _ = writeln!(s, "- Options beyond the paper: {}.", options.join("; "));
+    }
     let _ = writeln!(
         s,
         "- PPO settings: {}.",
@@ -402,10 +425,37 @@ fn report_text(
                 .iter()
                 .zip(&col.seeds)
                 .map(|(x, seed)| {
-                    format!("s{seed} {:.3}/{:.2}", x.nmac_total.mean, x.successes.mean)
+                    let times: Vec<String> = x
+                        .fleets
+                        .iter()
+                        .map(|f| f.mission_time_min.map_or("—".into(), |t| format!("{t:.2}")))
+                        .collect();
+                    format!(
+                        "s{seed} {:.3}/{:.2}/{}/{:.1}",
+                        x.nmac_total.mean,
+                        x.successes.mean,
+                        times.join("/"),
+                        x.fairness_pct.unwrap_or(f64::NAN)
+                    )
                 })
                 .collect();
-            let _ = write!(s, " Per seed (NMAC/N_s): {}.", per.join(", "));
+            let misses: Vec<String> = col
+                .per_seed
+                .iter()
+                .zip(&col.seeds)
+                .filter(|(x, _)| x.nmac_total.mean > p_nmac || x.successes.mean < p_ns)
+                .map(|(_, seed)| format!("s{seed}"))
+                .collect();
+            let _ = write!(
+                s,
+                " Per seed (NMAC/N_s/T̄ per company/F_t): {}; seeds missing the paper's NMAC or N_s: {}.",
+                per.join(", "),
+                if misses.is_empty() {
+                    "none".to_string()
+                } else {
+                    misses.join(", ")
+                }
+            );
         }
         if let Some((near, at_spawn)) = nmac_shares(sc, cells) {
             let pairs: Vec<String> = col

@@ -261,6 +261,9 @@ fn run_cell(
                 .filter(|(f, p)| p.kind == PolicyKind::Ppoa2c && plan.private.contains(&f.name))
                 .map(|(f, _)| f.name.clone())
                 .collect(),
+            fairness: plan.fairness,
+            validate_every: plan.validate_every,
+            validation_episodes: plan.validation_episodes,
             // Cells run side by side in this process: one dashboard each would only confuse.
             no_dashboard: true,
             ..TrainRequest::default()

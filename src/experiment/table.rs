@@ -108,6 +108,34 @@ pub fn meets_paper(col: &Column, paper: &PaperTable) -> Option<bool> {
     Some(col.summary.successes.mean >= ns && col.summary.nmac_total.mean <= nmac)
 }
 
+/// Whether a column's learned fleets fly no slower than the paper's and its fairness is at
+/// least the paper's: `(speed, fairness)` (None when the paper has no such column or the
+/// column learns nothing). A rule-based fleet's time is the baseline's, so it is not judged.
+pub fn speed_and_fairness_vs_paper(
+    col: &Column,
+    summary: &Summary,
+    paper: &PaperTable,
+) -> Option<(bool, bool)> {
+    if !col.learnable {
+        return None;
+    }
+    let kinds: Vec<&str> = col
+        .label
+        .split('+')
+        .map(|p| p.split(':').next().unwrap_or(""))
+        .collect();
+    let mut speed = true;
+    for (f, kind) in summary.fleets.iter().zip(&kinds) {
+        if *kind != "ppoa2c" {
+            continue;
+        }
+        let theirs = paper.number(&col.label, &format!("T̄_{} (min)", f.name))?;
+        speed &= f.mission_time_min.is_some_and(|t| t <= theirs);
+    }
+    let fair = summary.fairness_pct? >= paper.number(&col.label, "F_t (%)")?;
+    Some((speed, fair))
+}
+
 fn range(xs: impl Iterator<Item = f64>, digits: usize) -> String {
     let v: Vec<f64> = xs.collect();
     let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
@@ -202,6 +230,19 @@ pub fn rows(cols: &[Column], paper: &PaperTable) -> Vec<Row> {
             })
             .collect(),
     ));
+    out.push((
+        "learned fleets' T̄ ≤, F_t ≥ the paper's".into(),
+        cols.iter()
+            .map(|c| {
+                let yes = |b: bool| if b { "yes" } else { "**no**" };
+                let v = speed_and_fairness_vs_paper(c, &c.summary, paper)
+                    .map_or(String::new(), |(t, f)| {
+                        format!("T̄ {}, F_t {}", yes(t), yes(f))
+                    });
+                (v, None)
+            })
+            .collect(),
+    ));
     out
 }
 
@@ -273,5 +314,50 @@ mod tests {
         assert_eq!(p.columns.len(), 7);
         assert_eq!(p.rows.len(), 12);
         assert!(p.rows.iter().all(|(_, v)| v.len() == 7));
+    }
+
+    fn column(label: &str, times: [f64; 2], fairness: f64) -> Column {
+        let fleets = ["A", "B"]
+            .iter()
+            .zip(times)
+            .map(|(n, t)| skysep_sim::metrics::FleetSummary {
+                name: n.to_string(),
+                mission_time_min: Some(t),
+                ..Default::default()
+            })
+            .collect();
+        let summary = Summary {
+            fleets,
+            fairness_pct: Some(fairness),
+            ..Default::default()
+        };
+        Column {
+            label: label.into(),
+            display: label.into(),
+            learnable: label.contains("ppoa2c"),
+            seeds: vec![0],
+            summary: summary.clone(),
+            per_seed: vec![summary],
+        }
+    }
+
+    #[test]
+    fn only_learned_fleets_are_held_to_the_papers_mission_times() {
+        let p = PaperTable::shipped();
+        // The paper: PPOA2C(X)+Rule-based(Y) T̄_A 6.58, T̄_B 7.60, F_t 86.5.
+        let c = column("ppoa2c:X+rule-based:Y", [6.09, 8.78], 69.4);
+        assert_eq!(
+            speed_and_fairness_vs_paper(&c, &c.summary, &p),
+            Some((true, false)),
+            "B's 8.78 min is the rule-based baseline's, not judged"
+        );
+        let c = column("ppoa2c:X+ppoa2c:Y", [6.87, 9.0], 85.3);
+        assert_eq!(
+            speed_and_fairness_vs_paper(&c, &c.summary, &p),
+            Some((false, true)),
+            "B learns: 9.0 min misses the paper's 8.94"
+        );
+        let c = column("rule-based:X+rule-based:Y", [6.0, 8.0], 75.0);
+        assert_eq!(speed_and_fairness_vs_paper(&c, &c.summary, &p), None);
     }
 }
