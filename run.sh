@@ -10,7 +10,9 @@ source scripts/libtorch.sh
 # All binaries: skysep (umbrella), skysep-learner, skysep-coordinator, skysep-actor.
 cargo build --release --workspace --bins
 if [ $# -eq 0 ]; then
+  # The study's settings (docs/experiments/paper.toml, docs/learning.md).
   set -- train --ppo docs/experiments/ppoa2c-best.toml \
-    --scenario docs/experiments/frisco-follower-pending.toml
+    --scenario docs/experiments/frisco-progress.toml --fairness 4 \
+    --validate-every 50 --validation-episodes 200
 fi
 exec target/release/skysep "$@"
