@@ -209,8 +209,6 @@ async fn session(
     }
 }
 
-/// Whether cached weights (learner generation `g`, `version`) may play an episode that asks
-/// for generation `want_g` (0: any) and at least `min_version`.
 /// Largest progress-reward weight an actor accepts; the coordinator clamps to [1/4, 4]
 /// (docs/learning.md#fairness), so anything past this is a buggy or hostile peer.
 const MAX_PROGRESS_SCALE: f64 = 16.0;
@@ -232,6 +230,8 @@ fn progress_scales(fleets: &[v1::FleetAssignment]) -> anyhow::Result<Vec<f64>> {
         .collect()
 }
 
+/// Whether cached weights (learner generation `g`, `version`) may play an episode that asks
+/// for generation `want_g` (0: any) and at least `min_version`.
 fn usable(g: u64, version: u64, want_g: u64, min_version: u64) -> bool {
     (want_g == 0 || g == want_g) && version >= min_version
 }

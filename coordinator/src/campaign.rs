@@ -739,5 +739,17 @@ mod tests {
         let (sa, sb) = (b.fleets[0].progress_scale, b.fleets[1].progress_scale);
         assert!((sa - 300.0 / 450.0).abs() < 1e-12, "{sa}");
         assert!((sb - 600.0 / 450.0).abs() < 1e-12, "{sb}");
+        // A coordinator killed -9 and restarted on its journal weighs the same: the weights
+        // come from the journaled outcomes only.
+        let mut sp = spec(false, 4, 0);
+        sp.fairness = 1.0;
+        let mut d = Campaign::new(sp, 2, "f".into());
+        assert_eq!(d.resume(c.finished().to_vec()), 1);
+        assert_eq!(d.progress_scales(), c.progress_scales());
+        let e = assign(&mut d, "x", 0);
+        assert_eq!(
+            (e.fleets[0].progress_scale, e.fleets[1].progress_scale),
+            (sa, sb)
+        );
     }
 }

@@ -123,6 +123,15 @@ pub struct CampaignSpec {
 /// Largest fairness κ accepted.
 pub const MAX_FAIRNESS: f64 = 8.0;
 
+/// A fairness κ's range, [0, [`MAX_FAIRNESS`]]; the message names the bounds and the value.
+pub fn check_fairness(k: f64) -> Result<(), String> {
+    if k.is_finite() && (0.0..=MAX_FAIRNESS).contains(&k) {
+        Ok(())
+    } else {
+        Err(format!("must be in [0, {MAX_FAIRNESS}], got {k}"))
+    }
+}
+
 fn default_episodes() -> u64 {
     2500
 }
@@ -232,11 +241,8 @@ impl CampaignSpec {
         if self.lease_s == 0 {
             return bad("lease_s".into(), "must be at least 1 second".into());
         }
-        if !(self.fairness.is_finite() && (0.0..=MAX_FAIRNESS).contains(&self.fairness)) {
-            return bad(
-                "fairness".into(),
-                format!("must be in [0, {MAX_FAIRNESS}], got {}", self.fairness),
-            );
+        if let Err(m) = check_fairness(self.fairness) {
+            return bad("fairness".into(), m);
         }
         if self.fleets.is_empty() {
             return bad("fleets".into(), "at least one company is needed".into());

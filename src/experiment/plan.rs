@@ -255,12 +255,8 @@ impl ExperimentPlan {
                 );
             }
         }
-        if !(0.0..=skysep_coordinator::spec::MAX_FAIRNESS).contains(&f.fairness) {
-            bail!(
-                "{origin}: fairness: must be in [0, {}], got {}",
-                skysep_coordinator::spec::MAX_FAIRNESS,
-                f.fairness
-            );
+        if let Err(m) = skysep_coordinator::spec::check_fairness(f.fairness) {
+            bail!("{origin}: fairness: {m}");
         }
         if f.validate_every > 0 && f.validation_episodes == 0 {
             bail!(

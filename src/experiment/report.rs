@@ -332,11 +332,11 @@ fn report_text(
             plan.fairness
         ));
     }
-    if plan.combinations.iter().any(Combination::learnable) {
-        options.push(
-            "checkpoint selection on validation episodes (docs/learning.md#checkpoint-selection)"
-                .to_string(),
-        );
+    if plan.validate_every > 0 && plan.combinations.iter().any(Combination::learnable) {
+        options.push(format!(
+            "checkpoint selection every {} training episodes on {} validation episodes (docs/learning.md#checkpoint-selection)",
+            plan.validate_every, plan.validation_episodes
+        ));
     }
     if !options.is_empty() {
         let _ = writeln!(s, "- Options beyond the paper: {}.", options.join("; "));
@@ -443,7 +443,7 @@ fn report_text(
                 .per_seed
                 .iter()
                 .zip(&col.seeds)
-                .filter(|(x, _)| x.nmac_total.mean > p_nmac || x.successes.mean < p_ns)
+                .filter(|(x, _)| table::meets_paper_with(&col.label, x, paper) == Some(false))
                 .map(|(_, seed)| format!("s{seed}"))
                 .collect();
             let _ = write!(

@@ -2,6 +2,7 @@
 //! the paper's value beside it (from the shipped `assets/paper-table1.csv`).
 
 use skysep_sim::metrics::{MeanStd, Summary};
+use skysep_sim::policy::{PolicyKind, PolicySpec};
 
 use super::plan::ExperimentPlan;
 use super::results::CellData;
@@ -102,31 +103,32 @@ pub fn columns(plan: &ExperimentPlan, data: &[Vec<CellData>]) -> Vec<Column> {
 /// Whether a column meets or beats the paper on N_s and total NMAC (None when the paper
 /// has no such column).
 pub fn meets_paper(col: &Column, paper: &PaperTable) -> Option<bool> {
-    let ns_key = format!("N_s / {}", col.summary.aircraft);
-    let ns = paper.number(&col.label, &ns_key)?;
-    let nmac = paper.number(&col.label, "NMAC total")?;
-    Some(col.summary.successes.mean >= ns && col.summary.nmac_total.mean <= nmac)
+    meets_paper_with(&col.label, &col.summary, paper)
+}
+
+/// [`meets_paper`] for one summary of column `label` (a seed's, or the pooled one).
+pub fn meets_paper_with(label: &str, summary: &Summary, paper: &PaperTable) -> Option<bool> {
+    let ns_key = format!("N_s / {}", summary.aircraft);
+    let ns = paper.number(label, &ns_key)?;
+    let nmac = paper.number(label, "NMAC total")?;
+    Some(summary.successes.mean >= ns && summary.nmac_total.mean <= nmac)
 }
 
 /// Whether a column's learned fleets fly no slower than the paper's and its fairness is at
 /// least the paper's: `(speed, fairness)` (None when the paper has no such column or the
 /// column learns nothing). A rule-based fleet's time is the baseline's, so it is not judged.
-pub fn speed_and_fairness_vs_paper(
-    col: &Column,
-    summary: &Summary,
-    paper: &PaperTable,
-) -> Option<(bool, bool)> {
+pub fn speed_and_fairness_vs_paper(col: &Column, paper: &PaperTable) -> Option<(bool, bool)> {
     if !col.learnable {
         return None;
     }
-    let kinds: Vec<&str> = col
-        .label
-        .split('+')
-        .map(|p| p.split(':').next().unwrap_or(""))
-        .collect();
+    let learns = col.label.split('+').map(|p| {
+        p.parse::<PolicySpec>()
+            .map(|p| p.kind == PolicyKind::Ppoa2c)
+    });
+    let summary = &col.summary;
     let mut speed = true;
-    for (f, kind) in summary.fleets.iter().zip(&kinds) {
-        if *kind != "ppoa2c" {
+    for (f, learns) in summary.fleets.iter().zip(learns) {
+        if !learns.ok()? {
             continue;
         }
         let theirs = paper.number(&col.label, &format!("T̄_{} (min)", f.name))?;
@@ -235,10 +237,9 @@ pub fn rows(cols: &[Column], paper: &PaperTable) -> Vec<Row> {
         cols.iter()
             .map(|c| {
                 let yes = |b: bool| if b { "yes" } else { "**no**" };
-                let v = speed_and_fairness_vs_paper(c, &c.summary, paper)
-                    .map_or(String::new(), |(t, f)| {
-                        format!("T̄ {}, F_t {}", yes(t), yes(f))
-                    });
+                let v = speed_and_fairness_vs_paper(c, paper).map_or(String::new(), |(t, f)| {
+                    format!("T̄ {}, F_t {}", yes(t), yes(f))
+                });
                 (v, None)
             })
             .collect(),
@@ -347,17 +348,17 @@ mod tests {
         // The paper: PPOA2C(X)+Rule-based(Y) T̄_A 6.58, T̄_B 7.60, F_t 86.5.
         let c = column("ppoa2c:X+rule-based:Y", [6.09, 8.78], 69.4);
         assert_eq!(
-            speed_and_fairness_vs_paper(&c, &c.summary, &p),
+            speed_and_fairness_vs_paper(&c, &p),
             Some((true, false)),
             "B's 8.78 min is the rule-based baseline's, not judged"
         );
         let c = column("ppoa2c:X+ppoa2c:Y", [6.87, 9.0], 85.3);
         assert_eq!(
-            speed_and_fairness_vs_paper(&c, &c.summary, &p),
+            speed_and_fairness_vs_paper(&c, &p),
             Some((false, true)),
             "B learns: 9.0 min misses the paper's 8.94"
         );
         let c = column("rule-based:X+rule-based:Y", [6.0, 8.0], 75.0);
-        assert_eq!(speed_and_fairness_vs_paper(&c, &c.summary, &p), None);
+        assert_eq!(speed_and_fairness_vs_paper(&c, &p), None);
     }
 }
