@@ -149,6 +149,7 @@ async fn run_async(
                 exit_when_finished: true,
                 // One process on loopback: plaintext (docs/security.md#the-embedded-run).
                 transport: skysep_proto::tls::Transport::Insecure,
+                act_groups: skysep_actor::worker::DEFAULT_ACT_GROUPS,
             },
             Arc::clone(&stats),
             shutdown.clone(),

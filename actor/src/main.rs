@@ -33,6 +33,10 @@ struct Args {
     /// Episodes run at once (default: the machine's cores).
     #[arg(long, env = "SKYSEP_SLOTS")]
     slots: Option<u32>,
+    /// Threads that step the episodes of each set of private learners, so one simulates
+    /// while another waits for its learner's decisions (docs/privacy.md#speed).
+    #[arg(long, env = "SKYSEP_ACT_GROUPS", default_value_t = worker::DEFAULT_ACT_GROUPS, value_parser = clap::value_parser!(u32).range(1..=64))]
+    act_groups: u32,
     /// Stay connected after the campaign is finished.
     #[arg(long)]
     stay: bool,
@@ -171,6 +175,7 @@ async fn main() -> anyhow::Result<()> {
         slots,
         exit_when_finished: !a.stay,
         transport,
+        act_groups: a.act_groups,
     };
     let run = worker::run(settings, Arc::clone(&stats), shutdown.clone());
     tokio::select! {

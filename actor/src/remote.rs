@@ -1,24 +1,31 @@
 //! A private fleet's policy as an actor sees it (docs/privacy.md): the actor holds no
-//! weights, and every decision is a round trip to the fleet's learner. One [`ActMux`] per
-//! private fleet's learner carries all of this actor's episodes of that fleet on one `Act`
-//! stream, gathering the steps its slots ask for at about the same moment into one request
-//! (SEED RL's batching, on the actor's side too), so the per-message cost is paid once per
-//! gathered step, not once per episode step.
+//! weights, and every decision comes from the fleet's learner over its `Act` stream.
 //!
-//! A [`RemotePolicy`] runs on its episode's own blocking thread and waits on the runtime
-//! from there, so a slow learner holds up only the slots whose episodes it is deciding; each
-//! wait is bounded, and a broken stream fails the episodes on it (the runner stops them; the
-//! coordinator re-issues them).
+//! The rollout is vectorised, as SEED RL's actors are: a [`Group`] is one thread that
+//! advances many episodes in step. Each cycle it gathers the observations of every episode's
+//! private aircraft into one request per learner, waits for the answers (all learners at
+//! once), then steps every episode with them. One request and one thread wake-up per cycle,
+//! not per episode. An actor runs a few groups per set of private learners, so that one
+//! simulates while another waits for its decisions (docs/privacy.md#speed).
+//!
+//! Groups are keyed by the private learners their episodes need: a slow learner holds up
+//! only episodes that wait for it anyway. Every round trip has a deadline; a broken stream
+//! or a refusal fails the episodes it concerns (the coordinator re-issues them), and the
+//! group goes on with the others.
 
-use std::collections::{HashMap, HashSet};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::mpsc as std_mpsc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use skysep_proto::convert::{LOGP_RANGE, VALUE_RANGE};
 use skysep_proto::v1::{self, learner_client::LearnerClient};
+use skysep_sim::metrics::EpisodeRecord;
 use skysep_sim::model::FEATURES;
 use skysep_sim::policy::Policy;
+use skysep_sim::rollout::Episode;
+use skysep_sim::trajectory::Transitions;
 use skysep_sim::{Action, Env};
 use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
@@ -26,8 +33,8 @@ use tokio_util::sync::CancellationToken;
 /// Deadline of one `Act` round trip (open or step).
 pub const ACT_STEP_DEADLINE: Duration = Duration::from_secs(10);
 
-/// How long the mux waits for its other open episodes' steps before it sends a request.
-pub const GATHER_WINDOW: Duration = Duration::from_micros(300);
+/// How long a group with no episodes waits for one before its thread ends.
+const GROUP_IDLE: Duration = Duration::from_secs(10);
 
 /// Round trips an actor made, for `skysep bench service` and the metrics.
 #[derive(Debug, Default)]
@@ -38,315 +45,98 @@ pub struct ActCounters {
     pub rtt_ns: AtomicU64,
     /// Rows of the learner's forwards they were batched into, summed.
     pub batch_rows: AtomicU64,
-    /// Requests sent (each with the steps gathered at once).
+    /// Requests sent (each with one cycle's steps of a group's episodes).
     pub requests: AtomicU64,
 }
 
-/// Where an open's answer goes: the episode's handle and pinned version.
-type OpenReply = oneshot::Sender<Result<(u32, u64), String>>;
-/// Where a step's decision goes.
-type StepReply = oneshot::Sender<Result<v1::ActDecision, String>>;
+/// A private learner: its fleet and address.
+pub type LearnerKey = (String, String);
 
-enum Cmd {
-    Open(v1::ActOpen, OpenReply),
-    Step(v1::ActStep, StepReply),
-    /// The episode has no aircraft of this fleet this step: nothing to wait for from it.
-    Idle(u32),
-    Close(u32),
-}
-
-/// This actor's `Act` stream to one private fleet's learner, shared by its slots.
-#[derive(Clone)]
-pub struct ActMux {
-    tx: mpsc::Sender<Cmd>,
-}
-
-impl ActMux {
-    /// Starts the mux's task on `client`; it (re)opens its stream when an episode needs it.
-    pub fn start(
-        client: LearnerClient<tonic::transport::Channel>,
-        stop: CancellationToken,
-        counters: Arc<ActCounters>,
-    ) -> Self {
-        let (tx, rx) = mpsc::channel(1024);
-        tokio::spawn(run_mux(client, rx, stop, counters));
-        Self { tx }
-    }
-
-    /// Whether its task has ended (a new mux is needed).
-    pub fn is_closed(&self) -> bool {
-        self.tx.is_closed()
-    }
-
-    /// Opens an episode (the mux sets its handle); its handle and pinned version.
-    pub async fn open(&self, open: v1::ActOpen) -> Result<(u32, u64), String> {
-        let (tx, rx) = oneshot::channel();
-        self.tx
-            .send(Cmd::Open(open, tx))
-            .await
-            .map_err(|_| "act mux stopped".to_string())?;
-        rx.await.map_err(|_| "act mux stopped".to_string())?
-    }
-
-    /// One step's decision.
-    pub async fn step(&self, step: v1::ActStep) -> Result<v1::ActDecision, String> {
-        let (tx, rx) = oneshot::channel();
-        self.tx
-            .send(Cmd::Step(step, tx))
-            .await
-            .map_err(|_| "act mux stopped".to_string())?;
-        rx.await.map_err(|_| "act mux stopped".to_string())?
-    }
-
-    /// The episode is done.
-    pub fn close(&self, handle: u32) {
-        let _ = self.tx.try_send(Cmd::Close(handle));
-    }
-
-    /// The episode skips a step (no aircraft of this fleet).
-    pub fn idle(&self, handle: u32) {
-        let _ = self.tx.try_send(Cmd::Idle(handle));
-    }
-}
-
-/// The mux's state between requests.
-#[derive(Default)]
-struct Mux {
-    next_handle: u32,
-    pending: v1::ActRequest,
-    opening: HashMap<u32, OpenReply>,
-    stepping: HashMap<u32, StepReply>,
-    /// Episodes given their answer and simulating now: each will ask for a step soon.
-    simulating: HashSet<u32>,
-}
-
-impl Mux {
-    fn add(&mut self, c: Cmd) {
-        match c {
-            Cmd::Open(mut o, reply) => {
-                let h = self.next_handle;
-                self.next_handle = self.next_handle.wrapping_add(1);
-                o.handle = h;
-                self.pending.open.push(o);
-                self.opening.insert(h, reply);
-            }
-            Cmd::Step(st, reply) => {
-                self.simulating.remove(&st.handle);
-                self.stepping.insert(st.handle, reply);
-                self.pending.step.push(st);
-            }
-            Cmd::Idle(h) => {
-                self.simulating.remove(&h);
-            }
-            Cmd::Close(h) => {
-                self.simulating.remove(&h);
-                self.pending.close.push(h);
-            }
-        }
-    }
-
-    /// No episode is simulating toward its next step: every one that will ask soon has its
-    /// step in (or in flight), so waiting longer gathers nothing.
-    fn all_in(&self) -> bool {
-        self.simulating.is_empty()
-    }
-
-    /// Fails every waiting episode (the stream broke) and forgets the stream's episodes.
-    fn fail_all(&mut self, why: &str) {
-        for (_, r) in self.opening.drain() {
-            let _ = r.send(Err(why.to_string()));
-        }
-        for (_, r) in self.stepping.drain() {
-            let _ = r.send(Err(why.to_string()));
-        }
-        self.simulating.clear();
-        self.pending = v1::ActRequest::default();
-    }
-
-    fn dispatch(&mut self, r: v1::ActResponse) {
-        for o in r.opened {
-            if let Some(tx) = self.opening.remove(&o.handle) {
-                self.simulating.insert(o.handle);
-                let _ = tx.send(Ok((o.handle, o.policy_version)));
-            }
-        }
-        for d in r.decision {
-            if let Some(tx) = self.stepping.remove(&d.handle) {
-                self.simulating.insert(d.handle);
-                let _ = tx.send(Ok(d));
-            }
-        }
-        for x in r.refused {
-            let why = format!("{:?}: {}", tonic::Code::from(x.code), x.message);
-            self.simulating.remove(&x.handle);
-            if let Some(tx) = self.opening.remove(&x.handle) {
-                let _ = tx.send(Err(why.clone()));
-            }
-            if let Some(tx) = self.stepping.remove(&x.handle) {
-                let _ = tx.send(Err(why));
-            }
-        }
-    }
-}
-
-type Conn = (
-    mpsc::Sender<v1::ActRequest>,
-    tonic::Streaming<v1::ActResponse>,
-);
-
-async fn run_mux(
-    mut client: LearnerClient<tonic::transport::Channel>,
-    mut rx: mpsc::Receiver<Cmd>,
-    stop: CancellationToken,
-    counters: Arc<ActCounters>,
-) {
-    let mut m = Mux::default();
-    let mut conn: Option<Conn> = None;
-    loop {
-        tokio::select! {
-            c = rx.recv() => {
-                let Some(c) = c else { return };
-                m.add(c);
-                // Gather: the other open episodes' steps, for at most the window.
-                let deadline = tokio::time::Instant::now() + GATHER_WINDOW;
-                loop {
-                    while let Ok(c) = rx.try_recv() {
-                        m.add(c);
-                    }
-                    if m.all_in() {
-                        break;
-                    }
-                    tokio::select! {
-                        c = rx.recv() => match c { Some(c) => m.add(c), None => return },
-                        _ = tokio::time::sleep_until(deadline) => break,
-                    }
-                }
-                let req = std::mem::take(&mut m.pending);
-                if req.open.is_empty() && req.step.is_empty() && conn.is_none() {
-                    continue;
-                }
-                if conn.is_none() {
-                    let (tx, out) = mpsc::channel(4);
-                    let call = client.act(tokio_stream::wrappers::ReceiverStream::new(out));
-                    let r = tokio::select! {
-                        r = tokio::time::timeout(ACT_STEP_DEADLINE, call) => r,
-                        _ = stop.cancelled() => return,
-                    };
-                    match r {
-                        Ok(Ok(resp)) => conn = Some((tx, resp.into_inner())),
-                        Ok(Err(st)) => {
-                            m.fail_all(&format!("{:?}: {}", st.code(), st.message()));
-                            continue;
-                        }
-                        Err(_) => {
-                            m.fail_all("Act: no answer from the learner");
-                            continue;
-                        }
-                    }
-                }
-                if let Some((tx, _)) = &conn {
-                    counters.requests.fetch_add(1, Ordering::Relaxed);
-                    if tx.send(req).await.is_err() {
-                        m.fail_all("Act stream closed");
-                        conn = None;
-                    }
-                }
-            }
-            r = async {
-                match conn.as_mut() {
-                    Some(c) => c.1.message().await,
-                    None => std::future::pending().await,
-                }
-            }, if conn.is_some() => match r {
-                Ok(Some(resp)) => m.dispatch(resp),
-                Ok(None) => {
-                    m.fail_all("learner ended the Act stream");
-                    conn = None;
-                }
-                Err(st) => {
-                    m.fail_all(&format!("{:?}: {}", st.code(), st.message()));
-                    conn = None;
-                }
-            },
-            _ = stop.cancelled() => {
-                m.fail_all("session ended");
-                return;
-            }
-        }
-    }
-}
-
-/// A fleet policy deciding through its learner's `Act`, over its actor's [`ActMux`].
-pub struct RemotePolicy {
-    handle: tokio::runtime::Handle,
-    mux: ActMux,
-    episode: u32,
-    /// The sampling seed the episode was opened with (the runner must reset to it).
-    seed: u64,
-    /// The version the learner pinned for this episode.
-    pub version: u64,
+/// What a group and one episode's [`RemotePolicy`] share: the decision fetched for the
+/// episode's next step, or why there is none.
+#[derive(Debug, Default)]
+pub struct DecisionSlot {
+    /// The decision for step `step`, when the group has fetched it.
+    decision: Option<v1::ActDecision>,
+    /// Why the learner gave none (a refusal, a broken stream).
+    failure: Option<String>,
+    /// The episode's next step number.
     step: u32,
+}
+
+/// One private fleet of an episode handed to a group.
+pub struct PrivateFleet {
+    /// The fleet's index in the scenario.
+    pub index: usize,
+    /// Its learner.
+    pub learner: LearnerKey,
+    /// A client of that learner.
+    pub client: LearnerClient<tonic::transport::Channel>,
+    /// The episode's open (its handle is the group's to set).
+    pub open: v1::ActOpen,
+    /// Shared with the fleet's [`RemotePolicy`] in the episode.
+    pub slot: Arc<Mutex<DecisionSlot>>,
+}
+
+/// An episode ready to run in a group: reset, with a [`RemotePolicy`] for each private fleet.
+pub struct PrivateEpisode {
+    /// The episode, not yet stepped.
+    pub episode: Episode,
+    /// Its private fleets.
+    pub private: Vec<PrivateFleet>,
+    /// Where its outcome goes.
+    pub reply: oneshot::Sender<Outcome>,
+}
+
+/// How a private episode ended.
+pub struct Outcome {
+    /// Its record.
+    pub record: EpisodeRecord,
+    /// Each fleet's recorded flights.
+    pub flights: Vec<Transitions>,
+    /// Why it stopped early (then it is to be discarded).
+    pub failure: Option<String>,
+    /// The version each private fleet's learner pinned, by fleet index.
+    pub versions: Vec<(usize, u64)>,
+}
+
+/// A private fleet's policy inside one episode: it acts on the decision its group fetched.
+pub struct RemotePolicy {
+    slot: Arc<Mutex<DecisionSlot>>,
+    /// The sampling seed the episode is opened with (the runner must reset to it).
+    seed: u64,
     logp: Vec<f32>,
     values: Vec<f32>,
     failure: Option<String>,
-    stop: CancellationToken,
-    counters: Arc<ActCounters>,
 }
 
 impl RemotePolicy {
-    /// Opens `open`'s episode on `mux` and waits (at most [`ACT_STEP_DEADLINE`]) for the
-    /// learner to pin a version.
-    pub async fn open(
-        mux: ActMux,
-        open: v1::ActOpen,
-        stop: CancellationToken,
-        counters: Arc<ActCounters>,
-    ) -> Result<Self, String> {
-        let seed = open.seed;
-        let (episode, version) = tokio::select! {
-            r = tokio::time::timeout(ACT_STEP_DEADLINE, mux.open(open)) => r.map_err(|_| format!("Act open: no answer in {} s", ACT_STEP_DEADLINE.as_secs()))??,
-            _ = stop.cancelled() => return Err("session ended".into()),
-        };
-        Ok(Self {
-            handle: tokio::runtime::Handle::current(),
-            mux,
-            episode,
+    /// The policy of an episode opened with sampling seed `seed`, and the slot its group fills.
+    pub fn new(seed: u64) -> (Self, Arc<Mutex<DecisionSlot>>) {
+        let slot = Arc::new(Mutex::new(DecisionSlot::default()));
+        let p = Self {
+            slot: Arc::clone(&slot),
             seed,
-            version,
-            step: 0,
             logp: Vec::new(),
             values: Vec::new(),
             failure: None,
-            stop,
-            counters,
-        })
+        };
+        (p, slot)
     }
 
-    /// One round trip: `step` out, its decision back, within the deadline.
-    fn round_trip(&mut self, step: v1::ActStep, rows: usize) -> Result<v1::ActDecision, String> {
-        let want = self.step;
-        let t0 = Instant::now();
-        let (mux, stop) = (&self.mux, &self.stop);
-        let r = self.handle.block_on(async {
-            tokio::select! {
-                r = tokio::time::timeout(ACT_STEP_DEADLINE, mux.step(step)) => r.map_err(|_| format!("no decision in {} s", ACT_STEP_DEADLINE.as_secs()))?,
-                _ = stop.cancelled() => Err("session ended".to_string()),
-            }
-        })?;
-        let c = &self.counters;
-        c.steps.fetch_add(1, Ordering::Relaxed);
-        c.rtt_ns
-            .fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
-        c.batch_rows
-            .fetch_add(u64::from(r.batch_rows), Ordering::Relaxed);
-        check_decision(&r, want, rows)?;
-        Ok(r)
-    }
-}
-
-impl Drop for RemotePolicy {
-    fn drop(&mut self) {
-        self.mux.close(self.episode);
+    /// The decision for this step, checked.
+    fn take(&mut self, rows: usize) -> Result<v1::ActDecision, String> {
+        let mut s = self.slot.lock().map_err(|_| "decision slot poisoned")?;
+        if let Some(e) = s.failure.take() {
+            return Err(format!("Act step {}: {e}", s.step));
+        }
+        let d = s
+            .decision
+            .take()
+            .ok_or_else(|| format!("Act step {}: the learner sent no decision", s.step))?;
+        check_decision(&d, s.step, rows).map_err(|e| format!("Act step {}: {e}", s.step))?;
+        s.step += 1;
+        Ok(d)
     }
 }
 
@@ -396,48 +186,26 @@ impl Policy for RemotePolicy {
         }
     }
 
-    fn act(&mut self, env: &Env, ids: &[usize], out: &mut [Action]) {
+    fn act(&mut self, _env: &Env, ids: &[usize], out: &mut [Action]) {
         self.logp.clear();
         self.values.clear();
-        if ids.is_empty() && self.failure.is_none() {
-            self.mux.idle(self.episode);
-        }
+        out.iter_mut().for_each(|o| *o = Action::Hold);
         if self.failure.is_some() || ids.is_empty() {
-            // No aircraft: no decision (local inference draws nothing either).
-            out.iter_mut().for_each(|o| *o = Action::Hold);
+            // No aircraft: no decision was asked for (local inference draws nothing either).
             self.logp.resize(ids.len(), 0.0);
             self.values.resize(ids.len(), 0.0);
             return;
         }
-        let mut own = Vec::with_capacity(ids.len() * FEATURES);
-        let mut counts = Vec::with_capacity(ids.len());
-        let mut intruders = Vec::new();
-        for &i in ids {
-            own.extend_from_slice(env.ownship_features(i));
-            let n = env.intruder_count(i);
-            counts.push(n as u32);
-            intruders.extend(env.intruder_features(i)[..n].iter().flatten());
-        }
-        let step = v1::ActStep {
-            handle: self.episode,
-            step: self.step,
-            features: FEATURES as u32,
-            own,
-            intruder_counts: counts,
-            intruders,
-        };
-        match self.round_trip(step, ids.len()) {
+        match self.take(ids.len()) {
             Ok(d) => {
                 for (o, &a) in out.iter_mut().zip(&d.actions) {
                     *o = Action::ALL[a as usize];
                 }
                 self.logp = d.logp;
                 self.values = d.value;
-                self.step += 1;
             }
             Err(e) => {
-                self.failure = Some(format!("Act step {}: {e}", self.step));
-                out.iter_mut().for_each(|o| *o = Action::Hold);
+                self.failure = Some(e);
                 self.logp.resize(ids.len(), 0.0);
                 self.values.resize(ids.len(), 0.0);
             }
@@ -453,6 +221,441 @@ impl Policy for RemotePolicy {
     }
 }
 
+/// The observations of `ids` (one fleet's aircraft alive now) as one `Act` step.
+fn observe(env: &Env, ids: &[usize], handle: u32, step: u32) -> v1::ActStep {
+    let mut own = Vec::with_capacity(ids.len() * FEATURES);
+    let mut counts = Vec::with_capacity(ids.len());
+    let mut intruders = Vec::new();
+    for &i in ids {
+        own.extend_from_slice(env.ownship_features(i));
+        let n = env.intruder_count(i);
+        counts.push(n as u32);
+        intruders.extend(env.intruder_features(i)[..n].iter().flatten());
+    }
+    v1::ActStep {
+        handle,
+        step,
+        features: FEATURES as u32,
+        own,
+        intruder_counts: counts,
+        intruders,
+    }
+}
+
+/// An open `Act` stream: one response per request, in order.
+struct Stream {
+    tx: mpsc::Sender<v1::ActRequest>,
+    rx: tonic::Streaming<v1::ActResponse>,
+}
+
+impl Stream {
+    async fn open(mut client: LearnerClient<tonic::transport::Channel>) -> Result<Self, String> {
+        let (tx, out) = mpsc::channel(4);
+        let call = client.act(tokio_stream::wrappers::ReceiverStream::new(out));
+        match tokio::time::timeout(ACT_STEP_DEADLINE, call).await {
+            Ok(Ok(r)) => Ok(Self {
+                tx,
+                rx: r.into_inner(),
+            }),
+            Ok(Err(st)) => Err(format!("{:?}: {}", st.code(), st.message())),
+            Err(_) => Err(format!(
+                "Act: no answer from the learner in {} s",
+                ACT_STEP_DEADLINE.as_secs()
+            )),
+        }
+    }
+
+    async fn round_trip(&mut self, req: v1::ActRequest) -> Result<v1::ActResponse, String> {
+        self.tx
+            .send(req)
+            .await
+            .map_err(|_| "Act stream closed".to_string())?;
+        match tokio::time::timeout(ACT_STEP_DEADLINE, self.rx.message()).await {
+            Ok(Ok(Some(r))) => Ok(r),
+            Ok(Ok(None)) => Err("the learner ended the Act stream".into()),
+            Ok(Err(st)) => Err(format!("{:?}: {}", st.code(), st.message())),
+            Err(_) => Err(format!("no decision in {} s", ACT_STEP_DEADLINE.as_secs())),
+        }
+    }
+}
+
+/// One learner's side of a group: its stream and the group's episodes' handles on it.
+struct Link {
+    client: LearnerClient<tonic::transport::Channel>,
+    stream: Option<Stream>,
+    next_handle: u32,
+    /// Handles of episodes ended since the last request.
+    closing: Vec<u32>,
+}
+
+/// A private fleet of a running episode.
+struct Seat {
+    index: usize,
+    link: usize,
+    handle: u32,
+    open: Option<v1::ActOpen>,
+    version: Option<u64>,
+    slot: Arc<Mutex<DecisionSlot>>,
+}
+
+/// An episode a group is running.
+struct Running {
+    episode: Episode,
+    seats: Vec<Seat>,
+    reply: oneshot::Sender<Outcome>,
+}
+
+/// Fails a seat's next step with `why` (the policy stops its episode).
+fn fail_seat(seat: &Seat, why: &str) {
+    if let Ok(mut s) = seat.slot.lock()
+        && s.failure.is_none()
+    {
+        s.failure = Some(why.to_string());
+    }
+}
+
+/// A group's state: its learners and its running episodes.
+#[derive(Default)]
+struct Cycle {
+    links: Vec<Link>,
+    keys: Vec<LearnerKey>,
+    running: Vec<Running>,
+}
+
+impl Cycle {
+    fn add(&mut self, e: PrivateEpisode) {
+        let mut seats = Vec::with_capacity(e.private.len());
+        for mut pf in e.private {
+            let link = match self.keys.iter().position(|k| *k == pf.learner) {
+                Some(l) => l,
+                None => {
+                    self.keys.push(pf.learner.clone());
+                    self.links.push(Link {
+                        client: pf.client.clone(),
+                        stream: None,
+                        next_handle: 0,
+                        closing: Vec::new(),
+                    });
+                    self.keys.len() - 1
+                }
+            };
+            let l = &mut self.links[link];
+            // Handles are not reused within a stream before 2^32 opens.
+            let handle = l.next_handle;
+            l.next_handle = l.next_handle.wrapping_add(1);
+            pf.open.handle = handle;
+            seats.push(Seat {
+                index: pf.index,
+                link,
+                handle,
+                open: Some(pf.open),
+                version: None,
+                slot: pf.slot,
+            });
+        }
+        self.running.push(Running {
+            episode: e.episode,
+            seats,
+            reply: e.reply,
+        });
+    }
+
+    /// This cycle's request to each learner: new episodes' opens, every episode's step for
+    /// the private aircraft alive now, and the ended episodes' closes.
+    fn requests(&mut self) -> Vec<v1::ActRequest> {
+        let mut reqs = vec![v1::ActRequest::default(); self.links.len()];
+        for (req, l) in reqs.iter_mut().zip(&mut self.links) {
+            req.close = std::mem::take(&mut l.closing);
+        }
+        for r in &mut self.running {
+            for seat in &mut r.seats {
+                let req = &mut reqs[seat.link];
+                if let Some(o) = seat.open.take() {
+                    req.open.push(o);
+                }
+                let ids = r.episode.env().fleet_active(seat.index);
+                if ids.is_empty() {
+                    continue;
+                }
+                let step = seat.slot.lock().map(|s| s.step).unwrap_or(0);
+                req.step
+                    .push(observe(r.episode.env(), ids, seat.handle, step));
+            }
+        }
+        reqs
+    }
+
+    /// Hands each learner's answer to the seats it concerns; a learner that gave none
+    /// fails every seat waiting on it, and its stream is dropped (reopened next cycle).
+    fn dispatch(&mut self, answers: Vec<Option<Result<v1::ActResponse, String>>>) {
+        let mut by_handle: Vec<HashMap<u32, (usize, usize)>> =
+            vec![HashMap::new(); self.links.len()];
+        for (ri, r) in self.running.iter().enumerate() {
+            for (si, s) in r.seats.iter().enumerate() {
+                by_handle[s.link].insert(s.handle, (ri, si));
+            }
+        }
+        for (link, a) in answers.into_iter().enumerate() {
+            let resp = match a {
+                None => continue,
+                Some(Ok(r)) => r,
+                Some(Err(why)) => {
+                    let (fleet, addr) = &self.keys[link];
+                    let why = format!("learner {fleet} ({addr}): {why}");
+                    self.links[link].stream = None;
+                    for s in self.running.iter().flat_map(|r| &r.seats) {
+                        if s.link == link {
+                            fail_seat(s, &why);
+                        }
+                    }
+                    continue;
+                }
+            };
+            let seat = |h: u32| by_handle[link].get(&h).copied();
+            for o in resp.opened {
+                if let Some((ri, si)) = seat(o.handle) {
+                    self.running[ri].seats[si].version = Some(o.policy_version);
+                }
+            }
+            for d in resp.decision {
+                if let Some((ri, si)) = seat(d.handle)
+                    && let Ok(mut s) = self.running[ri].seats[si].slot.lock()
+                {
+                    s.decision = Some(d);
+                }
+            }
+            for x in resp.refused {
+                if let Some((ri, si)) = seat(x.handle) {
+                    let (fleet, addr) = &self.keys[link];
+                    let why = format!(
+                        "learner {fleet} ({addr}): {:?}: {}",
+                        tonic::Code::from(x.code),
+                        x.message
+                    );
+                    fail_seat(&self.running[ri].seats[si], &why);
+                }
+            }
+        }
+        // An episode whose open was never answered cannot act.
+        for s in self.running.iter().flat_map(|r| &r.seats) {
+            if s.version.is_none() {
+                fail_seat(s, "the learner did not answer the episode's open");
+            }
+        }
+    }
+
+    /// Steps every episode once, then hands back those that ended.
+    fn step(&mut self) {
+        for r in &mut self.running {
+            r.episode.step();
+        }
+        let mut i = 0;
+        while i < self.running.len() {
+            if self.running[i].episode.is_done() {
+                let r = self.running.swap_remove(i);
+                self.finish(r, None);
+            } else {
+                i += 1;
+            }
+        }
+    }
+
+    fn finish(&mut self, r: Running, why: Option<&str>) {
+        for s in &r.seats {
+            self.links[s.link].closing.push(s.handle);
+        }
+        let versions = r
+            .seats
+            .iter()
+            .map(|s| (s.index, s.version.unwrap_or(0)))
+            .collect();
+        // A refusal still pending (the fleet had no aircraft to act for since) stops it too.
+        let pending = r.seats.iter().find_map(|s| match s.version {
+            None => Some("the learner did not answer the episode's open".to_string()),
+            Some(_) => s.slot.lock().ok().and_then(|x| x.failure.clone()),
+        });
+        let (record, flights, failure) = r.episode.finish();
+        let _ = r.reply.send(Outcome {
+            record,
+            flights,
+            failure: why.map(str::to_string).or(failure).or(pending),
+            versions,
+        });
+    }
+
+    fn fail_all(&mut self, why: &str) {
+        for r in std::mem::take(&mut self.running) {
+            self.finish(r, Some(why));
+        }
+    }
+}
+
+/// The group threads of one session, by the private learners their episodes need.
+#[derive(Clone, Default)]
+pub struct Groups {
+    inner: Arc<Mutex<HashMap<Vec<LearnerKey>, Vec<Group>>>>,
+}
+
+/// One group thread's entry point.
+#[derive(Clone)]
+struct Group {
+    tx: std_mpsc::Sender<PrivateEpisode>,
+    load: Arc<AtomicUsize>,
+}
+
+impl Groups {
+    /// Runs `e` in the least loaded of the `per_key` groups for its learners (started as
+    /// needed); its outcome arrives on its reply.
+    pub fn submit(
+        &self,
+        e: PrivateEpisode,
+        per_key: usize,
+        stop: &CancellationToken,
+        counters: &Arc<ActCounters>,
+    ) -> Result<(), String> {
+        let mut key: Vec<LearnerKey> = e.private.iter().map(|p| p.learner.clone()).collect();
+        key.sort();
+        let mut m = self.inner.lock().map_err(|_| "group registry poisoned")?;
+        let groups = m.entry(key.clone()).or_default();
+        while groups.len() < per_key.max(1) {
+            let (tx, rx) = std_mpsc::channel();
+            let load = Arc::new(AtomicUsize::new(0));
+            let g = Group {
+                tx,
+                load: Arc::clone(&load),
+            };
+            let (reg, stop, counters) = (self.clone(), stop.clone(), Arc::clone(counters));
+            let rt = tokio::runtime::Handle::current();
+            let id = groups.len();
+            let k = key.clone();
+            std::thread::Builder::new()
+                .name(format!("private-rollout-{id}"))
+                .spawn(move || run_group(rx, load, rt, stop, counters, reg, k))
+                .map_err(|e| format!("starting a private rollout thread: {e}"))?;
+            groups.push(g);
+        }
+        let g = groups
+            .iter()
+            .min_by_key(|g| g.load.load(Ordering::Relaxed))
+            .ok_or("no private rollout group")?;
+        g.load.fetch_add(1, Ordering::Relaxed);
+        g.tx.send(e)
+            .map_err(|_| "private rollout group stopped".to_string())
+    }
+
+    /// Forgets the group whose load is `load` (its thread is ending), under the lock, so no
+    /// episode is sent to it after it has taken its last.
+    fn retire(&self, key: &[LearnerKey], load: &Arc<AtomicUsize>) -> bool {
+        let Ok(mut m) = self.inner.lock() else {
+            return true;
+        };
+        if load.load(Ordering::Relaxed) != 0 {
+            return false;
+        }
+        if let Some(v) = m.get_mut(key) {
+            v.retain(|g| !Arc::ptr_eq(&g.load, load));
+            if v.is_empty() {
+                m.remove(key);
+            }
+        }
+        true
+    }
+}
+
+/// A group thread: runs its episodes in step until the session ends, or until it has had
+/// none for [`GROUP_IDLE`].
+fn run_group(
+    rx: std_mpsc::Receiver<PrivateEpisode>,
+    load: Arc<AtomicUsize>,
+    rt: tokio::runtime::Handle,
+    stop: CancellationToken,
+    counters: Arc<ActCounters>,
+    registry: Groups,
+    key: Vec<LearnerKey>,
+) {
+    let mut c = Cycle::default();
+    let mut idle_since = Instant::now();
+    loop {
+        if c.running.is_empty() {
+            // Nothing open: the streams go (the learner forgets their episodes).
+            for l in &mut c.links {
+                l.stream = None;
+                l.closing.clear();
+            }
+            match rx.recv_timeout(Duration::from_millis(100)) {
+                Ok(e) => c.add(e),
+                Err(std_mpsc::RecvTimeoutError::Timeout) => {
+                    if stop.is_cancelled()
+                        || (idle_since.elapsed() > GROUP_IDLE && registry.retire(&key, &load))
+                    {
+                        return;
+                    }
+                    continue;
+                }
+                Err(std_mpsc::RecvTimeoutError::Disconnected) => return,
+            }
+        }
+        while let Ok(e) = rx.try_recv() {
+            c.add(e);
+        }
+        let before = c.running.len();
+        if stop.is_cancelled() {
+            c.fail_all("session ended");
+            load.fetch_sub(before, Ordering::Relaxed);
+            return;
+        }
+        let reqs = c.requests();
+        let answers = rt.block_on(round_trips(&mut c.links, reqs, &stop, &counters));
+        c.dispatch(answers);
+        c.step();
+        load.fetch_sub(before - c.running.len(), Ordering::Relaxed);
+        idle_since = Instant::now();
+    }
+}
+
+/// Sends each learner its request (those with anything in it) and waits for all answers at
+/// once; `None` for a learner sent nothing.
+async fn round_trips(
+    links: &mut [Link],
+    reqs: Vec<v1::ActRequest>,
+    stop: &CancellationToken,
+    counters: &ActCounters,
+) -> Vec<Option<Result<v1::ActResponse, String>>> {
+    let t0 = Instant::now();
+    let n = links.len();
+    let calls = links.iter_mut().zip(reqs).map(|(l, req)| async move {
+        if req.open.is_empty() && req.step.is_empty() {
+            // Closes alone wait for the next request (or the stream's end).
+            l.closing.extend(req.close);
+            return None;
+        }
+        if l.stream.is_none() {
+            match Stream::open(l.client.clone()).await {
+                Ok(s) => l.stream = Some(s),
+                Err(e) => return Some(Err(e)),
+            }
+        }
+        counters.requests.fetch_add(1, Ordering::Relaxed);
+        let s = l.stream.as_mut()?;
+        Some(s.round_trip(req).await)
+    });
+    let answers = tokio::select! {
+        a = futures::future::join_all(calls) => a,
+        _ = stop.cancelled() => return (0..n).map(|_| Some(Err("session ended".to_string()))).collect(),
+    };
+    let ns = t0.elapsed().as_nanos() as u64;
+    for r in answers.iter().flatten().flatten() {
+        let k = r.decision.len() as u64;
+        counters.steps.fetch_add(k, Ordering::Relaxed);
+        counters.rtt_ns.fetch_add(k * ns, Ordering::Relaxed);
+        counters.batch_rows.fetch_add(
+            r.decision.iter().map(|d| u64::from(d.batch_rows)).sum(),
+            Ordering::Relaxed,
+        );
+    }
+    answers
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -466,61 +669,6 @@ mod tests {
             value: vec![0.1, -3.0],
             batch_rows: 2,
         }
-    }
-
-    fn step(handle: u32) -> v1::ActStep {
-        v1::ActStep {
-            handle,
-            ..Default::default()
-        }
-    }
-
-    #[test]
-    fn the_mux_gathers_until_no_episode_is_still_simulating_and_fails_all_when_its_stream_breaks() {
-        let mut m = Mux::default();
-        let (o1, mut r1) = oneshot::channel();
-        let (o2, _r2) = oneshot::channel();
-        m.add(Cmd::Open(v1::ActOpen::default(), o1));
-        m.add(Cmd::Open(v1::ActOpen::default(), o2));
-        assert_eq!(
-            m.pending.open.iter().map(|o| o.handle).collect::<Vec<_>>(),
-            vec![0, 1]
-        );
-        m.dispatch(v1::ActResponse {
-            opened: vec![
-                v1::ActOpened {
-                    handle: 0,
-                    policy_version: 4,
-                },
-                v1::ActOpened {
-                    handle: 1,
-                    policy_version: 4,
-                },
-            ],
-            ..Default::default()
-        });
-        assert_eq!(r1.try_recv().unwrap(), Ok((0, 4)));
-        // Both simulate: a step of one waits for the other's...
-        let (s0, mut d0) = oneshot::channel();
-        m.add(Cmd::Step(step(0), s0));
-        assert!(!m.all_in());
-        // ...unless it has no aircraft this step.
-        m.add(Cmd::Idle(1));
-        assert!(m.all_in());
-        m.dispatch(v1::ActResponse {
-            decision: vec![v1::ActDecision {
-                handle: 0,
-                ..Default::default()
-            }],
-            ..Default::default()
-        });
-        assert!(d0.try_recv().unwrap().is_ok());
-        assert!(!m.all_in(), "episode 0 simulates toward its next step");
-        let (s0, mut d0) = oneshot::channel();
-        m.add(Cmd::Step(step(0), s0));
-        m.fail_all("stream broke");
-        assert_eq!(d0.try_recv().unwrap(), Err("stream broke".to_string()));
-        assert!(m.all_in() && m.pending.step.is_empty());
     }
 
     #[test]
@@ -545,5 +693,221 @@ mod tests {
         let mut d = decision();
         d.value[1] = f32::NAN;
         assert!(check_decision(&d, 3, 2).unwrap_err().contains("value[1]"));
+    }
+
+    #[test]
+    fn the_policy_acts_on_its_slots_decision_and_fails_without_one() {
+        let sc = Arc::new(skysep_sim::Scenario::frisco());
+        let configs = vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];
+        let env = Env::new(sc, configs);
+        let (mut p, slot) = RemotePolicy::new(9);
+        p.reset(9);
+        let mut d = decision();
+        d.step = 0;
+        slot.lock().unwrap().decision = Some(d);
+        let mut out = [Action::Hold; 2];
+        p.act(&env, &[0, 1], &mut out);
+        assert_eq!(out, [Action::ALL[0], Action::ALL[2]]);
+        assert_eq!(p.learning_outputs().unwrap().0, &[-0.5, -1.0]);
+        assert_eq!(slot.lock().unwrap().step, 1);
+        // No aircraft: nothing is taken, nothing fails.
+        p.act(&env, &[], &mut []);
+        assert!(p.failure().is_none());
+        // Aircraft but no decision fetched: the episode stops.
+        p.act(&env, &[0], &mut out[..1]);
+        assert!(
+            p.failure().unwrap().contains("no decision"),
+            "{:?}",
+            p.failure()
+        );
+    }
+
+    /// A private episode of PPOA2C(X) (fleet 0, through the group) against Rule-based(Y).
+    fn private_episode(seed: u64) -> (PrivateEpisode, oneshot::Receiver<Outcome>) {
+        let sc = Arc::new(skysep_sim::Scenario::frisco());
+        let configs = vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];
+        let (remote, slot) = RemotePolicy::new(skysep_sim::seed::policy(seed, 0));
+        let policies: Vec<Box<dyn Policy>> = vec![
+            Box::new(remote),
+            Box::new(skysep_sim::policy::RulePolicy::new(Default::default())),
+        ];
+        let episode = Episode::start(Env::new(sc, configs), policies, vec![true, false], 0, seed);
+        let ch = tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
+        let (reply, rx) = oneshot::channel();
+        let pf = PrivateFleet {
+            index: 0,
+            learner: ("A".into(), "http://127.0.0.1:1".into()),
+            client: LearnerClient::new(ch),
+            open: v1::ActOpen {
+                fleet: "A".into(),
+                seed: skysep_sim::seed::policy(seed, 0),
+                ..Default::default()
+            },
+            slot,
+        };
+        let e = PrivateEpisode {
+            episode,
+            private: vec![pf],
+            reply,
+        };
+        (e, rx)
+    }
+
+    /// What a well-behaved learner answers: every open opened at version 7, every step
+    /// decided (action 1 for every aircraft).
+    fn answer(req: &v1::ActRequest) -> v1::ActResponse {
+        v1::ActResponse {
+            opened: req
+                .open
+                .iter()
+                .map(|o| v1::ActOpened {
+                    handle: o.handle,
+                    policy_version: 7,
+                })
+                .collect(),
+            decision: req
+                .step
+                .iter()
+                .map(|st| {
+                    let rows = st.intruder_counts.len();
+                    v1::ActDecision {
+                        handle: st.handle,
+                        step: st.step,
+                        actions: vec![1; rows],
+                        logp: vec![-1.0; rows],
+                        value: vec![0.5; rows],
+                        batch_rows: rows as u32,
+                    }
+                })
+                .collect(),
+            refused: vec![],
+        }
+    }
+
+    /// Runs cycles with well-behaved answers until some private aircraft is alive (the
+    /// first aircraft launch after a few steps).
+    fn cycle_until_stepping(c: &mut Cycle) -> v1::ActRequest {
+        for _ in 0..1000 {
+            let reqs = c.requests();
+            assert_eq!(reqs.len(), 1, "one request per learner");
+            if !reqs[0].step.is_empty() {
+                return reqs.into_iter().next().unwrap();
+            }
+            let a = answer(&reqs[0]);
+            c.dispatch(vec![Some(Ok(a))]);
+            c.step();
+        }
+        panic!("no private aircraft in 1000 steps");
+    }
+
+    #[tokio::test]
+    async fn a_group_asks_once_per_cycle_for_all_its_episodes_and_a_refusal_fails_only_its_own() {
+        let mut c = Cycle::default();
+        let (e0, _r0) = private_episode(1);
+        let (e1, mut r1) = private_episode(1);
+        c.add(e0);
+        c.add(e1);
+        let first = c.requests();
+        assert_eq!(
+            first[0].open.len(),
+            2,
+            "both episodes open in the first request"
+        );
+        assert_eq!(
+            first[0].open.iter().map(|o| o.handle).collect::<Vec<_>>(),
+            vec![0, 1]
+        );
+        c.dispatch(vec![Some(Ok(answer(&first[0])))]);
+        c.step();
+        let req = cycle_until_stepping(&mut c);
+        assert!(req.open.is_empty(), "an episode is opened once");
+        // The two episodes have one seed: each asks for the same aircraft, in one request.
+        assert_eq!(req.step.len(), 2);
+        assert_eq!(req.step[0].own, req.step[1].own);
+        // The learner refuses episode 1; episode 0 is decided.
+        let mut a = answer(&req);
+        a.decision.retain(|d| d.handle == 0);
+        a.refused.push(v1::ActRefused {
+            handle: 1,
+            code: tonic::Code::PermissionDenied as i32,
+            message: "ticket revoked".into(),
+        });
+        c.dispatch(vec![Some(Ok(a))]);
+        c.step();
+        let o1 = r1.try_recv().expect("episode 1 ended");
+        let why = o1.failure.expect("episode 1 failed");
+        assert!(
+            why.contains("PermissionDenied") && why.contains("ticket revoked"),
+            "{why}"
+        );
+        assert_eq!(o1.versions, vec![(0, 7)]);
+        assert_eq!(c.running.len(), 1, "episode 0 goes on");
+        // Its close rides on the next request.
+        let next = c.requests();
+        assert_eq!(next[0].close, vec![1]);
+    }
+
+    #[tokio::test]
+    async fn a_broken_stream_fails_every_episode_waiting_on_that_learner_and_is_reopened() {
+        let mut c = Cycle::default();
+        let (e0, mut r0) = private_episode(2);
+        c.add(e0);
+        let first = c.requests();
+        c.dispatch(vec![Some(Ok(answer(&first[0])))]);
+        c.step();
+        let _ = cycle_until_stepping(&mut c);
+        c.dispatch(vec![Some(Err("Unavailable: connection reset".into()))]);
+        assert!(
+            c.links[0].stream.is_none(),
+            "the stream is dropped, to be reopened"
+        );
+        c.step();
+        let o = r0.try_recv().expect("the episode ended");
+        let why = o.failure.expect("it failed");
+        assert!(
+            why.contains("learner A") && why.contains("connection reset"),
+            "{why}"
+        );
+        assert!(c.running.is_empty());
+    }
+
+    #[tokio::test]
+    async fn an_episode_whose_open_went_unanswered_cannot_act() {
+        let mut c = Cycle::default();
+        let (e0, mut r0) = private_episode(3);
+        c.add(e0);
+        let first = c.requests();
+        let mut a = answer(&first[0]);
+        a.opened.clear();
+        c.dispatch(vec![Some(Ok(a))]);
+        c.step();
+        cycle_until_done(&mut c);
+        let o = r0.try_recv().expect("the episode ended");
+        assert!(
+            o.failure
+                .unwrap()
+                .contains("did not answer the episode's open")
+        );
+    }
+
+    /// Cycles with well-behaved answers until no episode is left.
+    fn cycle_until_done(c: &mut Cycle) {
+        for _ in 0..10_000 {
+            if c.running.is_empty() {
+                return;
+            }
+            let reqs = c.requests();
+            let a = answer(&reqs[0]);
+            c.dispatch(vec![Some(Ok(a))]);
+            c.step();
+        }
+        panic!("the episode did not end");
+    }
+
+    #[test]
+    fn a_policy_reset_to_another_seed_than_its_opens_fails() {
+        let (mut p, _) = RemotePolicy::new(1);
+        p.reset(2);
+        assert!(p.failure().unwrap().contains("differs"));
     }
 }

@@ -24,9 +24,9 @@ use tokio_util::sync::CancellationToken;
 
 use skysep_proto::convert;
 use skysep_sim::policy::{ActionMode, Policy, PolicyKind, PolicySpec, Ppoa2cWeights, RuleParams};
-use skysep_sim::rollout::Runner;
+use skysep_sim::rollout::{Episode, Runner};
 
-use crate::remote::{ActCounters, ActMux, RemotePolicy};
+use crate::remote::{ActCounters, Groups, PrivateEpisode, PrivateFleet, RemotePolicy};
 use skysep_sim::{Env, Scenario};
 
 /// How an actor runs.
@@ -42,7 +42,12 @@ pub struct WorkerSettings {
     pub exit_when_finished: bool,
     /// TLS (with this actor's identity; its id must be `actor_id`) or plaintext.
     pub transport: Transport,
+    /// Threads stepping the episodes of each set of private learners (docs/privacy.md#speed).
+    pub act_groups: u32,
 }
+
+/// Threads per set of private learners unless told (docs/privacy.md#speed).
+pub const DEFAULT_ACT_GROUPS: u32 = 4;
 
 /// Learner clients by (fleet, address): under TLS a channel checks one fleet's learner.
 type LearnerClients =
@@ -54,9 +59,6 @@ pub struct FleetLabel {
     /// The fleet's name.
     pub fleet: String,
 }
-
-/// The session's `Act` streams by (fleet, address), one per private fleet's learner.
-type Muxes = Arc<Mutex<HashMap<(String, String), ActMux>>>;
 
 /// What an actor did.
 #[derive(Debug, Default)]
@@ -161,7 +163,7 @@ async fn session(
         }
     });
     let learners: LearnerClients = Arc::default();
-    let muxes: Muxes = Arc::default();
+    let groups = Groups::default();
     let failures: Arc<Mutex<Backoff>> = Arc::default();
     let mut running = tokio::task::JoinSet::new();
     let mut finished = false;
@@ -189,7 +191,8 @@ async fn session(
                             cache: Arc::clone(&cache),
                             changed: changed_rx.clone(),
                             learners: Arc::clone(&learners),
-                            muxes: Arc::clone(&muxes),
+                            groups: groups.clone(),
+                            act_groups: settings.act_groups.max(1) as usize,
                             transport: settings.transport.clone(),
                             out: out_tx.clone(),
                             stats: Arc::clone(stats),
@@ -243,7 +246,8 @@ struct Job {
     cache: WeightsCache,
     changed: watch::Receiver<u64>,
     learners: LearnerClients,
-    muxes: Muxes,
+    groups: Groups,
+    act_groups: usize,
     transport: Transport,
     out: mpsc::Sender<v1::ActorMessage>,
     stats: Arc<WorkerStats>,
@@ -351,6 +355,7 @@ impl Job {
         let mut names = Vec::new();
         let mut versions = Vec::new();
         let mut record = Vec::new();
+        let mut private = Vec::new();
         for fa in &a.fleets {
             let p = fa.policy.clone().unwrap_or_default();
             let spec = PolicySpec::new(
@@ -368,7 +373,7 @@ impl Job {
             if learns && fa.private_weights {
                 // The fleet's weights stay with its learner: it decides every step.
                 let open = v1::ActOpen {
-                    handle: 0, // set by the mux
+                    handle: 0, // set by the group
                     fleet: p.fleet.clone(),
                     episode_id: a.episode_id.clone(),
                     ticket: fa.ticket.clone(),
@@ -376,19 +381,16 @@ impl Job {
                     sample: fa.sample,
                     min_version: fa.min_version,
                 };
-                let mux = self.mux(&p.fleet, &fa.learner_address)?;
-                let remote =
-                    RemotePolicy::open(mux, open, self.stop.clone(), Arc::clone(&self.stats.act))
-                        .await
-                        .map_err(|e| {
-                            anyhow::anyhow!(
-                                "learner {} ({}): Act: {e}",
-                                p.fleet,
-                                fa.learner_address
-                            )
-                        })?;
-                versions.push(remote.version);
-                policies.push(Box::new(remote));
+                let (policy, slot) = RemotePolicy::new(open.seed);
+                private.push(PrivateFleet {
+                    index: policies.len(),
+                    learner: (p.fleet.clone(), fa.learner_address.clone()),
+                    client: self.learner(&p.fleet, &fa.learner_address)?,
+                    open,
+                    slot,
+                });
+                versions.push(0); // the version the learner pins, from the outcome
+                policies.push(Box::new(policy));
                 names.push(p.fleet);
                 continue;
             }
@@ -408,15 +410,44 @@ impl Job {
         }
         let (episode, seed) = (a.episode, a.seed);
         let rec_mask = record.clone();
-        let (rec, flights, failure) = tokio::task::spawn_blocking(move || {
+        let (rec, flights, failure) = if private.is_empty() {
+            tokio::task::spawn_blocking(move || {
+                let mut env = Env::new(sc, configs);
+                env.set_progress_scales(&scales);
+                let (rec, flights) = Runner::default().run_recording(
+                    &mut env,
+                    &mut policies,
+                    &rec_mask,
+                    episode,
+                    seed,
+                );
+                let failure = policies.iter().find_map(|p| p.failure());
+                (rec, flights, failure)
+            })
+            .await?
+        } else {
+            // A private fleet decides through its learner: the episode joins one of the
+            // threads that step many such episodes at once (crate::remote).
             let mut env = Env::new(sc, configs);
             env.set_progress_scales(&scales);
-            let (rec, flights) =
-                Runner::default().run_recording(&mut env, &mut policies, &rec_mask, episode, seed);
-            let failure = policies.iter().find_map(|p| p.failure());
-            (rec, flights, failure)
-        })
-        .await?;
+            let (reply, outcome) = tokio::sync::oneshot::channel();
+            let e = PrivateEpisode {
+                episode: Episode::start(env, policies, rec_mask, episode, seed),
+                private,
+                reply,
+            };
+            self.groups
+                .submit(e, self.act_groups, &self.stop, &self.stats.act)
+                .map_err(|e| anyhow::anyhow!(e))?;
+            let o = tokio::select! {
+                o = outcome => o.map_err(|_| anyhow::anyhow!("private rollout group stopped"))?,
+                _ = self.stop.cancelled() => anyhow::bail!("session ended"),
+            };
+            for (f, v) in o.versions {
+                versions[f] = v;
+            }
+            (o.record, o.flights, o.failure)
+        };
         if let Some(why) = failure {
             anyhow::bail!("episode stopped: {why}");
         }
@@ -527,19 +558,6 @@ impl Job {
                 _ = self.stop.cancelled() => anyhow::bail!("session ended"),
             }
         }
-    }
-
-    /// This session's `Act` stream to `fleet`'s learner at `addr`, shared by its slots.
-    fn mux(&self, fleet: &str, addr: &str) -> anyhow::Result<ActMux> {
-        let client = self.learner(fleet, addr)?;
-        let mut m = self.muxes.lock().map_err(|_| anyhow::anyhow!("lock"))?;
-        let key = (fleet.to_string(), addr.to_string());
-        if let Some(x) = m.get(&key).filter(|x| !x.is_closed()) {
-            return Ok(x.clone());
-        }
-        let x = ActMux::start(client, self.stop.clone(), Arc::clone(&self.stats.act));
-        m.insert(key, x.clone());
-        Ok(x)
     }
 
     fn learner(

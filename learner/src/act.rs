@@ -1,7 +1,7 @@
 //! Private inference (docs/privacy.md): the learner decides for its own fleet's aircraft, so
-//! its weights never leave it. Each actor process has one `Act` stream carrying all its
-//! episodes; every request's rows go to one [`Batcher`], which gathers the requests of all
-//! open streams into one forward of the
+//! its weights never leave it. Each private rollout thread of an actor has one `Act` stream
+//! carrying all its episodes; every request's rows go to one [`Batcher`], which gathers the
+//! requests of all open streams into one forward of the
 //! pure-Rust network (`skysep_sim::policy::ppoa2c`, the actors' own inference) on a thread
 //! of its own. Sampling stays with the stream, seeded per episode, through the same
 //! [`choose`] the actors use: one seed and one set of weights give the same actions whether
@@ -28,7 +28,7 @@ use tokio::sync::oneshot;
 /// Bounds and tuning of the `Act` service (each a `skysep-learner` flag).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ActLimits {
-    /// `Act` streams (one per actor process) open at once (`--max-act-streams`); more are
+    /// `Act` streams (one per private rollout thread of an actor) open at once (`--max-act-streams`); more are
     /// refused RESOURCE_EXHAUSTED.
     pub streams: usize,
     /// Rows (aircraft) one step may carry (`--max-act-rows`).
