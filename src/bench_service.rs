@@ -7,6 +7,7 @@ use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -63,6 +64,18 @@ impl Sec {
     }
 }
 
+/// The learners' `Act` batching window in this run (`--act-window-us`).
+static ACT_WINDOW_US: AtomicU64 = AtomicU64::new(250);
+
+/// Alternating shared and private legs per actor count.
+const PRIVATE_ROUNDS: usize = 3;
+
+/// The median of `v` (NaN when empty).
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
 /// Actor identities the benchmark uses.
 fn bench_actor(i: u32) -> String {
     format!("bench-actor-{i}")
@@ -74,7 +87,11 @@ pub fn run(
     versions: u32,
     actor_episodes: u64,
     act_slots: u32,
+    act_groups: u32,
+    act_window_us: u64,
+    private_only: bool,
 ) -> anyhow::Result<()> {
+    ACT_WINDOW_US.store(act_window_us, Ordering::Relaxed);
     tch::set_num_threads(1);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -91,7 +108,7 @@ pub fn run(
                 pki: Some(pki.clone()),
             },
         ] {
-            if sec.pki.is_none() {
+            if sec.pki.is_none() && !private_only {
                 // Where the broadcast's old ~45 ms tail came from: Nagle on the servers'
                 // accepted sockets (a small last frame waits for the peer's delayed ACK).
                 skysep_proto::server::set_tcp_nodelay(false);
@@ -100,29 +117,46 @@ pub fn run(
                 publish_latency(&sec, versions, before).await?;
                 skysep_proto::server::set_tcp_nodelay(true);
             }
-            accept(&sec, episodes, "TCP_NODELAY").await?;
-            publish_latency(&sec, versions, "TCP_NODELAY").await?;
-            act_latency(&sec, versions.max(10) * 20).await?;
-            for n in [1, 2] {
-                actors(&sec, n, 1, actor_episodes, false, false, None).await?;
+            if !private_only {
+                accept(&sec, episodes, "TCP_NODELAY").await?;
+                publish_latency(&sec, versions, "TCP_NODELAY").await?;
             }
-            // Private against shared, with slots enough that an actor's other episodes
-            // simulate while one waits for its learner's decision (SEED RL's way).
+            act_latency(&sec, versions.max(10) * 20).await?;
+            if !private_only {
+                for n in [1, 2] {
+                    actors(&sec, n, 1, actor_episodes, false, None, None).await?;
+                }
+            }
+            // Private against shared, with slots enough that a group of an actor's episodes
+            // simulates while another waits for its learner's decisions (SEED RL's way).
+            // Legs alternate, shared then private, PRIVATE_ROUNDS times: the machine's speed
+            // drifts between seconds, so the ratio is taken of the medians of neighbours.
             for n in [1, 2] {
-                let shared = actors(&sec, n, act_slots, actor_episodes, false, false, None).await?;
-                let private = actors(&sec, n, act_slots, actor_episodes, false, true, None).await?;
+                let (mut shared, mut private) = (Vec::new(), Vec::new());
+                for _ in 0..PRIVATE_ROUNDS {
+                    shared.push(actors(&sec, n, act_slots, actor_episodes, false, None, None).await?);
+                    private.push(
+                        actors(&sec, n, act_slots, actor_episodes, false, Some(act_groups), None)
+                            .await?,
+                    );
+                }
+                let ratios: Vec<String> = shared
+                    .iter()
+                    .zip(&private)
+                    .map(|(s, p)| format!("{:.0} %", 100.0 * p / s))
+                    .collect();
+                let (shared, private) = (median(shared), median(private));
                 println!(
-                    "service private [{}]: {n} actor process(es) x {act_slots} slots: A private runs at {:.0} % of all shared ({:.1} vs {:.1} episodes/s; target >= 50 %)",
+                    "service private [{}]: {n} actor process(es) x {act_slots} slots, {act_groups} private rollout thread(s) each: A private runs at {:.0} % of all shared (medians of {PRIVATE_ROUNDS} alternating legs: {private:.1} vs {shared:.1} episodes/s; leg by leg {}; target >= 50 %)",
                     sec.name(),
                     100.0 * private / shared,
-                    private,
-                    shared
+                    ratios.join(", ")
                 );
             }
-            if sec.pki.is_none() {
+            if sec.pki.is_none() && !private_only {
                 // The same two actors with the coordinator journaling every episode (one
                 // write and one fdatasync per record): the cost of a crash-consistent journal.
-                actors(&sec, 2, 1, actor_episodes, true, false, None).await?;
+                actors(&sec, 2, 1, actor_episodes, true, None, None).await?;
             }
         }
         anyhow::Ok(())
@@ -204,6 +238,10 @@ async fn start_learner(
             queue: 64,
             max_policy_lag: u64::MAX / 2,
             private,
+            act: skysep_learner::act::ActLimits {
+                window: Duration::from_micros(ACT_WINDOW_US.load(Ordering::Relaxed)),
+                ..Default::default()
+            },
             ..Default::default()
         },
         NodeAddrs {
@@ -432,9 +470,10 @@ async fn actors(
     slots: u32,
     episodes: u64,
     journal: bool,
-    private: bool,
+    private_groups: Option<u32>,
     pollers: Option<u32>,
 ) -> anyhow::Result<f64> {
+    let private = private_groups.is_some();
     let stop = CancellationToken::new();
     let _g = stop.clone().drop_guard();
     let dir = std::env::temp_dir().join(format!("skysep-bench-journal-{}", std::process::id()));
@@ -475,6 +514,8 @@ async fn actors(
                     &bench_actor(i),
                     "--slots",
                     &slots.to_string(),
+                    "--act-groups",
+                    &private_groups.unwrap_or(1).to_string(),
                 ])
                 .args(sec.actor_flags(&bench_actor(i)))
                 .env("RUST_LOG", "warn")
@@ -512,24 +553,22 @@ async fn actors(
             let p = polls.lock().map(|p| p.clone()).unwrap_or_default();
             let state: Vec<f64> = p.iter().map(|x| x.0).collect();
             let latest: Vec<f64> = p.iter().map(|x| x.1).filter(|&x| x > 0.0).collect();
-            let med = |mut v: Vec<f64>| {
-                v.sort_by(f64::total_cmp);
-                v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-            };
             println!(
                 "service dashboard [{}]: {n} actor process(es), {pages} page(s) open (each polls /api/state every 2 s and /api/latest on a new episode): {:.1} episodes/s, coordinator process CPU {cpu:.2} s over {dt:.1} s; {} polls, /api/state median {:.1} ms, /api/latest (re-simulation) median {:.1} ms",
                 sec.name(),
                 episodes as f64 / dt,
                 state.len(),
-                med(state),
-                med(latest)
+                median(state),
+                median(latest)
             );
         }
     }
-    let with = match (journal, private) {
-        (true, _) => ", journal fsync'd per episode",
-        (false, true) => ", A private (its learner decides through Act)",
-        (false, false) => "",
+    let with = match (journal, private_groups) {
+        (true, _) => ", journal fsync'd per episode".to_string(),
+        (false, Some(g)) => format!(
+            ", A private (its learner decides through Act; {g} rollout thread(s) step the slots' episodes)"
+        ),
+        (false, None) => String::new(),
     };
     println!(
         "service actors [{}]: {n} actor process(es), {slots} slot(s) each{with}: {:.1} episodes/s, {:.0} transitions/s streamed ({episodes} episodes of untrained PPOA2C(X)+PPOA2C(Y), {:.0} aircraft-steps each, {dt:.1} s)",
@@ -706,8 +745,8 @@ pub fn dashboard(pages: u32, episodes: u64) -> anyhow::Result<()> {
     rt.block_on(async {
         let sec = Sec { pki: None };
         for n in [1, 2] {
-            let without = actors(&sec, n, 1, episodes, false, false, Some(0)).await?;
-            let with = actors(&sec, n, 1, episodes, false, false, Some(pages.max(1))).await?;
+            let without = actors(&sec, n, 1, episodes, false, None, Some(0)).await?;
+            let with = actors(&sec, n, 1, episodes, false, None, Some(pages.max(1))).await?;
             println!(
                 "service dashboard [plaintext]: {n} actor process(es): with {} page(s) open {:.1} episodes/s, without {:.1} ({:.1} % of it)",
                 pages.max(1),

@@ -350,6 +350,15 @@ pub struct BenchServiceArgs {
     /// Slots per actor process for the private-against-shared figure.
     #[arg(long, default_value_t = 8)]
     pub act_slots: u32,
+    /// Threads per actor process stepping the private episodes (`skysep-actor --act-groups`).
+    #[arg(long, default_value_t = skysep_actor::worker::DEFAULT_ACT_GROUPS)]
+    pub act_groups: u32,
+    /// The learners' `Act` batching window (`skysep-learner --act-window-us`).
+    #[arg(long, default_value_t = skysep_learner::act::ActLimits::default().window.as_micros() as u64)]
+    pub act_window_us: u64,
+    /// Only the private-inference figures (the `Act` round trip and private against shared).
+    #[arg(long)]
+    pub private_only: bool,
 }
 
 #[derive(Args, Debug)]

@@ -50,6 +50,9 @@ fn main() -> anyhow::Result<()> {
             args.versions,
             args.actor_episodes,
             args.act_slots.max(1),
+            args.act_groups.max(1),
+            args.act_window_us,
+            args.private_only,
         ),
         Command::Bench(BenchCommand::Flood(args)) => bench_flood::run(args),
         Command::Bench(BenchCommand::Dashboard(args)) => {
