@@ -19,11 +19,14 @@ use std::sync::mpsc as std_mpsc;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use skysep_proto::convert::{LOGP_RANGE, VALUE_RANGE};
 use skysep_proto::v1::{self, learner_client::LearnerClient};
 use skysep_sim::metrics::EpisodeRecord;
-use skysep_sim::model::FEATURES;
-use skysep_sim::policy::Policy;
+use skysep_sim::model::{ACTIONS, FEATURES};
+use skysep_sim::policy::ppoa2c::Workspace;
+use skysep_sim::policy::{ActionMode, Policy, Ppoa2cWeights, choose};
 use skysep_sim::rollout::Episode;
 use skysep_sim::trajectory::Transitions;
 use skysep_sim::{Action, Env};
@@ -78,12 +81,31 @@ pub struct PrivateFleet {
     pub slot: Arc<Mutex<DecisionSlot>>,
 }
 
-/// An episode ready to run in a group: reset, with a [`RemotePolicy`] for each private fleet.
+/// A shared learning fleet of a private episode: the group runs its network, batched across
+/// the group's episodes, each with its own sampling generator (seeded as local inference is,
+/// so the actions are the same).
+pub struct LocalFleet {
+    /// The fleet's index in the scenario.
+    pub index: usize,
+    /// Its weights.
+    pub weights: Arc<Ppoa2cWeights>,
+    /// Sampled or greedy.
+    pub mode: ActionMode,
+    /// Its policy seed (`skysep_sim::seed::policy(episode seed, index)`).
+    pub seed: u64,
+    /// Shared with the fleet's [`RemotePolicy`] in the episode.
+    pub slot: Arc<Mutex<DecisionSlot>>,
+}
+
+/// An episode ready to run in a group: reset, with a [`RemotePolicy`] for each private fleet
+/// and each shared learning fleet.
 pub struct PrivateEpisode {
     /// The episode, not yet stepped.
     pub episode: Episode,
     /// Its private fleets.
     pub private: Vec<PrivateFleet>,
+    /// Its shared learning fleets.
+    pub local: Vec<LocalFleet>,
     /// Where its outcome goes.
     pub reply: oneshot::Sender<Outcome>,
 }
@@ -298,10 +320,20 @@ struct Seat {
     slot: Arc<Mutex<DecisionSlot>>,
 }
 
+/// A shared learning fleet of a running episode.
+struct LocalSeat {
+    index: usize,
+    weights: Arc<Ppoa2cWeights>,
+    mode: ActionMode,
+    rng: ChaCha8Rng,
+    slot: Arc<Mutex<DecisionSlot>>,
+}
+
 /// An episode a group is running.
 struct Running {
     episode: Episode,
     seats: Vec<Seat>,
+    locals: Vec<LocalSeat>,
     reply: oneshot::Sender<Outcome>,
 }
 
@@ -320,6 +352,11 @@ struct Cycle {
     links: Vec<Link>,
     keys: Vec<LearnerKey>,
     running: Vec<Running>,
+    /// Buffers of the shared fleets' batched forward.
+    ws: Workspace,
+    own: Vec<[f32; FEATURES]>,
+    logits: Vec<f32>,
+    values: Vec<f32>,
 }
 
 impl Cycle {
@@ -353,9 +390,21 @@ impl Cycle {
                 slot: pf.slot,
             });
         }
+        let locals = e
+            .local
+            .into_iter()
+            .map(|l| LocalSeat {
+                index: l.index,
+                weights: l.weights,
+                mode: l.mode,
+                rng: ChaCha8Rng::seed_from_u64(l.seed),
+                slot: l.slot,
+            })
+            .collect();
         self.running.push(Running {
             episode: e.episode,
             seats,
+            locals,
             reply: e.reply,
         });
     }
@@ -444,8 +493,77 @@ impl Cycle {
         }
     }
 
+    /// Decides the shared learning fleets of every episode: one forward per set of weights
+    /// over all their aircraft alive now, then each episode's draws from its own generator
+    /// in aircraft order, as its local policy would.
+    fn decide_locally(&mut self) {
+        let Cycle {
+            running,
+            ws,
+            own,
+            logits,
+            values,
+            ..
+        } = self;
+        let mut pending: Vec<(usize, usize)> = Vec::new();
+        for (ri, r) in running.iter().enumerate() {
+            for (li, l) in r.locals.iter().enumerate() {
+                if !r.episode.env().fleet_active(l.index).is_empty() {
+                    pending.push((ri, li));
+                }
+            }
+        }
+        while let Some(&(r0, l0)) = pending.first() {
+            let w = Arc::clone(&running[r0].locals[l0].weights);
+            let (batch, rest): (Vec<_>, Vec<_>) = pending
+                .into_iter()
+                .partition(|&(ri, li)| Arc::ptr_eq(&running[ri].locals[li].weights, &w));
+            pending = rest;
+            own.clear();
+            for &(ri, li) in &batch {
+                let env = running[ri].episode.env();
+                let ids = env.fleet_active(running[ri].locals[li].index);
+                own.extend(ids.iter().map(|&i| *env.ownship_features(i)));
+            }
+            let run: &[Running] = running;
+            let intr = batch.iter().flat_map(|&(ri, li)| {
+                let env = run[ri].episode.env();
+                env.fleet_active(run[ri].locals[li].index)
+                    .iter()
+                    .map(move |&i| &env.intruder_features(i)[..env.intruder_count(i)])
+            });
+            w.forward_iter(own, intr, ws, logits, values);
+            let rows = own.len() as u32;
+            let mut at = 0;
+            for (ri, li) in batch {
+                let r = &mut running[ri];
+                let n = r.episode.env().fleet_active(r.locals[li].index).len();
+                let l = &mut r.locals[li];
+                let (actions, logp): (Vec<u32>, Vec<f32>) = (at..at + n)
+                    .map(|k| {
+                        let (a, lp) =
+                            choose(&logits[k * ACTIONS..(k + 1) * ACTIONS], l.mode, &mut l.rng);
+                        (a as u32, lp)
+                    })
+                    .unzip();
+                if let Ok(mut s) = l.slot.lock() {
+                    s.decision = Some(v1::ActDecision {
+                        handle: 0,
+                        step: s.step,
+                        actions,
+                        logp,
+                        value: values[at..at + n].to_vec(),
+                        batch_rows: rows,
+                    });
+                }
+                at += n;
+            }
+        }
+    }
+
     /// Steps every episode once, then hands back those that ended.
     fn step(&mut self) {
+        self.decide_locally();
         for r in &mut self.running {
             r.episode.step();
         }
@@ -748,6 +866,7 @@ mod tests {
         let e = PrivateEpisode {
             episode,
             private: vec![pf],
+            local: vec![],
             reply,
         };
         (e, rx)

@@ -26,7 +26,7 @@ use skysep_proto::convert;
 use skysep_sim::policy::{ActionMode, Policy, PolicyKind, PolicySpec, Ppoa2cWeights, RuleParams};
 use skysep_sim::rollout::{Episode, Runner};
 
-use crate::remote::{ActCounters, Groups, PrivateEpisode, PrivateFleet, RemotePolicy};
+use crate::remote::{ActCounters, Groups, LocalFleet, PrivateEpisode, PrivateFleet, RemotePolicy};
 use skysep_sim::{Env, Scenario};
 
 /// How an actor runs.
@@ -356,6 +356,7 @@ impl Job {
         let mut versions = Vec::new();
         let mut record = Vec::new();
         let mut private = Vec::new();
+        let (mut shared_nets, mut local) = (Vec::new(), Vec::new());
         for fa in &a.fleets {
             let p = fa.policy.clone().unwrap_or_default();
             let spec = PolicySpec::new(
@@ -404,9 +405,28 @@ impl Job {
             };
             let v = weights.as_ref().map_or(0, |w| w.version);
             let pol = spec.build(self.rule, weights.as_ref(), mode)?;
+            if let Some(w) = &weights {
+                shared_nets.push((policies.len(), Arc::clone(w), mode));
+            }
             policies.push(pol);
             names.push(p.fleet);
             versions.push(v);
+        }
+        if !private.is_empty() {
+            // The shared learning fleets of a private episode decide in its rollout thread
+            // too, their forwards batched across the thread's episodes.
+            for (f, w, mode) in shared_nets {
+                let seed = skysep_sim::seed::policy(a.seed, f);
+                let (policy, slot) = RemotePolicy::new(seed);
+                policies[f] = Box::new(policy);
+                local.push(LocalFleet {
+                    index: f,
+                    weights: w,
+                    mode,
+                    seed,
+                    slot,
+                });
+            }
         }
         let (episode, seed) = (a.episode, a.seed);
         let rec_mask = record.clone();
@@ -434,6 +454,7 @@ impl Job {
             let e = PrivateEpisode {
                 episode: Episode::start(env, policies, rec_mask, episode, seed),
                 private,
+                local,
                 reply,
             };
             self.groups
