@@ -1023,6 +1023,93 @@ mod tests {
         panic!("the episode did not end");
     }
 
+    /// Decides action 1 for every aircraft, as `answer` does for the private fleet.
+    struct Ones(Vec<f32>, Vec<f32>);
+
+    impl Policy for Ones {
+        fn name(&self) -> &str {
+            "ones"
+        }
+        fn reset(&mut self, _: u64) {}
+        fn act(&mut self, _: &Env, ids: &[usize], out: &mut [Action]) {
+            out.iter_mut().for_each(|o| *o = Action::ALL[1]);
+            self.0 = vec![-1.0; ids.len()];
+            self.1 = vec![0.5; ids.len()];
+        }
+        fn learning_outputs(&self) -> Option<(&[f32], &[f32])> {
+            Some((&self.0, &self.1))
+        }
+    }
+
+    #[tokio::test]
+    async fn a_shared_fleets_forward_batched_across_a_groups_episodes_acts_as_local_inference() {
+        let sc = Arc::new(skysep_sim::Scenario::frisco());
+        let configs = || vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];
+        let bytes = skysep_sim::model::to_safetensors(
+            &skysep_sim::model::random_weights(skysep_sim::model::NetSpec::default(), 4),
+            0,
+        )
+        .unwrap();
+        let w = Arc::new(Ppoa2cWeights::from_safetensors(&bytes).unwrap());
+        let seeds = [11u64, 12, 13];
+        let mut c = Cycle::default();
+        let mut replies = Vec::new();
+        for &seed in &seeds {
+            // PPOA2C(X) private (answered by `answer`), PPOA2C(Y) shared: both in the group.
+            let (mut e, rx) = private_episode(seed);
+            let (a, a_slot) = RemotePolicy::new(skysep_sim::seed::policy(seed, 0));
+            let (b, slot) = RemotePolicy::new(skysep_sim::seed::policy(seed, 1));
+            e.private[0].slot = a_slot;
+            e.episode = Episode::start(
+                Env::new(Arc::clone(&sc), configs()),
+                vec![Box::new(a), Box::new(b)],
+                vec![true, true],
+                0,
+                seed,
+            );
+            e.local.push(LocalFleet {
+                index: 1,
+                weights: Arc::clone(&w),
+                mode: ActionMode::Sample,
+                seed: skysep_sim::seed::policy(seed, 1),
+                slot,
+            });
+            c.add(e);
+            replies.push(rx);
+        }
+        cycle_until_done(&mut c);
+        for (k, (&seed, mut rx)) in seeds.iter().zip(replies).enumerate() {
+            let got = rx.try_recv().expect("the episode ended");
+            assert_eq!(got.failure, None);
+            let mut env = Env::new(Arc::clone(&sc), configs());
+            let mut local: Vec<Box<dyn Policy>> = vec![
+                Box::new(Ones(vec![], vec![])),
+                Box::new(skysep_sim::policy::Ppoa2cPolicy::new(
+                    Arc::clone(&w),
+                    ActionMode::Sample,
+                )),
+            ];
+            let (rec, flights) = skysep_sim::rollout::Runner::default().run_recording(
+                &mut env,
+                &mut local,
+                &[true, true],
+                0,
+                seed,
+            );
+            assert_eq!(got.record, rec, "episode {k}: the same episode");
+            let (g, l) = (&got.flights[1], &flights[1]);
+            assert_eq!(g.actions, l.actions, "episode {k}: B's actions");
+            for (x, y) in g
+                .logp
+                .iter()
+                .chain(&g.value)
+                .zip(l.logp.iter().chain(&l.value))
+            {
+                assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{x} vs {y}");
+            }
+        }
+    }
+
     #[test]
     fn a_policy_reset_to_another_seed_than_its_opens_fails() {
         let (mut p, _) = RemotePolicy::new(1);
