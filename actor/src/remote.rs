@@ -19,14 +19,12 @@ use std::sync::mpsc as std_mpsc;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use skysep_proto::convert::{LOGP_RANGE, VALUE_RANGE};
 use skysep_proto::v1::{self, learner_client::LearnerClient};
 use skysep_sim::metrics::EpisodeRecord;
 use skysep_sim::model::{ACTIONS, FEATURES};
 use skysep_sim::policy::ppoa2c::Workspace;
-use skysep_sim::policy::{ActionMode, Policy, Ppoa2cWeights, choose};
+use skysep_sim::policy::{ActionMode, Policy, Ppoa2cWeights, Sampler};
 use skysep_sim::rollout::Episode;
 use skysep_sim::trajectory::Transitions;
 use skysep_sim::{Action, Env};
@@ -324,8 +322,7 @@ struct Seat {
 struct LocalSeat {
     index: usize,
     weights: Arc<Ppoa2cWeights>,
-    mode: ActionMode,
-    rng: ChaCha8Rng,
+    sampler: Sampler,
     slot: Arc<Mutex<DecisionSlot>>,
 }
 
@@ -396,8 +393,7 @@ impl Cycle {
             .map(|l| LocalSeat {
                 index: l.index,
                 weights: l.weights,
-                mode: l.mode,
-                rng: ChaCha8Rng::seed_from_u64(l.seed),
+                sampler: Sampler::new(l.mode, l.seed),
                 slot: l.slot,
             })
             .collect();
@@ -539,13 +535,7 @@ impl Cycle {
                 let r = &mut running[ri];
                 let n = r.episode.env().fleet_active(r.locals[li].index).len();
                 let l = &mut r.locals[li];
-                let (actions, logp): (Vec<u32>, Vec<f32>) = (at..at + n)
-                    .map(|k| {
-                        let (a, lp) =
-                            choose(&logits[k * ACTIONS..(k + 1) * ACTIONS], l.mode, &mut l.rng);
-                        (a as u32, lp)
-                    })
-                    .unzip();
+                let (actions, logp) = l.sampler.decide(&logits[at * ACTIONS..(at + n) * ACTIONS]);
                 if let Ok(mut s) = l.slot.lock() {
                     s.decision = Some(v1::ActDecision {
                         handle: 0,

@@ -4,7 +4,7 @@
 //! requests of all open streams into one forward of the
 //! pure-Rust network (`skysep_sim::policy::ppoa2c`, the actors' own inference) on a thread
 //! of its own. Sampling stays with the stream, seeded per episode, through the same
-//! [`choose`] the actors use: one seed and one set of weights give the same actions whether
+//! [`skysep_sim::policy::choose`] the actors use: one seed and one set of weights give the same actions whether
 //! an episode acts locally or here.
 //!
 //! The batching window: after the first request arrives the batcher takes whatever else is
@@ -17,12 +17,10 @@ use std::sync::mpsc as std_mpsc;
 use std::time::{Duration, Instant};
 
 use prometheus_client::metrics::histogram::Histogram;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use skysep_proto::convert::ActRows;
 use skysep_sim::model::ACTIONS;
 use skysep_sim::policy::ppoa2c::Workspace;
-use skysep_sim::policy::{ActionMode, Ppoa2cWeights, choose};
+use skysep_sim::policy::{Ppoa2cWeights, Sampler};
 use tokio::sync::oneshot;
 
 /// Bounds and tuning of the `Act` service (each a `skysep-learner` flag).
@@ -258,41 +256,13 @@ pub struct ActEpisode {
     pub next: u32,
 }
 
-/// One episode's action sampling, reproducible per episode.
-pub struct Sampler {
-    mode: ActionMode,
-    rng: ChaCha8Rng,
-}
-
-impl Sampler {
-    /// Sampling (`sample`) or greedy, seeded with the episode's policy seed.
-    pub fn new(sample: bool, seed: u64) -> Self {
-        Self {
-            mode: if sample {
-                ActionMode::Sample
-            } else {
-                ActionMode::Greedy
-            },
-            rng: ChaCha8Rng::seed_from_u64(seed),
-        }
-    }
-
-    /// Actions and their log-probabilities for each row of `f`.
-    pub fn decide(&mut self, f: &Forward) -> (Vec<u32>, Vec<f32>) {
-        f.logits
-            .chunks_exact(ACTIONS)
-            .map(|l| {
-                let (a, logp) = choose(l, self.mode, &mut self.rng);
-                (a as u32, logp)
-            })
-            .unzip()
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
     use skysep_sim::model::{NetSpec, random_weights, to_safetensors};
+    use skysep_sim::policy::{ActionMode, choose};
 
     fn weights(seed: u64) -> Arc<Ppoa2cWeights> {
         let b = to_safetensors(&random_weights(NetSpec::default(), seed), 3).unwrap();
@@ -380,7 +350,7 @@ mod tests {
             values: vec![0.0, 0.0],
             batch_rows: 2,
         };
-        let (a, lp) = Sampler::new(true, 42).decide(&f);
+        let (a, lp) = Sampler::new(ActionMode::Sample, 42).decide(&f.logits);
         let mut rng = ChaCha8Rng::seed_from_u64(42);
         let want: Vec<(usize, f32)> = f
             .logits
@@ -389,7 +359,7 @@ mod tests {
             .collect();
         assert_eq!(a, want.iter().map(|x| x.0 as u32).collect::<Vec<_>>());
         assert_eq!(lp, want.iter().map(|x| x.1).collect::<Vec<_>>());
-        let (g, _) = Sampler::new(false, 0).decide(&f);
+        let (g, _) = Sampler::new(ActionMode::Greedy, 0).decide(&f.logits);
         assert_eq!(g, vec![1, 0]);
     }
 }

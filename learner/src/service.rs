@@ -26,11 +26,11 @@ use tokio::sync::{Semaphore, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::act::{ActEpisode, ActLimits, Batcher, Sampler};
+use crate::act::{ActEpisode, ActLimits, Batcher};
 use crate::ppo::{Batch, Trainer, UpdateStats};
 use skysep_proto::tensorboard::EventWriter;
 use skysep_sim::model::ACTIONS;
-use skysep_sim::policy::Ppoa2cWeights;
+use skysep_sim::policy::{ActionMode, Ppoa2cWeights, Sampler};
 
 /// One update: which episode it trained on and what it did.
 #[derive(Debug, Clone, PartialEq)]
@@ -763,7 +763,14 @@ impl LearnerService {
         }
         Ok(ActEpisode {
             weights: self.act_weights()?,
-            sampler: Sampler::new(open.sample, open.seed),
+            sampler: Sampler::new(
+                if open.sample {
+                    ActionMode::Sample
+                } else {
+                    ActionMode::Greedy
+                },
+                open.seed,
+            ),
             next: 0,
         })
     }
@@ -867,22 +874,20 @@ impl LearnerService {
                 let f = f.map_err(Status::unavailable)?;
                 let mut r0 = 0;
                 for &(handle, n) in items {
+                    let rows = r0..r0 + n;
+                    r0 += n;
                     let Some(ep) = open.get_mut(&handle) else {
                         continue;
                     };
-                    let part = crate::act::Forward {
-                        logits: f.logits[r0 * ACTIONS..(r0 + n) * ACTIONS].to_vec(),
-                        values: f.values[r0..r0 + n].to_vec(),
-                        batch_rows: f.batch_rows,
-                    };
-                    r0 += n;
-                    let (actions, logp) = ep.sampler.decide(&part);
+                    let (actions, logp) = ep
+                        .sampler
+                        .decide(&f.logits[rows.start * ACTIONS..rows.end * ACTIONS]);
                     resp.decision.push(v1::ActDecision {
                         handle,
                         step: ep.next,
                         actions,
                         logp,
-                        value: part.values,
+                        value: f.values[rows].to_vec(),
                         batch_rows: f.batch_rows,
                     });
                     ep.next += 1;

@@ -7,7 +7,7 @@ pub mod spec;
 
 use crate::{Action, Env};
 
-pub use ppoa2c::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights, choose};
+pub use ppoa2c::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights, Sampler, choose};
 pub use random::RandomPolicy;
 pub use rule::{RuleParams, RulePolicy};
 pub use spec::{PolicyKind, PolicySpec, SpecError};

@@ -357,6 +357,36 @@ impl Policy for Ppoa2cPolicy {
     }
 }
 
+/// One episode's action draws, reproducible per episode: a learner's `Act` and an actor's
+/// batched forward decide each episode's rows with one of these, seeded as local inference
+/// is, so one seed and one set of weights give the same actions wherever the forward runs.
+#[derive(Debug, Clone)]
+pub struct Sampler {
+    mode: ActionMode,
+    rng: ChaCha8Rng,
+}
+
+impl Sampler {
+    /// `mode`'s draws, seeded with the episode's policy seed.
+    pub fn new(mode: ActionMode, seed: u64) -> Self {
+        Self {
+            mode,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    /// Actions and their log-probabilities for each row of `logits` (`rows × 3`), in order.
+    pub fn decide(&mut self, logits: &[f32]) -> (Vec<u32>, Vec<f32>) {
+        logits
+            .chunks_exact(ACTIONS)
+            .map(|l| {
+                let (a, logp) = choose(l, self.mode, &mut self.rng);
+                (a as u32, logp)
+            })
+            .unzip()
+    }
+}
+
 /// The action `mode` takes from one aircraft's `logits` (drawing from `rng` when sampling),
 /// with its log-probability. Local inference and a learner's `Act` both decide here, so one
 /// seed and one set of weights give the same actions either way.
