@@ -300,6 +300,7 @@ pub fn load(path: &Path, device: Device) -> Result<(Trainer, Checkpoint), Checkp
             cfg,
             version,
             seed,
+            pending: Vec::new(),
         },
         Checkpoint {
             version,

@@ -161,6 +161,10 @@ pub struct Minibatch {
     pub adv: Vec<f32>,
     /// Returns.
     pub ret: Vec<f32>,
+    /// Importance weight of each sample's (normalised) advantage: the truncated ratio of the
+    /// proximal policy `old_logp` over the behaviour policy (docs/learning.md#learning-under-lag);
+    /// empty means 1 everywhere.
+    pub weight: Vec<f32>,
 }
 
 impl Minibatch {
@@ -175,6 +179,7 @@ impl Minibatch {
         self.old_logp.clear();
         self.adv.clear();
         self.ret.clear();
+        self.weight.clear();
     }
 }
 
@@ -249,23 +254,21 @@ fn col_sums(out: &mut [f32], dy: &[f32]) {
     }
 }
 
-/// Loss of `mb` under `params` and its gradient into `grad` (overwritten), with the
-/// minibatch's statistics.
-pub fn loss_and_grad(
+/// The network's heads for `mb`'s observations (its other columns are not read): `[b, 4]`,
+/// three logits then the value per sample, in `ws` (the activations the backward pass needs
+/// stay there too).
+pub fn forward<'w>(
     params: &[f32],
     lay: &FlatLayout,
     mb: &Minibatch,
-    cfg: &LossConfig,
-    ws: &mut Workspace,
-    grad: &mut [f32],
-) -> LossStats {
+    ws: &'w mut Workspace,
+) -> &'w [f32] {
     let (e, h, b) = (lay.e, lay.h, mb.b);
     let rows = mb.starts[b];
     let p = |q: Param| &params[lay.range(q)];
     let nh = ACTIONS + 1;
-    debug_assert_eq!(grad.len(), lay.len);
 
-    // Forward. Encoders, query.
+    // Encoders, query.
     let o = sized(&mut ws.o, b * e);
     gemm(o, m(&mb.own, b, FEATURES), mt(p(OwnEncWeight), e, FEATURES));
     bias_relu(o, p(OwnEncBias));
@@ -328,6 +331,54 @@ pub fn loss_and_grad(
             *v += bb;
         }
     }
+    &ws.head[..b * nh]
+}
+
+/// Loss of `mb` under `params` and its gradient into `grad` (overwritten), with the
+/// minibatch's statistics.
+pub fn loss_and_grad(
+    params: &[f32],
+    lay: &FlatLayout,
+    mb: &Minibatch,
+    cfg: &LossConfig,
+    ws: &mut Workspace,
+    grad: &mut [f32],
+) -> LossStats {
+    let (e, h, b) = (lay.e, lay.h, mb.b);
+    let rows = mb.starts[b];
+    let p = |q: Param| &params[lay.range(q)];
+    let nh = ACTIONS + 1;
+    debug_assert_eq!(grad.len(), lay.len);
+    debug_assert!(mb.weight.is_empty() || mb.weight.len() == b);
+    forward(params, lay, mb, ws);
+    let Workspace {
+        o,
+        ix,
+        q,
+        w,
+        x,
+        h1,
+        h2,
+        wh,
+        head,
+        dhead,
+        dwh,
+        dh2,
+        dh1,
+        dx,
+        do_,
+        dq,
+        dix,
+        tmp,
+    } = ws;
+    let (o, ix, q, w, x) = (
+        &o[..b * e],
+        &ix[..rows * e],
+        &q[..b * e],
+        &w[..rows],
+        &x[..b * 2 * e],
+    );
+    let (h1, h2, wh, head) = (&h1[..b * h], &h2[..b * h], &wh[..nh * h], &head[..b * nh]);
 
     // Loss and its gradient with respect to the heads.
     let (mean, std) = if cfg.normalize_advantages && b > 1 {
@@ -343,7 +394,7 @@ pub fn loss_and_grad(
         (0.0, 1.0)
     };
     let inv_b = 1.0 / b as f32;
-    let dhead = sized(&mut ws.dhead, b * nh);
+    let dhead = sized(dhead, b * nh);
     let mut st = [0.0f64; 5];
     for i in 0..b {
         let z = &head[i * nh..i * nh + ACTIONS];
@@ -360,7 +411,7 @@ pub fn loss_and_grad(
         }
         let act = mb.actions[i] as usize;
         let logp = logp_all[act];
-        let a = (mb.adv[i] - mean) / std;
+        let a = (mb.adv[i] - mean) / std * mb.weight.get(i).copied().unwrap_or(1.0);
         let ratio = (logp - mb.old_logp[i]).exp();
         let clipped = ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip);
         let (u, c) = (ratio * a, clipped * a);
@@ -386,7 +437,7 @@ pub fn loss_and_grad(
     }
 
     // Backward. Heads.
-    let dwh = sized(&mut ws.dwh, nh * h);
+    let dwh = sized(dwh, nh * h);
     gemm(dwh, mt(dhead, b, nh), m(h2, b, h));
     grad[lay.range(ActorWeight)].copy_from_slice(&dwh[..ACTIONS * h]);
     grad[lay.range(CriticWeight)].copy_from_slice(&dwh[ACTIONS * h..]);
@@ -395,12 +446,12 @@ pub fn loss_and_grad(
     grad[lay.range(ActorBias)].copy_from_slice(&dbh[..ACTIONS]);
     grad[lay.range(CriticBias)].copy_from_slice(&dbh[ACTIONS..]);
     // fc2, fc1.
-    let dh2 = sized(&mut ws.dh2, b * h);
+    let dh2 = sized(dh2, b * h);
     gemm(dh2, m(dhead, b, nh), m(wh, nh, h));
     relu_back(dh2, h2);
     gemm(&mut grad[lay.range(Fc2Weight)], mt(dh2, b, h), m(h1, b, h));
     col_sums(&mut grad[lay.range(Fc2Bias)], dh2);
-    let dh1 = sized(&mut ws.dh1, b * h);
+    let dh1 = sized(dh1, b * h);
     gemm(dh1, m(dh2, b, h), m(p(Fc2Weight), h, h));
     relu_back(dh1, h1);
     gemm(
@@ -409,12 +460,12 @@ pub fn loss_and_grad(
         m(x, b, 2 * e),
     );
     col_sums(&mut grad[lay.range(Fc1Bias)], dh1);
-    let dx = sized(&mut ws.dx, b * 2 * e);
+    let dx = sized(dx, b * 2 * e);
     gemm(dx, m(dh1, b, h), m(p(Fc1Weight), h, 2 * e));
     // Attention: ctx = Σ w_r ix_r, w = softmax(s), s_r = ix_r · q.
-    let do_ = sized(&mut ws.do_, b * e);
-    let dq = sized(&mut ws.dq, b * e);
-    let dix = sized(&mut ws.dix, rows * e);
+    let do_ = sized(do_, b * e);
+    let dq = sized(dq, b * e);
+    let dix = sized(dix, rows * e);
     dq.fill(0.0);
     for i in 0..b {
         let dxi = &dx[i * 2 * e..(i + 1) * 2 * e];
@@ -449,7 +500,7 @@ pub fn loss_and_grad(
         }
     }
     gemm(&mut grad[lay.range(Attention)], mt(dq, b, e), m(o, b, e));
-    let tmp = sized(&mut ws.tmp, b * e);
+    let tmp = sized(tmp, b * e);
     gemm(tmp, m(dq, b, e), m(p(Attention), e, e));
     for (d, t) in do_.iter_mut().zip(tmp.iter()) {
         *d += t;

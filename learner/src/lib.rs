@@ -21,4 +21,4 @@ pub use checkpoint::{
     save as save_checkpoint, save_rotating,
 };
 pub use net::Ppoa2cNet;
-pub use ppo::{Batch, PpoConfig, Trainer, UpdateStats};
+pub use ppo::{Batch, OffPolicy, PpoConfig, Trainer, UpdateStats};

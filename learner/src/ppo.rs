@@ -1,5 +1,8 @@
-//! PPO-clip training of one fleet's PPOA2C policy: GAE, minibatch epochs, Adam.
+//! PPO-clip training of one fleet's PPOA2C policy: episodes gathered into batches, GAE (or
+//! V-trace) under the acting or the current critic, minibatch epochs with an optional KL stop,
+//! Adam. Read top to bottom: [`Trainer::learn`] → [`Trainer::prepare`] → [`Trainer::update`].
 
+use std::ops::ControlFlow;
 use std::time::Instant;
 
 use rand::{SeedableRng, seq::SliceRandom};
@@ -40,20 +43,64 @@ pub struct PpoConfig {
     pub max_grad_norm: f64,
     /// Normalise advantages per minibatch.
     pub normalize_advantages: bool,
-    /// Anneal the learning rate linearly from `lr` to 0 over this many updates (0: constant).
-    /// Each PPO update here is 8 epochs on one episode, so the policy moves every episode;
-    /// annealing lets the last one settle instead of stopping wherever the last step took it.
+    /// Anneal the learning rate linearly from `lr` to 0 over this many versions (0: constant).
+    /// A version is one episode trained on (one update when `batch_episodes` is 1), so the
+    /// schedule means the same whatever the batch; annealing lets the last update settle
+    /// instead of stopping wherever the last step took it.
     pub lr_anneal_updates: u64,
+    /// Anneal the entropy bonus linearly from `entropy` to 0 over this many versions (0:
+    /// constant), so the policy the greedy evaluation flies is the one training converged
+    /// to rather than the argmax of a deliberately wide distribution.
+    pub entropy_anneal_updates: u64,
+    /// Episodes per update: the learner holds each episode until it has this many, then runs
+    /// one update on all of them (the versions in between publish unchanged weights, so in
+    /// lockstep every episode of a batch was flown by the same weights).
+    pub batch_episodes: usize,
+    /// Stop an update's epochs at the first minibatch whose approximate KL from the proximal
+    /// policy exceeds 1.5 × this (0 disables; Stable-Baselines3's rule).
+    pub target_kl: f64,
+    /// How an update treats experience from older weights (docs/learning.md#learning-under-lag).
+    pub off_policy: OffPolicy,
+    /// Truncation ρ̄ of the importance weights (`off_policy` other than `none`).
+    pub rho_bar: f64,
+}
+
+/// How an update treats experience that older weights flew (policy lag).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OffPolicy {
+    /// As recorded: GAE from the acting policy's values, the PPO ratio against the acting
+    /// policy (the paper's PPO; exact only without lag).
+    #[default]
+    None,
+    /// Values and log-probabilities recomputed under the current weights when the update
+    /// starts: GAE from the current critic, the PPO ratio against the current policy (the
+    /// proximal policy), the advantage weighted by min(ρ̄, π_current / π_acting) — decoupled
+    /// PPO (Hilton et al., 2022).
+    Recompute,
+    /// As `recompute`, with IMPALA's V-trace returns and advantages (ρ̄ and c̄ = ρ̄, λ as GAE's)
+    /// instead of GAE.
+    Vtrace,
 }
 
 impl PpoConfig {
     /// The learning rate of update `v` (0-based).
     pub fn lr_at(&self, v: u64) -> f64 {
-        if self.lr_anneal_updates == 0 {
-            self.lr
-        } else {
-            self.lr * (1.0 - v as f64 / self.lr_anneal_updates as f64).max(0.0)
-        }
+        anneal(self.lr, self.lr_anneal_updates, v)
+    }
+
+    /// The entropy bonus at version `v`.
+    pub fn entropy_at(&self, v: u64) -> f64 {
+        anneal(self.entropy, self.entropy_anneal_updates, v)
+    }
+}
+
+/// `x` annealed linearly to 0 over `over` versions at version `v` (`over` 0: constant).
+fn anneal(x: f64, over: u64, v: u64) -> f64 {
+    if over == 0 {
+        x
+    } else {
+        x * (1.0 - v as f64 / over as f64).max(0.0)
     }
 }
 
@@ -71,6 +118,11 @@ impl Default for PpoConfig {
             max_grad_norm: 0.5,
             normalize_advantages: true,
             lr_anneal_updates: 0,
+            entropy_anneal_updates: 0,
+            batch_episodes: 1,
+            target_kl: 0.0,
+            off_policy: OffPolicy::None,
+            rho_bar: 1.0,
         }
     }
 }
@@ -97,6 +149,35 @@ pub fn gae(
     }
 }
 
+/// V-trace (Espeholt et al., 2018) of one aircraft's whole flight, terminal like [`gae`]:
+/// with ρ_t = min(ρ̄, π/μ) from `log_ratio` (log π − log μ) and c_t = λ·min(ρ̄, π/μ),
+/// v_t = V_t + δ_t + γ c_t (v_{t+1} − V_{t+1}), δ_t = ρ_t (r_t + γ V_{t+1} − V_t); `ret` gets
+/// v_t and `adv` the policy-gradient advantage r_t + γ v_{t+1} − V_t (its ρ_t is the
+/// importance weight the loss applies). With π = μ and ρ̄ ≥ 1 it is GAE exactly.
+#[allow(clippy::too_many_arguments)]
+pub fn vtrace(
+    reward: &[f32],
+    value: &[f32],
+    log_ratio: &[f32],
+    gamma: f64,
+    lambda: f64,
+    rho_bar: f64,
+    adv: &mut [f32],
+    ret: &mut [f32],
+) {
+    let (mut next_value, mut next_vs, mut acc) = (0.0f64, 0.0f64, 0.0f64);
+    for t in (0..reward.len()).rev() {
+        let is = (log_ratio[t] as f64).exp().min(rho_bar);
+        let (r, v) = (reward[t] as f64, value[t] as f64);
+        let delta = is * (r + gamma * next_value - v);
+        acc = delta + gamma * lambda * is * acc;
+        adv[t] = (r + gamma * next_vs - v) as f32;
+        ret[t] = (v + acc) as f32;
+        next_value = v;
+        next_vs = v + acc;
+    }
+}
+
 /// What one update trains on: a fleet's committed transitions, as they arrived (see
 /// [`skysep_sim::trajectory`]), with the two columns training adds.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -109,6 +190,12 @@ pub struct Batch {
     pub adv: Vec<f32>,
     /// Return (advantage + value) of each row.
     pub ret: Vec<f32>,
+    /// Log-probability of each row's action under the proximal policy, the one the PPO
+    /// ratio is taken against: the acting policy's (`transitions.logp`) unless the update
+    /// recomputed it under the current weights.
+    pub prox_logp: Vec<f32>,
+    /// Importance weight of each row's advantage (empty: 1 everywhere).
+    pub weight: Vec<f32>,
 }
 
 impl Batch {
@@ -128,9 +215,57 @@ impl Batch {
         }
         Self {
             intruder_starts: transitions.intruder_starts(),
+            prox_logp: transitions.logp.clone(),
             transitions,
             adv,
             ret,
+            weight: Vec::new(),
+        }
+    }
+
+    /// The batch of these transitions with values and log-probabilities recomputed under
+    /// the current weights (`value`, `logp` per row) and `cfg.off_policy`'s returns.
+    pub fn off_policy(
+        transitions: Transitions,
+        value: Vec<f32>,
+        logp: Vec<f32>,
+        cfg: &PpoConfig,
+    ) -> Self {
+        let n = transitions.len();
+        let (mut adv, mut ret) = (vec![0.0f32; n], vec![0.0f32; n]);
+        let log_ratio: Vec<f32> = logp
+            .iter()
+            .zip(&transitions.logp)
+            .map(|(p, mu)| p - mu)
+            .collect();
+        for r in transitions.flights() {
+            let (rw, v) = (&transitions.reward[r.clone()], &value[r.clone()]);
+            if cfg.off_policy == OffPolicy::Vtrace {
+                let lr = &log_ratio[r.clone()];
+                let (a, rt) = (&mut adv[r.clone()], &mut ret[r]);
+                vtrace(rw, v, lr, cfg.gamma, cfg.lambda, cfg.rho_bar, a, rt);
+            } else {
+                gae(
+                    rw,
+                    v,
+                    cfg.gamma,
+                    cfg.lambda,
+                    &mut adv[r.clone()],
+                    &mut ret[r],
+                );
+            }
+        }
+        let weight = log_ratio
+            .iter()
+            .map(|l| (*l as f64).exp().min(cfg.rho_bar) as f32)
+            .collect();
+        Self {
+            intruder_starts: transitions.intruder_starts(),
+            transitions,
+            adv,
+            ret,
+            prox_logp: logp,
+            weight,
         }
     }
 
@@ -153,12 +288,13 @@ impl Batch {
 
 /// The epoch loop both update paths share: `cfg.epochs` passes over a fresh shuffle (seeded
 /// by `seed`) of `n` samples, each cut into minibatches of `cfg.minibatch` handed to `step`
-/// as sample indices. Returns the number of minibatches.
+/// as sample indices; `step` returns `Break` to end the update there (the KL stop). Returns
+/// the number of minibatches stepped.
 fn for_each_minibatch(
     n: usize,
     cfg: &PpoConfig,
     seed: u64,
-    mut step: impl FnMut(&[usize]),
+    mut step: impl FnMut(&[usize]) -> ControlFlow<()>,
 ) -> usize {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut idx: Vec<usize> = (0..n).collect();
@@ -166,11 +302,18 @@ fn for_each_minibatch(
     for _ in 0..cfg.epochs {
         idx.shuffle(&mut rng);
         for chunk in idx.chunks(cfg.minibatch.max(1)) {
-            step(chunk);
+            if step(chunk).is_break() {
+                return count;
+            }
             count += 1;
         }
     }
     count
+}
+
+/// Whether a minibatch's approximate KL ends the update (`target_kl` > 0 and KL over 1.5 ×).
+fn kl_stop(cfg: &PpoConfig, kl: f64) -> bool {
+    cfg.target_kl > 0.0 && kl > 1.5 * cfg.target_kl
 }
 
 /// The PPO loss of one minibatch and the terms it is made of.
@@ -191,6 +334,7 @@ pub struct LossTerms {
 
 /// PPO-clip loss with entropy bonus and value loss from the network's `logits` `[B, 3]`
 /// and `value` `[B]`; `actions` is `[B, 1]` int64.
+#[allow(clippy::too_many_arguments)]
 pub fn ppo_loss(
     cfg: &PpoConfig,
     logits: &Tensor,
@@ -199,6 +343,7 @@ pub fn ppo_loss(
     old_logp: &Tensor,
     adv: &Tensor,
     ret: &Tensor,
+    weight: Option<&Tensor>,
 ) -> LossTerms {
     let c = cfg.clip;
     let logp_all = logits.log_softmax(-1, Kind::Float);
@@ -207,6 +352,10 @@ pub fn ppo_loss(
         (adv - adv.mean(Kind::Float)) / (adv.std(true) + 1e-8)
     } else {
         adv.shallow_clone()
+    };
+    let a = match weight {
+        Some(w) => a * w,
+        None => a,
     };
     let ratio = (&logp - old_logp).exp();
     let surr = (&ratio * &a).minimum(&(ratio.clamp(1.0 - c, 1.0 + c) * &a));
@@ -241,6 +390,10 @@ pub struct UpdateStats {
     pub approx_kl: f64,
     /// Fraction of samples whose ratio was clipped.
     pub clip_frac: f64,
+    /// Minibatch steps taken (fewer than epochs × minibatches when the KL stop ended it).
+    pub minibatches: usize,
+    /// Episodes in the update.
+    pub episodes: usize,
     /// Wall time, milliseconds.
     pub ms: f64,
     /// The update was skipped: its loss, gradients or new weights were not finite, so the
@@ -261,6 +414,9 @@ pub struct Trainer {
     pub version: u64,
     /// Seed of minibatch shuffling (update v shuffles with a seed derived from it and v).
     pub seed: u64,
+    /// Episodes held for the next update (fewer than `cfg.batch_episodes`); not in
+    /// checkpoints: a learner that stops mid-batch has consumed them untrained.
+    pub pending: Vec<Transitions>,
 }
 
 impl Trainer {
@@ -274,7 +430,70 @@ impl Trainer {
             cfg,
             version: 0,
             seed,
+            pending: Vec::new(),
         }
+    }
+
+    /// Takes one episode of this fleet's transitions: held until `cfg.batch_episodes` are
+    /// here (the version advances, the weights stay: `None`), then one update on all of
+    /// them (`Some`). The version counts episodes either way.
+    pub fn learn(&mut self, episode: Transitions) -> Option<UpdateStats> {
+        self.pending.push(episode);
+        if self.pending.len() < self.cfg.batch_episodes.max(1) {
+            self.version += 1;
+            return None;
+        }
+        let mut all = Transitions::default();
+        for ep in self.pending.drain(..) {
+            all.append_episode(&ep);
+        }
+        let episodes = self.cfg.batch_episodes.max(1);
+        let batch = self.prepare(all);
+        let mut stats = self.update(&batch);
+        stats.episodes = episodes;
+        Some(stats)
+    }
+
+    /// The batch an update trains on: GAE from the recorded values, or, off policy, from
+    /// values and log-probabilities the current weights give (one forward over all rows).
+    pub fn prepare(&self, transitions: Transitions) -> Batch {
+        if self.cfg.off_policy == OffPolicy::None || transitions.is_empty() {
+            return Batch::new(transitions, &self.cfg);
+        }
+        let (value, logp) = self.evaluate(&transitions);
+        Batch::off_policy(transitions, value, logp, &self.cfg)
+    }
+
+    /// Value and log-probability of each row's action under the current weights (the CPU
+    /// forward of [`crate::fused`], in chunks).
+    pub fn evaluate(&self, t: &Transitions) -> (Vec<f32>, Vec<f32>) {
+        const CHUNK: usize = 1024;
+        let lay = FlatLayout::new(self.net.spec);
+        let params = crate::net::tensor_to_vec(&self.net.flat);
+        let starts = t.intruder_starts();
+        let (mut ws, mut mb) = (Workspace::default(), Minibatch::default());
+        let (mut value, mut logp) = (Vec::with_capacity(t.len()), Vec::with_capacity(t.len()));
+        let nh = skysep_sim::model::ACTIONS + 1;
+        for lo in (0..t.len()).step_by(CHUNK) {
+            let hi = (lo + CHUNK).min(t.len());
+            mb.clear();
+            mb.b = hi - lo;
+            mb.own
+                .extend_from_slice(&t.own[lo * FEATURES..hi * FEATURES]);
+            mb.intr
+                .extend_from_slice(&t.intruders[starts[lo] * FEATURES..starts[hi] * FEATURES]);
+            mb.starts
+                .extend(starts[lo + 1..=hi].iter().map(|s| s - starts[lo]));
+            let head = fused::forward(&params, &lay, &mb, &mut ws);
+            for (row, &a) in head.chunks_exact(nh).zip(&t.actions[lo..hi]) {
+                let z = &row[..nh - 1];
+                let zmax = z.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let lse = zmax + z.iter().map(|v| (v - zmax).exp()).sum::<f32>().ln();
+                logp.push(z[a as usize] - lse);
+                value.push(row[nh - 1]);
+            }
+        }
+        (value, logp)
     }
 
     /// Runs the configured epochs of minibatch PPO on `batch` and bumps the version: on the
@@ -316,6 +535,8 @@ impl Trainer {
             entropy: mean(2),
             approx_kl: mean(3),
             clip_frac: mean(4),
+            minibatches: count,
+            episodes: 1,
             ms: start.elapsed().as_secs_f64() * 1e3,
             skipped: false,
         }
@@ -335,7 +556,7 @@ impl Trainer {
         let mut grad = vec![0.0f32; lay.len()];
         let lc = LossConfig {
             clip: self.cfg.clip as f32,
-            entropy: self.cfg.entropy as f32,
+            entropy: self.cfg.entropy_at(self.version) as f32,
             value_coef: self.cfg.value_coef as f32,
             normalize_advantages: self.cfg.normalize_advantages,
         };
@@ -357,11 +578,17 @@ impl Trainer {
                 mb.starts
                     .push(mb.starts[mb.starts.len() - 1] + intr.len() / FEATURES);
                 mb.actions.push(t.actions[i]);
-                mb.old_logp.push(t.logp[i]);
+                mb.old_logp.push(batch.prox_logp[i]);
                 mb.adv.push(batch.adv[i]);
                 mb.ret.push(batch.ret[i]);
+                if let Some(&w) = batch.weight.get(i) {
+                    mb.weight.push(w);
+                }
             }
             let st = fused::loss_and_grad(&params, &lay, &mb, &lc, &mut ws, &mut grad);
+            if kl_stop(&cfg, st[3]) {
+                return ControlFlow::Break(());
+            }
             for (s, x) in sums.iter_mut().zip(st) {
                 *s += x;
             }
@@ -374,6 +601,7 @@ impl Trainer {
                 v: &mut v,
             }
             .step(&mut params, &grad, adam);
+            ControlFlow::Continue(())
         });
         // Nothing is written back until the whole update is known to be finite.
         let finite = |x: &[f32]| x.iter().all(|v| v.is_finite());
@@ -408,7 +636,9 @@ impl Trainer {
             .to_device(dev);
         let actions: Vec<i64> = t.actions.iter().map(|&a| a as i64).collect();
         let actions = Tensor::from_slice(&actions).to_device(dev);
-        let old_logp = Tensor::from_slice(&t.logp).to_device(dev);
+        let old_logp = Tensor::from_slice(&batch.prox_logp).to_device(dev);
+        let weight =
+            (!batch.weight.is_empty()).then(|| Tensor::from_slice(&batch.weight).to_device(dev));
         let adv = Tensor::from_slice(&batch.adv).to_device(dev);
         let ret = Tensor::from_slice(&batch.ret).to_device(dev);
         let c = self.cfg.clip;
@@ -424,7 +654,10 @@ impl Trainer {
         });
         let params = self.net.params();
         let seed = seed::minibatch_order(self.seed, self.version);
-        let cfg = self.cfg;
+        let cfg = PpoConfig {
+            entropy: self.cfg.entropy_at(self.version),
+            ..self.cfg
+        };
         let (net, adam) = (&mut self.net, &mut self.adam);
         let count = for_each_minibatch(batch.len(), &cfg, seed, |chunk| {
             let (mut idx, mut rows, mut owner, mut counts) =
@@ -463,7 +696,15 @@ impl Trainer {
                 &old,
                 &adv.index_select(0, &sel),
                 &ret.index_select(0, &sel),
+                weight.as_ref().map(|w| w.index_select(0, &sel)).as_ref(),
             );
+            // The KL stop reads one number per minibatch: a host sync only when it is on.
+            if cfg.target_kl > 0.0 {
+                let kl = tch::no_grad(|| (&old - &logp).mean(Kind::Float).double_value(&[]));
+                if kl_stop(&cfg, kl) {
+                    return ControlFlow::Break(());
+                }
+            }
             net.flat.zero_grad();
             loss.backward();
             tch::no_grad(|| {
@@ -492,6 +733,7 @@ impl Trainer {
                 );
                 let _ = sums.g_add_(&row);
             });
+            ControlFlow::Continue(())
         });
         let s: Vec<f32> = crate::net::tensor_to_vec(&sums);
         let sums: [f64; 5] = std::array::from_fn(|i| s[i] as f64);
@@ -530,6 +772,20 @@ mod tests {
         assert_eq!(c.lr_at(100), 0.0);
         assert_eq!(c.lr_at(1000), 0.0);
         assert_eq!(PpoConfig::default().lr_at(1000), 1e-4);
+    }
+
+    #[test]
+    fn the_entropy_bonus_anneals_on_its_own_schedule() {
+        let c = PpoConfig {
+            entropy: 0.01,
+            entropy_anneal_updates: 200,
+            lr_anneal_updates: 0,
+            ..Default::default()
+        };
+        assert_eq!(c.entropy_at(0), 0.01);
+        assert!((c.entropy_at(100) - 0.005).abs() < 1e-12);
+        assert_eq!(c.entropy_at(300), 0.0);
+        assert_eq!(c.lr_at(300), c.lr);
     }
 
     #[test]
@@ -573,8 +829,79 @@ mod tests {
         let count = for_each_minibatch(50, &cfg, 1, |c| {
             assert!(c.len() <= 7);
             c.iter().for_each(|&i| seen[i] += 1);
+            ControlFlow::Continue(())
         });
         assert_eq!(count, 3 * 8);
         assert!(seen.iter().all(|&s| s == 3));
+    }
+
+    #[test]
+    fn vtrace_on_policy_is_gae() {
+        let (r, v) = ([0.1f32, -0.2, 1.0, 0.3], [0.5f32, 0.4, 0.9, 0.2]);
+        let (mut a1, mut r1, mut a2, mut r2) = ([0.0; 4], [0.0; 4], [0.0; 4], [0.0; 4]);
+        gae(&r, &v, 0.97, 0.9, &mut a1, &mut r1);
+        vtrace(&r, &v, &[0.0; 4], 0.97, 0.9, 1.0, &mut a2, &mut r2);
+        for t in 0..4 {
+            assert!((r1[t] - r2[t]).abs() < 1e-6, "returns differ at {t}");
+        }
+        // V-trace's policy advantage is the one-step r + γ v_{t+1} − V_t on those returns.
+        assert!((a2[3] - (0.3 - 0.2)).abs() < 1e-6);
+        assert!((a2[0] - (0.1 + 0.97 * r2[1] - 0.5)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn vtrace_truncates_a_large_importance_ratio_to_rho_bar() {
+        // One terminal step: v = V + min(ρ̄, π/μ)·(r − V).
+        let (mut a, mut ret) = ([0.0f32], [0.0f32]);
+        vtrace(
+            &[1.0],
+            &[0.0],
+            &[3.0f32.ln()],
+            0.9,
+            1.0,
+            1.0,
+            &mut a,
+            &mut ret,
+        );
+        assert!((ret[0] - 1.0).abs() < 1e-6);
+        vtrace(
+            &[1.0],
+            &[0.0],
+            &[0.5f32.ln()],
+            0.9,
+            1.0,
+            1.0,
+            &mut a,
+            &mut ret,
+        );
+        assert!((ret[0] - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_kl_stop_needs_a_target_and_one_and_a_half_times_it() {
+        let mut c = PpoConfig::default();
+        assert!(!kl_stop(&c, 10.0));
+        c.target_kl = 0.02;
+        assert!(!kl_stop(&c, 0.03));
+        assert!(kl_stop(&c, 0.031));
+    }
+
+    #[test]
+    fn a_minibatch_step_that_breaks_ends_the_update_there() {
+        let cfg = PpoConfig {
+            epochs: 4,
+            minibatch: 10,
+            ..Default::default()
+        };
+        let mut calls = 0;
+        let count = for_each_minibatch(50, &cfg, 1, |_| {
+            calls += 1;
+            if calls == 7 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        });
+        assert_eq!((calls, count), (7, 6));
     }
 }

@@ -214,3 +214,89 @@ fn the_newest_good_of_the_kept_checkpoints_is_resumed_and_the_bad_one_reported()
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+fn episode(seed: u64) -> skysep_sim::trajectory::Transitions {
+    common::random_batch(seed, 10, 20..60, 4).transitions
+}
+
+#[test]
+fn a_batch_of_k_episodes_trains_once_and_the_versions_count_episodes() {
+    tch::set_num_threads(1);
+    let c = PpoConfig {
+        batch_episodes: 3,
+        ..cfg()
+    };
+    let mut t = Trainer::new(NetSpec::default(), c, 5, Device::Cpu);
+    let mut reference = Trainer::new(NetSpec::default(), c, 5, Device::Cpu);
+    let before = tensor_to_vec(&t.net.flat);
+    assert!(t.learn(episode(1)).is_none());
+    assert!(t.learn(episode(2)).is_none());
+    assert_eq!(t.version, 2);
+    assert_eq!(
+        tensor_to_vec(&t.net.flat),
+        before,
+        "held episodes change nothing"
+    );
+    let s = t.learn(episode(3)).unwrap();
+    assert_eq!((t.version, s.episodes), (3, 3));
+    let rows: usize = (1..=3).map(|e| episode(e).len()).sum();
+    assert_eq!(s.samples, rows);
+    assert!(t.pending.is_empty());
+    // The same as one update of version 2 on the three episodes back to back.
+    let mut all = skysep_sim::trajectory::Transitions::default();
+    for e in 1..=3 {
+        all.append_episode(&episode(e));
+    }
+    reference.version = 2;
+    reference.update(&reference.prepare(all));
+    assert_eq!(
+        tensor_to_vec(&t.net.flat),
+        tensor_to_vec(&reference.net.flat)
+    );
+}
+
+#[test]
+fn values_recomputed_under_the_acting_weights_are_the_recorded_ones() {
+    use skysep_sim::model::FEATURES;
+    use skysep_sim::policy::Ppoa2cWeights;
+    tch::set_num_threads(1);
+    let t = Trainer::new(NetSpec::default(), cfg(), 9, Device::Cpu);
+    let w = Ppoa2cWeights::from_safetensors(&t.net.to_safetensors(0).unwrap()).unwrap();
+    let mut tr = episode(4);
+    let starts = tr.intruder_starts();
+    let mut ws = skysep_sim::policy::ppoa2c::Workspace::default();
+    for i in 0..tr.len() {
+        let own: [f32; FEATURES] = std::array::from_fn(|k| tr.own[i * FEATURES + k]);
+        let intr: Vec<[f32; FEATURES]> = (starts[i]..starts[i + 1])
+            .map(|r| std::array::from_fn(|k| tr.intruders[r * FEATURES + k]))
+            .collect();
+        let (mut logits, mut values) = (Vec::new(), Vec::new());
+        w.forward(&[own], &[&intr], &mut ws, &mut logits, &mut values);
+        let lse = logits.iter().map(|z| z.exp()).sum::<f32>().ln();
+        tr.logp[i] = logits[tr.actions[i] as usize] - lse;
+        tr.value[i] = values[0];
+    }
+    let (value, logp) = t.evaluate(&tr);
+    for i in 0..tr.len() {
+        assert!((value[i] - tr.value[i]).abs() < 1e-5, "value of row {i}");
+        assert!((logp[i] - tr.logp[i]).abs() < 1e-5, "logp of row {i}");
+    }
+    // So off-policy batches of fresh experience equal the on-policy batch: weights ≈ 1,
+    // GAE on the same values, V-trace on it too.
+    for off in [
+        skysep_learner::OffPolicy::Recompute,
+        skysep_learner::OffPolicy::Vtrace,
+    ] {
+        let c = PpoConfig {
+            off_policy: off,
+            ..cfg()
+        };
+        let on = Batch::new(tr.clone(), &c);
+        let b = Batch::off_policy(tr.clone(), value.clone(), logp.clone(), &c);
+        assert!(b.weight.iter().all(|w| (w - 1.0).abs() < 1e-4), "{off:?}");
+        assert!(
+            on.ret.iter().zip(&b.ret).all(|(x, y)| (x - y).abs() < 1e-4),
+            "{off:?} returns"
+        );
+    }
+}

@@ -101,6 +101,14 @@ impl Transitions {
         self.extend_columns(other);
     }
 
+    /// Appends every row of another episode, its flights numbered after this one's (so a
+    /// flight never runs on into the next episode's first one).
+    pub fn append_episode(&mut self, other: &Transitions) {
+        let base = self.flight.last().map_or(0, |f| f + 1);
+        self.flight.extend(other.flight.iter().map(|f| f + base));
+        self.extend_columns(other);
+    }
+
     /// Appends every row of `other` with its own flight numbers.
     pub fn append(&mut self, other: &Transitions) {
         self.flight.extend_from_slice(&other.flight);
@@ -188,6 +196,18 @@ mod tests {
         back.append(&t.slice(2..5));
         assert_eq!(back, t);
         assert_eq!(t.slice(3..3).len(), 0);
+    }
+
+    #[test]
+    fn episodes_appended_keep_their_flights_apart() {
+        let (a, b) = (sample(), sample());
+        let mut both = a.clone();
+        both.append_episode(&b);
+        assert_eq!(both.len(), a.len() + b.len());
+        // b's flights 0, 1, 2 follow a's last flight 2 as 3, 4, 5: six flights, not five.
+        assert_eq!(both.flight_count(), 6);
+        assert_eq!(&both.flight[a.len()..], &[3, 3, 4, 5, 5]);
+        assert_eq!(both.slice(a.len()..both.len()).intruders, b.intruders);
     }
 
     #[test]
