@@ -123,6 +123,8 @@ async fn run_async(
                 labels: labels(plan, f),
                 private: plan.private.contains(&name),
                 tensorboard: Some(crate::train::tensorboard_dir(&plan.out).join(&name)),
+                threads: Some((layout.cores / learnable.max(1)).max(1) as i32),
+                snapshot_every: plan.validate_every,
                 ..Default::default()
             },
             NodeAddrs {
@@ -181,10 +183,14 @@ async fn run_async(
         }
         seen = n;
         if let Some(v) = validator.take() {
-            validator = Some(if v.due(n as u64) {
-                validate(v, plan, &learners, n as u64).await?
-            } else {
-                v
+            let at = v.next_due();
+            let weights = v
+                .due(n as u64)
+                .then(|| snapshots(&learners, plan, at, n as u64))
+                .flatten();
+            validator = Some(match weights {
+                Some(w) => check(v, at, w).await?,
+                None => v,
             });
         }
     }
@@ -266,6 +272,51 @@ async fn run_async(
         validation: validator.map(|v| v.points().to_vec()).unwrap_or_default(),
         wall_s: start.elapsed().as_secs_f64(),
     })
+}
+
+/// Each company's weights at version `at` for the check due after `at` training episodes
+/// (`None` for fixed policies), once every learner has published them; `None` while one has
+/// not. A learner that skips episodes (more companies than slots) may never reach `at` in
+/// time: once `finished` is a full interval past it, its current weights stand in.
+fn snapshots(
+    learners: &HashMap<String, learner_node::LearnerNode>,
+    plan: &TrainPlan,
+    at: u64,
+    finished: u64,
+) -> Option<Vec<Option<Vec<u8>>>> {
+    let ready = learners
+        .values()
+        .all(|l| l.service.version() >= at || finished >= at + plan.validate_every.max(1));
+    if !ready {
+        return None;
+    }
+    Some(
+        plan.scenario
+            .fleets
+            .iter()
+            .map(|f| {
+                learners.get(&f.name).map(|l| {
+                    l.service.snapshot(at).map_or_else(
+                        || l.service.weights_watch().borrow().safetensors.to_vec(),
+                        |w| w.safetensors.to_vec(),
+                    )
+                })
+            })
+            .collect(),
+    )
+}
+
+/// One validation check of `weights`, off the async threads.
+async fn check(
+    mut v: Validator,
+    at: u64,
+    weights: Vec<Option<Vec<u8>>>,
+) -> anyhow::Result<Validator> {
+    tokio::task::spawn_blocking(move || {
+        v.check(at, &weights)?;
+        Ok(v)
+    })
+    .await?
 }
 
 /// One validation check of the learners' current weights, off the async threads.

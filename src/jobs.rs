@@ -306,6 +306,15 @@ pub fn train_job(
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs/train").join(format!("{}-s{}", combo.join("+"), args.seed))
     });
+    let ppo = load_toml::<PpoConfig>(&args.ppo, "--ppo")?;
+    let k = ppo.batch_episodes.max(1) as u64;
+    if !args.episodes.is_multiple_of(k) {
+        bail!(
+            "--episodes: {} is not a multiple of the PPO settings' batch_episodes ({k}); the last {} episodes would not be trained on",
+            args.episodes,
+            args.episodes % k
+        );
+    }
     let plan = train::TrainPlan {
         scenario: Arc::clone(&sc),
         policies: policies.clone(),
@@ -313,7 +322,7 @@ pub fn train_job(
         rule: load_toml::<RuleParams>(&args.rule_params, "--rule-params")?,
         episodes: args.episodes,
         seed: args.seed,
-        ppo: load_toml::<PpoConfig>(&args.ppo, "--ppo")?,
+        ppo,
         ppo_explicit: args.ppo.is_some(),
         net: NetSpec {
             embed: args.embed,

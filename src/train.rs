@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
-use skysep_learner::{Batch, PpoConfig, Trainer, UpdateStats, load_checkpoint, save_checkpoint};
+use skysep_learner::{PpoConfig, Trainer, UpdateStats, load_checkpoint, save_checkpoint};
 use skysep_proto::tensorboard::{EventWriter, episode_scalars, write_owned};
 use skysep_sim::metrics::{EpisodeRecord, Summary};
 use skysep_sim::model::NetSpec;
@@ -207,13 +207,23 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
 
         // Each learner trains on its own fleet's flights only, in parallel.
         let mut rows = vec![FleetRow::default(); nf];
-        let stats: Vec<(usize, UpdateStats)> = std::thread::scope(|scope| {
+        let threads = ((plan.cores / learnable.max(1)).max(1)) as i32;
+        let stats: Vec<(usize, Option<UpdateStats>)> = std::thread::scope(|scope| {
             let handles: Vec<_> = trainers
                 .iter_mut()
                 .zip(flights.iter_mut())
                 .enumerate()
                 .filter_map(|(f, (t, fl))| t.as_mut().map(|t| (f, t, std::mem::take(fl))))
-                .map(|(f, t, fl)| (f, scope.spawn(move || t.update(&Batch::new(fl, &t.cfg)))))
+                .map(|(f, t, fl)| {
+                    (
+                        f,
+                        scope.spawn(move || {
+                            // libtorch's thread count is per OS thread.
+                            tch::set_num_threads(threads);
+                            t.learn(fl)
+                        }),
+                    )
+                })
                 .collect();
             handles
                 .into_iter()
@@ -221,21 +231,22 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
                 .collect()
         });
         for (f, s) in stats {
-            if s.skipped {
+            if s.is_some_and(|s| s.skipped) {
                 tracing::warn!(
                     fleet = %sc.fleets[f].name,
                     episode = ep,
                     "update skipped: its loss, gradients or weights were not finite; weights unchanged"
                 );
             }
-            rows[f].update = Some(s);
+            rows[f].update = s;
         }
         for (f, t) in trainers.iter_mut().enumerate() {
             rows[f].version = versions[f];
             if let Some(trainer) = t {
                 policies[f] = Box::new(Ppoa2cPolicy::new(publish(trainer)?, ActionMode::Sample));
-                if (ep + 1).is_multiple_of(plan.checkpoint_every.max(1)) || ep + 1 == plan.episodes
-                {
+                let boundary = trainer.pending.is_empty()
+                    && (ep + 1).is_multiple_of(plan.checkpoint_every.max(1));
+                if boundary || ep + 1 == plan.episodes {
                     save_checkpoint(
                         trainer,
                         &labels(plan, f),
@@ -249,11 +260,11 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
             let mut scalars = episode_scalars("episode", &rec.fleets[f], versions[f]);
             scalars.push(("episode/nmac_total".into(), f64::from(rec.nmac_total)));
             let mut ok = write_owned(w, ep, &scalars).is_ok();
-            if let (Some(u), Some(fl)) = (&rows[f].update, &board_flights[f]) {
+            if let Some(fl) = &board_flights[f] {
                 ok &= w
                     .scalars(
                         versions[f] + 1,
-                        &skysep_learner::board::update_scalars(u, 0, fl),
+                        &skysep_learner::board::update_scalars(rows[f].update.as_ref(), 0, fl),
                     )
                     .is_ok();
             }

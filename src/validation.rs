@@ -122,6 +122,11 @@ impl Validator {
         self.every > 0 && finished / self.every > self.last / self.every
     }
 
+    /// The number of training episodes after which the next check is due.
+    pub fn next_due(&self) -> u64 {
+        (self.last / self.every.max(1) + 1) * self.every.max(1)
+    }
+
     /// Whether the weights after `finished` episodes were checked already.
     pub fn checked(&self, finished: u64) -> bool {
         self.points.last().is_some_and(|p| p.episode == finished)

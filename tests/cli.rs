@@ -407,3 +407,99 @@ fn embedded_services_reproduce_the_synchronous_loop_with_shared_or_private_weigh
         "{config}"
     );
 }
+
+#[test]
+fn batched_updates_and_validation_checks_are_the_same_through_the_services_as_in_the_plain_loop() {
+    // Two episodes per update (versions still count episodes) and a check every 2 episodes:
+    // the embedded run checks the weights of exactly version 2, 4, 6 — the learners keep
+    // those snapshots — so it selects what the synchronous loop selects, however the checks'
+    // polling falls against training.
+    let dir = tmpdir("batched");
+    let ppo = dir.join("ppo.toml");
+    std::fs::write(
+        &ppo,
+        "batch_episodes = 2\nminibatch = 128\nlr = 1e-3\ntarget_kl = 0.5\n",
+    )
+    .unwrap();
+    let run = |mode: &str| {
+        let out = dir.join(mode);
+        let o = skysep(&[
+            "train",
+            "--mode",
+            mode,
+            "--episodes",
+            "6",
+            "--eval-episodes",
+            "0",
+            "--validate-every",
+            "2",
+            "--validation-episodes",
+            "2",
+            "--device",
+            "cpu",
+            "--ppo",
+            ppo.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{mode}: {}", stderr(&o));
+        let csv = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let episodes: Vec<Vec<String>> = csv
+            .lines()
+            .map(|l| {
+                l.split(',')
+                    .zip(&header)
+                    // update_ms is a timing: the only column allowed to differ.
+                    .filter(|(_, h)| !h.ends_with("update_ms"))
+                    .map(|(v, _)| v.to_string())
+                    .collect()
+            })
+            .collect();
+        let checks = std::fs::read_to_string(out.join("validation.csv")).unwrap();
+        (episodes, checks)
+    };
+    let (sync, embedded) = (run("sync"), run("embedded"));
+    assert_eq!(sync, embedded);
+    let checks: Vec<Vec<&str>> = sync
+        .1
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!(checks.len(), 3, "{}", sync.1);
+    for row in &checks {
+        // episode, then A_version at column 6 and B_version at column 9.
+        assert_eq!((row[6], row[9]), (row[0], row[0]), "{}", sync.1);
+    }
+    // Updates only on the second episode of each pair: the first's statistics are empty.
+    let a_loss = sync.0[0].iter().position(|h| h == "A_policy_loss").unwrap();
+    assert!(
+        sync.0[1][a_loss].is_empty() && !sync.0[2][a_loss].is_empty(),
+        "{:?}",
+        sync.0
+    );
+}
+
+#[test]
+fn a_run_whose_episodes_do_not_fill_its_batches_is_refused_naming_the_field() {
+    let dir = tmpdir("batched-bad");
+    let ppo = dir.join("ppo.toml");
+    std::fs::write(&ppo, "batch_episodes = 4\n").unwrap();
+    let o = skysep(&[
+        "train",
+        "--episodes",
+        "10",
+        "--ppo",
+        ppo.to_str().unwrap(),
+        "--out",
+        dir.join("r").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--episodes: 10 is not a multiple"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!dir.join("r").exists(), "nothing written");
+}

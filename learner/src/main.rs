@@ -175,10 +175,10 @@ async fn main() -> anyhow::Result<()> {
         move |i| *i == skysep_proto::identity::Identity::learner(&want),
     )
     .context("--tls-dir")?;
-    tch::set_num_threads(
-        a.threads
-            .unwrap_or_else(skysep_learner::device::default_threads),
-    );
+    let threads = a
+        .threads
+        .unwrap_or_else(skysep_learner::device::default_threads);
+    tch::set_num_threads(threads);
     let device = a
         .device
         .resolve()
@@ -262,6 +262,7 @@ async fn main() -> anyhow::Result<()> {
         checkpoint: a.checkpoint.clone(),
         checkpoint_every: a.checkpoint_every,
         keep_checkpoints: a.keep_checkpoints,
+        threads: Some(threads),
         max_episode_transitions: a.max_episode_transitions.max(1),
         limits: LearnerLimits {
             inflight_pushes: a.max_inflight_pushes.max(1),

@@ -27,7 +27,7 @@ use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::act::{ActEpisode, ActLimits, Batcher};
-use crate::ppo::{Batch, Trainer, UpdateStats};
+use crate::ppo::{Trainer, UpdateStats};
 use skysep_proto::tensorboard::EventWriter;
 use skysep_sim::model::ACTIONS;
 use skysep_sim::policy::{ActionMode, Ppoa2cWeights, Sampler};
@@ -46,6 +46,9 @@ pub struct UpdateRecord {
 /// Updates remembered for [`LearnerService::updates`].
 pub const UPDATE_LOG_CAP: usize = 100_000;
 
+/// Snapshots kept at most (the oldest go first).
+const SNAPSHOT_CAP: usize = 64;
+
 /// What a learner is and how it treats input.
 #[derive(Debug, Clone)]
 pub struct LearnerSettings {
@@ -59,7 +62,7 @@ pub struct LearnerSettings {
     pub max_episode_transitions: usize,
     /// Where to checkpoint (and what was resumed from), if anywhere.
     pub checkpoint: Option<PathBuf>,
-    /// Checkpoint every this many updates (and at shutdown).
+    /// Checkpoint every this many versions, at the first batch boundary (and at shutdown).
     pub checkpoint_every: u64,
     /// Checkpoints kept, newest first (see [`crate::checkpoint::save_rotating`]).
     pub keep_checkpoints: usize,
@@ -81,6 +84,13 @@ pub struct LearnerSettings {
     /// Directory to write TensorBoard scalars into after each update (`--tensorboard`;
     /// docs/observability.md#tensorboard), if any.
     pub tensorboard: Option<PathBuf>,
+    /// Keep the weights of every this-many-th version until [`LearnerService::snapshot`]
+    /// takes them (0: none), so that checks of a run see exact versions, not whichever was
+    /// current when they looked.
+    pub snapshot_every: u64,
+    /// libtorch threads of the thread that trains (`None`: the process's setting). libtorch
+    /// keeps this per OS thread, so it is set where the update runs.
+    pub threads: Option<i32>,
 }
 
 /// Bounds on what pushes and watchers may cost a learner (each a `skysep-learner` flag;
@@ -138,6 +148,8 @@ impl Default for LearnerSettings {
             private: false,
             act: ActLimits::default(),
             tensorboard: None,
+            snapshot_every: 0,
+            threads: None,
         }
     }
 }
@@ -325,6 +337,8 @@ struct Shared {
     watchers: Arc<AtomicUsize>,
     queue: mpsc::Sender<(String, u64, Transitions)>,
     updates: Mutex<Vec<UpdateRecord>>,
+    /// Published weights at every `snapshot_every`-th version, until taken.
+    snapshots: Mutex<std::collections::BTreeMap<u64, Arc<v1::Weights>>>,
     weights: watch::Receiver<Arc<v1::Weights>>,
     /// The published weights parsed for `Act`, made when a stream first needs a version.
     act_weights: Mutex<Option<Arc<Ppoa2cWeights>>>,
@@ -404,6 +418,7 @@ impl LearnerService {
             watchers: Arc::new(AtomicUsize::new(0)),
             queue: qtx,
             updates: Mutex::new(Vec::new()),
+            snapshots: Mutex::new(Default::default()),
             weights: wrx,
             act_weights: Mutex::new(None),
             batcher: Batcher::start(
@@ -432,11 +447,27 @@ impl LearnerService {
                 let Some(mut t) = trainer.take() else { break };
                 let (id, acted, ep) = ep;
                 let lag = t.version.saturating_sub(acted);
+                let threads = sh.settings.threads;
                 let (t, stats, scalars) = tokio::task::spawn_blocking(move || {
-                    let b = Batch::new(ep, &t.cfg);
-                    let s = t.update(&b);
-                    let scalars = board_scalars(&s, lag, &b);
-                    (t, s, scalars)
+                    // libtorch's thread count is per OS thread: set it on the one that trains.
+                    if let Some(n) = threads {
+                        tch::set_num_threads(n);
+                    }
+                    let board = crate::board::update_scalars(None, lag, &ep);
+                    let s = t.learn(ep);
+                    let scalars = match &s {
+                        Some(s) => {
+                            let mut v =
+                                crate::board::update_scalars(Some(s), lag, &Transitions::default());
+                            v.retain(|(k, _)| {
+                                !matches!(*k, "train/policy_lag" | "train/transitions")
+                            });
+                            v.extend(board);
+                            v
+                        }
+                        None => board,
+                    };
+                    (t, s.unwrap_or_default(), scalars)
                 })
                 .await
                 .map_err(|e| format!("update task: {e}"))?;
@@ -447,7 +478,10 @@ impl LearnerService {
                     tracing::warn!(fleet = %sh.settings.fleet, error = %e, "TensorBoard file not writable; no more scalars");
                     board = None;
                 }
-                sh.metrics.update_ms.observe(stats.ms);
+                let updated = stats.samples > 0 || stats.skipped;
+                if updated {
+                    sh.metrics.update_ms.observe(stats.ms);
+                }
                 if stats.skipped {
                     sh.skipped.fetch_add(1, Ordering::Relaxed);
                     sh.metrics.skipped.inc();
@@ -458,7 +492,8 @@ impl LearnerService {
                         "update skipped: its loss, gradients or weights were not finite; weights unchanged"
                     );
                 }
-                if let Ok(mut u) = sh.updates.lock()
+                if updated
+                    && let Ok(mut u) = sh.updates.lock()
                     && u.len() < UPDATE_LOG_CAP
                 {
                     u.push(UpdateRecord {
@@ -467,23 +502,38 @@ impl LearnerService {
                         stats,
                     });
                 }
-                let w = weights_msg(&sh.settings.fleet, &t)?;
+                let w = Arc::new(weights_msg(&sh.settings.fleet, &t)?);
+                // The snapshot first: whoever sees the version finds it.
+                let every = sh.settings.snapshot_every;
+                if every > 0
+                    && t.version.is_multiple_of(every)
+                    && let Ok(mut snaps) = sh.snapshots.lock()
+                {
+                    snaps.insert(t.version, Arc::clone(&w));
+                    while snaps.len() > SNAPSHOT_CAP {
+                        snaps.pop_first();
+                    }
+                }
                 sh.version.store(t.version, Ordering::SeqCst);
                 sh.metrics.version.set(t.version as i64);
                 tracing::debug!(fleet = %sh.settings.fleet, version = t.version, ms = stats.ms, "updated");
-                wtx.send_replace(Arc::new(w));
+                wtx.send_replace(w);
                 // Counted as queued until its update is published, so "queued = 0" means
                 // every committed episode is in the published weights.
                 sh.queued.fetch_sub(1, Ordering::SeqCst);
                 sh.metrics.queued.dec();
                 since_ckpt += 1;
-                if since_ckpt >= sh.settings.checkpoint_every.max(1) {
+                // Only between batches: a checkpoint's version is what its weights learned.
+                if since_ckpt >= sh.settings.checkpoint_every.max(1) && t.pending.is_empty() {
                     since_ckpt = 0;
                     checkpoint(&sh.settings, &t)?;
                 }
                 trainer = Some(t);
             }
             if let Some(t) = &trainer {
+                if !t.pending.is_empty() {
+                    tracing::warn!(fleet = %sh.settings.fleet, held = t.pending.len(), "stopping mid-batch: the held episodes are not trained on");
+                }
                 checkpoint(&sh.settings, t)?;
             }
             Ok(())
@@ -516,6 +566,15 @@ impl LearnerService {
     /// Episode ids remembered now.
     pub fn remembered_ids(&self) -> usize {
         self.shared.seen.lock().map_or(0, |s| s.len())
+    }
+
+    /// The weights published at `version` if a snapshot was kept (see
+    /// [`LearnerSettings::snapshot_every`]); it and every older snapshot are dropped.
+    pub fn snapshot(&self, version: u64) -> Option<Arc<v1::Weights>> {
+        let mut snaps = self.shared.snapshots.lock().ok()?;
+        let w = snaps.remove(&version);
+        snaps.retain(|&v, _| v > version);
+        w
     }
 
     /// The updates so far (the first [`UPDATE_LOG_CAP`]), in order.
@@ -1092,11 +1151,6 @@ impl Drop for QueuedSlot<'_> {
             }
         }
     }
-}
-
-/// The update's scalars, with the queued count left to the caller.
-fn board_scalars(s: &UpdateStats, lag: u64, b: &Batch) -> Vec<(&'static str, f64)> {
-    crate::board::update_scalars(s, lag, &b.transitions)
 }
 
 fn checkpoint(s: &LearnerSettings, t: &Trainer) -> Result<(), String> {
