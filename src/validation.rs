@@ -3,9 +3,12 @@
 //! episodes (greedy; seeds disjoint from training's and from the held-out evaluation's), and
 //! the best weights so far are kept beside the final ones.
 //!
-//! The rule, in order: fewest aircraft not home per episode (NMAC losses and truncations: a
-//! checkpoint that is safe because it never arrives is not good), then fewest NMACs per
-//! episode, then the shortest mean mission time over the companies.
+//! The rule: checks that lose at most [`NOT_HOME_BUDGET`] aircraft per episode (to NMACs or
+//! truncation: a checkpoint that is safe because it never arrives is not good) beat those that
+//! lose more; among them the one whose slowest company is fastest wins (that time bounds both
+//! the slower mission time and fairness), then the one with fewer aircraft not home. Among
+//! checks over the budget: fewest aircraft not home, then fewest NMACs, then the shortest mean
+//! mission time.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -17,6 +20,11 @@ use skysep_sim::policy::{ActionMode, Ppoa2cWeights};
 
 use crate::eval::{self, EvalPlan, Progress};
 use crate::train::TrainPlan;
+
+/// Aircraft not home per validation episode that a check may lose and still compete on speed
+/// (about 0.1 NMACs per episode, under half the paper's 0.22; on 200 validation episodes two
+/// checks closer than ~0.05 are not told apart anyway).
+pub const NOT_HOME_BUDGET: f64 = 0.2;
 
 /// Default episodes between validations.
 pub const DEFAULT_EVERY: u64 = 100;
@@ -38,6 +46,8 @@ pub struct Point {
     pub not_home: f64,
     /// Mean mission time over companies, minutes (∞ when nobody arrived).
     pub mission_time_min: f64,
+    /// Mean mission time of the slowest company, minutes (∞ when one has no arrival).
+    pub slowest_mission_min: f64,
     /// Arrivals per episode of each company.
     pub fleet_successes: Vec<f64>,
     /// NMAC losses per episode of each company.
@@ -49,12 +59,24 @@ pub struct Point {
 impl Point {
     /// Whether `self` is strictly better than `other` by the rule of this module.
     pub fn better_than(&self, other: &Point) -> bool {
-        let key = |p: &Point| (p.not_home, p.nmac_total, p.mission_time_min);
-        let (a, b) = (key(self), key(other));
-        a.0.total_cmp(&b.0)
-            .then(a.1.total_cmp(&b.1))
-            .then(a.2.total_cmp(&b.2))
-            .is_lt()
+        let within = |p: &Point| p.not_home <= NOT_HOME_BUDGET;
+        match (within(self), within(other)) {
+            (true, false) => true,
+            (false, true) => false,
+            (true, true) => self
+                .slowest_mission_min
+                .total_cmp(&other.slowest_mission_min)
+                .then(self.not_home.total_cmp(&other.not_home))
+                .is_lt(),
+            (false, false) => {
+                let key = |p: &Point| (p.not_home, p.nmac_total, p.mission_time_min);
+                let (a, b) = (key(self), key(other));
+                a.0.total_cmp(&b.0)
+                    .then(a.1.total_cmp(&b.1))
+                    .then(a.2.total_cmp(&b.2))
+                    .is_lt()
+            }
+        }
     }
 }
 
@@ -167,6 +189,11 @@ impl Validator {
             not_home: aircraft - sum.successes.mean,
             mission_time_min: if times.len() == sum.fleets.len() && !times.is_empty() {
                 times.iter().sum::<f64>() / times.len() as f64
+            } else {
+                f64::INFINITY
+            },
+            slowest_mission_min: if times.len() == sum.fleets.len() && !times.is_empty() {
+                times.iter().copied().fold(0.0, f64::max)
             } else {
                 f64::INFINITY
             },
@@ -300,6 +327,7 @@ mod tests {
             successes: 20.0 - not_home,
             not_home,
             mission_time_min: t,
+            slowest_mission_min: t + 1.0,
             fleet_successes: vec![],
             fleet_nmac_losses: vec![],
             best: false,
@@ -307,11 +335,28 @@ mod tests {
     }
 
     #[test]
-    fn the_rule_prefers_aircraft_home_then_fewer_nmacs_then_shorter_missions() {
-        // Safe but slow enough to be truncated loses to one that brings everybody home.
-        assert!(point(0.0, 0.02, 9.0).better_than(&point(0.5, 0.0, 7.0)));
-        assert!(point(0.1, 0.0, 9.0).better_than(&point(0.1, 0.02, 7.0)));
-        assert!(point(0.0, 0.0, 7.0).better_than(&point(0.0, 0.0, 7.5)));
-        assert!(!point(0.0, 0.0, 7.0).better_than(&point(0.0, 0.0, 7.0)));
+    fn over_the_budget_the_rule_prefers_aircraft_home_then_fewer_nmacs_then_shorter_missions() {
+        // Safe but slow enough to be truncated loses to one that brings more aircraft home.
+        assert!(point(0.3, 0.02, 9.0).better_than(&point(0.5, 0.0, 7.0)));
+        assert!(point(0.4, 0.0, 9.0).better_than(&point(0.4, 0.02, 7.0)));
+        assert!(point(0.4, 0.0, 7.0).better_than(&point(0.4, 0.0, 7.5)));
+        assert!(!point(0.4, 0.0, 7.0).better_than(&point(0.4, 0.0, 7.0)));
+    }
+
+    #[test]
+    fn within_the_budget_the_faster_slowest_company_wins_then_fewer_not_home() {
+        let mut slow_safe = point(0.0, 0.0, 7.0);
+        slow_safe.slowest_mission_min = 8.8;
+        let mut fast = point(NOT_HOME_BUDGET, 0.1, 7.0);
+        fast.slowest_mission_min = 8.2;
+        assert!(fast.better_than(&slow_safe) && !slow_safe.better_than(&fast));
+        // Any check within the budget beats any over it, however fast.
+        let mut faster_over = point(NOT_HOME_BUDGET + 0.01, 0.1, 5.0);
+        faster_over.slowest_mission_min = 5.0;
+        assert!(slow_safe.better_than(&faster_over) && !faster_over.better_than(&slow_safe));
+        // Equal speed: fewer aircraft lost.
+        let mut same = point(0.1, 0.05, 7.0);
+        same.slowest_mission_min = 8.2;
+        assert!(same.better_than(&fast) && !fast.better_than(&same));
     }
 }
