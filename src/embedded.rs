@@ -183,15 +183,7 @@ async fn run_async(
         }
         seen = n;
         if let Some(v) = validator.take() {
-            let at = v.next_due();
-            let weights = v
-                .due(n as u64)
-                .then(|| snapshots(&learners, plan, at, n as u64))
-                .flatten();
-            validator = Some(match weights {
-                Some(w) => check(v, at, w).await?,
-                None => v,
-            });
+            validator = Some(checks_due(v, plan, &learners, n as u64).await?);
         }
     }
     progress.finish();
@@ -204,7 +196,11 @@ async fn run_async(
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }
-    // The final weights are a candidate too.
+    // Checks the polling above did not reach (a fast campaign ends between two polls), then
+    // the final weights, which are a candidate too.
+    if let Some(v) = validator.take() {
+        validator = Some(checks_due(v, plan, &learners, plan.episodes).await?);
+    }
     if let Some(v) = validator.take() {
         validator = Some(if v.checked(plan.episodes) {
             v
@@ -304,6 +300,24 @@ fn snapshots(
             })
             .collect(),
     )
+}
+
+/// Every check due after `finished` training episodes whose weights every learner has
+/// published, in order (more than one when checks fell behind).
+async fn checks_due(
+    mut v: Validator,
+    plan: &TrainPlan,
+    learners: &HashMap<String, learner_node::LearnerNode>,
+    finished: u64,
+) -> anyhow::Result<Validator> {
+    while v.due(finished) {
+        let at = v.next_due();
+        match snapshots(learners, plan, at, finished) {
+            Some(w) => v = check(v, at, w).await?,
+            None => break,
+        }
+    }
+    Ok(v)
 }
 
 /// One validation check of `weights`, off the async threads.

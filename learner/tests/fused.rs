@@ -78,7 +78,12 @@ fn gradient_and_loss_match_autograd() {
     };
     for seed in 0..3 {
         let net = Ppoa2cNet::new(spec, 7 + seed, Device::Cpu);
-        let mb = minibatch(&net, 203, seed);
+        let mut mb = minibatch(&net, 203, seed);
+        if seed == 2 {
+            // Importance weights on the advantages (off-policy batches).
+            mb.weight = (0..mb.b).map(|i| 0.25 + (i % 4) as f32 * 0.25).collect();
+        }
+        let weight = (!mb.weight.is_empty()).then(|| Tensor::from_slice(&mb.weight));
         // Autograd.
         let (logits, value) = forward(&net, &mb);
         let acts: Vec<i64> = mb.actions.iter().map(|&a| a as i64).collect();
@@ -97,6 +102,7 @@ fn gradient_and_loss_match_autograd() {
             &Tensor::from_slice(&mb.old_logp),
             &Tensor::from_slice(&mb.adv),
             &Tensor::from_slice(&mb.ret),
+            weight.as_ref(),
         );
         loss.backward();
         let want = tensor_to_vec(&net.flat.grad());
