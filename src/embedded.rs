@@ -335,7 +335,7 @@ async fn check(
 
 /// One validation check of the learners' current weights, off the async threads.
 async fn validate(
-    mut v: Validator,
+    v: Validator,
     plan: &TrainPlan,
     learners: &HashMap<String, learner_node::LearnerNode>,
     finished: u64,
@@ -350,9 +350,5 @@ async fn validate(
                 .map(|l| l.service.weights_watch().borrow().safetensors.to_vec())
         })
         .collect();
-    tokio::task::spawn_blocking(move || {
-        v.check(finished, &weights)?;
-        Ok(v)
-    })
-    .await?
+    check(v, finished, weights).await
 }
