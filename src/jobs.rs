@@ -307,6 +307,7 @@ pub fn train_job(
         PathBuf::from("runs/train").join(format!("{}-s{}", combo.join("+"), args.seed))
     });
     let ppo = load_toml::<PpoConfig>(&args.ppo, "--ppo")?;
+    ppo.validate().map_err(|e| anyhow::anyhow!("--ppo: {e}"))?;
     let k = ppo.batch_episodes.max(1) as u64;
     if !args.episodes.is_multiple_of(k) {
         bail!(

@@ -502,4 +502,21 @@ fn a_run_whose_episodes_do_not_fill_its_batches_is_refused_naming_the_field() {
         stderr(&o)
     );
     assert!(!dir.join("r").exists(), "nothing written");
+    std::fs::write(&ppo, "batch_episodes = 100000\n").unwrap();
+    let o = skysep(&[
+        "train",
+        "--episodes",
+        "100000",
+        "--ppo",
+        ppo.to_str().unwrap(),
+        "--out",
+        dir.join("r").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--ppo: batch_episodes: must be in 1..=256"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!dir.join("r").exists(), "nothing written");
 }

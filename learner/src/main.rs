@@ -188,7 +188,11 @@ async fn main() -> anyhow::Result<()> {
         Some(p) => {
             let text =
                 std::fs::read_to_string(p).with_context(|| format!("--ppo {}", p.display()))?;
-            toml::from_str::<PpoConfig>(&text).with_context(|| format!("--ppo {}", p.display()))?
+            let c = toml::from_str::<PpoConfig>(&text)
+                .with_context(|| format!("--ppo {}", p.display()))?;
+            c.validate()
+                .map_err(|e| anyhow::anyhow!("--ppo {}: {e}", p.display()))?;
+            c
         }
         None => PpoConfig::default(),
     };

@@ -93,7 +93,49 @@ impl PpoConfig {
     pub fn entropy_at(&self, v: u64) -> f64 {
         anneal(self.entropy, self.entropy_anneal_updates, v)
     }
+
+    /// Checks every field's range; the error names the field. A settings file is the
+    /// operator's input, and `batch_episodes` decides how many episodes a learner holds.
+    pub fn validate(&self) -> Result<(), String> {
+        let unit = |name: &str, x: f64| {
+            (x.is_finite() && (0.0..=1.0).contains(&x))
+                .then_some(())
+                .ok_or(format!("{name}: must be in [0, 1], got {x}"))
+        };
+        let non_negative = |name: &str, x: f64| {
+            (x.is_finite() && x >= 0.0)
+                .then_some(())
+                .ok_or(format!("{name}: must be finite and >= 0, got {x}"))
+        };
+        unit("gamma", self.gamma)?;
+        unit("lambda", self.lambda)?;
+        non_negative("clip", self.clip)?;
+        non_negative("entropy", self.entropy)?;
+        non_negative("value_coef", self.value_coef)?;
+        non_negative("lr", self.lr)?;
+        non_negative("max_grad_norm", self.max_grad_norm)?;
+        non_negative("target_kl", self.target_kl)?;
+        if !(self.rho_bar.is_finite() && self.rho_bar > 0.0) {
+            return Err(format!(
+                "rho_bar: must be finite and > 0, got {}",
+                self.rho_bar
+            ));
+        }
+        if self.minibatch == 0 || self.epochs == 0 {
+            return Err("minibatch, epochs: must be at least 1".into());
+        }
+        if !(1..=MAX_BATCH_EPISODES).contains(&self.batch_episodes) {
+            return Err(format!(
+                "batch_episodes: must be in 1..={MAX_BATCH_EPISODES}, got {}",
+                self.batch_episodes
+            ));
+        }
+        Ok(())
+    }
 }
+
+/// Most episodes one update may gather (a learner holds them in memory until it trains).
+pub const MAX_BATCH_EPISODES: usize = 256;
 
 /// `x` annealed linearly to 0 over `over` versions at version `v` (`over` 0: constant).
 fn anneal(x: f64, over: u64, v: u64) -> f64 {
@@ -786,6 +828,57 @@ mod tests {
         assert!((c.entropy_at(100) - 0.005).abs() < 1e-12);
         assert_eq!(c.entropy_at(300), 0.0);
         assert_eq!(c.lr_at(300), c.lr);
+    }
+
+    #[test]
+    fn settings_out_of_range_are_refused_naming_the_field() {
+        assert_eq!(PpoConfig::default().validate(), Ok(()));
+        let bad = |c: PpoConfig, field: &str| {
+            let e = c.validate().unwrap_err();
+            assert!(e.starts_with(field), "{e}");
+        };
+        bad(
+            PpoConfig {
+                batch_episodes: 0,
+                ..Default::default()
+            },
+            "batch_episodes",
+        );
+        bad(
+            PpoConfig {
+                batch_episodes: MAX_BATCH_EPISODES + 1,
+                ..Default::default()
+            },
+            "batch_episodes",
+        );
+        bad(
+            PpoConfig {
+                target_kl: f64::NAN,
+                ..Default::default()
+            },
+            "target_kl",
+        );
+        bad(
+            PpoConfig {
+                rho_bar: 0.0,
+                ..Default::default()
+            },
+            "rho_bar",
+        );
+        bad(
+            PpoConfig {
+                gamma: 1.5,
+                ..Default::default()
+            },
+            "gamma",
+        );
+        bad(
+            PpoConfig {
+                lr: -1e-4,
+                ..Default::default()
+            },
+            "lr",
+        );
     }
 
     #[test]
