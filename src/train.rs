@@ -261,12 +261,11 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
             scalars.push(("episode/nmac_total".into(), f64::from(rec.nmac_total)));
             let mut ok = write_owned(w, ep, &scalars).is_ok();
             if let Some(fl) = &board_flights[f] {
-                ok &= w
-                    .scalars(
-                        versions[f] + 1,
-                        &skysep_learner::board::update_scalars(rows[f].update.as_ref(), 0, fl),
-                    )
-                    .is_ok();
+                let mut scalars = skysep_learner::board::episode_scalars(0, fl);
+                if let Some(u) = &rows[f].update {
+                    scalars.extend(skysep_learner::board::update_scalars(u));
+                }
+                ok &= w.scalars(versions[f] + 1, &scalars).is_ok();
             }
             if !ok {
                 tracing::warn!(fleet = %sc.fleets[f].name, "TensorBoard file not writable; no more scalars");

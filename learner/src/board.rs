@@ -6,39 +6,38 @@ use skysep_sim::trajectory::Transitions;
 
 use crate::ppo::UpdateStats;
 
-/// The scalars of one episode on `steps` (flown by a version `lag` behind) and, when it
-/// completed a batch, of the update that followed (`stats`).
-pub fn update_scalars(
-    stats: Option<&UpdateStats>,
-    lag: u64,
-    steps: &Transitions,
-) -> Vec<(&'static str, f64)> {
+/// The scalars of one episode a learner took: its transitions `steps`, flown by a version
+/// `lag` behind.
+pub fn episode_scalars(lag: u64, steps: &Transitions) -> Vec<(&'static str, f64)> {
     let flights = steps.flight.last().map_or(0, |&f| f + 1);
     let reward: f64 = steps.reward.iter().map(|&r| f64::from(r)).sum();
     let mut v = vec![
         ("train/policy_lag", lag as f64),
         ("train/transitions", steps.len() as f64),
     ];
-    if let Some(stats) = stats {
-        v.extend([
-            ("train/policy_loss", stats.policy_loss),
-            ("train/value_loss", stats.value_loss),
-            ("train/entropy", stats.entropy),
-            ("train/approx_kl", stats.approx_kl),
-            ("train/clip_frac", stats.clip_frac),
-            ("train/update_ms", stats.ms),
-            ("train/minibatches", stats.minibatches as f64),
-            ("train/skipped", f64::from(u8::from(stats.skipped))),
-        ]);
-        if stats.ms > 0.0 {
-            v.push((
-                "train/transitions_per_s",
-                stats.samples as f64 / (stats.ms / 1000.0),
-            ));
-        }
-    }
     if flights > 0 {
         v.push(("train/return_per_aircraft", reward / f64::from(flights)));
+    }
+    v
+}
+
+/// The scalars of the update an episode completed (its batch's).
+pub fn update_scalars(stats: &UpdateStats) -> Vec<(&'static str, f64)> {
+    let mut v = vec![
+        ("train/policy_loss", stats.policy_loss),
+        ("train/value_loss", stats.value_loss),
+        ("train/entropy", stats.entropy),
+        ("train/approx_kl", stats.approx_kl),
+        ("train/clip_frac", stats.clip_frac),
+        ("train/update_ms", stats.ms),
+        ("train/minibatches", stats.minibatches as f64),
+        ("train/skipped", f64::from(u8::from(stats.skipped))),
+    ];
+    if stats.ms > 0.0 {
+        v.push((
+            "train/transitions_per_s",
+            stats.samples as f64 / (stats.ms / 1000.0),
+        ));
     }
     v
 }
@@ -59,8 +58,9 @@ mod tests {
             ms: 10.0,
             ..UpdateStats::default()
         };
-        let v = update_scalars(Some(&stats), 2, &t);
-        assert_eq!(update_scalars(None, 2, &t).len(), 3);
+        let mut v = episode_scalars(2, &t);
+        assert_eq!(v.len(), 3);
+        v.extend(update_scalars(&stats));
         let get = |k: &str| v.iter().find(|(t, _)| *t == k).map(|(_, x)| *x);
         assert_eq!(get("train/return_per_aircraft"), Some(1.0));
         assert_eq!(get("train/policy_lag"), Some(2.0));

@@ -453,20 +453,11 @@ impl LearnerService {
                     if let Some(n) = threads {
                         tch::set_num_threads(n);
                     }
-                    let board = crate::board::update_scalars(None, lag, &ep);
+                    let mut scalars = crate::board::episode_scalars(lag, &ep);
                     let s = t.learn(ep);
-                    let scalars = match &s {
-                        Some(s) => {
-                            let mut v =
-                                crate::board::update_scalars(Some(s), lag, &Transitions::default());
-                            v.retain(|(k, _)| {
-                                !matches!(*k, "train/policy_lag" | "train/transitions")
-                            });
-                            v.extend(board);
-                            v
-                        }
-                        None => board,
-                    };
+                    if let Some(s) = &s {
+                        scalars.extend(crate::board::update_scalars(s));
+                    }
                     (t, s.unwrap_or_default(), scalars)
                 })
                 .await
