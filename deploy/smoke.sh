@@ -20,7 +20,9 @@ work="$(mktemp -d)"
 t0=$(date +%s)
 stage="build"
 log() { echo "[smoke +$(( $(date +%s) - t0 ))s] $*"; }
-dc() { docker-compose -p "$project" -f deploy/docker-compose.yml "$@"; }
+# docker-compose (v1) where it is installed, else the docker CLI's compose plugin (v2).
+if command -v docker-compose >/dev/null 2>&1; then compose=(docker-compose); else compose=(docker compose); fi
+dc() { "${compose[@]}" -p "$project" -f deploy/docker-compose.yml "$@"; }
 
 cleanup() {
   rc=$?

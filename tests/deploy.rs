@@ -1,6 +1,8 @@
 //! The deployment files, rendered and checked offline: every Kubernetes overlay through
-//! `kubectl kustomize` (skipped, saying so, where kubectl is missing) and the compose files
-//! through `docker-compose config`. What is checked is what docs/deploy.md promises.
+//! `kubectl kustomize` and the compose files through `docker-compose config` (or
+//! `docker compose config`, v2). Where a tool is missing a test says SKIPPED and passes, except
+//! under `CI=true` or `SKYSEP_REQUIRE_TOOLS=1` (`.ci/run` sets it), where it fails naming the
+//! tool: a green CI means these checks ran. What is checked is what docs/deploy.md promises.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -10,6 +12,22 @@ use serde_yaml::Value;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Whether a missing tool fails the test instead of skipping it (`CI=true` or
+/// `SKYSEP_REQUIRE_TOOLS=1`).
+fn tools_required() -> bool {
+    let set = |k: &str, v: &str| std::env::var(k).is_ok_and(|x| x.eq_ignore_ascii_case(v));
+    set("CI", "true") || set("SKYSEP_REQUIRE_TOOLS", "1")
+}
+
+/// A tool is missing: fails under [`tools_required`], otherwise says what was not checked.
+fn missing(tool: &str, what: &str) {
+    assert!(
+        !tools_required(),
+        "{tool} is not installed (or not on PATH), and CI=true / SKYSEP_REQUIRE_TOOLS=1 requires it: {what}"
+    );
+    eprintln!("SKIPPED: {tool} is not installed; {what}");
 }
 
 /// Whether `tool version --client`-style probing finds the tool (`kubectl version` alone
@@ -24,7 +42,7 @@ fn have_kubectl() -> bool {
 /// The documents `kubectl kustomize` renders for one overlay, or None where kubectl is absent.
 fn render(overlay: &str) -> Option<Vec<Value>> {
     if !have_kubectl() {
-        eprintln!("SKIPPED: kubectl is not installed; the Kubernetes overlays were not rendered");
+        missing("kubectl", "the Kubernetes overlays were not rendered");
         return None;
     }
     let dir = root().join("deploy/k8s/overlays").join(overlay);
@@ -363,26 +381,39 @@ fn adding_company_c_adds_its_learner_and_policy_and_leaves_a_and_b_as_they_were(
     assert!(format!("{coord:?}").contains(name(campaign)));
 }
 
-/// `docker-compose config` output for these files, or None where docker-compose is absent.
-fn compose_config(files: &[&str], extra: &[&str]) -> Option<Value> {
-    if Command::new("docker-compose")
-        .arg("version")
-        .output()
-        .is_err()
-    {
-        eprintln!("SKIPPED: docker-compose is not installed; the compose files were not checked");
-        return None;
+/// The compose command here: `docker-compose` (v1) or `docker compose` (v2), whichever
+/// answers `version`; None where neither does.
+fn compose_command() -> Option<Command> {
+    let answers = |mut c: Command| c.output().is_ok_and(|o| o.status.success());
+    let mut v1 = Command::new("docker-compose");
+    v1.arg("version");
+    if answers(v1) {
+        return Some(Command::new("docker-compose"));
     }
+    let mut v2 = Command::new("docker");
+    v2.args(["compose", "version"]);
+    if answers(v2) {
+        let mut c = Command::new("docker");
+        c.arg("compose");
+        return Some(c);
+    }
+    None
+}
+
+/// `docker-compose config` output for these files, or None where no compose is installed.
+fn compose_config(files: &[&str], extra: &[&str]) -> Option<Value> {
+    let Some(mut cmd) = compose_command() else {
+        missing(
+            "docker-compose (or docker compose v2)",
+            "the compose files were not checked",
+        );
+        return None;
+    };
     let dir: &Path = &root().join("deploy");
-    let mut cmd = Command::new("docker-compose");
     for f in files {
         cmd.arg("-f").arg(dir.join(f));
     }
-    let out = cmd
-        .args(extra)
-        .arg("config")
-        .output()
-        .expect("docker-compose");
+    let out = cmd.args(extra).arg("config").output().expect("run compose");
     assert!(
         out.status.success(),
         "docker-compose config: {}",

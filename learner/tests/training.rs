@@ -98,7 +98,18 @@ fn corrupt_checkpoints_are_refused() {
 fn binaries_link_libtorch_cuda_when_libtorch_has_it() {
     let lib = std::path::PathBuf::from(env!("SKYSEP_LIBTORCH_LIB"));
     if !lib.join("libtorch_cuda.so").exists() {
-        return; // a CPU-only libtorch has nothing to link
+        // A CPU-only libtorch has nothing to link; on a GPU machine SKYSEP_REQUIRE_CUDA=1
+        // makes that a failure instead of a pass.
+        assert!(
+            std::env::var("SKYSEP_REQUIRE_CUDA").as_deref() != Ok("1"),
+            "SKYSEP_REQUIRE_CUDA=1 but {} has no libtorch_cuda.so",
+            lib.display()
+        );
+        eprintln!(
+            "SKIPPED: {} is a CPU-only libtorch; the CUDA link was not checked",
+            lib.display()
+        );
+        return;
     }
     let exe = std::env::current_exe().unwrap();
     let out = std::process::Command::new("readelf")
