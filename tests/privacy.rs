@@ -64,7 +64,6 @@ async fn a_private_companys_weights_never_leave_its_learner() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let exp = private_campaign(&dir, 12, 4, "ppoa2c:Y");
-    let cmetrics = format!("127.0.0.1:{}", free_port());
     let c = coordinator(
         &dir,
         &exp,
@@ -74,7 +73,7 @@ async fn a_private_companys_weights_never_leave_its_learner() {
             &tls_dir(&pki, "coordinator"),
             "--stay",
             "--metrics-listen",
-            &cmetrics,
+            "127.0.0.1:0",
         ],
     );
     let ck = dir.join("A.safetensors");
@@ -109,7 +108,6 @@ async fn a_private_companys_weights_never_leave_its_learner() {
             "127.0.0.1:0",
         ],
     );
-    let ametrics = format!("127.0.0.1:{}", free_port());
     let a1 = Proc::start(
         "skysep-actor",
         &[
@@ -120,14 +118,15 @@ async fn a_private_companys_weights_never_leave_its_learner() {
             s("--tls-dir"),
             tls_dir(&pki, "actor-a1"),
             s("--metrics-listen"),
-            ametrics.clone(),
+            s("127.0.0.1:0"),
             // Kept up after the campaign, for its metrics.
             s("--stay"),
         ],
         &dir,
         "a1",
-        false,
+        true,
     );
+    let (cmetrics, ametrics) = (c.metrics.clone(), a1.metrics.clone());
     let ops = tls(&pki, "operator-ops");
     let ops_status = || {
         let ch = ops.channel(&c.grpc, &Identity::Coordinator).unwrap();
@@ -283,15 +282,15 @@ async fn a_private_learner_killed_mid_episode_fails_its_episodes_and_the_campaig
     let exp = private_campaign(&dir, EPISODES, 0, "rule-based:Y");
     let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
     let ck = dir.join("A.safetensors").display().to_string();
-    let port = free_port();
-    let la_args = |tag: &str| {
+    // The first learner binds any free port; its restart takes the same one, in place.
+    let la_args = |tag: &str, listen: &str| {
         Proc::start(
             "skysep-learner",
             &[
                 s("--fleet"),
                 s("A"),
                 s("--listen"),
-                format!("127.0.0.1:{port}"),
+                s(listen),
                 s("--device"),
                 s("cpu"),
                 s("--threads"),
@@ -309,7 +308,8 @@ async fn a_private_learner_killed_mid_episode_fails_its_episodes_and_the_campaig
             true,
         )
     };
-    let mut la = la_args("la1");
+    let mut la = la_args("la1", "127.0.0.1:0");
+    let listen = la.grpc.trim_start_matches("http://").to_string();
     // Under plaintext nobody is authenticated, so nobody gets a private learner's weights.
     let e = learner_client(&la.grpc)
         .await
@@ -330,7 +330,7 @@ async fn a_private_learner_killed_mid_episode_fails_its_episodes_and_the_campaig
         "the run ended before the kill; it needs more episodes"
     );
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let _la2 = la_args("la2");
+    let _la2 = la_args("la2", &listen);
     let (c, exit) = wait_exit_async(c).await;
     assert!(exit.is_some_and(|s| s.success()), "{}", c.log_text());
     let eps = finished(&dir);

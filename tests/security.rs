@@ -146,8 +146,6 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
     let cargs: Vec<&str> = cargs.iter().map(String::as_str).collect();
     let c = coordinator(&dir, &exp, "127.0.0.1:0", &cargs);
     let la_tls = tls_dir_args(&pki, "learner-a");
-    let health_port = free_port().to_string();
-    let health_listen = format!("127.0.0.1:{health_port}");
     let lb_tls = tls_dir_args(&pki, "learner-b");
     let la = learner(
         &dir,
@@ -160,7 +158,7 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
             "--config",
             "X",
             "--health-listen",
-            &health_listen,
+            "127.0.0.1:0",
         ],
     );
     let lb = learner(
@@ -319,7 +317,11 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
         .unwrap();
     assert!(o.status.success(), "{o:?}");
     // The plaintext health port (for Kubernetes' gRPC probes) answers health and nothing else.
-    let plain = skysep_proto::client::channel(&format!("http://{health_listen}")).unwrap();
+    assert!(
+        !la.health.is_empty(),
+        "the learner reported no health address"
+    );
+    let plain = skysep_proto::client::channel(&format!("http://{}", la.health)).unwrap();
     let h = tonic_health::pb::health_client::HealthClient::new(plain.clone())
         .check(tonic_health::pb::HealthCheckRequest {
             service: String::new(),

@@ -560,9 +560,10 @@ async fn actors_and_learners_survive_a_coordinator_restart() {
     // Long enough that the restart comes mid-run (episodes take ~20 ms each here).
     const EPISODES: u64 = 100;
     let exp = campaign(&dir, EPISODES, 0, "ppoa2c:X", "rule-based:Y");
-    let listen = format!("127.0.0.1:{}", free_port());
-    let mut c = coordinator(&dir, &exp, &listen, &[]);
+    // Any free port first; the restart takes the same one, in place.
+    let mut c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
     let addr = c.grpc.clone();
+    let listen = addr.trim_start_matches("http://").to_string();
     let la = learner(&dir, "la", "A", Some(&addr), &[]);
     let _a1 = actor(&dir, "a1", &addr, 2);
     until(T, "some episodes", || async {

@@ -307,9 +307,10 @@ async fn main() -> anyhow::Result<()> {
     .await?;
     // One machine-readable line, so scripts and tests find the ports picked.
     println!(
-        "{{\"grpc\":\"{}\",\"metrics\":\"{}\"}}",
+        "{{\"grpc\":\"{}\",\"metrics\":\"{}\",\"health\":\"{}\"}}",
         n.addr,
-        n.metrics_addr.map(|m| m.to_string()).unwrap_or_default()
+        n.metrics_addr.map(|m| m.to_string()).unwrap_or_default(),
+        n.health_addr.map(|m| m.to_string()).unwrap_or_default()
     );
     tokio::select! {
         _ = skysep_proto::telemetry::terminated() => {

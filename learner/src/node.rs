@@ -28,6 +28,8 @@ pub struct LearnerNode {
     pub addr: SocketAddr,
     /// Prometheus endpoint, if one was asked for.
     pub metrics_addr: Option<SocketAddr>,
+    /// Plaintext health endpoint (`--health-listen`), as bound (port 0 picks one).
+    pub health_addr: Option<SocketAddr>,
     /// The service (for in-process callers).
     pub service: LearnerService,
     /// Finishes when the server has drained and the trainer has checkpointed.
@@ -170,8 +172,11 @@ pub async fn start(
     let mut guard = Guard::new(addrs.transport.clone(), rules(&fleet, private));
     guard.calls.per_identity = limits.calls_per_identity.max(1);
     guard.streams_per_connection = limits.streams_per_connection.max(1);
+    let mut health_addr = None;
     if let Some(h) = addrs.health {
-        guard.health_listener = Some(skysep_proto::server::bind(h).await?.0);
+        let (l, a) = skysep_proto::server::bind(h).await?;
+        guard.health_listener = Some(l);
+        health_addr = Some(a);
     }
     let sd = shutdown.clone();
     let failing = CancellationToken::new();
@@ -214,6 +219,7 @@ pub async fn start(
     Ok(LearnerNode {
         addr,
         metrics_addr,
+        health_addr,
         service,
         done,
     })

@@ -305,9 +305,12 @@ fn hanging_push(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flood_of_never_finishing_pushes_is_bounded_and_dropped_and_real_pushes_still_land() {
     use skysep_learner::service::LearnerLimits;
+    // The idle timeout is far longer than the flood takes, so no slot frees while it lasts
+    // and the counts do not depend on the machine's speed: whichever eight arrive first hold
+    // the eight slots, and every other push is refused at once.
     let limits = LearnerLimits {
         inflight_pushes: 8,
-        stream_idle: Duration::from_secs(1),
+        stream_idle: Duration::from_secs(60),
         ..Default::default()
     };
     let (_l, addr, _g) = start_limited(limits, true).await;
@@ -319,35 +322,35 @@ async fn a_flood_of_never_finishing_pushes_is_bounded_and_dropped_and_real_pushe
         chunks.truncate(1);
         chunks[0].last = false;
         flood.push(hanging_push(&addr, chunks));
-        // Let the first eight take the slots before the rest arrive.
-        if e < 8 {
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
     }
+    // 32 refusals come back; the eight holding slots stay open.
     let t0 = Instant::now();
-    let mut codes = Vec::new();
-    for (h, _tx) in flood {
-        let r = tokio::time::timeout(Duration::from_secs(10), h).await;
-        codes.push(
-            r.expect("a flooding push was never answered")
-                .unwrap()
-                .unwrap_err()
-                .code(),
+    while flood.iter().filter(|(h, _)| h.is_finished()).count() < 32 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "only {} of the 32 pushes beyond the limit were answered",
+            flood.iter().filter(|(h, _)| h.is_finished()).count()
         );
+        tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    let exhausted = codes
-        .iter()
-        .filter(|c| **c == tonic::Code::ResourceExhausted)
-        .count();
-    let idle = codes
-        .iter()
-        .filter(|c| **c == tonic::Code::DeadlineExceeded)
-        .count();
-    assert_eq!((exhausted, idle), (32, 8), "{codes:?}");
-    assert!(
-        t0.elapsed() < Duration::from_secs(5),
-        "idle pushes held on past the timeout"
-    );
+    let (refused, held): (Vec<_>, Vec<_>) = flood.into_iter().partition(|(h, _)| h.is_finished());
+    assert_eq!((refused.len(), held.len()), (32, 8));
+    for (h, _tx) in refused {
+        let st = h.await.unwrap().unwrap_err();
+        assert_eq!(st.code(), tonic::Code::ResourceExhausted, "{st:?}");
+        assert!(st.message().contains("--max-inflight-pushes"), "{st:?}");
+    }
+    // The eight held pushes end without their last chunk: each is refused, nothing is
+    // committed, and their slots are released.
+    for (h, tx) in held {
+        drop(tx);
+        let r = tokio::time::timeout(Duration::from_secs(10), h).await;
+        let st = r
+            .expect("an ended push was never answered")
+            .unwrap()
+            .unwrap_err();
+        assert_ne!(st.code(), tonic::Code::ResourceExhausted, "{st:?}");
+    }
     // The slots are free again: a real episode is committed and trained on.
     let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
     let r = c
@@ -362,6 +365,43 @@ async fn a_flood_of_never_finishing_pushes_is_bounded_and_dropped_and_real_pushe
         .unwrap()
         .into_inner();
     assert_eq!(info.episodes_accepted, 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_push_that_stops_sending_is_dropped_after_the_idle_timeout_and_frees_its_slot() {
+    use skysep_learner::service::LearnerLimits;
+    let limits = LearnerLimits {
+        inflight_pushes: 1,
+        stream_idle: Duration::from_secs(1),
+        ..Default::default()
+    };
+    let (_l, addr, _g) = start_limited(limits, false).await;
+    let ep = episode(400);
+    let mut chunks = convert::chunks("A", "idle", 0, &ep);
+    chunks.truncate(1);
+    chunks[0].last = false;
+    let t0 = Instant::now();
+    let (h, _tx) = hanging_push(&addr, chunks);
+    // No upper bound on when (a loaded machine may be late); a generous one on never.
+    let st = tokio::time::timeout(Duration::from_secs(30), h)
+        .await
+        .expect("an idle push was never dropped")
+        .unwrap()
+        .unwrap_err();
+    assert_eq!(st.code(), tonic::Code::DeadlineExceeded, "{st:?}");
+    assert!(st.message().contains("--stream-idle-s"), "{st:?}");
+    assert!(
+        t0.elapsed() >= Duration::from_secs(1),
+        "dropped before the timeout"
+    );
+    // The one slot is free again.
+    let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+    let r = c
+        .push_episode(tokio_stream::iter(convert::chunks("A", "real", 0, &ep)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.transitions, 400);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -49,6 +49,8 @@ pub struct Proc {
     pub metrics: String,
     /// The coordinator's dashboard listener (`--dashboard-listen`), if any.
     pub dashboard: String,
+    /// The learner's plaintext health listener (`--health-listen`), if any.
+    pub health: String,
     pub log: PathBuf,
 }
 
@@ -72,6 +74,7 @@ impl Proc {
         let mut grpc = String::new();
         let mut metrics = String::new();
         let mut dashboard = String::new();
+        let mut health = String::new();
         if wait_addr {
             let out = child.stdout.take().unwrap();
             let mut line = String::new();
@@ -82,15 +85,21 @@ impl Proc {
                     std::fs::read_to_string(&log).unwrap_or_default()
                 )
             });
-            grpc = format!("http://{}", v["grpc"].as_str().unwrap());
+            // Actors bind no gRPC listener, so their line has no "grpc".
+            grpc = v["grpc"]
+                .as_str()
+                .map(|g| format!("http://{g}"))
+                .unwrap_or_default();
             metrics = v["metrics"].as_str().unwrap_or_default().to_string();
             dashboard = v["dashboard"].as_str().unwrap_or_default().to_string();
+            health = v["health"].as_str().unwrap_or_default().to_string();
         }
         Proc {
             child,
             grpc,
             metrics,
             dashboard,
+            health,
             log,
         }
     }
@@ -255,7 +264,9 @@ pub fn finished(dir: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
-/// A free loopback port (bound and released; good enough for a test).
+/// A loopback port nothing listens on (bound and released), for a test that needs a
+/// connection refused. A process a test starts binds port 0 instead and reports the port it
+/// got (each binary's address line), so no test races another for a port.
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
