@@ -66,6 +66,9 @@ pub struct Summary {
     wall_s: f64,
     /// Each learner still up at the end: fleet, address, version, updates skipped.
     learners: Vec<(String, String, u64, u64)>,
+    /// Episodes per update (`batch_episodes`) in fleet A's last checkpoint: what `--ppo`
+    /// set, read back from what the restarted learner wrote.
+    batch_episodes_a: usize,
 }
 
 /// A child process of the run, killed when dropped.
@@ -136,6 +139,8 @@ struct Cluster {
     port: u16,
     /// A's learner comes back on the same port, as under compose: a restart in place.
     port_a: u16,
+    /// `--ppo`, absolute, for every learner.
+    ppo: Option<PathBuf>,
     coordinator: Option<Proc>,
     learner_a: Option<Proc>,
     learner_b: Option<Proc>,
@@ -222,7 +227,11 @@ impl Cluster {
             "--checkpoint-every".into(),
             "5".into(),
         ];
-        let args = [&args[..], &self.sec_flags(&Identity::learner(fleet))].concat();
+        let ppo: Vec<String> = match &self.ppo {
+            Some(p) => vec!["--ppo".into(), p.display().to_string()],
+            None => Vec::new(),
+        };
+        let args = [&args[..], &ppo, &self.sec_flags(&Identity::learner(fleet))].concat();
         Proc::start(
             &self.bin("skysep-learner"),
             &args,
@@ -475,12 +484,26 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
     } else {
         None
     };
+    // Checked here, before any process starts, so a bad file is one error naming the flag.
+    let ppo = match &args.ppo {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("--ppo {}", p.display()))?;
+            let cfg: skysep_learner::PpoConfig =
+                toml::from_str(&text).with_context(|| format!("--ppo {}", p.display()))?;
+            cfg.validate()
+                .map_err(|e| anyhow::anyhow!("--ppo {}: {e}", p.display()))?;
+            Some(p.canonicalize()?)
+        }
+        None => None,
+    };
     let mut c = Cluster {
         dir: dir.clone(),
         pki,
         bins,
         port,
         port_a,
+        ppo,
         coordinator: None,
         learner_a: None,
         learner_b: None,
@@ -626,6 +649,10 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
         let (fleet, version, skipped) = check_weights(&t, &p.grpc, f).await?;
         s.learners.push((fleet, p.grpc.clone(), version, skipped));
     }
+    let ckpt = dir.join("learner-a.safetensors");
+    let (t, _) = skysep_learner::checkpoint::load(&ckpt, tch::Device::Cpu)
+        .with_context(|| format!("fleet A's checkpoint {}", ckpt.display()))?;
+    s.batch_episodes_a = t.cfg.batch_episodes;
     s.wall_s = t0.elapsed().as_secs_f64();
     Ok(s)
 }
@@ -679,6 +706,7 @@ mod tests {
             out: None,
             long: false,
             tls: false,
+            ppo: None,
         }
     }
 

@@ -248,6 +248,10 @@ pub struct ChaosArgs {
     /// restarts then also change the coordinator's ticket key and the learner's generation.
     #[arg(long)]
     pub tls: bool,
+    /// PPO settings (TOML) for every learner, e.g. one update per several episodes
+    /// (`batch_episodes`), so that a kill lands mid-batch.
+    #[arg(long, value_name = "FILE")]
+    pub ppo: Option<PathBuf>,
 }
 
 impl ChaosArgs {

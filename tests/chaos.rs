@@ -1,6 +1,7 @@
 //! The chaos test's short form: `skysep chaos` with its defaults (a campaign of the real
 //! binaries through kill -9s of actors, a learner and the coordinator, a learner swap and an
-//! extreme episode), in plaintext and over mutual TLS, checked from its summaries.
+//! extreme episode), in plaintext and over mutual TLS with learners batching 4 episodes per
+//! update, checked from its summaries.
 
 #![allow(clippy::unwrap_used)]
 
@@ -61,9 +62,20 @@ fn a_campaign_through_kills_restarts_a_swap_and_an_extreme_episode_ends_with_exa
         "{st}"
     );
     // Over mutual TLS, where each coordinator restart brings a new ticket key and each learner
-    // restart a new generation: still exactly the target; the ticketless episode is refused.
-    let s = chaos("chaos-tls", &["--tls"]);
+    // restart a new generation, and with learners that update once per 4 episodes, so the
+    // kill -9 lands mid-batch (held episodes are lost with the process, as a kill loses any
+    // episode since the last checkpoint): still exactly the target; the ticketless episode
+    // is refused.
+    let dir = tmpdir("chaos-tls-ppo");
+    std::fs::create_dir_all(&dir).unwrap();
+    let ppo = dir.join("ppo.toml");
+    std::fs::write(&ppo, "batch_episodes = 4\nepochs = 2\n").unwrap();
+    let s = chaos("chaos-tls", &["--tls", "--ppo", ppo.to_str().unwrap()]);
     check_exact(&s);
+    assert_eq!(
+        s["batch_episodes_a"], 4,
+        "--ppo did not reach the learner: {s}"
+    );
     let st = s["extreme_push_status"].as_str().unwrap();
     assert!(
         st.starts_with("PermissionDenied") && st.contains("no ticket"),
