@@ -14,18 +14,14 @@ use skysep_sim::policy::{PolicyKind, PolicySpec};
 
 /// The built-in `paper` experiment and the files it names, shipped in the binary.
 const PAPER: &str = include_str!("../../docs/experiments/paper.toml");
-const BUILTIN_FILES: [(&str, &str); 3] = [
+const BUILTIN_FILES: [(&str, &str); 2] = [
     (
-        "frisco-follower-pending.toml",
-        include_str!("../../docs/experiments/frisco-follower-pending.toml"),
+        "frisco-steady.toml",
+        include_str!("../../docs/experiments/frisco-steady.toml"),
     ),
     (
-        "frisco-progress.toml",
-        include_str!("../../docs/experiments/frisco-progress.toml"),
-    ),
-    (
-        "ppoa2c-best.toml",
-        include_str!("../../docs/experiments/ppoa2c-best.toml"),
+        "ppoa2c-steady.toml",
+        include_str!("../../docs/experiments/ppoa2c-steady.toml"),
     ),
 ];
 
@@ -289,9 +285,11 @@ mod tests {
     #[test]
     fn the_paper_experiment_has_the_seven_combinations() {
         let p = ExperimentPlan::load("paper").unwrap();
-        assert_eq!(p.seeds, vec![0, 1, 2, 3, 4]);
+        // Seeds 10-14, out of sample for settings chosen on seeds 0-9.
+        assert_eq!(p.seeds, vec![10, 11, 12, 13, 14]);
         assert_eq!((p.episodes, p.eval_episodes), (2500, 300));
-        assert_eq!((p.validate_every, p.validation_episodes), (50, 200));
+        // The final weights are evaluated, as ./run.sh does.
+        assert_eq!(p.validate_every, 0);
         let labels: Vec<String> = p.combinations.iter().map(Combination::display).collect();
         assert_eq!(
             labels,
@@ -308,10 +306,11 @@ mod tests {
         assert_eq!(p.combinations.iter().filter(|c| c.learnable()).count(), 4);
         assert!(p.scenario.observation.include_follower);
         assert_eq!(p.scenario.observation.pending_follower_s, 10.0);
-        assert!(p.ppo_toml.as_deref().unwrap().contains("lr_anneal_updates"));
-        // The re-run's settings (docs/learning.md#fairness): progress shaping and κ 4.
-        assert_eq!(p.scenario.reward.psi_progress, 2.0);
-        assert_eq!(p.fairness, 4.0);
+        // The shipped settings (docs/learning.md#a-safe-policy-on-every-seed).
+        let ppo = p.ppo_toml.as_deref().unwrap();
+        assert!(ppo.contains("lr_anneal_updates") && ppo.contains("batch_episodes = 4"));
+        assert_eq!(p.scenario.reward.psi_progress, 1.0);
+        assert_eq!(p.fairness, 8.0);
     }
 
     fn parse(text: &str) -> anyhow::Result<ExperimentPlan> {

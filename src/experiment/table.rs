@@ -149,6 +149,37 @@ fn range(xs: impl Iterator<Item = f64>, digits: usize) -> String {
     }
 }
 
+/// Resamples for [`bootstrap`]: enough that the interval's ends move by less than the
+/// digits shown.
+const BOOTSTRAP_RESAMPLES: usize = 10_000;
+
+/// The mean of `xs` and its 95 % percentile-bootstrap interval (seeded, so a report is the
+/// same every time): "m [lo, hi]", or "—" without values. The spread a learned policy's
+/// result is reported with (docs/experiments.md#how-the-table-is-computed).
+pub fn bootstrap(xs: &[f64], digits: usize) -> String {
+    use rand::{Rng, SeedableRng};
+    if xs.is_empty() {
+        return "—".into();
+    }
+    let n = xs.len();
+    let mean = xs.iter().sum::<f64>() / n as f64;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut means: Vec<f64> = (0..BOOTSTRAP_RESAMPLES)
+        .map(|_| (0..n).map(|_| xs[rng.random_range(0..n)]).sum::<f64>() / n as f64)
+        .collect();
+    means.sort_by(f64::total_cmp);
+    let lo = means[BOOTSTRAP_RESAMPLES * 25 / 1000];
+    let hi = means[BOOTSTRAP_RESAMPLES * 975 / 1000 - 1];
+    format!("{mean:.digits$} [{lo:.digits$}, {hi:.digits$}]")
+}
+
+/// [`bootstrap`] of one value per seed; a seed without the value (no aircraft arrived, so
+/// no mission time) makes the row "—" rather than a mean over the others.
+fn per_seed(c: &Column, f: impl Fn(&Summary) -> Option<f64>, digits: usize) -> String {
+    let v: Option<Vec<f64>> = c.per_seed.iter().map(f).collect();
+    v.map_or("—".into(), |v| bootstrap(&v, digits))
+}
+
 /// One row: the metric, then per column ours and the paper's value (if it has one).
 pub type Row = (String, Vec<(String, Option<String>)>);
 
@@ -184,7 +215,22 @@ pub fn rows(cols: &[Column], paper: &PaperTable) -> Vec<Row> {
             (m.clone(), cells)
         })
         .collect();
-    let extra: [Extra; 5] = [
+    let extra: [Extra; 10] = [
+        ("NMAC total, seeds' mean [95 % bootstrap]", |c| {
+            per_seed(c, |s| Some(s.nmac_total.mean), 3)
+        }),
+        ("N_s, seeds' mean [95 % bootstrap]", |c| {
+            per_seed(c, |s| Some(s.successes.mean), 2)
+        }),
+        ("T̄_A (min), seeds' mean [95 % bootstrap]", |c| {
+            per_seed(c, |s| s.fleets.first()?.mission_time_min, 2)
+        }),
+        ("T̄_B (min), seeds' mean [95 % bootstrap]", |c| {
+            per_seed(c, |s| s.fleets.get(1)?.mission_time_min, 2)
+        }),
+        ("F_t (%), seeds' mean [95 % bootstrap]", |c| {
+            per_seed(c, |s| s.fairness_pct, 1)
+        }),
         ("NMAC total, range over seeds", |c| {
             range(c.per_seed.iter().map(|s| s.nmac_total.mean), 3)
         }),
@@ -315,6 +361,35 @@ mod tests {
         assert_eq!(p.columns.len(), 7);
         assert_eq!(p.rows.len(), 12);
         assert!(p.rows.iter().all(|(_, v)| v.len() == 7));
+    }
+
+    #[test]
+    fn the_bootstrap_interval_holds_the_mean_within_the_seeds_range_and_repeats() {
+        let xs = [0.0, 0.1, 0.2, 0.05, 0.4];
+        let s = bootstrap(&xs, 3);
+        assert_eq!(s, bootstrap(&xs, 3), "not deterministic");
+        let nums: Vec<f64> = s
+            .split(['[', ']', ','])
+            .filter_map(|t| t.trim().parse().ok())
+            .collect();
+        let [m, lo, hi] = nums[..] else { panic!("{s}") };
+        assert_eq!(m, 0.15);
+        assert!(0.0 <= lo && lo < m && m < hi && hi <= 0.4, "{s}");
+        // One value repeated has no spread; no values, no number.
+        assert_eq!(bootstrap(&[19.8; 5], 2), "19.80 [19.80, 19.80]");
+        assert_eq!(bootstrap(&[], 2), "—");
+    }
+
+    #[test]
+    fn a_seed_without_a_mission_time_leaves_the_bootstrap_row_empty() {
+        let mut c = column("ppoa2c:X+ppoa2c:Y", [6.0, 8.0], 80.0);
+        c.per_seed = vec![c.summary.clone(), c.summary.clone()];
+        assert_eq!(
+            per_seed(&c, |s| s.fleets[0].mission_time_min, 2),
+            "6.00 [6.00, 6.00]"
+        );
+        c.per_seed[1].fleets[0].mission_time_min = None;
+        assert_eq!(per_seed(&c, |s| s.fleets[0].mission_time_min, 2), "—");
     }
 
     fn column(label: &str, times: [f64; 2], fairness: f64) -> Column {
