@@ -279,6 +279,14 @@ async fn start_limited(
     (l, addr, stop.drop_guard())
 }
 
+/// The first chunk of episode `id` of fleet A, marked not last: a push that will never end.
+fn first_chunk(id: &str, ep: &Transitions) -> Vec<skysep_proto::v1::TrajectoryChunk> {
+    let mut chunks = convert::chunks("A", id, 0, ep);
+    chunks.truncate(1);
+    chunks[0].last = false;
+    chunks
+}
+
 /// Opens a push of `chunks` that then neither sends more nor ends.
 fn hanging_push(
     addr: &str,
@@ -318,10 +326,7 @@ async fn a_flood_of_never_finishing_pushes_is_bounded_and_dropped_and_real_pushe
     // 40 pushes that send their first chunk and then hang.
     let mut flood = Vec::new();
     for e in 0..40 {
-        let mut chunks = convert::chunks("A", &format!("flood-{e}"), 0, &ep);
-        chunks.truncate(1);
-        chunks[0].last = false;
-        flood.push(hanging_push(&addr, chunks));
+        flood.push(hanging_push(&addr, first_chunk(&format!("flood-{e}"), &ep)));
     }
     // 32 refusals come back; the eight holding slots stay open.
     let t0 = Instant::now();
@@ -377,11 +382,8 @@ async fn a_push_that_stops_sending_is_dropped_after_the_idle_timeout_and_frees_i
     };
     let (_l, addr, _g) = start_limited(limits, false).await;
     let ep = episode(400);
-    let mut chunks = convert::chunks("A", "idle", 0, &ep);
-    chunks.truncate(1);
-    chunks[0].last = false;
     let t0 = Instant::now();
-    let (h, _tx) = hanging_push(&addr, chunks);
+    let (h, _tx) = hanging_push(&addr, first_chunk("idle", &ep));
     // No upper bound on when (a loaded machine may be late); a generous one on never.
     let st = tokio::time::timeout(Duration::from_secs(30), h)
         .await
