@@ -4,12 +4,15 @@ and how many runs meet the paper's numbers (docs/learning.md#a-safe-policy-on-ev
 
 usage: scripts/seeds.py RUN_DIR...   (each as `skysep train` writes it: eval/summary.json,
        eval-final/summary.json when the selected weights were not the final ones)
+       scripts/seeds.py --rows RUN_DIR...   one row per setting (runs named <setting>-s<seed>):
+       the final weights' mean [95 % bootstrap] per column and how many runs meet the paper
 
 Standard library only, so it runs wherever skysep's outputs are.
 """
 import json
 import os
 import random
+import re
 import sys
 
 # The paper's Table I column for PPOA2C(X)+PPOA2C(Y), and which way is better.
@@ -43,9 +46,7 @@ def boot(xs, n=10000, seed=0):
     return m, means[int(0.025 * n)], means[int(0.975 * n) - 1]
 
 
-def main(runs):
-    if not runs:
-        sys.exit(__doc__)
+def load(runs):
     rows = []
     for r in runs:
         sel = os.path.join(r, "eval", "summary.json")
@@ -53,6 +54,43 @@ def main(runs):
             sys.exit(f"{r}: no eval/summary.json (not finished?)")
         fin = os.path.join(r, "eval-final", "summary.json")
         rows.append((os.path.basename(os.path.normpath(r)), column(sel), column(fin if os.path.exists(fin) else sel)))
+    return rows
+
+
+FMT = {"nmac": "%.3f", "ns": "%.2f", "ta": "%.2f", "tb": "%.2f", "ft": "%.1f"}
+
+
+def by_setting(runs):
+    """One line per setting: the final weights' mean and 95 % bootstrap interval per column,
+    and how many of its runs meet all five of the paper's numbers, and its NMAC and N_s."""
+    groups = {}
+    for name, _, f in load(runs):
+        setting = re.sub(r"-s[0-9]+$", "", name)
+        groups.setdefault(setting, []).append(f)
+    print("| setting | runs | " + " | ".join(HEAD[k] for k in KEYS) + " | all five | NMAC & N_s |")
+    print("|---" * (len(KEYS) + 4) + "|")
+    for setting, cols in groups.items():
+        cells = []
+        for k in KEYS:
+            xs = [c[k] for c in cols]
+            none = sum(x == float("inf") for x in xs)
+            if none:
+                # A company none of whose aircraft arrived has no mission time.
+                cells.append(f"— (none arrived in {none} of {len(xs)})")
+                continue
+            m, lo, hi = boot(xs)
+            cells.append(f"{FMT[k] % m} [{FMT[k] % lo}, {FMT[k] % hi}]")
+        n5 = sum(meets(c, KEYS) for c in cols)
+        n2 = sum(meets(c, ["nmac", "ns"]) for c in cols)
+        print(f"| {setting} | {len(cols)} | " + " | ".join(cells) + f" | {n5} of {len(cols)} | {n2} of {len(cols)} |")
+
+
+def main(runs):
+    if not runs:
+        sys.exit(__doc__)
+    if runs[0] == "--rows":
+        return by_setting(runs[1:])
+    rows = load(runs)
     fmt = {"nmac": "%.3f", "ns": "%.2f", "ta": "%.2f", "tb": "%.2f", "ft": "%.1f"}
     print("| run | " + " | ".join(HEAD[k] for k in KEYS) + " | all five | final: " + " | ".join(HEAD[k] for k in KEYS) + " | final NMAC & N_s |")
     print("|---" * (2 * len(KEYS) + 3) + "|")
