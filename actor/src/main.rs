@@ -157,7 +157,6 @@ async fn main() -> anyhow::Result<()> {
     };
     let stats = Arc::new(WorkerStats::default());
     let shutdown = CancellationToken::new();
-    let mut metrics = None;
     if let Some(m) = a.metrics_listen {
         let mut r = prometheus_client::registry::Registry::default();
         r.register_collector(Box::new(StatsCollector(Arc::clone(&stats))));
@@ -169,14 +168,11 @@ async fn main() -> anyhow::Result<()> {
         let bound =
             skysep_proto::telemetry::serve_metrics(m, Arc::new(r), shutdown.clone()).await?;
         tracing::info!(%bound, "metrics");
-        metrics = Some(bound);
+        // One machine-readable line, as the learner and coordinator print, so scripts and
+        // tests find the port picked for `--metrics-listen 127.0.0.1:0`. Only then: an actor
+        // has no other listener to report.
+        println!("{{\"metrics\":\"{bound}\"}}");
     }
-    // One machine-readable line, as the learner and coordinator print, so scripts and tests
-    // find the port picked for `--metrics-listen 127.0.0.1:0`.
-    println!(
-        "{{\"metrics\":\"{}\"}}",
-        metrics.map(|m| m.to_string()).unwrap_or_default()
-    );
     let settings = WorkerSettings {
         coordinator: a.coordinator,
         actor_id,
