@@ -485,38 +485,31 @@ fn batched_updates_and_validation_checks_are_the_same_through_the_services_as_in
 fn a_run_whose_episodes_do_not_fill_its_batches_is_refused_naming_the_field() {
     let dir = tmpdir("batched-bad");
     let ppo = dir.join("ppo.toml");
-    std::fs::write(&ppo, "batch_episodes = 4\n").unwrap();
-    let o = skysep(&[
-        "train",
-        "--episodes",
+    // `skysep train --episodes N` with `settings` as its PPO file is refused with `error`,
+    // and writes nothing.
+    let refused = |settings: &str, episodes: &str, error: &str| {
+        std::fs::write(&ppo, settings).unwrap();
+        let o = skysep(&[
+            "train",
+            "--episodes",
+            episodes,
+            "--ppo",
+            ppo.to_str().unwrap(),
+            "--out",
+            dir.join("r").to_str().unwrap(),
+        ]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains(error), "{}", stderr(&o));
+        assert!(!dir.join("r").exists(), "nothing written");
+    };
+    refused(
+        "batch_episodes = 4\n",
         "10",
-        "--ppo",
-        ppo.to_str().unwrap(),
-        "--out",
-        dir.join("r").to_str().unwrap(),
-    ]);
-    assert!(!o.status.success());
-    assert!(
-        stderr(&o).contains("--episodes: 10 is not a multiple"),
-        "{}",
-        stderr(&o)
+        "--episodes: 10 is not a multiple",
     );
-    assert!(!dir.join("r").exists(), "nothing written");
-    std::fs::write(&ppo, "batch_episodes = 100000\n").unwrap();
-    let o = skysep(&[
-        "train",
-        "--episodes",
+    refused(
+        "batch_episodes = 100000\n",
         "100000",
-        "--ppo",
-        ppo.to_str().unwrap(),
-        "--out",
-        dir.join("r").to_str().unwrap(),
-    ]);
-    assert!(!o.status.success());
-    assert!(
-        stderr(&o).contains("--ppo: batch_episodes: must be in 1..=256"),
-        "{}",
-        stderr(&o)
+        "--ppo: batch_episodes: must be in 1..=256",
     );
-    assert!(!dir.join("r").exists(), "nothing written");
 }
