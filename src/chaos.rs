@@ -485,18 +485,10 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
         None
     };
     // Checked here, before any process starts, so a bad file is one error naming the flag.
-    let ppo = match &args.ppo {
-        Some(p) => {
-            let text =
-                std::fs::read_to_string(p).with_context(|| format!("--ppo {}", p.display()))?;
-            let cfg: skysep_learner::PpoConfig =
-                toml::from_str(&text).with_context(|| format!("--ppo {}", p.display()))?;
-            cfg.validate()
-                .map_err(|e| anyhow::anyhow!("--ppo {}: {e}", p.display()))?;
-            Some(p.canonicalize()?)
-        }
-        None => None,
-    };
+    crate::request::load_toml::<skysep_learner::PpoConfig>(&args.ppo, "--ppo")?
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--ppo: {e}"))?;
+    let ppo = args.ppo.as_ref().map(|p| p.canonicalize()).transpose()?;
     let mut c = Cluster {
         dir: dir.clone(),
         pki,
