@@ -350,3 +350,194 @@ async fn a_private_learner_killed_mid_episode_fails_its_episodes_and_the_campaig
         "the actor failed the episodes it was deciding through A's learner: {log}"
     );
 }
+
+/// One Act request on `act` and its answer.
+async fn act_once(
+    tx: &tokio::sync::mpsc::Sender<v1::ActRequest>,
+    act: &mut tonic::Streaming<v1::ActResponse>,
+    req: v1::ActRequest,
+) -> v1::ActResponse {
+    tx.send(req).await.unwrap();
+    tokio::time::timeout(T, act.message())
+        .await
+        .expect("an Act answer")
+        .unwrap()
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_and_aircraft() {
+    use prost::Message;
+    let dir = tmpdir("actgrant");
+    let pki = dir.join("pki");
+    let pki_s = pki.display().to_string();
+    let o = skysep(&[
+        "pki",
+        "dev",
+        "--out",
+        &pki_s,
+        "--companies",
+        "A,B",
+        "--actors",
+        "a1",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let exp = private_campaign(&dir, 4, 0, "rule-based:Y");
+    let c = coordinator(
+        &dir,
+        &exp,
+        "127.0.0.1:0",
+        &["--tls-dir", &tls_dir(&pki, "coordinator")],
+    );
+    let la = learner(
+        &dir,
+        "la",
+        "A",
+        Some(&c.grpc),
+        &["--tls-dir", &tls_dir(&pki, "learner-a"), "--private"],
+    );
+    // The attacker holds a1's own certificate and opens a1's own session: two assignments.
+    let a1 = tls(&pki, "actor-a1");
+    let (stx, srx) = tokio::sync::mpsc::channel(4);
+    stx.send(v1::ActorMessage {
+        msg: Some(v1::actor_message::Msg::Hello(v1::ActorHello {
+            actor_id: "a1".into(),
+            slots: 2,
+        })),
+    })
+    .await
+    .unwrap();
+    let mut session = CoordinatorClient::new(a1.channel(&c.grpc, &Identity::Coordinator).unwrap())
+        .actor_session(tokio_stream::wrappers::ReceiverStream::new(srx))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut grants = Vec::new();
+    while grants.len() < 2 {
+        let m = tokio::time::timeout(T, session.message())
+            .await
+            .expect("two assignments")
+            .unwrap()
+            .unwrap();
+        if let Some(v1::coordinator_message::Msg::Assignment(a)) = m.msg {
+            let fa = a.fleets.iter().find(|f| f.private_weights).unwrap();
+            grants.push((a.episode_id.clone(), fa.ticket.clone().unwrap()));
+        }
+    }
+    // Each ticket carries the scenario's budget for A's part of the episode.
+    let sc = skysep_sim::Scenario::frisco();
+    let a_aircraft = sc.fleets[sc.fleet_index("A").unwrap()].aircraft();
+    let claims = v1::TicketClaims::decode(grants[0].1.claims.as_slice()).unwrap();
+    assert_eq!(
+        (claims.max_steps, claims.max_rows as usize),
+        (sc.horizon_steps, a_aircraft)
+    );
+    let open = |handle: u32, (id, ticket): &(String, v1::Ticket)| v1::ActOpen {
+        handle,
+        fleet: "A".into(),
+        episode_id: id.clone(),
+        ticket: Some(ticket.clone()),
+        seed: 1,
+        sample: true,
+        min_version: 0,
+    };
+    let step = |handle: u32, step: u32, rows: usize| v1::ActStep {
+        handle,
+        step,
+        features: 4,
+        own: [0.5, 0.1, 0.2, 0.0].repeat(rows),
+        intruder_counts: vec![0; rows],
+        intruders: vec![],
+    };
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut act = LearnerClient::new(a1.channel(&la.grpc, &Identity::learner("A")).unwrap())
+        .act(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let refusal = |r: &v1::ActResponse| {
+        assert_eq!(r.refused.len(), 1, "{r:?}");
+        (Code::from(r.refused[0].code), r.refused[0].message.clone())
+    };
+    // The first ticket: the whole budget of steps answered, one more refused.
+    let r = act_once(
+        &tx,
+        &mut act,
+        v1::ActRequest {
+            open: vec![open(1, &grants[0])],
+            ..Default::default()
+        },
+    )
+    .await;
+    assert_eq!(r.opened.len(), 1, "{r:?}");
+    for k in 0..sc.horizon_steps {
+        let r = act_once(
+            &tx,
+            &mut act,
+            v1::ActRequest {
+                step: vec![step(1, k, a_aircraft)],
+                ..Default::default()
+            },
+        )
+        .await;
+        assert_eq!(r.decision.len(), 1, "step {k}: {r:?}");
+    }
+    let r = act_once(
+        &tx,
+        &mut act,
+        v1::ActRequest {
+            step: vec![step(1, sc.horizon_steps, 1)],
+            ..Default::default()
+        },
+    )
+    .await;
+    let (code, msg) = refusal(&r);
+    assert_eq!(code, Code::ResourceExhausted, "{msg}");
+    assert!(msg.contains("its ticket's budget"), "{msg}");
+    // ...and the same ticket cannot open the episode again, on this stream or another.
+    let r = act_once(
+        &tx,
+        &mut act,
+        v1::ActRequest {
+            open: vec![open(2, &grants[0])],
+            ..Default::default()
+        },
+    )
+    .await;
+    let (code, msg) = refusal(&r);
+    assert_eq!(code, Code::AlreadyExists, "{msg}");
+    // The second ticket: a step with more aircraft than A flies ends that episode.
+    let r = act_once(
+        &tx,
+        &mut act,
+        v1::ActRequest {
+            open: vec![open(3, &grants[1])],
+            step: vec![],
+            ..Default::default()
+        },
+    )
+    .await;
+    assert_eq!(r.opened.len(), 1, "{r:?}");
+    let r = act_once(
+        &tx,
+        &mut act,
+        v1::ActRequest {
+            step: vec![step(3, 0, a_aircraft + 1)],
+            ..Default::default()
+        },
+    )
+    .await;
+    let (code, msg) = refusal(&r);
+    assert_eq!(code, Code::InvalidArgument, "{msg}");
+    assert!(msg.contains("this episode's ticket allows"), "{msg}");
+    // Every refusal is audited, naming the actor.
+    drop(tx);
+    until(T, "the refusals in A's audit log", || async {
+        la.log_text()
+            .lines()
+            .filter(|l| l.contains("Act open or step refused") && l.contains("actor/a1"))
+            .count()
+            >= 3
+    })
+    .await;
+}

@@ -364,19 +364,26 @@ impl CoordinatorService {
         let expires = unix_ms()
             + (Duration::from_secs(self.inner.settings.campaign.lease_s) + TICKET_GRACE).as_millis()
                 as u64;
+        let sc = &self.inner.settings.scenario;
         for fa in &mut a.fleets {
             let (Some(p), false) = (&fa.policy, fa.learner_address.is_empty()) else {
                 continue;
             };
-            fa.ticket = Some(signer.sign(v1::TicketClaims {
-                episode_id: a.episode_id.clone(),
-                fleet: p.fleet.clone(),
-                learner_generation: fa.learner_generation,
-                seed: a.seed,
-                actor_id: actor.to_string(),
-                expires_unix_ms: expires,
-                key_id: Vec::new(),
-            }));
+            fa.ticket = Some(
+                signer.sign(v1::TicketClaims {
+                    episode_id: a.episode_id.clone(),
+                    fleet: p.fleet.clone(),
+                    learner_generation: fa.learner_generation,
+                    seed: a.seed,
+                    actor_id: actor.to_string(),
+                    expires_unix_ms: expires,
+                    key_id: Vec::new(),
+                    max_steps: sc.horizon_steps,
+                    max_rows: sc
+                        .fleet_index(&p.fleet)
+                        .map_or(0, |f| sc.fleets[f].aircraft() as u32),
+                }),
+            );
         }
     }
 

@@ -254,6 +254,10 @@ pub struct ActEpisode {
     pub sampler: Sampler,
     /// The step it answers next.
     pub next: u32,
+    /// Steps it may take, and the bound that sets it (its ticket's or `--max-act-steps`).
+    pub max_steps: (u32, &'static str),
+    /// Rows per step its ticket allows, where that is below `--max-act-rows`.
+    pub max_rows: Option<usize>,
 }
 
 #[cfg(test)]

@@ -318,6 +318,26 @@ impl SeenIds {
     }
 }
 
+/// What a ticket grants an episode (docs/privacy.md#what-a-ticket-lets-an-actor-ask).
+#[derive(Debug, Clone, Copy)]
+struct Grant {
+    /// Unix ms.
+    expires_unix_ms: u64,
+    /// `Act` steps; 0: only the learner's `--max-act-steps`.
+    max_steps: u32,
+    /// `Act` rows per step; 0: only the learner's `--max-act-rows`.
+    max_rows: u32,
+}
+
+impl Grant {
+    /// Plaintext: no tickets, so only the learner's flags bound an episode.
+    const UNTICKETED: Self = Self {
+        expires_unix_ms: u64::MAX,
+        max_steps: 0,
+        max_rows: 0,
+    };
+}
+
 struct Shared {
     settings: LearnerSettings,
     version: AtomicU64,
@@ -329,6 +349,8 @@ struct Shared {
     skipped: AtomicU64,
     superseded: std::sync::atomic::AtomicBool,
     seen: Mutex<SeenIds>,
+    /// Episode ids opened on `Act`, remembered like committed ones: a ticket grants one open.
+    act_opened: Mutex<SeenIds>,
     /// Tickets: required once [`LearnerService::require_tickets`] is called (TLS with a
     /// coordinator), checked against these keys and this generation.
     tickets: Mutex<Option<(TicketKeys, u64)>>,
@@ -410,6 +432,7 @@ impl LearnerService {
             skipped: AtomicU64::new(0),
             superseded: std::sync::atomic::AtomicBool::new(false),
             seen: Mutex::new(SeenIds::new(settings.limits.remembered_ids)),
+            act_opened: Mutex::new(SeenIds::new(settings.limits.remembered_ids)),
             tickets: Mutex::new(None),
             pushes: Arc::new(Semaphore::new(settings.limits.inflight_pushes.max(1))),
             push_bytes: Arc::new(Semaphore::new(
@@ -659,20 +682,20 @@ impl LearnerService {
     }
 
     /// Checks the ticket of an episode's first chunk, or of an `Act` open (when tickets are
-    /// required); its expiry.
+    /// required); what it grants.
     fn check_ticket(
         &self,
         peer: &Peer,
         episode_id: &str,
         ticket: Option<&v1::Ticket>,
-    ) -> Result<u64, Status> {
+    ) -> Result<Grant, Status> {
         let t = self
             .shared
             .tickets
             .lock()
             .map_err(|_| Status::internal("lock"))?;
         let Some((keys, generation)) = t.as_ref() else {
-            return Ok(u64::MAX);
+            return Ok(Grant::UNTICKETED);
         };
         if keys.is_empty() {
             return Err(Status::unavailable(
@@ -699,7 +722,11 @@ impl LearnerService {
             },
         );
         match c {
-            Ok(c) => Ok(c.expires_unix_ms),
+            Ok(c) => Ok(Grant {
+                expires_unix_ms: c.expires_unix_ms,
+                max_steps: c.max_steps,
+                max_rows: c.max_rows,
+            }),
             // A key not learned yet: the coordinator restarted and this learner has not
             // re-registered; the actor's retry will find it.
             Err(e @ ticket::TicketError::UnknownKey) => Err(Status::unavailable(e.to_string())),
@@ -797,7 +824,21 @@ impl LearnerService {
                 "open.episode_id: 1 to 256 bytes required",
             ));
         }
-        self.check_ticket(peer, &open.episode_id, open.ticket.as_ref())?;
+        let grant = self.check_ticket(peer, &open.episode_id, open.ticket.as_ref())?;
+        // One open per episode: an oracle costs an assignment per episode's worth of answers.
+        // (An actor whose stream breaks fails the episode; the coordinator re-runs it under a
+        // new id and ticket, so a legitimate actor never opens an id twice.)
+        if !s
+            .act_opened
+            .lock()
+            .map_err(|_| Status::internal("lock"))?
+            .insert(&open.episode_id, grant.expires_unix_ms, unix_ms())
+        {
+            return Err(Status::already_exists(format!(
+                "episode {} was already opened on this learner: a ticket grants one open",
+                open.episode_id
+            )));
+        }
         let wait = s.settings.act.version_wait;
         let deadline = tokio::time::Instant::now() + wait;
         let mut rx = s.weights.clone();
@@ -822,6 +863,16 @@ impl LearnerService {
                 open.seed,
             ),
             next: 0,
+            max_steps: match grant.max_steps {
+                0 => (s.settings.act.steps, "--max-act-steps"),
+                n => (
+                    n.min(s.settings.act.steps),
+                    "its ticket's budget: the scenario's decision steps",
+                ),
+            },
+            max_rows: (grant.max_rows as usize > 0)
+                .then_some(grant.max_rows as usize)
+                .filter(|&n| n < s.settings.act.rows),
         })
     }
 
@@ -848,10 +899,18 @@ impl LearnerService {
                 step.step, ep.next
             )));
         }
-        if ep.next >= limits.steps {
+        let (max_steps, why) = ep.max_steps;
+        if ep.next >= max_steps {
             return Err(Status::resource_exhausted(format!(
-                "more than {} steps in one episode (--max-act-steps)",
-                limits.steps
+                "more than {max_steps} steps in one episode ({why})"
+            )));
+        }
+        if let Some(max) = ep.max_rows
+            && step.intruder_counts.len() > max
+        {
+            return Err(Status::invalid_argument(format!(
+                "step.intruder_counts: {} rows; this episode's ticket allows {max} (its fleet's aircraft)",
+                step.intruder_counts.len()
             )));
         }
         convert::act_rows(step, limits.rows).map_err(|e| Status::invalid_argument(e.to_string()))
@@ -867,10 +926,13 @@ impl LearnerService {
     ) -> Result<(), Status> {
         let s = &self.shared;
         let mut open: HashMap<u32, ActEpisode> = HashMap::new();
-        let refused = |handle: u32, st: &Status| v1::ActRefused {
-            handle,
-            code: st.code() as i32,
-            message: st.message().to_string(),
+        let refused = |handle: u32, st: &Status| {
+            tracing::warn!(target: "skysep::audit", event = "refused", peer = %peer, rpc = "Act", handle, code = ?st.code(), reason = st.message(), "Act open or step refused");
+            v1::ActRefused {
+                handle,
+                code: st.code() as i32,
+                message: st.message().to_string(),
+            }
         };
         while let Some(req) = self.act_next(&mut inbound).await? {
             let mut resp = v1::ActResponse::default();
@@ -1019,8 +1081,9 @@ impl LearnerService {
             }
             match &head {
                 None => {
-                    expires_ms =
-                        self.check_ticket(peer, &chunk.episode_id, chunk.ticket.as_ref())?;
+                    expires_ms = self
+                        .check_ticket(peer, &chunk.episode_id, chunk.ticket.as_ref())?
+                        .expires_unix_ms;
                     if s.seen
                         .lock()
                         .map_err(|_| Status::internal("lock"))?

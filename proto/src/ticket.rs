@@ -3,7 +3,9 @@
 //! the public key to each learner in the (mutually authenticated) registration reply. A
 //! learner then takes an episode only with a valid, unexpired, unused ticket for its own
 //! fleet, its current generation and the actor that pushes it, so an authenticated but rogue
-//! actor cannot invent episodes it was not given (docs/security.md#tickets).
+//! actor cannot invent episodes it was not given (docs/security.md#tickets). A ticket also
+//! carries the episode's budget for a private learner's `Act` (steps, rows per step), which
+//! the coordinator derives from the scenario (docs/privacy.md#what-a-ticket-lets-an-actor-ask).
 
 use std::collections::VecDeque;
 
@@ -191,6 +193,8 @@ mod tests {
             actor_id: "a1".into(),
             expires_unix_ms: 10_000,
             key_id: vec![],
+            max_steps: 360,
+            max_rows: 10,
         }
     }
 
@@ -301,7 +305,7 @@ mod tests {
     }
 
     #[test]
-    fn a_learner_keeps_the_last_few_coordinator_keys() {
+    fn a_learner_keeps_exactly_the_last_four_coordinator_keys() {
         let mut k = TicketKeys::default();
         let signers: Vec<TicketSigner> =
             (0..6).map(|_| TicketSigner::generate().unwrap()).collect();
@@ -309,21 +313,20 @@ mod tests {
             k.learn(&s.public_key());
         }
         assert!(!k.learn(&[0u8; 5]));
+        // Relearning a kept key neither duplicates it nor evicts another.
+        assert!(k.learn(&signers[3].public_key()));
+        let accepted: Vec<bool> = signers
+            .iter()
+            .map(|s| check(&k, Some(&s.sign(claims())), expect(&Identity::actor("a1"))).is_ok())
+            .collect();
+        assert_eq!(accepted, [false, false, true, true, true, true]);
         assert_eq!(
             check(
                 &k,
-                Some(&signers[0].sign(claims())),
+                Some(&signers[1].sign(claims())),
                 expect(&Identity::actor("a1"))
             ),
             Err(TicketError::UnknownKey)
-        );
-        assert!(
-            check(
-                &k,
-                Some(&signers[5].sign(claims())),
-                expect(&Identity::actor("a1"))
-            )
-            .is_ok()
         );
     }
 }

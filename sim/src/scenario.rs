@@ -327,6 +327,13 @@ pub struct Fleet {
     pub config: String,
 }
 
+impl Fleet {
+    /// Aircraft it flies in an episode.
+    pub fn aircraft(&self) -> usize {
+        self.routes.len() * self.aircraft_per_route as usize
+    }
+}
+
 /// A validated scenario, ready to simulate.
 #[derive(Debug, Clone)]
 pub struct Scenario {
@@ -782,10 +789,7 @@ impl Scenario {
 
     /// Total number of aircraft in an episode.
     pub fn aircraft_count(&self) -> usize {
-        self.fleets
-            .iter()
-            .map(|f| f.routes.len() * f.aircraft_per_route as usize)
-            .sum()
+        self.fleets.iter().map(Fleet::aircraft).sum()
     }
 
     /// Index of the fleet with this name.
