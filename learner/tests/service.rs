@@ -448,14 +448,25 @@ async fn open_pushes_hold_at_most_the_memory_budget_and_watchers_and_ids_are_bou
         .watch_weights(skysep_proto::v1::WatchWeightsRequest {})
         .await
         .unwrap();
+    // WatchVersion streams count against the same bound.
     let w2 = c
-        .watch_weights(skysep_proto::v1::WatchWeightsRequest {})
+        .watch_version(skysep_proto::v1::WatchVersionRequest {})
         .await
         .unwrap();
     let third = c
         .watch_weights(skysep_proto::v1::WatchWeightsRequest {})
-        .await;
-    assert_eq!(third.unwrap_err().code(), tonic::Code::ResourceExhausted);
+        .await
+        .unwrap_err();
+    assert_eq!(third.code(), tonic::Code::ResourceExhausted, "{third:?}");
+    assert!(
+        third.message().contains("--max-weight-watchers"),
+        "{third:?}"
+    );
+    let fourth = c
+        .watch_version(skysep_proto::v1::WatchVersionRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(fourth.code(), tonic::Code::ResourceExhausted, "{fourth:?}");
     drop(w1);
     let mut ok = false;
     for _ in 0..100 {
@@ -481,11 +492,18 @@ async fn open_pushes_hold_at_most_the_memory_budget_and_watchers_and_ids_are_bou
         .await
         .unwrap();
     }
-    assert!(
-        l.service.remembered_ids() <= 5,
-        "{}",
-        l.service.remembered_ids()
-    );
+    // Exactly the last five are remembered: the newest is still refused as a duplicate, the
+    // oldest was forgotten (without tickets nothing else refuses its replay).
+    assert_eq!(l.service.remembered_ids(), 5);
+    let push = |id: &str| {
+        let mut c = c.clone();
+        let chunks = convert::chunks("A", id, 0, &episode(8));
+        async move { c.push_episode(tokio_stream::iter(chunks)).await }
+    };
+    let dup = push("id-11").await.unwrap_err();
+    assert_eq!(dup.code(), tonic::Code::AlreadyExists, "{dup:?}");
+    push("id-0").await.unwrap();
+    assert_eq!(l.service.remembered_ids(), 5);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -641,4 +659,162 @@ async fn act_refuses_a_bad_episode_with_its_status_keeps_the_others_and_ends_a_s
     assert_eq!(e.code(), Code::DeadlineExceeded, "{}", e.message());
     assert!(t0.elapsed() < Duration::from_secs(5));
     drop(tx);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_episode_of_200000_transitions_lands_and_one_more_is_refused_resource_exhausted() {
+    assert_eq!(LearnerSettings::default().max_episode_transitions, 200_000);
+    let (_l, addr, _g) = start_limited(Default::default(), false).await;
+    let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+    let at = c
+        .push_episode(tokio_stream::iter(convert::chunks(
+            "A",
+            "at-limit",
+            0,
+            &episode(200_000),
+        )))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(at.transitions, 200_000);
+    let st = c
+        .push_episode(tokio_stream::iter(convert::chunks(
+            "A",
+            "past-limit",
+            0,
+            &episode(200_001),
+        )))
+        .await
+        .unwrap_err();
+    assert_eq!(st.code(), tonic::Code::ResourceExhausted, "{st:?}");
+    assert!(
+        st.message().contains("exceeds 200000 transitions"),
+        "{}",
+        st.message()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn act_refuses_streams_episodes_rows_steps_and_reopens_past_their_limits_naming_the_bound() {
+    use skysep_proto::v1;
+    use tonic::Code;
+    tch::set_num_threads(1);
+    let stop = CancellationToken::new();
+    let _g = stop.clone().drop_guard();
+    let settings = LearnerSettings {
+        fleet: "A".into(),
+        private: true,
+        act: skysep_learner::act::ActLimits {
+            streams: 1,
+            episodes: 2,
+            rows: 2,
+            steps: 2,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let l = start(settings, None, &stop).await;
+    let mut c = LearnerClient::connect(format!("http://{}", l.addr))
+        .await
+        .unwrap();
+    let open = |handle: u32| v1::ActOpen {
+        handle,
+        fleet: "A".into(),
+        episode_id: format!("e{handle}"),
+        ticket: None,
+        seed: 1,
+        sample: true,
+        min_version: 0,
+    };
+    let step = |handle: u32, step: u32, rows: usize| v1::ActStep {
+        handle,
+        step,
+        features: 4,
+        own: [0.5, 0.1, 0.2, 0.0].repeat(rows),
+        intruder_counts: vec![0; rows],
+        intruders: vec![],
+    };
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut s = c
+        .act(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut exchange = async |req: v1::ActRequest| {
+        tx.send(req).await.unwrap();
+        s.message().await.unwrap().unwrap()
+    };
+    // Two episodes open at most on one stream: the third is refused alone.
+    let r = exchange(v1::ActRequest {
+        open: vec![open(1), open(2), open(3)],
+        ..Default::default()
+    })
+    .await;
+    let opened: Vec<u32> = r.opened.iter().map(|o| o.handle).collect();
+    assert_eq!(opened, [1, 2]);
+    assert_eq!(r.refused.len(), 1, "{r:?}");
+    assert_eq!(
+        (r.refused[0].handle, Code::from(r.refused[0].code)),
+        (3, Code::ResourceExhausted)
+    );
+    assert!(r.refused[0].message.contains("--max-act-episodes"), "{r:?}");
+    // Two rows per step at most: episode 1's step of three rows refuses episode 1.
+    let r = exchange(v1::ActRequest {
+        step: vec![step(1, 0, 3), step(2, 0, 2)],
+        ..Default::default()
+    })
+    .await;
+    assert_eq!(r.decision.len(), 1, "{r:?}");
+    assert_eq!((r.decision[0].handle, r.decision[0].actions.len()), (2, 2));
+    assert_eq!(
+        (r.refused[0].handle, Code::from(r.refused[0].code)),
+        (1, Code::InvalidArgument)
+    );
+    assert!(r.refused[0].message.contains("--max-act-rows"), "{r:?}");
+    // Two steps per episode at most: episode 2's third step is refused.
+    let r = exchange(v1::ActRequest {
+        step: vec![step(2, 1, 1)],
+        ..Default::default()
+    })
+    .await;
+    assert_eq!(r.decision.len(), 1, "{r:?}");
+    let r = exchange(v1::ActRequest {
+        step: vec![step(2, 2, 1)],
+        ..Default::default()
+    })
+    .await;
+    assert!(r.decision.is_empty(), "{r:?}");
+    assert_eq!(
+        (r.refused[0].handle, Code::from(r.refused[0].code)),
+        (2, Code::ResourceExhausted)
+    );
+    assert!(r.refused[0].message.contains("--max-act-steps"), "{r:?}");
+    // An episode opens once: its id again is refused (a re-run is a new episode), a new one
+    // opens.
+    let r = exchange(v1::ActRequest {
+        open: vec![open(1), open(5)],
+        ..Default::default()
+    })
+    .await;
+    let opened: Vec<u32> = r.opened.iter().map(|o| o.handle).collect();
+    assert_eq!(opened, [5]);
+    assert_eq!(
+        (r.refused[0].handle, Code::from(r.refused[0].code)),
+        (1, Code::AlreadyExists)
+    );
+    assert!(
+        r.refused[0].message.contains("a ticket grants one open"),
+        "{r:?}"
+    );
+    // One stream at most: a second is refused while the first is open.
+    let (_tx2, rx2) = tokio::sync::mpsc::channel::<v1::ActRequest>(1);
+    let second = match c
+        .act(tokio_stream::wrappers::ReceiverStream::new(rx2))
+        .await
+    {
+        Err(e) => e,
+        Ok(r) => r.into_inner().message().await.unwrap_err(),
+    };
+    assert_eq!(second.code(), Code::ResourceExhausted, "{second:?}");
+    assert!(second.message().contains("--max-act-streams"), "{second:?}");
 }
