@@ -279,6 +279,9 @@ fn training_with_dashboard(dir: &Path) -> (Training, String) {
             "0",
             "--threads",
             "1",
+            // The main job's fairness rule: the latest episode must re-simulate under it too.
+            "--fairness",
+            "8",
         ])
         .args(["--dashboard", "127.0.0.1:0", "--out"])
         .arg(dir.join("run"))

@@ -54,6 +54,10 @@ pub struct Finished {
     pub t_s: f64,
     /// The record.
     pub record: EpisodeRecord,
+    /// Progress-reward weight of each slot when the fairness rule set one (docs/learning.md#fairness);
+    /// empty where every slot had 1. A re-simulation needs them to reproduce the rewards.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub progress_scales: Vec<f64>,
 }
 
 /// Training episodes the fairness rule averages mission times over.
@@ -139,6 +143,8 @@ struct Outstanding {
     index: u64,
     seed: u64,
     fleets: Vec<String>,
+    /// Each slot's progress-reward weight as assigned (empty: all 1).
+    progress_scales: Vec<f64>,
     /// When the lease runs out (time since the campaign started).
     deadline: Duration,
 }
@@ -321,6 +327,21 @@ impl Campaign {
                     .iter()
                     .map(|f| f.policy.as_ref().map_or(String::new(), |p| p.fleet.clone()))
                     .collect(),
+                // 0 on the wire means 1, as the actor reads it.
+                progress_scales: if scales.is_empty() {
+                    Vec::new()
+                } else {
+                    fleets
+                        .iter()
+                        .map(|f| {
+                            if f.progress_scale == 0.0 {
+                                1.0
+                            } else {
+                                f.progress_scale
+                            }
+                        })
+                        .collect()
+                },
                 deadline: now + Duration::from_secs(self.spec.lease_s),
             },
         );
@@ -463,6 +484,7 @@ impl Campaign {
             actor: actor.to_string(),
             t_s,
             record,
+            progress_scales: o.progress_scales,
         });
         Ok(self.finished.last())
     }

@@ -190,6 +190,12 @@ mod tests {
                 seed: u64::MAX - i,
                 ..Default::default()
             },
+            // Every other record carries fairness weights, which must read back bit for bit.
+            progress_scales: if i.is_multiple_of(2) {
+                Vec::new()
+            } else {
+                vec![1.0 / 3.0, 2.5]
+            },
         }
     }
 

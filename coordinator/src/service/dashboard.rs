@@ -401,6 +401,12 @@ impl CoordinatorService {
             );
         }
         let mut env = Env::new(Arc::clone(sc), configs);
+        if !f.progress_scales.is_empty() {
+            if f.progress_scales.len() != f.fleets.len() {
+                return Err("the episode's progress weights do not match its slots".into());
+            }
+            env.set_progress_scales(&f.progress_scales);
+        }
         let (rec, track) =
             Runner::default().run_tracked(&mut env, &mut policies, f.record.episode, f.record.seed);
         if rec != f.record {
