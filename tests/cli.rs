@@ -125,17 +125,49 @@ fn bad_flags_get_clear_errors() {
 }
 
 #[test]
-fn bench_sim_ends_with_the_figure_line() {
-    let o = skysep(&["bench", "sim", "--episodes", "5"]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let stdout = String::from_utf8_lossy(&o.stdout);
-    let last = stdout.lines().last().unwrap();
+fn bench_sim_counts_the_same_steps_for_a_seed_and_its_figures_agree_with_one_time() {
+    let run = |seed: &str| {
+        let o = skysep(&["bench", "sim", "--episodes", "5", "--seed", seed]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    let (a, again, other) = (run("3"), run("3"), run("4"));
+    let line = |out: &str, start: &str| {
+        out.lines()
+            .find(|l| l.starts_with(start))
+            .unwrap_or_else(|| panic!("no {start:?} line in\n{out}"))
+            .to_string()
+    };
+    // The counts are the simulator's, not the clock's: a seed repeats them, another does not.
+    let counts = line(&a, "5 episodes, ");
+    assert_eq!(counts, line(&again, "5 episodes, "));
+    assert_ne!(counts, line(&other, "5 episodes, "));
+    let steps = figure_after(&counts, "episodes, ");
+    let aircraft_steps = figure_after(&counts, "steps, ");
+    // 20 aircraft at most fly each decision step.
     assert!(
-        last.starts_with("sim: ")
-            && last.contains("ns per 3 s decision step")
-            && last.contains("episodes/s"),
+        0.0 < steps && steps <= aircraft_steps && aircraft_steps <= 20.0 * steps,
+        "{counts}"
+    );
+    // ns per step, ns per aircraft-step and episodes/s are one simulator time three ways.
+    let last = a.lines().last().unwrap();
+    assert!(
+        last.starts_with("sim: ") && last.contains("ns per 3 s decision step"),
         "{last}"
     );
+    let t_steps = figure_after(last, "sim: ") * steps;
+    let per_aircraft = a
+        .lines()
+        .find(|l| l.ends_with(" ns per aircraft-step"))
+        .unwrap_or_else(|| panic!("no ns per aircraft-step in\n{a}"));
+    let t_aircraft = figure_after(per_aircraft, "") * aircraft_steps;
+    let t_episodes = 5.0 / figure_after(last, "step, ") * 1e9;
+    for t in [t_aircraft, t_episodes] {
+        assert!(
+            (t / t_steps - 1.0).abs() < 0.02,
+            "{t} ns vs {t_steps} ns in\n{a}"
+        );
+    }
 }
 
 /// The number right after `key` in `line` (e.g. "median 18.7 µs" with key "median ").

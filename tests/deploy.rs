@@ -1,5 +1,6 @@
 //! The deployment files, rendered and checked offline: every Kubernetes overlay through
-//! `kubectl kustomize` and the compose files through `docker-compose config` (or
+//! `kubectl kustomize` (and against the Kubernetes API schemas with PyPI's kubernetes-validate)
+//! and the compose files through `docker-compose config` (or
 //! `docker compose config`, v2). Where a tool is missing a test says SKIPPED and passes, except
 //! under `CI=true` or `SKYSEP_REQUIRE_TOOLS=1` (`.ci/run` sets it), where it fails naming the
 //! tool: a green CI means these checks ran. What is checked is what docs/deploy.md promises.
@@ -39,8 +40,8 @@ fn have_kubectl() -> bool {
         .is_ok_and(|o| o.status.success())
 }
 
-/// The documents `kubectl kustomize` renders for one overlay, or None where kubectl is absent.
-fn render(overlay: &str) -> Option<Vec<Value>> {
+/// What `kubectl kustomize` renders for one overlay, or None where kubectl is absent.
+fn render_text(overlay: &str) -> Option<String> {
     if !have_kubectl() {
         missing("kubectl", "the Kubernetes overlays were not rendered");
         return None;
@@ -57,7 +58,12 @@ fn render(overlay: &str) -> Option<Vec<Value>> {
         dir.display(),
         String::from_utf8_lossy(&out.stderr)
     );
-    let text = String::from_utf8(out.stdout).expect("utf-8");
+    Some(String::from_utf8(out.stdout).expect("utf-8"))
+}
+
+/// The documents `kubectl kustomize` renders for one overlay, or None where kubectl is absent.
+fn render(overlay: &str) -> Option<Vec<Value>> {
+    let text = render_text(overlay)?;
     let docs: Vec<Value> = serde_yaml::Deserializer::from_str(&text)
         .map(|d| serde::Deserialize::deserialize(d).expect("a YAML document"))
         .collect();
@@ -319,6 +325,53 @@ fn learner_gpus(docs: &[Value]) -> Vec<(String, Option<u64>, String)> {
         .collect()
 }
 
+/// Runs PyPI's kubernetes-validate (`SKYSEP_KUBERNETES_VALIDATE`, installed by ./test.sh)
+/// strictly (an unknown or misspelt field fails) on `yaml` against Kubernetes `version`.
+fn kubernetes_validate(tool: &Path, yaml: &str, version: &str) -> std::process::Output {
+    let file = std::env::temp_dir().join(format!(
+        "skysep-k8s-{}-{}.yaml",
+        std::process::id(),
+        yaml.len()
+    ));
+    std::fs::write(&file, yaml).expect("write the rendered manifests");
+    let out = Command::new(tool)
+        .args(["--strict", "--quiet", "-k", version])
+        .arg(&file)
+        .output()
+        .expect("run kubernetes-validate");
+    let _ = std::fs::remove_file(&file);
+    out
+}
+
+#[test]
+fn every_overlay_validates_strictly_against_the_kubernetes_1_30_and_1_37_api_schemas() {
+    let tool = std::env::var_os("SKYSEP_KUBERNETES_VALIDATE").map(PathBuf::from);
+    let Some(tool) = tool.filter(|t| t.is_file()) else {
+        missing(
+            "kubernetes-validate (SKYSEP_KUBERNETES_VALIDATE, set by ./test.sh)",
+            "the manifests were not checked against the Kubernetes API schemas",
+        );
+        return;
+    };
+    // The validator is not a no-op: a misspelt field fails it.
+    let bad = "apiVersion: v1\nkind: Service\nmetadata: {name: x}\nspec: {portz: []}\n";
+    assert!(!kubernetes_validate(&tool, bad, "1.30.0").status.success());
+    for overlay in ["cpu", "gpu", "company-c"] {
+        let Some(yaml) = render_text(overlay) else {
+            return;
+        };
+        for version in ["1.30.0", "1.37.0"] {
+            let out = kubernetes_validate(&tool, &yaml, version);
+            assert!(
+                out.status.success(),
+                "{overlay} against Kubernetes {version}:\n{}{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+    }
+}
+
 #[test]
 fn the_cpu_overlay_renders_two_companies_on_cpu_with_probes_resources_and_policies() {
     let Some(docs) = render("cpu") else { return };
@@ -430,7 +483,13 @@ fn compose_services_have_health_checks_restart_policies_and_named_volumes() {
     let services = c["services"].as_mapping().expect("services");
     for (n, svc) in services {
         let n = n.as_str().unwrap_or("");
-        assert!(svc["restart"].is_string(), "{n}: no restart policy");
+        // A crash restarts the service (learners from their checkpoint, the coordinator on
+        // its journal); a clean exit (the campaign is done) does not: `on-failure`, exactly.
+        assert_eq!(
+            svc["restart"].as_str(),
+            Some("on-failure"),
+            "{n}: restart policy"
+        );
         if n != "actor" {
             assert!(
                 svc["healthcheck"]["test"].is_sequence(),

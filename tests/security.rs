@@ -41,19 +41,23 @@ fn tls_dir_args(pki: &Path, who: &str) -> Vec<String> {
     vec![s("--tls-dir"), pki.join(who).display().to_string()]
 }
 
-/// What a call got: allowed (any answer but the two refusals), or refused with this code.
+/// What a call got: allowed (it was answered, or refused for a reason the authorized caller
+/// expects, see [`calls`]), refused by authentication or authorization, or failed otherwise
+/// (never what the matrix expects, so an unrelated failure cannot pass as "allowed").
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Got {
     Allowed,
     Unauthenticated,
     Denied,
+    Failed(Code),
 }
 
 fn got<T>(r: &Result<T, tonic::Status>) -> Got {
     match r {
+        Ok(_) => Got::Allowed,
         Err(s) if s.code() == Code::Unauthenticated => Got::Unauthenticated,
         Err(s) if s.code() == Code::PermissionDenied => Got::Denied,
-        _ => Got::Allowed,
+        Err(s) => Got::Failed(s.code()),
     }
 }
 

@@ -149,6 +149,27 @@ async fn learner_refuses_bad_input_with_precise_statuses_and_changes_nothing() {
     no_last[0].last = false;
     let mut order = episode("A", "order", 1, 1200);
     order.swap(0, 1);
+    // One valid 40-transition episode with `edit` applied to its only chunk's columns.
+    let edited = |id: &str, edit: &dyn Fn(&mut v1::Transitions)| {
+        let mut e = episode("A", id, 1, 40);
+        edit(e[0].transitions.as_mut().unwrap());
+        e
+    };
+    let reward = edited("reward-range", &|t| t.reward[7] = 3e38);
+    let own = edited("own-range", &|t| t.own[2] = 100.0);
+    let intruders = edited("intruders-range", &|t| t.intruders[0] = -70.0);
+    let logp = edited("logp-range", &|t| t.logp[1] = 0.5);
+    let value = edited("value-range", &|t| t.value[2] = 2e4);
+    let flight_back = edited("flight-back", &|t| t.flight[15] = 0);
+    let crowded = edited("crowded", &|t| {
+        t.intruder_counts[0] = 257;
+        t.intruders.splice(0..0, vec![0.1; 257 * 4]);
+    });
+    // The second chunk starts again at flight 0, after the first ended in flight 3.
+    let mut back_across = episode("A", "back-across", 1, 1200);
+    for f in &mut back_across[1].transitions.as_mut().unwrap().flight {
+        *f = 0;
+    }
     let mut big = episode("A", "big", 1, 40);
     big[0].transitions.as_mut().unwrap().reward = vec![0.0; 3_000_000]; // ~12 MB
     let cases: Vec<(&str, Vec<v1::TrajectoryChunk>, Code, &str)> = vec![
@@ -196,17 +217,67 @@ async fn learner_refuses_bad_input_with_precise_statuses_and_changes_nothing() {
             Code::AlreadyExists,
             "already",
         ),
+        (
+            "reward out of range",
+            reward,
+            Code::InvalidArgument,
+            "transitions.reward[7] = 3e38 is outside [-100, 100]",
+        ),
+        (
+            "ownship feature out of range",
+            own,
+            Code::InvalidArgument,
+            "transitions.own[2] = 100 is outside [-64, 64]",
+        ),
+        (
+            "intruder feature out of range",
+            intruders,
+            Code::InvalidArgument,
+            "transitions.intruders[0] = -70 is outside [-64, 64]",
+        ),
+        (
+            "logp out of range",
+            logp,
+            Code::InvalidArgument,
+            "transitions.logp[1] = 0.5 is outside [-80, 0]",
+        ),
+        (
+            "value out of range",
+            value,
+            Code::InvalidArgument,
+            "transitions.value[2] = 20000 is outside [-10000, 10000]",
+        ),
+        (
+            "flight going back within a chunk",
+            flight_back,
+            Code::InvalidArgument,
+            "transitions.flight[15] = 0 after flight 1: flights must be contiguous and in order",
+        ),
+        (
+            "flight going back across chunks",
+            back_across,
+            Code::InvalidArgument,
+            "flights must be contiguous and in order",
+        ),
+        (
+            "more than 256 intruders",
+            crowded,
+            Code::InvalidArgument,
+            "transitions.intruder_counts[0] = 257: at most 256",
+        ),
         ("no last chunk", no_last, Code::InvalidArgument, "last"),
         ("chunks out of order", order, Code::InvalidArgument, "seq"),
         ("empty stream", vec![], Code::InvalidArgument, "no chunks"),
-        ("oversized message", big, Code::OutOfRange, ""),
+        (
+            "oversized message",
+            big,
+            Code::OutOfRange,
+            "message length too large",
+        ),
     ];
     for (what, chunks, code, text) in cases {
         let e = push(&a, chunks).await.expect_err(what);
-        // An oversized message is refused by the transport (OutOfRange or ResourceExhausted).
-        let ok_code =
-            e.code() == code || (code == Code::OutOfRange && e.code() == Code::ResourceExhausted);
-        assert!(ok_code, "{what}: got {:?} {:?}", e.code(), e.message());
+        assert_eq!(e.code(), code, "{what}: {:?}", e.message());
         assert!(
             e.message().contains(text),
             "{what}: message {:?} lacks {text:?}",
@@ -268,6 +339,28 @@ async fn coordinator_refuses_bad_registrations_and_sessions() {
         .actor_session(tokio_stream::iter(vec![first]))
         .await
         .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    // A malformed report (no fleets, where the campaign has two) ends its session.
+    let (tx, mut session) = fake_session(&c.grpc, "reporter").await;
+    tx.send(v1::ActorMessage {
+        msg: Some(v1::actor_message::Msg::Report(v1::EpisodeReport {
+            episode_id: "made-up".into(),
+            ..Default::default()
+        })),
+    })
+    .await
+    .unwrap();
+    let e = tokio::time::timeout(T, async {
+        loop {
+            match session.message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => panic!("the session ended without a status"),
+                Err(e) => break e,
+            }
+        }
+    })
+    .await
+    .expect("the malformed report's session to end");
     assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
     // Nothing was registered.
     let st = status(&c.grpc).await.unwrap();
