@@ -6,7 +6,8 @@
 # - learner: the same, plus the libraries of PyPI's torch wheel (libtorch and the CUDA 13
 #   libraries it links and loads), so it needs nothing from the checkout or the host: it runs
 #   on CPU anywhere and on CUDA where the host has the NVIDIA driver and container toolkit
-#   (docker-compose.gpu.yml). Sizes: docs/deploy.md#images.
+#   (docker-compose.gpu.yml). The libraries are the base image skysep/learner-libtorch:<torch
+#   version>, built when missing (`docker rmi` it to rebuild). Sizes: docs/deploy.md#images.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/libtorch.sh
@@ -28,22 +29,30 @@ for name in actor coordinator learner; do
         cp -L "$lib" "$ctx/root$lib"
       done
   if [ "$name" = learner ]; then
-    # The wheel's layout is kept (libtorch finds the CUDA libraries as ../../nvidia/*/lib);
-    # hard links, not copies, where the file system allows.
-    mkdir -p "$ctx/lib/libtorch/site/torch"
-    cp -al "$site/torch/lib" "$ctx/lib/libtorch/site/torch/lib" 2>/dev/null \
-      || cp -a "$site/torch/lib" "$ctx/lib/libtorch/site/torch/lib"
-    rm -f "$ctx/lib/libtorch/site/torch/lib/libtorch_python.so"
-    cp -al "$site/nvidia" "$ctx/lib/libtorch/site/nvidia" 2>/dev/null \
-      || cp -a "$site/nvidia" "$ctx/lib/libtorch/site/nvidia"
-    libs="COPY lib/ /"
+    # The wheel's libraries (3.6 GB) are a base image of their own, built once per torch
+    # version: a new learner binary then sends the Docker daemon a few MB, not the libraries.
+    base="skysep/learner-libtorch:$SKYSEP_TORCH_VERSION"
+    if ! docker image inspect "$base" >/dev/null 2>&1; then
+      bctx="target/images/learner-libtorch"
+      rm -rf "$bctx"
+      # The wheel's layout is kept (libtorch finds the CUDA libraries as ../../nvidia/*/lib);
+      # hard links, not copies, where the file system allows.
+      mkdir -p "$bctx/lib/libtorch/site/torch"
+      cp -al "$site/torch/lib" "$bctx/lib/libtorch/site/torch/lib" 2>/dev/null \
+        || cp -a "$site/torch/lib" "$bctx/lib/libtorch/site/torch/lib"
+      rm -f "$bctx/lib/libtorch/site/torch/lib/libtorch_python.so"
+      cp -al "$site/nvidia" "$bctx/lib/libtorch/site/nvidia" 2>/dev/null \
+        || cp -a "$site/nvidia" "$bctx/lib/libtorch/site/nvidia"
+      printf 'FROM scratch\nCOPY lib/ /\n' > "$bctx/Dockerfile"
+      docker build -q -t "$base" "$bctx" >/dev/null
+      rm -rf "$bctx"
+    fi
+    from="$base"
   else
-    libs=""
+    from="scratch"
   fi
-  # The large, rarely changing libraries first, so a new binary reuses their layer.
   cat > "$ctx/Dockerfile" <<DOCKERFILE
-FROM scratch
-$libs
+FROM $from
 COPY root/ /
 ENV LD_LIBRARY_PATH=/libtorch/site/torch/lib
 WORKDIR /data
