@@ -279,10 +279,12 @@ fn training_with_dashboard(dir: &Path) -> (Training, String) {
             "0",
             "--threads",
             "1",
-            // The main job's fairness rule: the latest episode must re-simulate under it too.
-            "--fairness",
-            "8",
         ])
+        // The main job's scenario (progress shaping) and fairness rule: the latest episode
+        // must re-simulate under the progress weights it was given.
+        .arg("--scenario")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/experiments/frisco-steady.toml"))
+        .args(["--fairness", "8"])
         .args(["--dashboard", "127.0.0.1:0", "--out"])
         .arg(dir.join("run"))
         .env("RUST_LOG", "info")
