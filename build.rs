@@ -18,7 +18,13 @@ fn main() {
     // --no-optional-locks: `--dirty` would otherwise refresh and rewrite .git/index, which
     // this script watches, so the next cargo run would rebuild the crate for nothing.
     let describe = std::process::Command::new("git")
-        .args(["--no-optional-locks", "describe", "--always", "--dirty", "--tags"])
+        .args([
+            "--no-optional-locks",
+            "describe",
+            "--always",
+            "--dirty",
+            "--tags",
+        ])
         .output()
         .ok()
         .filter(|o| o.status.success())
