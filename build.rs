@@ -8,15 +8,35 @@ fn main() {
     {
         link_libtorch(&lib);
     }
-    // Re-run when HEAD moves or the index changes (a commit, a checkout, an add).
+    // Re-run when HEAD moves (a commit, a checkout) or a source changes (so `--dirty` is
+    // current). Not on .git/index: `git describe --dirty` refreshes and rewrites it, so the next
+    // cargo run would rebuild the crate for nothing (the images' build after the tests did).
     println!("cargo:rerun-if-env-changed=DEP_SKYSEP_LEARNER_LIBTORCH_LIB");
-    for p in [".git/HEAD", ".git/index"] {
-        if std::path::Path::new(p).exists() {
+    let mut watch = vec![".git/HEAD".to_string(), ".git/packed-refs".to_string()];
+    if let Ok(head) = std::fs::read_to_string(".git/HEAD")
+        && let Some(r) = head.trim().strip_prefix("ref: ")
+    {
+        watch.push(format!(".git/{r}"));
+    }
+    for p in watch {
+        if std::path::Path::new(&p).exists() {
             println!("cargo:rerun-if-changed={p}");
         }
     }
-    // --no-optional-locks: `--dirty` would otherwise refresh and rewrite .git/index, which
-    // this script watches, so the next cargo run would rebuild the crate for nothing.
+    for p in [
+        "Cargo.toml",
+        "Cargo.lock",
+        "build.rs",
+        "src",
+        "sim",
+        "learner",
+        "coordinator",
+        "actor",
+        "proto",
+        "docs/experiments",
+    ] {
+        println!("cargo:rerun-if-changed={p}");
+    }
     let describe = std::process::Command::new("git")
         .args([
             "--no-optional-locks",
