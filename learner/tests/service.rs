@@ -559,16 +559,34 @@ async fn one_caller_gets_at_most_its_calls_and_a_connection_at_most_its_streams(
     assert!(ok, "the caller's call count was not given back");
 }
 
+/// Fleet A's learner with private weights and `settings`' limits, a client of it, and the
+/// guard that stops it.
+async fn private_learner(
+    settings: LearnerSettings,
+) -> (
+    node::LearnerNode,
+    LearnerClient<tonic::transport::Channel>,
+    tokio_util::sync::DropGuard,
+) {
+    tch::set_num_threads(1);
+    let stop = CancellationToken::new();
+    let settings = LearnerSettings {
+        fleet: "A".into(),
+        private: true,
+        ..settings
+    };
+    let l = start(settings, None, &stop).await;
+    let c = LearnerClient::connect(format!("http://{}", l.addr))
+        .await
+        .unwrap();
+    (l, c, stop.drop_guard())
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn act_refuses_a_bad_episode_with_its_status_keeps_the_others_and_ends_a_silent_stream() {
     use skysep_proto::v1;
     use tonic::Code;
-    tch::set_num_threads(1);
-    let stop = CancellationToken::new();
-    let _g = stop.clone().drop_guard();
-    let settings = LearnerSettings {
-        fleet: "A".into(),
-        private: true,
+    let (_l, mut c, _g) = private_learner(LearnerSettings {
         limits: skysep_learner::service::LearnerLimits {
             stream_idle: Duration::from_secs(1),
             ..Default::default()
@@ -578,11 +596,8 @@ async fn act_refuses_a_bad_episode_with_its_status_keeps_the_others_and_ends_a_s
             ..Default::default()
         },
         ..Default::default()
-    };
-    let l = start(settings, None, &stop).await;
-    let mut c = LearnerClient::connect(format!("http://{}", l.addr))
-        .await
-        .unwrap();
+    })
+    .await;
     let open = |handle: u32, fleet: &str, min_version: u64| v1::ActOpen {
         handle,
         fleet: fleet.into(),
@@ -698,12 +713,7 @@ async fn an_episode_of_200000_transitions_lands_and_one_more_is_refused_resource
 async fn act_refuses_streams_episodes_rows_steps_and_reopens_past_their_limits_naming_the_bound() {
     use skysep_proto::v1;
     use tonic::Code;
-    tch::set_num_threads(1);
-    let stop = CancellationToken::new();
-    let _g = stop.clone().drop_guard();
-    let settings = LearnerSettings {
-        fleet: "A".into(),
-        private: true,
+    let (_l, mut c, _g) = private_learner(LearnerSettings {
         act: skysep_learner::act::ActLimits {
             streams: 1,
             episodes: 2,
@@ -712,11 +722,8 @@ async fn act_refuses_streams_episodes_rows_steps_and_reopens_past_their_limits_n
             ..Default::default()
         },
         ..Default::default()
-    };
-    let l = start(settings, None, &stop).await;
-    let mut c = LearnerClient::connect(format!("http://{}", l.addr))
-        .await
-        .unwrap();
+    })
+    .await;
     let open = |handle: u32| v1::ActOpen {
         handle,
         fleet: "A".into(),
