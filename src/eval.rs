@@ -2,17 +2,17 @@
 
 use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, mpsc};
 use std::time::Instant;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
+use skysep_sim::Scenario;
 use skysep_sim::metrics::{EpisodeRecord, Summary, pair_names};
 use skysep_sim::policy::{ActionMode, Ppoa2cWeights, RuleParams};
-use skysep_sim::rollout::Runner;
+use skysep_sim::rollout::evaluate;
 use skysep_sim::scenario::AircraftConfig;
-use skysep_sim::{Env, Scenario};
 
 use skysep_sim::policy::PolicySpec;
 
@@ -49,54 +49,29 @@ impl EvalPlan {
     }
 }
 
-/// Runs the plan's episodes on `threads` workers (policies must build: see [`EvalPlan::check`]). Records come back in episode order, so
-/// the result does not depend on the thread count.
+/// Runs the plan's episodes on `threads` workers (policies must build: see
+/// [`EvalPlan::check`]). Records come back in episode order, so the result does not depend on
+/// the thread count ([`skysep_sim::rollout::evaluate`]).
 pub fn run(plan: &EvalPlan, progress: &Progress) -> Vec<EpisodeRecord> {
-    let next = AtomicU64::new(0);
-    let (tx, rx) = mpsc::channel::<EpisodeRecord>();
-    let mut records: Vec<Option<EpisodeRecord>> = vec![None; plan.episodes as usize];
-    std::thread::scope(|s| {
-        for _ in 0..plan.threads.max(1) {
-            let tx = tx.clone();
-            let next = &next;
-            s.spawn(move || {
-                let mut env = Env::new(Arc::clone(&plan.scenario), plan.configs.clone());
-                let Ok(mut policies) = plan
-                    .policies
-                    .iter()
-                    .zip(&plan.weights)
-                    .map(|(p, w)| p.build(plan.rule, w.as_ref(), plan.mode))
-                    .collect::<Result<Vec<_>, _>>()
-                else {
-                    return; // validated by EvalPlan::check
-                };
-                let mut runner = Runner::default();
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= plan.episodes {
-                        break;
-                    }
-                    let rec = runner.run(
-                        &mut env,
-                        &mut policies,
-                        i,
-                        skysep_sim::seed::eval_episode(plan.seed, i),
-                    );
-                    if tx.send(rec).is_err() {
-                        break;
-                    }
-                }
-            });
-        }
-        drop(tx);
-        for rec in rx {
-            progress.inc();
-            let i = rec.episode as usize;
-            records[i] = Some(rec);
-        }
-    });
+    let make = || {
+        plan.policies
+            .iter()
+            .zip(&plan.weights)
+            .map(|(p, w)| p.build(plan.rule, w.as_ref(), plan.mode))
+            .collect::<Result<Vec<_>, _>>()
+    };
+    let records = evaluate(
+        &plan.scenario,
+        &plan.configs,
+        &make,
+        plan.episodes,
+        plan.seed,
+        plan.threads,
+        &mut |_| progress.inc(),
+    )
+    .unwrap_or_default(); // validated by EvalPlan::check
     progress.finish();
-    records.into_iter().flatten().collect()
+    records
 }
 
 /// Worker threads for `--threads`: the number given (at least 1), else all cores.

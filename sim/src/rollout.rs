@@ -1,8 +1,13 @@
 //! Running whole episodes: fleet policies decide, the simulator steps, records come out.
 
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, mpsc};
+
+use crate::Scenario;
 use crate::metrics::EpisodeRecord;
 use crate::policy::Policy;
 use crate::reward::RewardTerms;
+use crate::scenario::AircraftConfig;
 use crate::track::{Track, TrackRecorder};
 use crate::trajectory::Transitions;
 use crate::{Action, Env};
@@ -259,12 +264,64 @@ impl Episode {
     }
 }
 
+/// Runs episodes `0..episodes` (episode `i` with seed [`crate::seed::eval_episode`]`(seed, i)`)
+/// on `threads` threads, each with its own environment and the policies `make` builds (an
+/// error from `make` stops the run and is returned); `done` sees each record as it arrives,
+/// on the caller's thread. Records come back in episode order, so the result does not depend
+/// on the thread count: what `skysep eval` and Python's `skysep.evaluate` run.
+pub fn evaluate<E: Send>(
+    sc: &Arc<Scenario>,
+    configs: &[AircraftConfig],
+    make: &(dyn Fn() -> Result<Vec<Box<dyn Policy>>, E> + Sync),
+    episodes: u64,
+    seed: u64,
+    threads: usize,
+    done: &mut dyn FnMut(&EpisodeRecord),
+) -> Result<Vec<EpisodeRecord>, E> {
+    let sets = (0..threads.max(1))
+        .map(|_| make())
+        .collect::<Result<Vec<_>, E>>()?;
+    let next = AtomicU64::new(0);
+    let (tx, rx) = mpsc::channel::<EpisodeRecord>();
+    let mut records: Vec<Option<EpisodeRecord>> = vec![None; episodes as usize];
+    let work = |mut policies: Vec<Box<dyn Policy>>, tx: mpsc::Sender<EpisodeRecord>| {
+        let mut env = Env::new(Arc::clone(sc), configs.to_vec());
+        let mut runner = Runner::default();
+        loop {
+            let i = next.fetch_add(1, Ordering::Relaxed);
+            if i >= episodes {
+                break;
+            }
+            let rec = runner.run(
+                &mut env,
+                &mut policies,
+                i,
+                crate::seed::eval_episode(seed, i),
+            );
+            if tx.send(rec).is_err() {
+                break;
+            }
+        }
+    };
+    let work = &work;
+    std::thread::scope(|s| {
+        for policies in sets {
+            let tx = tx.clone();
+            s.spawn(move || work(policies, tx));
+        }
+        drop(tx);
+        for rec in rx {
+            done(&rec);
+            let i = rec.episode as usize;
+            records[i] = Some(rec);
+        }
+    });
+    Ok(records.into_iter().flatten().collect())
+}
+
 #[cfg(test)]
 mod tests {
-    use std::sync::Arc;
-
     use super::*;
-    use crate::Scenario;
     use crate::model::{NetSpec, random_weights, to_safetensors};
     use crate::policy::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights, RulePolicy};
 
