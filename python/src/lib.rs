@@ -508,6 +508,15 @@ impl Episodes {
             )));
         }
         let sc = &scenario.inner;
+        // An episode holds about 40 bytes per pair of aircraft (distances, intruder rows).
+        let n = sc.aircraft_count() as u128;
+        let bytes = num as u128 * n * n * 40;
+        if bytes > 16 << 30 {
+            return Err(value_error(format!(
+                "num: {num} episodes of {n} aircraft would need about {} GiB; use fewer at once",
+                bytes >> 30
+            )));
+        }
         let fl = Fleets::parse(sc, fleets, rule_params, ppo_actions)?;
         let steppers = (0..num)
             .map(|_| Stepper::new(Arc::clone(sc), fl.configs.clone(), fl.fixed()))

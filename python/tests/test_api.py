@@ -138,6 +138,12 @@ def test_bad_fleets_scenarios_and_policies_are_refused_naming_the_field(tmp_path
         skysep.RuleBased({"desired_gap": 3.0})
     with pytest.raises(ValueError, match="evaluate needs a policy spec"):
         skysep.evaluate(["X", "rule-based:Y"], episodes=1)
+    with pytest.raises(ValueError, match="num: 0 episodes; from 1 to 65536"):
+        skysep.VectorEnv(0)
+    with pytest.raises(ValueError, match="num: 70000 episodes"):
+        skysep.VectorEnv(70_000)
+    with pytest.raises(ValueError, match="ppo_actions: `best` is not one of greedy, sample"):
+        skysep.parallel_env(ppo_actions="best")
     with pytest.raises(ValueError, match="episodes: 0"):
         skysep.evaluate(["rule-based:X", "rule-based:Y"], episodes=0)
 
