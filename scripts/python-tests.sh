@@ -22,6 +22,24 @@ rm -f target/wheels/skysep-*.whl
 "$venv/bin/maturin" build --release --strip --locked --manifest-path python/Cargo.toml --interpreter "$venv/bin/python" >&2
 wheel=$(ls target/wheels/skysep-*.whl)
 "$venv/bin/python" -m pip install --quiet --no-input --disable-pip-version-check --force-reinstall --no-deps "$wheel"
+# The wheel on its own: a fresh venv, pip resolving its declared dependencies, one episode.
+fresh=$(mktemp -d)
+trap 'rm -rf "$fresh"' EXIT
+"$venv/bin/python" -m venv "$fresh"
+"$fresh/bin/python" -m pip install --quiet --no-input --disable-pip-version-check "$wheel" \
+  -c python/requirements-test.txt
+(cd "$fresh" && "$fresh/bin/python" - <<'PY'
+import skysep
+
+env = skysep.parallel_env()
+env.reset(seed=0)
+while env.agents:
+    env.step({a: 1 for a in env.agents})
+r = env.record()
+assert r["steps"] > 0 and sum(f["aircraft"] for f in r["fleets"]) == 20, r
+print("skysep", skysep.__version__, "from a fresh venv: one episode,", r["steps"], "steps,", r["nmac_total"], "NMACs")
+PY
+)
 # Tests import the installed wheel, not the source tree.
 cd python/tests
 SKYSEP_BIN="${SKYSEP_BIN:-$PWD/../../target/release/skysep}" "../../$venv/bin/python" -m pytest -q -p no:cacheprovider .
