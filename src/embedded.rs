@@ -19,7 +19,6 @@ use crate::train::{
     FleetRow, TrainOutcome, TrainPlan, checkpoint_path, csv_header, labels, make_trainer, write_row,
 };
 use crate::validation::Validator;
-use skysep_sim::policy::PolicyKind;
 
 /// How the embedded run is laid out.
 #[derive(Debug, Clone, Copy)]
@@ -103,12 +102,12 @@ async fn run_async(
     let learnable = plan
         .policies
         .iter()
-        .filter(|p| p.kind == PolicyKind::Ppoa2c)
+        .filter(|p| p.kind.is_learnable())
         .count();
     tch::set_num_threads((layout.cores / learnable.max(1)).max(1) as i32);
     let mut learners = HashMap::new();
     for (f, spec) in plan.policies.iter().enumerate() {
-        if spec.kind != PolicyKind::Ppoa2c {
+        if !spec.kind.is_learnable() {
             continue;
         }
         let name = sc.fleets[f].name.clone();
@@ -258,7 +257,9 @@ async fn run_async(
         .iter()
         .enumerate()
         .map(|(f, p)| {
-            (p.kind == PolicyKind::Ppoa2c).then(|| checkpoint_path(&plan.out, &sc.fleets[f].name))
+            p.kind
+                .is_learnable()
+                .then(|| checkpoint_path(&plan.out, &sc.fleets[f].name))
         })
         .collect();
     Ok(TrainOutcome {

@@ -277,13 +277,13 @@ pub fn train_job(
             .fleets
             .iter()
             .zip(&policies)
-            .any(|(f, p)| f.name == *name && p.kind == skysep_sim::policy::PolicyKind::Ppoa2c);
+            .any(|(f, p)| f.name == *name && p.kind.is_learnable());
         if !learns {
             let known: Vec<&str> = sc
                 .fleets
                 .iter()
                 .zip(&policies)
-                .filter(|(_, p)| p.kind == skysep_sim::policy::PolicyKind::Ppoa2c)
+                .filter(|(_, p)| p.kind.is_learnable())
                 .map(|(f, _)| f.name.as_str())
                 .collect();
             bail!(

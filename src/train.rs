@@ -20,7 +20,7 @@ use skysep_sim::{Env, Scenario};
 use tch::Device;
 
 use crate::eval::Progress;
-use skysep_sim::policy::{PolicyKind, PolicySpec};
+use skysep_sim::policy::PolicySpec;
 
 /// What to train.
 #[derive(Debug, Clone)]
@@ -139,7 +139,7 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     let mut policies: Vec<Box<dyn Policy>> = Vec::new();
     let mut trainers: Vec<Option<Box<Trainer>>> = Vec::new();
     for (f, spec) in plan.policies.iter().enumerate() {
-        if spec.kind == PolicyKind::Ppoa2c {
+        if spec.kind.is_learnable() {
             let trainer = make_trainer(plan, f)?;
             policies.push(Box::new(Ppoa2cPolicy::new(
                 publish(&trainer)?,

@@ -215,7 +215,7 @@ impl Validator {
                 .zip(&self.plan.policies)
             {
                 if let Some(bytes) = w
-                    && spec.kind == skysep_sim::policy::PolicyKind::Ppoa2c
+                    && spec.kind.is_learnable()
                 {
                     write_atomic(&best_path(&self.out, name), bytes)?;
                 }
@@ -247,10 +247,7 @@ impl Validator {
             self.fleet_names
                 .iter()
                 .zip(&self.plan.policies)
-                .map(|(n, p)| {
-                    (p.kind == skysep_sim::policy::PolicyKind::Ppoa2c)
-                        .then(|| best_path(&self.out, n))
-                })
+                .map(|(n, p)| p.kind.is_learnable().then(|| best_path(&self.out, n)))
                 .collect(),
         )
     }

@@ -23,7 +23,7 @@ use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
 use skysep_proto::convert;
-use skysep_sim::policy::{ActionMode, Policy, PolicyKind, PolicySpec, Ppoa2cWeights, RuleParams};
+use skysep_sim::policy::{ActionMode, Policy, PolicySpec, Ppoa2cWeights, RuleParams};
 use skysep_sim::rollout::{Episode, Runner};
 
 use crate::remote::{ActCounters, Groups, LocalFleet, PrivateEpisode, PrivateFleet, RemotePolicy};
@@ -369,7 +369,7 @@ impl Job {
             } else {
                 ActionMode::Greedy
             };
-            let learns = spec.kind == PolicyKind::Ppoa2c;
+            let learns = spec.kind.is_learnable();
             record.push(a.train && learns);
             if learns && fa.private_weights {
                 // The fleet's weights stay with its learner: it decides every step.

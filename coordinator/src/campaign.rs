@@ -12,7 +12,6 @@ use std::time::Duration;
 
 use skysep_proto::v1;
 use skysep_sim::metrics::EpisodeRecord;
-use skysep_sim::policy::PolicyKind;
 use skysep_sim::seed;
 
 use crate::pairing::pair;
@@ -217,7 +216,7 @@ impl Campaign {
         self.spec
             .fleets
             .iter()
-            .filter(|c| c.policy == PolicyKind::Ppoa2c)
+            .filter(|c| c.policy.is_learnable())
             .map(|c| c.name.clone())
             .collect()
     }
@@ -284,7 +283,7 @@ impl Campaign {
         let mut fleets = Vec::with_capacity(self.slots);
         for (slot, &c) in who.iter().enumerate() {
             let co = &self.spec.fleets[c];
-            let (address, min_version, learner_generation) = if co.policy == PolicyKind::Ppoa2c {
+            let (address, min_version, learner_generation) = if co.policy.is_learnable() {
                 match learner(&co.name) {
                     Some(l) => (l.address, l.weights_version, l.generation),
                     None => {
@@ -469,7 +468,7 @@ impl Campaign {
                     .spec
                     .fleets
                     .iter()
-                    .any(|c| c.name == fr.fleet && c.policy == PolicyKind::Ppoa2c);
+                    .any(|c| c.name == fr.fleet && c.policy.is_learnable());
                 if learns {
                     self.await_version
                         .insert(fr.fleet.clone(), fr.policy_version + 1);
@@ -519,6 +518,7 @@ impl Campaign {
 mod tests {
     use super::*;
     use crate::spec::{Company, Pairing};
+    use skysep_sim::policy::PolicyKind;
 
     fn spec(lockstep: bool, episodes: u64, eval: u64) -> CampaignSpec {
         CampaignSpec {

@@ -27,7 +27,7 @@ use skysep_proto::tls::Transport;
 use skysep_proto::v1::{self, coordinator_server::Coordinator, learner_client::LearnerClient};
 use skysep_sim::Scenario;
 use skysep_sim::metrics::pair_names;
-use skysep_sim::policy::{PolicyKind, Ppoa2cWeights};
+use skysep_sim::policy::Ppoa2cWeights;
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
@@ -643,7 +643,7 @@ impl CoordinatorService {
                 known.join(", ")
             )));
         };
-        if co.policy != PolicyKind::Ppoa2c {
+        if !co.policy.is_learnable() {
             return Err(Status::failed_precondition(format!(
                 "fleet `{fleet}` flies the fixed {} policy and takes no learner",
                 co.policy.as_str()

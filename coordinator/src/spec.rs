@@ -265,7 +265,7 @@ impl CampaignSpec {
                     format!("`{}` appears twice", c.name),
                 );
             }
-            if c.is_private() && c.policy != PolicyKind::Ppoa2c {
+            if c.is_private() && !c.policy.is_learnable() {
                 return bad(
                     format!("fleets[{i}].weights"),
                     format!(

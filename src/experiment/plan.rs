@@ -84,7 +84,7 @@ pub struct Combination {
 impl Combination {
     /// Whether any fleet learns (the cell trains before it evaluates).
     pub fn learnable(&self) -> bool {
-        self.policies.iter().any(|p| p.kind == PolicyKind::Ppoa2c)
+        self.policies.iter().any(|p| p.kind.is_learnable())
     }
 
     /// Directory name of its cells: `ppoa2cX+rule-basedY`.

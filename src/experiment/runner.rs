@@ -10,7 +10,6 @@ use std::time::Instant;
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 use skysep_learner::device::DeviceChoice;
-use skysep_sim::policy::PolicyKind;
 
 use super::plan::{Combination, ExperimentPlan};
 use crate::eval::Progress;
@@ -258,7 +257,7 @@ fn run_cell(
                 .fleets
                 .iter()
                 .zip(&comb.policies)
-                .filter(|(f, p)| p.kind == PolicyKind::Ppoa2c && plan.private.contains(&f.name))
+                .filter(|(f, p)| p.kind.is_learnable() && plan.private.contains(&f.name))
                 .map(|(f, _)| f.name.clone())
                 .collect(),
             fairness: plan.fairness,

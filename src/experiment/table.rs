@@ -2,7 +2,7 @@
 //! the paper's value beside it (from the shipped `assets/paper-table1.csv`).
 
 use skysep_sim::metrics::{MeanStd, Summary};
-use skysep_sim::policy::{PolicyKind, PolicySpec};
+use skysep_sim::policy::PolicySpec;
 
 use super::plan::ExperimentPlan;
 use super::results::CellData;
@@ -121,10 +121,10 @@ pub fn speed_and_fairness_vs_paper(col: &Column, paper: &PaperTable) -> Option<(
     if !col.learnable {
         return None;
     }
-    let learns = col.label.split('+').map(|p| {
-        p.parse::<PolicySpec>()
-            .map(|p| p.kind == PolicyKind::Ppoa2c)
-    });
+    let learns = col
+        .label
+        .split('+')
+        .map(|p| p.parse::<PolicySpec>().map(|p| p.kind.is_learnable()));
     let summary = &col.summary;
     let mut speed = true;
     for (f, learns) in summary.fleets.iter().zip(learns) {

@@ -17,7 +17,7 @@ use axum::routing::get;
 use serde_json::{Value, json};
 use skysep_proto::v1;
 use skysep_sim::Env;
-use skysep_sim::policy::{ActionMode, PolicyKind, PolicySpec, Ppoa2cWeights, RuleParams};
+use skysep_sim::policy::{ActionMode, PolicySpec, Ppoa2cWeights, RuleParams};
 use skysep_sim::rollout::Runner;
 
 use super::CoordinatorService;
@@ -380,7 +380,7 @@ impl CoordinatorService {
                 .ok_or_else(|| format!("company {company} is not in the campaign"))?;
             let ps = PolicySpec::new(c.policy, c.config.clone());
             configs.push(ps.resolve_config(sc).map_err(|e| e.to_string())?);
-            let w = if c.policy == PolicyKind::Ppoa2c {
+            let w = if c.policy.is_learnable() {
                 if c.is_private() {
                     return Err(format!(
                         "company {company}'s weights are private: its episodes are not re-simulated here"

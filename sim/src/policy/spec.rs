@@ -26,6 +26,12 @@ pub enum PolicyKind {
 }
 
 impl PolicyKind {
+    /// Whether a learner trains it (and so it has weights, versions and a learner to reach):
+    /// `ppoa2c`; the fixed baselines are not.
+    pub fn is_learnable(self) -> bool {
+        matches!(self, PolicyKind::Ppoa2c)
+    }
+
     /// Its name in files, flags and logs: `random`, `rule-based`, `ppoa2c`.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -100,9 +106,7 @@ impl FromStr for PolicySpec {
             .ok_or_else(|| format!("`{s}`: expected KIND:CONFIG, e.g. rule-based:X"))?;
         let kind: PolicyKind = kind.parse().map_err(|e| format!("`{s}`: {e}"))?;
         let (config, checkpoint) = match config.split_once('@') {
-            Some((c, p)) if kind == PolicyKind::Ppoa2c && !p.is_empty() => {
-                (c, Some(PathBuf::from(p)))
-            }
+            Some((c, p)) if kind.is_learnable() && !p.is_empty() => (c, Some(PathBuf::from(p))),
             Some(_) => {
                 return Err(format!(
                     "`{s}`: only ppoa2c takes @CHECKPOINT, and it must not be empty"
