@@ -110,7 +110,7 @@ impl Scenario {
     /// Intruder slots per observation (aircraft − 1).
     #[getter]
     fn max_intruders(&self) -> usize {
-        self.inner.aircraft_count().saturating_sub(1).max(1)
+        self.inner.max_intruders()
     }
 
     /// Features per ownship or intruder row.

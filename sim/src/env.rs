@@ -192,7 +192,7 @@ impl Env {
             }
         }
         let n = ac.len();
-        let k = n.saturating_sub(1).max(1);
+        let k = sc.max_intruders();
         let norm = Normaliser::new(&sc.observation);
         let nf = sc.fleets.len();
         Self {

@@ -792,6 +792,12 @@ impl Scenario {
         self.fleets.iter().map(Fleet::aircraft).sum()
     }
 
+    /// Intruder slots of every observation: one per other aircraft (at least one), so an
+    /// observation never needs more (`Env` pads to this; the Python spaces use it).
+    pub fn max_intruders(&self) -> usize {
+        self.aircraft_count().saturating_sub(1).max(1)
+    }
+
     /// Index of the fleet with this name.
     pub fn fleet_index(&self, name: &str) -> Option<usize> {
         self.fleets.iter().position(|f| f.name == name)
