@@ -205,6 +205,7 @@ async fn coordinator(
             health_listen: None,
             tensorboard: None,
             dashboard_listen: None,
+            metrics_token: None,
         },
         LOOPBACK,
         http.then_some(LOOPBACK),

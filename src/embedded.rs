@@ -2,6 +2,11 @@
 //! fleet and the actors start in this process on loopback ports, and talk gRPC exactly as
 //! separate processes do. With lockstep and one actor slot (the default), episode k acts
 //! with policy version k, like the synchronous loop of [`crate::train::run`].
+//!
+//! Every party has a throwaway identity from a CA that lives only in this process's memory,
+//! and they talk mutual TLS with tickets, as separate processes do; the dashboard needs the
+//! per-run token in the URL this run logs. Another user of the machine reaches the loopback
+//! ports but can call nothing (docs/security.md#the-embedded-run).
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -12,6 +17,7 @@ use skysep_actor::worker::{self, WorkerSettings, WorkerStats};
 use skysep_coordinator::{CampaignSpec, Company, Pairing, Phase};
 use skysep_learner::node::{self as learner_node, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
+use skysep_proto::identity::Identity;
 use tokio_util::sync::CancellationToken;
 
 use crate::eval::Progress;
@@ -80,6 +86,11 @@ async fn run_async(
         fleets,
     };
     campaign.check(sc, "embedded run")?;
+    let pki = skysep_proto::pki::Ephemeral::new()?;
+    let http_token = match layout.dashboard {
+        Some(_) => Some(skysep_proto::telemetry::new_token().map_err(anyhow::Error::msg)?),
+        None => None,
+    };
     let service_dir = plan.out.join("service");
     // A fresh run: earlier episodes in this directory are not resumed.
     let _ = std::fs::remove_file(service_dir.join("episodes.jsonl"));
@@ -90,12 +101,16 @@ async fn run_async(
         skysep_coordinator::node::LocalOptions {
             tensorboard: Some(crate::train::tensorboard_dir(&plan.out)),
             http: layout.dashboard,
+            http_token: http_token.clone(),
+            transport: pki.transport(&Identity::Coordinator)?,
         },
         shutdown.clone(),
     )
     .await?;
-    if let Some(a) = coord.metrics_addr {
-        tracing::info!("dashboard: http://{a}/ (metrics at http://{a}/metrics)");
+    if let (Some(a), Some(t)) = (coord.metrics_addr, &http_token) {
+        tracing::info!(
+            "dashboard: http://{a}/?token={t} (metrics at http://{a}/metrics with `Authorization: Bearer <the token>`)"
+        );
     }
     let coord_addr = format!("http://{}", coord.addr);
 
@@ -131,7 +146,7 @@ async fn run_async(
                 advertise: None,
                 coordinator: Some(coord_addr.clone()),
                 metrics: None,
-                transport: skysep_proto::tls::Transport::Insecure,
+                transport: pki.transport(&Identity::learner(&name))?,
                 health: None,
             },
             shutdown.clone(),
@@ -148,8 +163,7 @@ async fn run_async(
                 actor_id: format!("embedded-{i}"),
                 slots: layout.slots.max(1),
                 exit_when_finished: true,
-                // One process on loopback: plaintext (docs/security.md#the-embedded-run).
-                transport: skysep_proto::tls::Transport::Insecure,
+                transport: pki.transport(&Identity::actor(&format!("embedded-{i}")))?,
                 act_groups: skysep_actor::worker::DEFAULT_ACT_GROUPS,
             },
             Arc::clone(&stats),

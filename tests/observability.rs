@@ -9,7 +9,7 @@ mod common;
 use std::collections::HashMap;
 use std::path::Path;
 
-use common::{skysep, tmpdir};
+use common::{EmbeddedRun, skysep, tmpdir};
 
 fn ok(o: &std::process::Output) -> String {
     assert!(
@@ -256,61 +256,8 @@ fn replay_and_export_name_the_bad_flag() {
     }
 }
 
-/// `skysep train` in the background, killed when dropped.
-struct Training(std::process::Child);
-
-impl Drop for Training {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Starts a long embedded training run and returns it with its dashboard address, read from
-/// the URL it logs.
-fn training_with_dashboard(dir: &Path) -> (Training, String) {
-    use std::io::BufRead;
-    let mut child = std::process::Command::new(common::bin("skysep"))
-        .args([
-            "train",
-            "--episodes",
-            "100000",
-            "--eval-episodes",
-            "0",
-            "--threads",
-            "1",
-        ])
-        // The main job's scenario (progress shaping) and fairness rule: the latest episode
-        // must re-simulate under the progress weights it was given.
-        .arg("--scenario")
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/experiments/frisco-steady.toml"))
-        .args(["--fairness", "8"])
-        .args(["--dashboard", "127.0.0.1:0", "--out"])
-        .arg(dir.join("run"))
-        .env("RUST_LOG", "info")
-        .env("NO_COLOR", "1")
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let err = child.stderr.take().unwrap();
-    let run = Training(child);
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(err).lines().map_while(Result::ok) {
-            if let Some(url) = line.split("dashboard: http://").nth(1) {
-                let _ = tx.send(url.split('/').next().unwrap_or_default().to_string());
-            }
-        }
-    });
-    let addr = rx
-        .recv_timeout(std::time::Duration::from_secs(120))
-        .expect("skysep train logs its dashboard URL");
-    (run, addr)
-}
-
-fn state(addr: &str) -> serde_json::Value {
-    let (code, body) = common::http_get(addr, "/api/state");
+fn state(run: &EmbeddedRun) -> serde_json::Value {
+    let (code, body) = common::http_get(&run.dashboard, &run.with_token("/api/state"));
     assert_eq!(code, 200, "{body}");
     serde_json::from_str(&body).unwrap()
 }
@@ -318,13 +265,27 @@ fn state(addr: &str) -> serde_json::Value {
 #[test]
 fn the_dashboard_shows_progress_learners_curves_and_the_latest_episode_in_a_real_browser() {
     let dir = tmpdir("dashboard");
-    let (_run, addr) = training_with_dashboard(&dir);
+    let run = EmbeddedRun::start(
+        &dir,
+        &[
+            // The main job's scenario (progress shaping) and fairness rule: the latest episode
+            // must re-simulate under the progress weights it was given.
+            "--scenario",
+            &Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("docs/experiments/frisco-steady.toml")
+                .display()
+                .to_string(),
+            "--fairness",
+            "8",
+        ],
+    );
+    let addr = run.dashboard.clone();
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
-    let mut s = state(&addr);
+    let mut s = state(&run);
     while s["campaign"]["done"].as_u64().unwrap() < 20 {
         assert!(std::time::Instant::now() < deadline, "no progress: {s}");
         std::thread::sleep(std::time::Duration::from_millis(300));
-        s = state(&addr);
+        s = state(&run);
     }
     assert_eq!(s["campaign"]["target"], 100_000);
     assert!(s["campaign"]["episodes_per_s"].as_f64().unwrap() > 0.0);
@@ -346,7 +307,7 @@ fn the_dashboard_shows_progress_learners_curves_and_the_latest_episode_in_a_real
             curve["return"].as_array().unwrap().len()
         );
     }
-    let (code, latest) = common::http_get(&addr, "/api/latest");
+    let (code, latest) = common::http_get(&addr, &run.with_token("/api/latest"));
     assert_eq!(code, 200);
     let latest: serde_json::Value = serde_json::from_str(&latest).unwrap();
     let frames = latest["track"]["frames"]
@@ -357,7 +318,7 @@ fn the_dashboard_shows_progress_learners_curves_and_the_latest_episode_in_a_real
             .iter()
             .any(|f| !f["aircraft"].as_array().unwrap().is_empty())
     );
-    let (code, page) = common::http_get(&addr, "/");
+    let (code, page) = common::http_get(&addr, &run.with_token("/"));
     assert_eq!(code, 200);
     assert!(page.contains("<canvas id=\"map\""));
     assert!(
@@ -379,7 +340,7 @@ fn the_dashboard_shows_progress_learners_curves_and_the_latest_episode_in_a_real
         ])
         .arg(format!("--user-data-dir={}", profile.display()))
         .args(["--virtual-time-budget=8000", "--dump-dom"])
-        .arg(format!("http://{addr}/"))
+        .arg(format!("http://{addr}{}", run.with_token("/")))
         .output()
         .unwrap();
     let dom = String::from_utf8_lossy(&o.stdout);

@@ -412,3 +412,93 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
         "no audit line in A's log"
     );
 }
+
+/// During `skysep train` another user of the machine reaches its loopback ports: plaintext
+/// clients and clients holding certificates of another CA get nothing from the coordinator or
+/// a learner, and the dashboard and metrics answer only with the run's token
+/// (docs/security.md#the-embedded-run).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_all_in_one_run_answers_nobody_without_its_throwaway_credentials() {
+    let dir = tmpdir("embedded-authn");
+    let run = EmbeddedRun::start(&dir, &[]);
+    assert_eq!(run.token.len(), 64, "a per-run token in the dashboard URL");
+    let (_, la_addr) = run.learners.iter().find(|(f, _)| f == "A").unwrap().clone();
+    let coord_addr = format!("http://{}", run.coordinator);
+    let la_addr = format!("http://{la_addr}");
+
+    // A stranger's own deployment: a CA of its own, certificates naming our identities.
+    let pki = dir.join("pki");
+    let o = skysep(&[
+        "pki",
+        "dev",
+        "--out",
+        &pki.display().to_string(),
+        "--companies",
+        "A",
+        "--actors",
+        "embedded-0",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let strangers = [
+        ("plaintext", Transport::Insecure),
+        (
+            "another CA's actor embedded-0",
+            tls(&pki, "actor-embedded-0"),
+        ),
+        ("another CA's operator", tls(&pki, "operator-ops")),
+        ("another CA's operator of A", tls(&pki, "operator-a-ops")),
+    ];
+    for (who, t) in &strangers {
+        let coord = t.channel(&coord_addr, &Identity::Coordinator).unwrap();
+        let la = t.channel(&la_addr, &Identity::learner("A")).unwrap();
+        let status = CoordinatorClient::new(coord)
+            .status(v1::StatusRequest {})
+            .await;
+        let mut l = LearnerClient::new(la);
+        let get = l.get_weights(v1::GetWeightsRequest {}).await;
+        let push = l
+            .push_episode(tokio_stream::iter(fabricated("forged-by-a-local-user")))
+            .await;
+        for (rpc, r) in [
+            ("Status", status.map(|_| ())),
+            ("GetWeights on A", get.map(|_| ())),
+            ("PushEpisode on A", push.map(|_| ())),
+        ] {
+            let e = r.expect_err(&format!("{who}: {rpc} answered during skysep train"));
+            // Refused at the connection (no TLS handshake completes): the error is the
+            // client's own transport's, not a status any server handler answered.
+            use std::error::Error;
+            assert!(
+                e.source()
+                    .is_some_and(|s| s.downcast_ref::<tonic::transport::Error>().is_some()),
+                "{who}: {rpc}: {e:?}"
+            );
+        }
+    }
+
+    // The dashboard and metrics: the token, or nothing.
+    for path in ["/", "/api/state", "/api/latest", "/metrics"] {
+        let (code, body) = http_get(&run.dashboard, path);
+        assert_eq!(code, 401, "{path} without the token: {body}");
+        let (code, _) = http_get(&run.dashboard, &format!("{path}?token={}", "0".repeat(64)));
+        assert_eq!(code, 401, "{path} with a wrong token");
+    }
+    // The run's own parties, authenticated by their throwaway certificates, are the ones
+    // training: its actor holds a session and episodes finish.
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    loop {
+        let (code, body) = http_get(&run.dashboard, &run.with_token("/api/state"));
+        assert_eq!(code, 200, "{body}");
+        let state: serde_json::Value = serde_json::from_str(&body).unwrap();
+        if state["campaign"]["done"].as_u64().unwrap_or(0) >= 2 {
+            assert_eq!(state["actors"][0]["id"], "embedded-0", "{state}");
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "no progress: {state}");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+    let (code, body) = http_get(&run.dashboard, &run.with_token("/metrics"));
+    assert_eq!(code, 200);
+    assert!(body.contains("skysep_"), "{body}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -128,6 +128,7 @@ async fn main() -> anyhow::Result<()> {
             health_listen: a.health_listen,
             tensorboard: a.tensorboard.clone(),
             dashboard_listen: a.dashboard_listen,
+            metrics_token: None,
         },
         a.listen,
         a.metrics_listen,

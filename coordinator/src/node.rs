@@ -70,17 +70,21 @@ pub async fn start(
     }
     let transport = settings.transport.clone();
     let dashboard_listen = settings.dashboard_listen;
+    let metrics_token = settings.metrics_token.clone();
     let service = CoordinatorService::new(settings, &mut registry, shutdown.clone())?;
     let (listener, addr) = skysep_proto::server::bind(listen).await?;
     let registry = Arc::new(registry);
     let everything = || {
         telemetry::metrics_router(Arc::clone(&registry)).merge(dashboard::router(service.clone()))
     };
-    // The metrics port is plaintext: it carries the dashboard only where nothing is
-    // authenticated anyway (the embedded run, --insecure); under TLS the dashboard is on
-    // --dashboard-listen, for operators only.
-    let metrics_addr = match metrics {
-        Some(m) => {
+    // The metrics port is plaintext: it carries the dashboard only where a per-run token
+    // guards it (the embedded run) or nothing is authenticated anyway (--insecure); under TLS
+    // without a token the dashboard is on --dashboard-listen, for operators only.
+    let metrics_addr = match (metrics, metrics_token) {
+        (Some(m), Some(token)) => {
+            Some(telemetry::serve_http_with_token(m, everything(), token, shutdown.clone()).await?)
+        }
+        (Some(m), None) => {
             let app = if transport.is_tls() {
                 telemetry::metrics_router(Arc::clone(&registry))
             } else {
@@ -88,7 +92,7 @@ pub async fn start(
             };
             Some(telemetry::serve_http(m, app, shutdown.clone()).await?)
         }
-        None => None,
+        (None, _) => None,
     };
     let dashboard_addr = match (dashboard_listen, &transport) {
         (None, _) => None,
@@ -124,17 +128,32 @@ pub async fn start(
 }
 
 /// What an embedded coordinator adds to the defaults of [`start_local`].
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct LocalOptions {
     /// Where to write each company's TensorBoard scalars.
     pub tensorboard: Option<std::path::PathBuf>,
     /// Where to serve metrics and the dashboard (port 0 picks one), if anywhere.
     pub http: Option<SocketAddr>,
+    /// The token that HTTP endpoint requires (see [`CoordinatorSettings::metrics_token`]).
+    pub http_token: Option<String>,
+    /// Its gRPC transport: the embedded run's throwaway mutual TLS, or plaintext.
+    pub transport: Transport,
+}
+
+impl Default for LocalOptions {
+    fn default() -> Self {
+        Self {
+            tensorboard: None,
+            http: None,
+            http_token: None,
+            transport: Transport::Insecure,
+        }
+    }
 }
 
 /// Starts a coordinator for `campaign` on a free loopback port with the default session
-/// timeout (30 s) and heartbeat (1 s), plaintext: the embedded run's and the benchmarks'
-/// coordinator (one process on loopback; docs/security.md#the-embedded-run).
+/// timeout (30 s) and heartbeat (1 s): the embedded run's (with its throwaway identities;
+/// docs/security.md#the-embedded-run) and the tests' coordinator.
 pub async fn start_local(
     campaign: crate::CampaignSpec,
     scenario: Arc<skysep_sim::Scenario>,
@@ -149,13 +168,14 @@ pub async fn start_local(
             out,
             session_timeout: std::time::Duration::from_secs(30),
             heartbeat: std::time::Duration::from_secs(1),
-            transport: skysep_proto::tls::Transport::Insecure,
+            transport: opts.transport,
             max_actor_sessions: crate::service::MAX_ACTOR_SESSIONS,
             calls_per_identity: skysep_proto::authz::CallLimits::default().per_identity,
             streams_per_connection: skysep_proto::server::STREAMS_PER_CONNECTION,
             health_listen: None,
             tensorboard: opts.tensorboard,
             dashboard_listen: None,
+            metrics_token: opts.http_token,
         },
         SocketAddr::from(([127, 0, 0, 1], 0)),
         opts.http,

@@ -65,6 +65,9 @@ pub struct CoordinatorSettings {
     /// Serve the dashboard (and metrics) here: HTTPS for operators only under TLS, plain
     /// HTTP otherwise (`--dashboard-listen`; docs/observability.md#the-dashboard).
     pub dashboard_listen: Option<std::net::SocketAddr>,
+    /// A per-run token the metrics port then requires of every request, and with which it
+    /// serves the dashboard too, TLS or not (the embedded run; docs/security.md#the-embedded-run).
+    pub metrics_token: Option<String>,
 }
 
 /// Default of [`CoordinatorSettings::max_actor_sessions`].

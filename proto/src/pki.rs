@@ -12,6 +12,7 @@ use rcgen::{
 };
 
 use crate::identity::Identity;
+use crate::tls::{TlsFiles, Transport};
 
 /// Errors of the CA.
 #[derive(Debug, thiserror::Error)]
@@ -67,13 +68,8 @@ fn validity(p: &mut CertificateParams, days: u32) {
     p.not_after = now + time::Duration::days(i64::from(days));
 }
 
-/// Makes a CA in `dir` (`ca.pem`, `ca.key`), valid for `days`; refuses to replace one unless
-/// `force`.
-pub fn init(dir: &Path, days: u32, force: bool) -> Result<(), PkiError> {
-    let cert_path = dir.join("ca.pem");
-    if cert_path.exists() && !force {
-        return Err(PkiError::Exists(dir.to_path_buf()));
-    }
+/// A CA's certificate (PEM) and key, valid for `days`.
+fn new_ca(days: u32) -> Result<(String, KeyPair), PkiError> {
     let mut p = CertificateParams::default();
     validity(&mut p, days);
     let mut dn = DistinguishedName::new();
@@ -83,25 +79,29 @@ pub fn init(dir: &Path, days: u32, force: bool) -> Result<(), PkiError> {
     p.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign];
     let key = KeyPair::generate()?;
     let cert = p.self_signed(&key)?;
-    write(&dir.join("ca.key"), key.serialize_pem().as_bytes(), true)?;
-    write(&cert_path, cert.pem().as_bytes(), false)
+    Ok((cert.pem(), key))
 }
 
-/// Issues `identity` a certificate signed by the CA in `ca_dir`, into `out`
-/// (`ca.pem`, `cert.pem`, `key.pem`), valid for `days`, with `extra_dns` as further DNS names.
-pub fn issue(
-    ca_dir: &Path,
+/// Makes a CA in `dir` (`ca.pem`, `ca.key`), valid for `days`; refuses to replace one unless
+/// `force`.
+pub fn init(dir: &Path, days: u32, force: bool) -> Result<(), PkiError> {
+    let cert_path = dir.join("ca.pem");
+    if cert_path.exists() && !force {
+        return Err(PkiError::Exists(dir.to_path_buf()));
+    }
+    let (pem, key) = new_ca(days)?;
+    write(&dir.join("ca.key"), key.serialize_pem().as_bytes(), true)?;
+    write(&cert_path, pem.as_bytes(), false)
+}
+
+/// A certificate for `identity` signed by `issuer` and its key, both PEM: the identity's URI
+/// SAN and, for the roles that serve, its server name and `extra_dns`.
+fn leaf(
+    issuer: &Issuer<'_, KeyPair>,
     identity: &Identity,
-    out: &Path,
     extra_dns: &[String],
     days: u32,
-) -> Result<(), PkiError> {
-    let ca_pem_path = ca_dir.join("ca.pem");
-    let ca_key_path = ca_dir.join("ca.key");
-    let ca_pem = std::fs::read_to_string(&ca_pem_path).map_err(io(&ca_pem_path))?;
-    let ca_key = std::fs::read_to_string(&ca_key_path).map_err(io(&ca_key_path))?;
-    let ca_key = KeyPair::from_pem(&ca_key)?;
-    let issuer = Issuer::from_ca_cert_pem(&ca_pem, ca_key)?;
+) -> Result<(String, String), PkiError> {
     let mut p = CertificateParams::default();
     validity(&mut p, days);
     let mut dn = DistinguishedName::new();
@@ -130,10 +130,72 @@ pub fn issue(
     p.extended_key_usages = usages;
     p.key_usages = vec![KeyUsagePurpose::DigitalSignature];
     let key = KeyPair::generate()?;
-    let cert = p.signed_by(&key, &issuer)?;
-    write(&out.join("key.pem"), key.serialize_pem().as_bytes(), true)?;
-    write(&out.join("cert.pem"), cert.pem().as_bytes(), false)?;
+    let cert = p.signed_by(&key, issuer)?;
+    Ok((cert.pem(), key.serialize_pem()))
+}
+
+/// Issues `identity` a certificate signed by the CA in `ca_dir`, into `out`
+/// (`ca.pem`, `cert.pem`, `key.pem`), valid for `days`, with `extra_dns` as further DNS names.
+pub fn issue(
+    ca_dir: &Path,
+    identity: &Identity,
+    out: &Path,
+    extra_dns: &[String],
+    days: u32,
+) -> Result<(), PkiError> {
+    let ca_pem_path = ca_dir.join("ca.pem");
+    let ca_key_path = ca_dir.join("ca.key");
+    let ca_pem = std::fs::read_to_string(&ca_pem_path).map_err(io(&ca_pem_path))?;
+    let ca_key = std::fs::read_to_string(&ca_key_path).map_err(io(&ca_key_path))?;
+    let ca_key = KeyPair::from_pem(&ca_key)?;
+    let issuer = Issuer::from_ca_cert_pem(&ca_pem, ca_key)?;
+    let (cert, key) = leaf(&issuer, identity, extra_dns, days)?;
+    write(&out.join("key.pem"), key.as_bytes(), true)?;
+    write(&out.join("cert.pem"), cert.as_bytes(), false)?;
     write(&out.join("ca.pem"), ca_pem.as_bytes(), false)
+}
+
+/// A CA that exists only in this process's memory, for the embedded run: its services get
+/// throwaway identities no other process can hold, because the CA's key is never written
+/// anywhere (docs/security.md#the-embedded-run).
+pub struct Ephemeral {
+    ca_pem: String,
+    issuer: Issuer<'static, KeyPair>,
+}
+
+impl std::fmt::Debug for Ephemeral {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ephemeral").finish_non_exhaustive()
+    }
+}
+
+/// How long the embedded run's certificates are valid: far longer than any run.
+const EPHEMERAL_DAYS: u32 = 3650;
+
+impl Ephemeral {
+    /// A fresh CA with a fresh key.
+    pub fn new() -> Result<Self, PkiError> {
+        let (ca_pem, key) = new_ca(EPHEMERAL_DAYS)?;
+        let issuer = Issuer::from_ca_cert_pem(&ca_pem, key)?;
+        Ok(Self { ca_pem, issuer })
+    }
+
+    /// A certificate and key for `identity` from this CA, as a TLS directory's contents.
+    pub fn files(&self, identity: &Identity) -> Result<TlsFiles, PkiError> {
+        let (cert, key) = leaf(&self.issuer, identity, &[], EPHEMERAL_DAYS)?;
+        Ok(TlsFiles {
+            dir: PathBuf::from(format!("<in-memory {}>", identity.dir_name())),
+            ca_pem: self.ca_pem.clone().into_bytes(),
+            cert_pem: cert.into_bytes(),
+            key_pem: key.into_bytes(),
+            identity: identity.clone(),
+        })
+    }
+
+    /// [`Ephemeral::files`] as a mutual-TLS transport.
+    pub fn transport(&self, identity: &Identity) -> Result<Transport, PkiError> {
+        Ok(Transport::Tls(std::sync::Arc::new(self.files(identity)?)))
+    }
 }
 
 /// One local deployment's certificates under `pki`: a CA (if none), the coordinator, each
@@ -228,5 +290,39 @@ mod tests {
             assert_eq!(m & 0o777, 0o600);
         }
         let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn an_ephemeral_ca_issues_identities_that_no_other_ca_vouches_for() {
+        let ca = Ephemeral::new().unwrap();
+        let other = Ephemeral::new().unwrap();
+        let id = Identity::learner("A");
+        let f = ca.files(&id).unwrap();
+        assert_eq!(f.identity, id);
+        assert_eq!(crate::tls::identity_of_pem(&f.cert_pem).unwrap(), id);
+        assert!(ca.transport(&Identity::Coordinator).unwrap().is_tls());
+        let g = other.files(&id).unwrap();
+        assert_ne!(f.ca_pem, g.ca_pem, "each run has its own CA");
+        assert_ne!(f.key_pem, g.key_pem);
+        // The leaf verifies under its own CA only (rustls' verifier, as the servers use).
+        use rustls::pki_types::CertificateDer;
+        use rustls::pki_types::pem::PemObject;
+        let leaf = CertificateDer::from_pem_slice(&f.cert_pem).unwrap();
+        for (ca_pem, ok) in [(&f.ca_pem, true), (&g.ca_pem, false)] {
+            let mut roots = rustls::RootCertStore::empty();
+            roots
+                .add(CertificateDer::from_pem_slice(ca_pem).unwrap())
+                .unwrap();
+            #[allow(deprecated)]
+            let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
+            let v = rustls::server::WebPkiClientVerifier::builder_with_provider(
+                std::sync::Arc::new(roots),
+                provider,
+            )
+            .build()
+            .unwrap();
+            let r = v.verify_client_cert(&leaf, &[], rustls::pki_types::UnixTime::now());
+            assert_eq!(r.is_ok(), ok, "{r:?}");
+        }
     }
 }

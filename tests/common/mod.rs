@@ -309,3 +309,100 @@ pub async fn wait_exit_async(mut p: Proc) -> (Proc, Option<std::process::ExitSta
     .await
     .unwrap()
 }
+
+/// `skysep train` (the embedded all-in-one run) in the background, killed when dropped, with
+/// the addresses and the dashboard token its log names.
+pub struct EmbeddedRun {
+    child: Child,
+    /// The dashboard's `host:port`.
+    pub dashboard: String,
+    /// The per-run token of the dashboard URL.
+    pub token: String,
+    /// The coordinator's gRPC `host:port`.
+    pub coordinator: String,
+    /// Each learner's fleet and gRPC `host:port`.
+    pub learners: Vec<(String, String)>,
+}
+
+impl Drop for EmbeddedRun {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The value of `key=` in a tracing line.
+fn log_field(line: &str, key: &str) -> Option<String> {
+    line.split_whitespace()
+        .find_map(|w| w.strip_prefix(&format!("{key}=")))
+        .map(str::to_string)
+}
+
+impl EmbeddedRun {
+    /// Starts a long embedded training run (`extra` appended to its flags) with a dashboard,
+    /// and waits until its log has named the dashboard and both learners of the default
+    /// scenario.
+    pub fn start(dir: &Path, extra: &[&str]) -> Self {
+        let mut child = Command::new(bin("skysep"))
+            .args([
+                "train",
+                "--episodes",
+                "100000",
+                "--eval-episodes",
+                "0",
+                "--threads",
+                "1",
+            ])
+            .args(extra)
+            .args(["--dashboard", "127.0.0.1:0", "--out"])
+            .arg(dir.join("run"))
+            .env("RUST_LOG", "info")
+            .env("NO_COLOR", "1")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let err = child.stderr.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let mut run = Self {
+            child,
+            dashboard: String::new(),
+            token: String::new(),
+            coordinator: String::new(),
+            learners: Vec::new(),
+        };
+        let deadline = Instant::now() + Duration::from_secs(120);
+        while run.dashboard.is_empty() || run.coordinator.is_empty() || run.learners.len() < 2 {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let line = rx
+                .recv_timeout(left)
+                .expect("skysep train logs its coordinator, learners and dashboard URL");
+            if let Some(url) = line.split("dashboard: http://").nth(1) {
+                let url = url.split_whitespace().next().unwrap_or_default();
+                let (addr, query) = url.split_once("/?token=").unwrap_or((url, ""));
+                run.dashboard = addr.to_string();
+                run.token = query.to_string();
+            } else if line.contains("coordinator serving") {
+                run.coordinator = log_field(&line, "addr").unwrap();
+            } else if line.contains("learner serving") {
+                run.learners.push((
+                    log_field(&line, "fleet").unwrap(),
+                    log_field(&line, "addr").unwrap(),
+                ));
+            }
+        }
+        // The rest of the log is drained so that the run never blocks on a full pipe.
+        std::thread::spawn(move || while rx.recv().is_ok() {});
+        run
+    }
+
+    /// `path` with this run's token as its query.
+    pub fn with_token(&self, path: &str) -> String {
+        format!("{path}?token={}", self.token)
+    }
+}
