@@ -610,6 +610,7 @@ async fn act_latency(sec: &Sec, steps: u32) -> anyhow::Result<()> {
             own: rows.own.clone(),
             intruder_counts: rows.intruder_counts.clone(),
             intruders: rows.intruders.clone(),
+            aircraft: (0..10).collect(),
         }],
         ..Default::default()
     };

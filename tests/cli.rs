@@ -441,6 +441,71 @@ fn embedded_services_reproduce_the_synchronous_loop_with_shared_or_private_weigh
 }
 
 #[test]
+fn a_private_company_under_delays_wind_and_noise_flies_what_the_plain_loop_flies() {
+    // Under TLS (the embedded run) the private learner checks every ownship row against its
+    // own decisions (learner::ownship): a command delay, wind and position noise must not
+    // make a real episode's rows fail it, so the private run equals the plain loop.
+    let dir = tmpdir("ownship");
+    let sc = dir.join("disturbed.toml");
+    let base = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("docs/experiments/frisco-steady.toml"),
+    )
+    .unwrap();
+    std::fs::write(
+        &sc,
+        format!(
+            "{base}\n[disturbance]\nposition_noise_m = 20.0\nobservation_delay_steps = 1\ncommand_delay_steps = 2\nwind_mps = 5.0\n"
+        ),
+    )
+    .unwrap();
+    let run = |mode: &str, private: &[&str]| {
+        let out = dir.join(format!("{mode}{}", private.len()));
+        let mut args = vec![
+            "train",
+            "--mode",
+            mode,
+            "--scenario",
+            sc.to_str().unwrap(),
+            "--episodes",
+            "6",
+            "--eval-episodes",
+            "0",
+            "--device",
+            "cpu",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(private);
+        let o = skysep(&args);
+        assert!(o.status.success(), "{mode}: {}", stderr(&o));
+        assert!(!stderr(&o).contains("refused"), "{}", stderr(&o));
+        let csv = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+        // Episodes, versions and update statistics; timings left out.
+        let header: Vec<String> = csv
+            .lines()
+            .next()
+            .unwrap()
+            .split(',')
+            .map(str::to_string)
+            .collect();
+        csv.lines()
+            .skip(1)
+            .map(|l| {
+                l.split(',')
+                    .zip(&header)
+                    .filter(|(_, h)| !h.ends_with("update_ms"))
+                    .map(|(v, _)| v.to_string())
+                    .collect::<Vec<_>>()
+            })
+            .collect::<Vec<_>>()
+    };
+    let sync = run("sync", &[]);
+    assert_eq!(sync.len(), 6);
+    assert_eq!(sync, run("embedded", &["--private", "A"]));
+}
+
+#[test]
 fn batched_updates_and_validation_checks_are_the_same_through_the_services_as_in_the_plain_loop() {
     // Two episodes per update (versions still count episodes) and a check every 2 episodes:
     // the embedded run checks the weights of exactly version 2, 4, 6 — the learners keep

@@ -366,7 +366,7 @@ async fn act_once(
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_and_aircraft() {
+async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_aircraft_and_dynamics() {
     use prost::Message;
     let dir = tmpdir("actgrant");
     let pki = dir.join("pki");
@@ -402,7 +402,7 @@ async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_and_ai
     stx.send(v1::ActorMessage {
         msg: Some(v1::actor_message::Msg::Hello(v1::ActorHello {
             actor_id: "a1".into(),
-            slots: 2,
+            slots: 3,
         })),
     })
     .await
@@ -413,10 +413,10 @@ async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_and_ai
         .unwrap()
         .into_inner();
     let mut grants = Vec::new();
-    while grants.len() < 2 {
+    while grants.len() < 3 {
         let m = tokio::time::timeout(T, session.message())
             .await
-            .expect("two assignments")
+            .expect("three assignments")
             .unwrap()
             .unwrap();
         if let Some(v1::coordinator_message::Msg::Assignment(a)) = m.msg {
@@ -441,13 +441,28 @@ async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_and_ai
         sample: true,
         min_version: 0,
     };
-    let step = |handle: u32, step: u32, rows: usize| v1::ActStep {
+    // ...and what the ownship check needs: X's a_f over one step in speed-feature units.
+    let x = sc.config("X").unwrap();
+    let m = (x.accel_mps2 * sc.timing.dt_s / sc.observation.speed_scale_mps) as f32;
+    assert_eq!(
+        (claims.max_speed_change, claims.command_delay_steps),
+        (m, 0)
+    );
+    // Aircraft 0, 1, ... at these speeds.
+    let step = |handle: u32, step: u32, speeds: &[f32]| v1::ActStep {
         handle,
         step,
         features: 4,
-        own: [0.5, 0.1, 0.2, 0.0].repeat(rows),
-        intruder_counts: vec![0; rows],
+        own: speeds.iter().flat_map(|&v| [0.5, v, 0.2, 0.0]).collect(),
+        intruder_counts: vec![0; speeds.len()],
         intruders: vec![],
+        aircraft: (0..speeds.len() as u32).collect(),
+    };
+    // Speeds that follow the decided actions, as the simulator would fly them.
+    let follow = |speeds: &mut [f32], d: &v1::ActDecision| {
+        for (v, &a) in speeds.iter_mut().zip(&d.actions) {
+            *v += (a as f32 - 1.0) * m * 0.5;
+        }
     };
     let (tx, rx) = tokio::sync::mpsc::channel(4);
     let mut act = LearnerClient::new(a1.channel(&la.grpc, &Identity::learner("A")).unwrap())
@@ -470,23 +485,25 @@ async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_and_ai
     )
     .await;
     assert_eq!(r.opened.len(), 1, "{r:?}");
+    let mut speeds = vec![0.3; a_aircraft];
     for k in 0..sc.horizon_steps {
         let r = act_once(
             &tx,
             &mut act,
             v1::ActRequest {
-                step: vec![step(1, k, a_aircraft)],
+                step: vec![step(1, k, &speeds)],
                 ..Default::default()
             },
         )
         .await;
         assert_eq!(r.decision.len(), 1, "step {k}: {r:?}");
+        follow(&mut speeds, &r.decision[0]);
     }
     let r = act_once(
         &tx,
         &mut act,
         v1::ActRequest {
-            step: vec![step(1, sc.horizon_steps, 1)],
+            step: vec![step(1, sc.horizon_steps, &speeds[..1])],
             ..Default::default()
         },
     )
@@ -522,7 +539,7 @@ async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_and_ai
         &tx,
         &mut act,
         v1::ActRequest {
-            step: vec![step(3, 0, a_aircraft + 1)],
+            step: vec![step(3, 0, &vec![0.3; a_aircraft + 1])],
             ..Default::default()
         },
     )
@@ -530,6 +547,35 @@ async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_and_ai
     let (code, msg) = refusal(&r);
     assert_eq!(code, Code::InvalidArgument, "{msg}");
     assert!(msg.contains("this episode's ticket allows"), "{msg}");
+    // The third ticket: ownship rows that the dynamics cannot give after the learner's own
+    // decision (a speed change the decided action does not allow) end that episode.
+    let r = act_once(
+        &tx,
+        &mut act,
+        v1::ActRequest {
+            open: vec![open(4, &grants[2])],
+            step: vec![step(4, 0, &[0.3, 0.3])],
+            ..Default::default()
+        },
+    )
+    .await;
+    assert_eq!((r.opened.len(), r.decision.len()), (1, 1), "{r:?}");
+    let mut speeds = vec![0.3, 0.3];
+    follow(&mut speeds, &r.decision[0]);
+    // Aircraft 0 one full a_f step the wrong way: against hold or either command.
+    speeds[0] += if r.decision[0].actions[0] == 2 { -m } else { m };
+    let r = act_once(
+        &tx,
+        &mut act,
+        v1::ActRequest {
+            step: vec![step(4, 1, &speeds)],
+            ..Default::default()
+        },
+    )
+    .await;
+    let (code, msg) = refusal(&r);
+    assert_eq!(code, Code::InvalidArgument, "{msg}");
+    assert!(msg.contains("aircraft 0's speed went"), "{msg}");
     // Every refusal is audited, naming the actor.
     drop(tx);
     until(T, "the refusals in A's audit log", || async {
@@ -537,7 +583,7 @@ async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_and_ai
             .lines()
             .filter(|l| l.contains("Act open or step refused") && l.contains("actor/a1"))
             .count()
-            >= 3
+            >= 4
     })
     .await;
 }

@@ -259,6 +259,7 @@ fn observe(env: &Env, ids: &[usize], handle: u32, step: u32) -> v1::ActStep {
         own,
         intruder_counts: counts,
         intruders,
+        aircraft: ids.iter().map(|&i| i as u32).collect(),
     }
 }
 

@@ -385,6 +385,10 @@ impl CoordinatorService {
                     max_rows: sc
                         .fleet_index(&p.fleet)
                         .map_or(0, |f| sc.fleets[f].aircraft() as u32),
+                    max_speed_change: sc.config(&p.config).map_or(0.0, |c| {
+                        (c.accel_mps2 * sc.timing.dt_s / sc.observation.speed_scale_mps) as f32
+                    }),
+                    command_delay_steps: sc.disturbance.command_delay_steps,
                 }),
             );
         }

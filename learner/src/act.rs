@@ -258,6 +258,8 @@ pub struct ActEpisode {
     pub max_steps: (u32, &'static str),
     /// Rows per step its ticket allows, where that is below `--max-act-rows`.
     pub max_rows: Option<usize>,
+    /// Its aircraft as far as this learner has decided them, when its ticket bounds them.
+    pub ownship: Option<crate::ownship::Ownships>,
 }
 
 #[cfg(test)]

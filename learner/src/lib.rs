@@ -13,6 +13,7 @@ pub mod device;
 pub mod fused;
 pub mod net;
 pub mod node;
+pub mod ownship;
 pub mod ppo;
 pub mod service;
 

@@ -327,6 +327,8 @@ struct Grant {
     max_steps: u32,
     /// `Act` rows per step; 0: only the learner's `--max-act-rows`.
     max_rows: u32,
+    /// The ownship check's bounds, when the ticket gives them.
+    ownship: Option<crate::ownship::OwnshipBounds>,
 }
 
 impl Grant {
@@ -335,6 +337,7 @@ impl Grant {
         expires_unix_ms: u64::MAX,
         max_steps: 0,
         max_rows: 0,
+        ownship: None,
     };
 }
 
@@ -726,6 +729,16 @@ impl LearnerService {
                 expires_unix_ms: c.expires_unix_ms,
                 max_steps: c.max_steps,
                 max_rows: c.max_rows,
+                // A coordinator older than the ownship fields (0), or a bound that is no
+                // number: no check rather than one that refuses every step.
+                ownship: (c.max_speed_change > 0.0
+                    && c.max_speed_change.is_finite()
+                    && c.max_rows > 0)
+                    .then_some(crate::ownship::OwnshipBounds {
+                        max_speed_change: c.max_speed_change,
+                        command_delay: c.command_delay_steps,
+                        max_aircraft: c.max_rows as usize,
+                    }),
             }),
             // A key not learned yet: the coordinator restarted and this learner has not
             // re-registered; the actor's retry will find it.
@@ -873,6 +886,7 @@ impl LearnerService {
             max_rows: (grant.max_rows as usize > 0)
                 .then_some(grant.max_rows as usize)
                 .filter(|&n| n < s.settings.act.rows),
+            ownship: grant.ownship.map(crate::ownship::Ownships::new),
         })
     }
 
@@ -913,7 +927,13 @@ impl LearnerService {
                 step.intruder_counts.len()
             )));
         }
-        convert::act_rows(step, limits.rows).map_err(|e| Status::invalid_argument(e.to_string()))
+        let rows = convert::act_rows(step, limits.rows)
+            .map_err(|e| Status::invalid_argument(e.to_string()))?;
+        if let Some(o) = &ep.ownship {
+            o.check(step.step, &step.aircraft, &step.own)
+                .map_err(Status::invalid_argument)?;
+        }
+        Ok(rows)
     }
 
     /// Serves one actor's `Act` stream to its end: each request's opens, then its steps in
@@ -952,7 +972,7 @@ impl LearnerService {
             // The request's good steps, grouped by the weights their episodes pinned.
             let mut groups: Vec<StepGroup> = Vec::new();
             let mut stepped = HashSet::new();
-            for st in &req.step {
+            for (k, st) in req.step.iter().enumerate() {
                 let twice = !stepped.insert(st.handle);
                 match self.act_step(st, open.get(&st.handle), twice) {
                     Ok(rows) => {
@@ -965,7 +985,7 @@ impl LearnerService {
                             }
                         };
                         let (_, items, all) = &mut groups[g];
-                        items.push((st.handle, rows.len()));
+                        items.push((st.handle, k, rows.len()));
                         all.own.extend_from_slice(&rows.own);
                         all.intruders.extend_from_slice(&rows.intruders);
                         all.counts.extend_from_slice(&rows.counts);
@@ -985,7 +1005,7 @@ impl LearnerService {
             for (items, f) in items.iter().zip(forwards) {
                 let f = f.map_err(Status::unavailable)?;
                 let mut r0 = 0;
-                for &(handle, n) in items {
+                for &(handle, k, n) in items {
                     let rows = r0..r0 + n;
                     r0 += n;
                     let Some(ep) = open.get_mut(&handle) else {
@@ -994,6 +1014,10 @@ impl LearnerService {
                     let (actions, logp) = ep
                         .sampler
                         .decide(&f.logits[rows.start * ACTIONS..rows.end * ACTIONS]);
+                    if let Some(o) = &mut ep.ownship {
+                        let st = &req.step[k];
+                        o.record(st.step, &st.aircraft, &st.own, &actions);
+                    }
                     resp.decision.push(v1::ActDecision {
                         handle,
                         step: ep.next,
@@ -1215,8 +1239,13 @@ fn checkpoint(s: &LearnerSettings, t: &Trainer) -> Result<(), String> {
 }
 
 type WeightsStream = Pin<Box<dyn Stream<Item = Result<v1::Weights, Status>> + Send>>;
-/// One request's steps under one weights version: (handle, rows) of each, and all rows.
-type StepGroup = (Arc<Ppoa2cWeights>, Vec<(u32, usize)>, convert::ActRows);
+/// One request's steps under one weights version: (handle, index in the request, rows) of
+/// each, and all rows.
+type StepGroup = (
+    Arc<Ppoa2cWeights>,
+    Vec<(u32, usize, usize)>,
+    convert::ActRows,
+);
 type ActResponses = Pin<Box<dyn Stream<Item = Result<v1::ActResponse, Status>> + Send>>;
 type VersionStream = Pin<Box<dyn Stream<Item = Result<v1::PolicyVersion, Status>> + Send>>;
 

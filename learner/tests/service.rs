@@ -614,6 +614,7 @@ async fn act_refuses_a_bad_episode_with_its_status_keeps_the_others_and_ends_a_s
         own: vec![x, 0.1, 0.2, 0.0],
         intruder_counts: vec![0],
         intruders: vec![],
+        aircraft: vec![0],
     };
     let (tx, rx) = tokio::sync::mpsc::channel(4);
     let mut s = c
@@ -740,6 +741,7 @@ async fn act_refuses_streams_episodes_rows_steps_and_reopens_past_their_limits_n
         own: [0.5, 0.1, 0.2, 0.0].repeat(rows),
         intruder_counts: vec![0; rows],
         intruders: vec![],
+        aircraft: (0..rows as u32).collect(),
     };
     let (tx, rx) = tokio::sync::mpsc::channel(4);
     let mut s = c

@@ -709,6 +709,7 @@ mod tests {
             own: vec![0.1; 8],
             intruder_counts: vec![1, 0],
             intruders: vec![0.2; 4],
+            aircraft: vec![0, 1],
         };
         let rows = act_rows(&step, 16).unwrap();
         assert_eq!(

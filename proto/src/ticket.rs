@@ -195,6 +195,8 @@ mod tests {
             key_id: vec![],
             max_steps: 360,
             max_rows: 10,
+            max_speed_change: 0.114,
+            command_delay_steps: 0,
         }
     }
 
