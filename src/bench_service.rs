@@ -626,7 +626,8 @@ async fn act_latency(sec: &Sec, steps: u32) -> anyhow::Result<()> {
                     open: vec![v1::ActOpen {
                         handle: 0,
                         fleet: "A".into(),
-                        episode_id: format!("bench-act-{s}"),
+                        // One open per episode id (docs/privacy.md): each leg's own ids.
+                        episode_id: format!("bench-act-{streams}-{s}"),
                         ticket: None,
                         seed: s as u64,
                         sample: true,

@@ -9,7 +9,11 @@
 //!
 //! The batching window: after the first request arrives the batcher takes whatever else is
 //! queued, and waits for more only while some open stream has not sent its request yet, and
-//! at most `window`; a lone stream is answered at once.
+//! at most `window`; a lone stream is answered at once. With no window (the default) there
+//! is no batching thread: each request's forward runs at once on the task that received it,
+//! which saves two thread wake-ups per round trip and lets the streams' forwards run on every
+//! core; waiting for other streams made the actors' rollout threads step in lockstep and
+//! cost more than the bigger forwards gained (docs/privacy.md#speed).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -51,7 +55,7 @@ impl Default for ActLimits {
             rows: 1024,
             steps: 100_000,
             episodes: 1024,
-            window: Duration::from_micros(250),
+            window: Duration::ZERO,
             batch_rows: 4096,
             version_wait: Duration::from_secs(10),
         }
@@ -92,10 +96,50 @@ pub struct BatchCounters {
 /// The batching forward shared by every `Act` stream of one learner.
 #[derive(Clone)]
 pub struct Batcher {
-    tx: std_mpsc::SyncSender<Job>,
+    /// The batching thread's queue; `None` with no window (forwards run inline).
+    tx: Option<std_mpsc::SyncSender<Job>>,
     open: Arc<AtomicUsize>,
     /// Steps and forwards so far.
     pub counters: Arc<BatchCounters>,
+    /// Each forward's steps and rows (inline forwards observe them here).
+    hists: Arc<(Histogram, Histogram)>,
+}
+
+/// An inline forward's buffers: workspace, ownship rows, logits, values.
+type ForwardBuffers = (
+    Workspace,
+    Vec<[f32; skysep_sim::model::FEATURES]>,
+    Vec<f32>,
+    Vec<f32>,
+);
+
+thread_local! {
+    /// Buffers of inline forwards, one set per runtime thread.
+    static INLINE: std::cell::RefCell<ForwardBuffers> = std::cell::RefCell::new(Default::default());
+}
+
+/// `rows` through `w`: the network's forward over each row's ownship and intruders.
+fn forward_rows(
+    w: &Ppoa2cWeights,
+    jobs: &[&ActRows],
+    ws: &mut Workspace,
+    own: &mut Vec<[f32; skysep_sim::model::FEATURES]>,
+    logits: &mut Vec<f32>,
+    values: &mut Vec<f32>,
+) {
+    own.clear();
+    for r in jobs {
+        own.extend_from_slice(&r.own);
+    }
+    let intr = jobs.iter().flat_map(|r| {
+        let mut at = 0usize;
+        r.counts.iter().map(move |&c| {
+            let s = &r.intruders[at..at + c as usize];
+            at += c as usize;
+            s
+        })
+    });
+    w.forward_iter(own, intr, ws, logits, values);
 }
 
 /// One open `Act` stream, counted by the batcher's window while it lives.
@@ -111,17 +155,31 @@ impl Batcher {
     /// Starts the batching thread; `steps_hist` and `rows_hist` observe each forward's
     /// steps and rows. The thread ends when every handle is dropped.
     pub fn start(limits: ActLimits, steps_hist: Histogram, rows_hist: Histogram) -> Self {
+        let open = Arc::new(AtomicUsize::new(0));
+        let counters = Arc::new(BatchCounters::default());
+        let hists = Arc::new((steps_hist, rows_hist));
+        if limits.window.is_zero() {
+            return Self {
+                tx: None,
+                open,
+                counters,
+                hists,
+            };
+        }
         // A stream has one request in the batcher at a time, of one job per weights version
         // among its episodes (one, or two around an update).
         let (tx, rx) = std_mpsc::sync_channel::<Job>(limits.streams.max(1) * 8);
-        let open = Arc::new(AtomicUsize::new(0));
-        let counters = Arc::new(BatchCounters::default());
-        let (o, c) = (Arc::clone(&open), Arc::clone(&counters));
+        let (o, c, h) = (Arc::clone(&open), Arc::clone(&counters), Arc::clone(&hists));
         std::thread::Builder::new()
             .name("act-batcher".into())
-            .spawn(move || run(rx, o, c, limits, steps_hist, rows_hist))
+            .spawn(move || run(rx, o, c, limits, h))
             .expect("spawning the act batcher thread");
-        Self { tx, open, counters }
+        Self {
+            tx: Some(tx),
+            open,
+            counters,
+            hists,
+        }
     }
 
     /// Counts a stream as open (up to `max`); `None` at the limit.
@@ -145,17 +203,41 @@ impl Batcher {
         weights: Arc<Ppoa2cWeights>,
         rows: ActRows,
     ) -> Result<Forward, &'static str> {
+        let Some(tx) = &self.tx else {
+            return Ok(self.forward_inline(&weights, &rows));
+        };
         let (reply, rx) = oneshot::channel();
         let job = Job {
             weights,
             rows,
             reply,
         };
-        self.tx.try_send(job).map_err(|e| match e {
+        tx.try_send(job).map_err(|e| match e {
             std_mpsc::TrySendError::Full(_) => "act batcher queue full",
             std_mpsc::TrySendError::Disconnected(_) => "act batcher stopped",
         })?;
         rx.await.map_err(|_| "act batcher stopped")
+    }
+}
+
+impl Batcher {
+    /// One request's forward, now, on this thread (no window).
+    fn forward_inline(&self, w: &Ppoa2cWeights, rows: &ActRows) -> Forward {
+        let n = rows.len();
+        self.hists.0.observe(1.0);
+        self.hists.1.observe(n as f64);
+        let c = &self.counters;
+        c.batches.fetch_add(1, Ordering::Relaxed);
+        c.requests.fetch_add(1, Ordering::Relaxed);
+        c.rows.fetch_add(n as u64, Ordering::Relaxed);
+        INLINE.with_borrow_mut(|(ws, own, logits, values)| {
+            forward_rows(w, &[rows], ws, own, logits, values);
+            Forward {
+                logits: logits[..n * ACTIONS].to_vec(),
+                values: values[..n].to_vec(),
+                batch_rows: n as u32,
+            }
+        })
     }
 }
 
@@ -164,9 +246,9 @@ fn run(
     open: Arc<AtomicUsize>,
     counters: Arc<BatchCounters>,
     limits: ActLimits,
-    steps_hist: Histogram,
-    rows_hist: Histogram,
+    hists: Arc<(Histogram, Histogram)>,
 ) {
+    let (steps_hist, rows_hist) = (&hists.0, &hists.1);
     let mut ws = Workspace::default();
     let (mut own, mut logits, mut values) = (Vec::new(), Vec::new(), Vec::new());
     let mut carry: Option<Job> = None;
@@ -219,19 +301,8 @@ fn run(
             let (group, rest): (Vec<Job>, Vec<Job>) =
                 jobs.into_iter().partition(|j| Arc::ptr_eq(&j.weights, &w));
             jobs = rest;
-            own.clear();
-            for j in &group {
-                own.extend_from_slice(&j.rows.own);
-            }
-            let intr = group.iter().flat_map(|j| {
-                let mut at = 0usize;
-                j.rows.counts.iter().map(move |&c| {
-                    let s = &j.rows.intruders[at..at + c as usize];
-                    at += c as usize;
-                    s
-                })
-            });
-            w.forward_iter(&own, intr, &mut ws, &mut logits, &mut values);
+            let rows_of: Vec<&ActRows> = group.iter().map(|j| &j.rows).collect();
+            forward_rows(&w, &rows_of, &mut ws, &mut own, &mut logits, &mut values);
             let mut r0 = 0;
             for j in group {
                 let n = j.rows.len();
@@ -287,10 +358,40 @@ mod tests {
         Histogram::new([1.0, 2.0, 4.0, 8.0])
     }
 
+    /// A batching window (the default has none).
+    fn windowed() -> ActLimits {
+        ActLimits {
+            window: Duration::from_millis(250),
+            ..ActLimits::default()
+        }
+    }
+
     #[tokio::test]
-    async fn a_batched_step_gets_the_outputs_of_its_own_forward() {
-        let w = weights(1);
+    async fn with_no_window_each_request_is_its_own_forward_equal_to_a_lone_one() {
+        let w = weights(5);
         let b = Batcher::start(ActLimits::default(), hist(), hist());
+        assert!(b.tx.is_none(), "no batching thread by default");
+        let (_s1, _s2) = (b.open_stream(8).unwrap(), b.open_stream(8).unwrap());
+        let (x, y) = tokio::join!(
+            b.forward(Arc::clone(&w), rows(3, 0.4)),
+            b.forward(Arc::clone(&w), rows(2, -0.7))
+        );
+        let (x, y) = (x.unwrap(), y.unwrap());
+        assert_eq!((x.batch_rows, y.batch_rows), (3, 2));
+        assert_eq!(b.counters.batches.load(Ordering::Relaxed), 2);
+        assert_eq!(b.counters.rows.load(Ordering::Relaxed), 5);
+        for (r, got) in [(rows(3, 0.4), &x), (rows(2, -0.7), &y)] {
+            let (mut ws, mut l, mut v) = (Workspace::default(), vec![], vec![]);
+            let intr: Vec<&[[f32; 4]]> = r.intruders.chunks(1).collect();
+            w.forward(&r.own, &intr, &mut ws, &mut l, &mut v);
+            assert_eq!((&l, &v), (&got.logits, &got.values));
+        }
+    }
+
+    #[tokio::test]
+    async fn a_batched_step_gets_the_outputs_of_its_own_forward_under_a_window() {
+        let w = weights(1);
+        let b = Batcher::start(windowed(), hist(), hist());
         // Two streams open: the window waits for both steps and runs them as one forward.
         let (_s1, _s2) = (b.open_stream(8).unwrap(), b.open_stream(8).unwrap());
         let (x, y) = tokio::join!(
@@ -330,7 +431,7 @@ mod tests {
     #[tokio::test]
     async fn steps_under_different_versions_are_answered_by_their_own_weights() {
         let (w1, w2) = (weights(3), weights(4));
-        let b = Batcher::start(ActLimits::default(), hist(), hist());
+        let b = Batcher::start(windowed(), hist(), hist());
         let (_s1, _s2) = (b.open_stream(8).unwrap(), b.open_stream(8).unwrap());
         let (x, y) = tokio::join!(
             b.forward(Arc::clone(&w1), rows(1, 0.4)),

@@ -139,7 +139,8 @@ struct Args {
     /// Episodes one Act stream (one actor) may have open, at most.
     #[arg(long, default_value_t = ActLimits::default().episodes)]
     max_act_episodes: usize,
-    /// How long (µs) a batched Act forward waits for the other open streams' steps.
+    /// How long (µs) a batched Act forward waits for the other open streams' steps; 0 (the
+    /// default): no batching thread, each request's forward runs at once (docs/privacy.md#speed).
     #[arg(long, default_value_t = ActLimits::default().window.as_micros() as u64, value_parser = clap::value_parser!(u64).range(0..=100_000))]
     act_window_us: u64,
     /// How long an Act open waits for the version it asks for.
