@@ -381,6 +381,40 @@ fn bad_ppo_config_names_the_field() {
     );
 }
 
+/// `skysep train --mode MODE --episodes 6` (one libtorch thread on the CPU, no evaluation)
+/// with `extra` flags into `out`: its episodes.csv rows without the timing columns.
+fn train_rows(out: &std::path::Path, mode: &str, extra: &[&str]) -> Vec<Vec<String>> {
+    let mut args = vec![
+        "train",
+        "--mode",
+        mode,
+        "--episodes",
+        "6",
+        "--eval-episodes",
+        "0",
+        "--device",
+        "cpu",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let o = skysep(&args);
+    assert!(o.status.success(), "{mode}: {}", stderr(&o));
+    assert!(!stderr(&o).contains("refused"), "{}", stderr(&o));
+    let csv = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    lines
+        .map(|l| {
+            l.split(',')
+                .zip(&header)
+                .filter(|(_, h)| !h.ends_with("update_ms"))
+                .map(|(v, _)| v.to_string())
+                .collect()
+        })
+        .collect()
+}
+
 #[test]
 fn embedded_services_reproduce_the_synchronous_loop_with_shared_or_private_weights() {
     // Same seeds, one libtorch thread per learner, lockstep with one actor slot: the run
@@ -389,49 +423,12 @@ fn embedded_services_reproduce_the_synchronous_loop_with_shared_or_private_weigh
     // run where A's weights stay private and its learner decides every step through Act:
     // the same seed and weights give the same actions wherever the forward runs.
     let dir = tmpdir("modes");
-    let run = |mode: &str, private: &[&str]| {
-        let out = dir.join(format!("{mode}{}", private.len()));
-        let mut args = vec![
-            "train",
-            "--mode",
-            mode,
-            "--episodes",
-            "6",
-            "--eval-episodes",
-            "0",
-            "--device",
-            "cpu",
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend_from_slice(private);
-        let o = skysep(&args);
-        assert!(o.status.success(), "{mode}: {}", stderr(&o));
-        std::fs::read_to_string(out.join("episodes.csv")).unwrap()
-    };
-    let strip = |csv: String| -> Vec<Vec<String>> {
-        let mut lines = csv.lines();
-        let header: Vec<String> = lines
-            .next()
-            .unwrap()
-            .split(',')
-            .map(str::to_string)
-            .collect();
-        lines
-            .map(|l| {
-                l.split(',')
-                    .zip(&header)
-                    .filter(|(_, h)| !h.ends_with("update_ms"))
-                    .map(|(v, _)| v.to_string())
-                    .collect()
-            })
-            .collect()
-    };
-    let (sync, embedded) = (strip(run("sync", &[])), strip(run("embedded", &[])));
+    let sync = train_rows(&dir.join("sync0"), "sync", &[]);
+    let embedded = train_rows(&dir.join("embedded0"), "embedded", &[]);
     assert_eq!(sync.len(), 6);
     assert_eq!(sync, embedded);
     assert!(dir.join("embedded0/service/episodes.jsonl").exists());
-    let private = strip(run("embedded", &["--private", "A"]));
+    let private = train_rows(&dir.join("embedded2"), "embedded", &["--private", "A"]);
     assert_eq!(sync, private);
     let config = std::fs::read_to_string(dir.join("embedded2/config.json")).unwrap();
     assert!(
@@ -459,50 +456,15 @@ fn a_private_company_under_delays_wind_and_noise_flies_what_the_plain_loop_flies
         ),
     )
     .unwrap();
-    let run = |mode: &str, private: &[&str]| {
-        let out = dir.join(format!("{mode}{}", private.len()));
-        let mut args = vec![
-            "train",
-            "--mode",
-            mode,
-            "--scenario",
-            sc.to_str().unwrap(),
-            "--episodes",
-            "6",
-            "--eval-episodes",
-            "0",
-            "--device",
-            "cpu",
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend_from_slice(private);
-        let o = skysep(&args);
-        assert!(o.status.success(), "{mode}: {}", stderr(&o));
-        assert!(!stderr(&o).contains("refused"), "{}", stderr(&o));
-        let csv = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
-        // Episodes, versions and update statistics; timings left out.
-        let header: Vec<String> = csv
-            .lines()
-            .next()
-            .unwrap()
-            .split(',')
-            .map(str::to_string)
-            .collect();
-        csv.lines()
-            .skip(1)
-            .map(|l| {
-                l.split(',')
-                    .zip(&header)
-                    .filter(|(_, h)| !h.ends_with("update_ms"))
-                    .map(|(v, _)| v.to_string())
-                    .collect::<Vec<_>>()
-            })
-            .collect::<Vec<_>>()
-    };
-    let sync = run("sync", &[]);
+    let sc = sc.to_str().unwrap();
+    let sync = train_rows(&dir.join("sync"), "sync", &["--scenario", sc]);
     assert_eq!(sync.len(), 6);
-    assert_eq!(sync, run("embedded", &["--private", "A"]));
+    let private = train_rows(
+        &dir.join("private"),
+        "embedded",
+        &["--scenario", sc, "--private", "A"],
+    );
+    assert_eq!(sync, private);
 }
 
 #[test]

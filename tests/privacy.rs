@@ -51,18 +51,7 @@ fn metric(text: &str, name: &str) -> Option<f64> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_private_companys_weights_never_leave_its_learner() {
     let dir = tmpdir("privacy");
-    let pki = dir.join("pki");
-    let o = skysep(&[
-        "pki",
-        "dev",
-        "--out",
-        &pki.display().to_string(),
-        "--companies",
-        "A,B",
-        "--actors",
-        "a1",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let pki = pki_dev(&dir, "A,B", "a1");
     let exp = private_campaign(&dir, 12, 4, "ppoa2c:Y");
     let c = coordinator(
         &dir,
@@ -369,19 +358,7 @@ async fn act_once(
 async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_aircraft_and_dynamics() {
     use prost::Message;
     let dir = tmpdir("actgrant");
-    let pki = dir.join("pki");
-    let pki_s = pki.display().to_string();
-    let o = skysep(&[
-        "pki",
-        "dev",
-        "--out",
-        &pki_s,
-        "--companies",
-        "A,B",
-        "--actors",
-        "a1",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let pki = pki_dev(&dir, "A,B", "a1");
     let exp = private_campaign(&dir, 4, 0, "rule-based:Y");
     let c = coordinator(
         &dir,

@@ -132,18 +132,7 @@ const RPCS: [&str; 7] = [
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rights() {
     let dir = tmpdir("security");
-    let pki = dir.join("pki");
-    let o = skysep(&[
-        "pki",
-        "dev",
-        "--out",
-        &pki.display().to_string(),
-        "--companies",
-        "A,B",
-        "--actors",
-        "a1,rogue",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let pki = pki_dev(&dir, "A,B", "a1,rogue");
     let exp = campaign(&dir, 12, 4, "ppoa2c:X", "ppoa2c:Y");
     let mut cargs = tls_dir_args(&pki, "coordinator");
     cargs.push(s("--stay"));
@@ -427,18 +416,7 @@ async fn the_all_in_one_run_answers_nobody_without_its_throwaway_credentials() {
     let la_addr = format!("http://{la_addr}");
 
     // A stranger's own deployment: a CA of its own, certificates naming our identities.
-    let pki = dir.join("pki");
-    let o = skysep(&[
-        "pki",
-        "dev",
-        "--out",
-        &pki.display().to_string(),
-        "--companies",
-        "A",
-        "--actors",
-        "embedded-0",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let pki = pki_dev(&dir, "A", "embedded-0");
     let strangers = [
         ("plaintext", Transport::Insecure),
         (

@@ -87,6 +87,12 @@ pub async fn serve_http(
 ) -> std::io::Result<SocketAddr> {
     let listener = tokio::net::TcpListener::bind(addr).await?;
     let bound = listener.local_addr()?;
+    spawn_http(listener, app, shutdown);
+    Ok(bound)
+}
+
+/// Serves `app` on `listener` in a task of its own until `shutdown`.
+fn spawn_http(listener: tokio::net::TcpListener, app: axum::Router, shutdown: CancellationToken) {
     tokio::spawn(async move {
         let r = axum::serve(listener, app)
             .with_graceful_shutdown(async move { shutdown.cancelled().await })
@@ -95,7 +101,6 @@ pub async fn serve_http(
             tracing::warn!(error = %e, "HTTP endpoint stopped");
         }
     });
-    Ok(bound)
 }
 
 /// A fresh per-run token: 32 random bytes from the system's CSPRNG, hex.
@@ -198,14 +203,7 @@ pub async fn serve_http_with_token(
         cookie: format!("skysep-token-{}", bound.port()),
     });
     let app = app.layer(axum::middleware::from_fn_with_state(gate, token_gate));
-    tokio::spawn(async move {
-        let r = axum::serve(listener, app)
-            .with_graceful_shutdown(async move { shutdown.cancelled().await })
-            .await;
-        if let Err(e) = r {
-            tracing::warn!(error = %e, "HTTP endpoint stopped");
-        }
-    });
+    spawn_http(listener, app, shutdown);
     Ok(bound)
 }
 

@@ -34,6 +34,25 @@ pub fn skysep(args: &[&str]) -> std::process::Output {
         .expect("run skysep")
 }
 
+/// A development PKI under `dir/pki` (`skysep pki dev`) for `companies` and `actors`
+/// (comma-separated); returns its directory.
+pub fn pki_dev(dir: &Path, companies: &str, actors: &str) -> PathBuf {
+    let pki = dir.join("pki");
+    let out = pki.display().to_string();
+    let o = skysep(&[
+        "pki",
+        "dev",
+        "--out",
+        &out,
+        "--companies",
+        companies,
+        "--actors",
+        actors,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    pki
+}
+
 /// A fresh temp directory.
 pub fn tmpdir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("skysep-it-{}-{name}", std::process::id()));
