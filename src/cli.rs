@@ -354,8 +354,9 @@ pub struct BenchServiceArgs {
     /// Slots per actor process for the private-against-shared figure.
     #[arg(long, default_value_t = 8)]
     pub act_slots: u32,
-    /// Threads per actor process stepping the private episodes (`skysep-actor --act-groups`).
-    #[arg(long, default_value_t = skysep_actor::worker::DEFAULT_ACT_GROUPS)]
+    /// Threads per actor process stepping the private episodes (`skysep-actor --act-groups`;
+    /// 0: one per 32 slots, 1 to 4).
+    #[arg(long, default_value_t = skysep_actor::worker::DEFAULT_ACT_GROUPS, value_parser = clap::value_parser!(u32).range(0..=64))]
     pub act_groups: u32,
     /// The learners' `Act` batching window (`skysep-learner --act-window-us`).
     #[arg(long, default_value_t = skysep_learner::act::ActLimits::default().window.as_micros() as u64)]

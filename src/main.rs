@@ -50,7 +50,10 @@ fn main() -> anyhow::Result<()> {
             args.versions,
             args.actor_episodes,
             args.act_slots.max(1),
-            args.act_groups.max(1),
+            match args.act_groups {
+                0 => skysep_actor::worker::act_groups_for(args.act_slots.max(1)),
+                g => g,
+            },
             args.act_window_us,
             args.private_only,
         ),

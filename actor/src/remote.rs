@@ -4,8 +4,9 @@
 //! The rollout is vectorised, as SEED RL's actors are: a [`Group`] is one thread that
 //! advances many episodes in step. Each cycle it gathers the observations of every episode's
 //! private aircraft into one request per learner, waits for the answers (all learners at
-//! once), then steps every episode with them. One request and one thread wake-up per cycle,
-//! not per episode. An actor runs a few groups per set of private learners, so that one
+//! once), then steps every episode with them. One request per cycle, not per episode; each
+//! group has its own single-threaded runtime and connections, so a round trip is written,
+//! read and decoded on the group's thread without waking another. An actor runs a few groups per set of private learners, so that one
 //! simulates while another waits for its decisions (docs/privacy.md#speed).
 //!
 //! Groups are keyed by the private learners their episodes need: a slow learner holds up
@@ -15,7 +16,6 @@
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc as std_mpsc;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -30,6 +30,7 @@ use skysep_sim::trajectory::Transitions;
 use skysep_sim::{Action, Env};
 use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
+use tonic::transport::Channel;
 
 /// Deadline of one `Act` round trip (open or step).
 pub const ACT_STEP_DEADLINE: Duration = Duration::from_secs(10);
@@ -53,6 +54,11 @@ pub struct ActCounters {
 /// A private learner: its fleet and address.
 pub type LearnerKey = (String, String);
 
+/// Makes a client of one private learner on the calling thread's runtime: each group
+/// owns its connection, so a round trip runs on the group's thread alone (no hand-off to
+/// the process's runtime and back).
+pub type Connector = Arc<dyn Fn() -> Result<LearnerClient<Channel>, String> + Send + Sync>;
+
 /// What a group and one episode's [`RemotePolicy`] share: the decision fetched for the
 /// episode's next step, or why there is none.
 #[derive(Debug, Default)]
@@ -71,8 +77,8 @@ pub struct PrivateFleet {
     pub index: usize,
     /// Its learner.
     pub learner: LearnerKey,
-    /// A client of that learner.
-    pub client: LearnerClient<tonic::transport::Channel>,
+    /// How to connect to that learner.
+    pub connect: Connector,
     /// The episode's open (its handle is the group's to set).
     pub open: v1::ActOpen,
     /// Shared with the fleet's [`RemotePolicy`] in the episode.
@@ -270,7 +276,7 @@ struct Stream {
 }
 
 impl Stream {
-    async fn open(mut client: LearnerClient<tonic::transport::Channel>) -> Result<Self, String> {
+    async fn open(mut client: LearnerClient<Channel>) -> Result<Self, String> {
         let (tx, out) = mpsc::channel(4);
         let call = client.act(tokio_stream::wrappers::ReceiverStream::new(out));
         match tokio::time::timeout(ACT_STEP_DEADLINE, call).await {
@@ -302,7 +308,9 @@ impl Stream {
 
 /// One learner's side of a group: its stream and the group's episodes' handles on it.
 struct Link {
-    client: LearnerClient<tonic::transport::Channel>,
+    connect: Connector,
+    /// Made on the group's runtime at the first open.
+    client: Option<LearnerClient<Channel>>,
     stream: Option<Stream>,
     next_handle: u32,
     /// Handles of episodes ended since the last request.
@@ -366,7 +374,8 @@ impl Cycle {
                 None => {
                     self.keys.push(pf.learner.clone());
                     self.links.push(Link {
-                        client: pf.client.clone(),
+                        connect: Arc::clone(&pf.connect),
+                        client: None,
                         stream: None,
                         next_handle: 0,
                         closing: Vec::new(),
@@ -608,7 +617,7 @@ pub struct Groups {
 /// One group thread's entry point.
 #[derive(Clone)]
 struct Group {
-    tx: std_mpsc::Sender<PrivateEpisode>,
+    tx: mpsc::UnboundedSender<PrivateEpisode>,
     load: Arc<AtomicUsize>,
 }
 
@@ -627,14 +636,19 @@ impl Groups {
         let mut m = self.inner.lock().map_err(|_| "group registry poisoned")?;
         let groups = m.entry(key.clone()).or_default();
         while groups.len() < per_key.max(1) {
-            let (tx, rx) = std_mpsc::channel();
+            let (tx, rx) = mpsc::unbounded_channel();
+            // The group's own runtime: its connections' tasks run on its thread, polled
+            // while it waits for answers.
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .map_err(|e| format!("starting a private rollout runtime: {e}"))?;
             let load = Arc::new(AtomicUsize::new(0));
             let g = Group {
                 tx,
                 load: Arc::clone(&load),
             };
             let (reg, stop, counters) = (self.clone(), stop.clone(), Arc::clone(counters));
-            let rt = tokio::runtime::Handle::current();
             let id = groups.len();
             let k = key.clone();
             std::thread::Builder::new()
@@ -674,14 +688,16 @@ impl Groups {
 /// A group thread: runs its episodes in step until the session ends, or until it has had
 /// none for [`GROUP_IDLE`].
 fn run_group(
-    rx: std_mpsc::Receiver<PrivateEpisode>,
+    mut rx: mpsc::UnboundedReceiver<PrivateEpisode>,
     load: Arc<AtomicUsize>,
-    rt: tokio::runtime::Handle,
+    rt: tokio::runtime::Runtime,
     stop: CancellationToken,
     counters: Arc<ActCounters>,
     registry: Groups,
     key: Vec<LearnerKey>,
 ) {
+    // Channels made here (the links' clients) spawn their tasks on the group's runtime.
+    let _in_rt = rt.enter();
     let mut c = Cycle::default();
     let mut idle_since = Instant::now();
     loop {
@@ -691,9 +707,10 @@ fn run_group(
                 l.stream = None;
                 l.closing.clear();
             }
-            match rx.recv_timeout(Duration::from_millis(100)) {
-                Ok(e) => c.add(e),
-                Err(std_mpsc::RecvTimeoutError::Timeout) => {
+            // Waiting on the runtime keeps the idle connections answering keepalives.
+            match rt.block_on(tokio::time::timeout(Duration::from_millis(100), rx.recv())) {
+                Ok(Some(e)) => c.add(e),
+                Err(_) => {
                     if stop.is_cancelled()
                         || (idle_since.elapsed() > GROUP_IDLE && registry.retire(&key, &load))
                     {
@@ -701,7 +718,7 @@ fn run_group(
                     }
                     continue;
                 }
-                Err(std_mpsc::RecvTimeoutError::Disconnected) => return,
+                Ok(None) => return,
             }
         }
         while let Ok(e) = rx.try_recv() {
@@ -739,7 +756,14 @@ async fn round_trips(
             return None;
         }
         if l.stream.is_none() {
-            match Stream::open(l.client.clone()).await {
+            if l.client.is_none() {
+                match (l.connect)() {
+                    Ok(c) => l.client = Some(c),
+                    Err(e) => return Some(Err(e)),
+                }
+            }
+            let client = l.client.clone()?;
+            match Stream::open(client).await {
                 Ok(s) => l.stream = Some(s),
                 Err(e) => return Some(Err(e)),
             }
@@ -841,12 +865,15 @@ mod tests {
             Box::new(skysep_sim::policy::RulePolicy::new(Default::default())),
         ];
         let episode = Episode::start(Env::new(sc, configs), policies, vec![true, false], 0, seed);
-        let ch = tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
         let (reply, rx) = oneshot::channel();
         let pf = PrivateFleet {
             index: 0,
             learner: ("A".into(), "http://127.0.0.1:1".into()),
-            client: LearnerClient::new(ch),
+            connect: Arc::new(|| {
+                let ch =
+                    tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
+                Ok(LearnerClient::new(ch))
+            }),
             open: v1::ActOpen {
                 fleet: "A".into(),
                 seed: skysep_sim::seed::policy(seed, 0),

@@ -42,12 +42,24 @@ pub struct WorkerSettings {
     pub exit_when_finished: bool,
     /// TLS (with this actor's identity; its id must be `actor_id`) or plaintext.
     pub transport: Transport,
-    /// Threads stepping the episodes of each set of private learners (docs/privacy.md#speed).
+    /// Threads stepping the episodes of each set of private learners; 0: [`act_groups_for`]
+    /// the slots (docs/privacy.md#speed).
     pub act_groups: u32,
 }
 
-/// Threads per set of private learners unless told (docs/privacy.md#speed).
-pub const DEFAULT_ACT_GROUPS: u32 = 4;
+/// Threads per set of private learners unless told: 0, chosen from the slots.
+pub const DEFAULT_ACT_GROUPS: u32 = 0;
+
+/// Slots one private rollout thread steps before a second one pays off.
+pub const SLOTS_PER_ACT_GROUP: u32 = 32;
+
+/// Private rollout threads per set of learners for `slots` episodes at once: one per
+/// [`SLOTS_PER_ACT_GROUP`], 1 to 4. Every extra thread splits the episodes' steps over more
+/// round trips, and below about 32 slots the round trips' cost outweighs the overlap
+/// (docs/privacy.md#speed).
+pub fn act_groups_for(slots: u32) -> u32 {
+    slots.div_ceil(SLOTS_PER_ACT_GROUP).clamp(1, 4)
+}
 
 /// Learner clients by (fleet, address): under TLS a channel checks one fleet's learner.
 type LearnerClients =
@@ -192,7 +204,10 @@ async fn session(
                             changed: changed_rx.clone(),
                             learners: Arc::clone(&learners),
                             groups: groups.clone(),
-                            act_groups: settings.act_groups.max(1) as usize,
+                            act_groups: match settings.act_groups {
+                                0 => act_groups_for(settings.slots),
+                                g => g,
+                            } as usize,
                             transport: settings.transport.clone(),
                             out: out_tx.clone(),
                             stats: Arc::clone(stats),
@@ -386,7 +401,7 @@ impl Job {
                 private.push(PrivateFleet {
                     index: policies.len(),
                     learner: (p.fleet.clone(), fa.learner_address.clone()),
-                    client: self.learner(&p.fleet, &fa.learner_address)?,
+                    connect: self.connector(&p.fleet, &fa.learner_address),
                     open,
                     slot,
                 });
@@ -581,6 +596,19 @@ impl Job {
         }
     }
 
+    /// How a private rollout group connects to `fleet`'s learner at `addr` (on its own
+    /// runtime, so not through the shared clients).
+    fn connector(&self, fleet: &str, addr: &str) -> crate::remote::Connector {
+        let (transport, fleet, addr) =
+            (self.transport.clone(), fleet.to_string(), addr.to_string());
+        Arc::new(move || {
+            let ch = transport
+                .channel(&addr, &Identity::learner(&fleet))
+                .map_err(|e| format!("learner {fleet} ({addr}): {e}"))?;
+            Ok(LearnerClient::new(ch).max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES))
+        })
+    }
+
     fn learner(
         &self,
         fleet: &str,
@@ -600,7 +628,16 @@ impl Job {
 
 #[cfg(test)]
 mod tests {
-    use super::{progress_scales, usable, v1};
+    use super::{act_groups_for, progress_scales, usable, v1};
+
+    #[test]
+    fn a_few_slots_get_one_private_rollout_thread_and_many_get_up_to_four() {
+        let got: Vec<u32> = [1, 8, 32, 33, 64, 96, 128, 1000]
+            .into_iter()
+            .map(act_groups_for)
+            .collect();
+        assert_eq!(got, vec![1, 1, 1, 2, 2, 3, 4, 4]);
+    }
 
     #[test]
     fn progress_scales_outside_their_range_refuse_the_assignment() {

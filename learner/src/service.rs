@@ -936,16 +936,16 @@ impl LearnerService {
         Ok(rows)
     }
 
-    /// Serves one actor's `Act` stream to its end: each request's opens, then its steps in
-    /// one batched forward per weights version, then its closes.
-    async fn act_stream(
+    /// Answers one request of an actor's `Act` stream: its opens, then its steps in one
+    /// batched forward per weights version, then its closes; `open` is the stream's
+    /// episodes. `Err` ends the stream.
+    async fn act_request(
         &self,
         peer: &Peer,
-        mut inbound: Streaming<v1::ActRequest>,
-        tx: &mpsc::Sender<Result<v1::ActResponse, Status>>,
-    ) -> Result<(), Status> {
+        req: v1::ActRequest,
+        open: &mut HashMap<u32, ActEpisode>,
+    ) -> Result<v1::ActResponse, Status> {
         let s = &self.shared;
-        let mut open: HashMap<u32, ActEpisode> = HashMap::new();
         let refused = |handle: u32, st: &Status| {
             tracing::warn!(target: "skysep::audit", event = "refused", peer = %peer, rpc = "Act", handle, code = ?st.code(), reason = st.message(), "Act open or step refused");
             v1::ActRefused {
@@ -954,11 +954,11 @@ impl LearnerService {
                 message: st.message().to_string(),
             }
         };
-        while let Some(req) = self.act_next(&mut inbound).await? {
-            let mut resp = v1::ActResponse::default();
+        let mut resp = v1::ActResponse::default();
+        {
             for o in req.open {
                 let handle = o.handle;
-                match self.act_open(peer, o, &open).await {
+                match self.act_open(peer, o, open).await {
                     Ok(ep) => {
                         resp.opened.push(v1::ActOpened {
                             handle,
@@ -1036,11 +1036,8 @@ impl LearnerService {
                 .counters
                 .decisions
                 .fetch_add(resp.decision.len() as u64, Ordering::Relaxed);
-            if tx.send(Ok(resp)).await.is_err() {
-                return Ok(());
-            }
         }
-        Ok(())
+        Ok(resp)
     }
 
     async fn receive(
@@ -1239,6 +1236,15 @@ fn checkpoint(s: &LearnerSettings, t: &Trainer) -> Result<(), String> {
 }
 
 type WeightsStream = Pin<Box<dyn Stream<Item = Result<v1::Weights, Status>> + Send>>;
+/// An open `Act` stream's state between its requests (its slot freed when it ends).
+struct ActStream {
+    service: LearnerService,
+    peer: Peer,
+    inbound: Streaming<v1::ActRequest>,
+    open: HashMap<u32, ActEpisode>,
+    _slot: crate::act::StreamSlot,
+}
+
 /// One request's steps under one weights version: (handle, index in the request, rows) of
 /// each, and all rows.
 type StepGroup = (
@@ -1347,19 +1353,31 @@ impl Learner for LearnerService {
             ))
         })?;
         self.shared.metrics.act_streams.inc();
-        let (tx, rx) = mpsc::channel(4);
-        let this = self.clone();
-        let inbound = req.into_inner();
-        tokio::spawn(async move {
-            let _slot = slot;
-            if let Err(st) = this.act_stream(&peer, inbound, &tx).await {
-                tracing::debug!(code = ?st.code(), message = st.message(), "Act stream refused");
-                let _ = tx.send(Err(st)).await;
+        // Each request is read and answered as the response stream is polled, on the task
+        // that sends the answers: no hand-off to another task and back per round trip.
+        let stream = ActStream {
+            service: self.clone(),
+            peer,
+            inbound: req.into_inner(),
+            open: HashMap::new(),
+            _slot: slot,
+        };
+        let answers = futures::stream::unfold(Some(stream), |st| async move {
+            let mut st = st?;
+            let answer = match st.service.act_next(&mut st.inbound).await {
+                Ok(Some(req)) => st.service.act_request(&st.peer, req, &mut st.open).await,
+                Ok(None) => return None,
+                Err(e) => Err(e),
+            };
+            match answer {
+                Ok(resp) => Some((Ok(resp), Some(st))),
+                Err(e) => {
+                    tracing::debug!(code = ?e.code(), message = e.message(), "Act stream refused");
+                    Some((Err(e), None))
+                }
             }
         });
-        Ok(Response::new(Box::pin(
-            tokio_stream::wrappers::ReceiverStream::new(rx),
-        )))
+        Ok(Response::new(Box::pin(answers)))
     }
 
     type WatchVersionStream = VersionStream;
