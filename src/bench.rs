@@ -38,9 +38,16 @@ impl SimBench {
 }
 
 /// Runs `episodes` random-policy episodes on one thread, timing only the simulator.
-pub fn sim(sc: Arc<Scenario>, configs: Vec<AircraftConfig>, episodes: u64, seed: u64) -> SimBench {
+pub fn sim(
+    sc: Arc<Scenario>,
+    configs: Vec<AircraftConfig>,
+    episodes: u64,
+    seed: u64,
+    neighbours: skysep_sim::neighbours::Neighbours,
+) -> SimBench {
     let nf = sc.fleets.len();
     let mut env = Env::new(sc, configs);
+    env.set_neighbours(neighbours);
     let mut policies: Vec<RandomPolicy> = (0..nf).map(|f| RandomPolicy::new(f as u64)).collect();
     let mut actions = vec![Action::Hold; env.aircraft().len()];
     let mut out = Vec::new();

@@ -386,6 +386,27 @@ pub struct BenchPolicyArgs {
     pub iters: usize,
 }
 
+/// `skysep bench sim --neighbours`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum NeighboursArg {
+    /// The grid above 64 aircraft, all pairs below.
+    Auto,
+    /// Always the grid.
+    Grid,
+    /// Every pair.
+    AllPairs,
+}
+
+impl From<NeighboursArg> for skysep_sim::neighbours::Neighbours {
+    fn from(n: NeighboursArg) -> Self {
+        match n {
+            NeighboursArg::Auto => Self::Auto,
+            NeighboursArg::Grid => Self::Grid,
+            NeighboursArg::AllPairs => Self::AllPairs,
+        }
+    }
+}
+
 #[derive(Args, Debug)]
 pub struct BenchSimArgs {
     #[command(flatten)]
@@ -396,4 +417,12 @@ pub struct BenchSimArgs {
     /// Base seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Every fleet flies this many aircraft per route (spawn slots raised to fit): denser
+    /// traffic on the same layout.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    pub aircraft_per_route: Option<u32>,
+    /// How to find neighbours: `auto` (the grid above 64 aircraft), `grid`, or `all-pairs`
+    /// (the reference); all give the same episodes.
+    #[arg(long, value_enum, default_value_t = NeighboursArg::Auto)]
+    pub neighbours: NeighboursArg,
 }

@@ -184,26 +184,44 @@ pub fn run_experiment(args: ExperimentArgs) -> anyhow::Result<()> {
 }
 
 pub fn run_bench_sim(args: BenchSimArgs) -> anyhow::Result<()> {
-    let sc = args.scenario.load()?;
+    let mut sc = args.scenario.load()?;
     if args.episodes == 0 {
         bail!("--episodes: must be at least 1");
     }
+    if let Some(n) = args.aircraft_per_route {
+        let d = Arc::make_mut(&mut sc);
+        for f in &mut d.fleets {
+            f.aircraft_per_route = n;
+        }
+        d.spawn.slots = d.spawn.slots.max(n);
+    }
+    let neighbours = args.neighbours.into();
     let configs = sc
         .fleets
         .iter()
         .map(|f| sc.config(&f.config).context("fleet config"))
         .collect::<anyhow::Result<Vec<_>>>()?;
     // A short warm-up so the first episodes do not pay for page faults and cold caches.
-    bench::sim(Arc::clone(&sc), configs.clone(), 10, u64::MAX);
-    let r = bench::sim(Arc::clone(&sc), configs, args.episodes, args.seed);
-    println!(
-        "scenario {}: {} aircraft, random policy, 1 thread",
-        sc.name,
-        sc.aircraft_count()
+    bench::sim(Arc::clone(&sc), configs.clone(), 10, u64::MAX, neighbours);
+    let r = bench::sim(
+        Arc::clone(&sc),
+        configs,
+        args.episodes,
+        args.seed,
+        neighbours,
     );
     println!(
-        "{} episodes, {} decision steps, {} aircraft-steps",
-        r.episodes, r.steps, r.aircraft_steps
+        "scenario {}: {} aircraft, random policy, 1 thread, neighbours {:?}",
+        sc.name,
+        sc.aircraft_count(),
+        args.neighbours
+    );
+    println!(
+        "{} episodes, {} decision steps, {} aircraft-steps ({:.1} alive on average)",
+        r.episodes,
+        r.steps,
+        r.aircraft_steps,
+        r.aircraft_steps as f64 / r.steps.max(1) as f64
     );
     println!("{:.1} ns per aircraft-step", r.ns_per_aircraft_step());
     println!(

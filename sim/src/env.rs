@@ -14,6 +14,7 @@ use crate::Action;
 use crate::disturbance::{DisturbanceState, Report};
 use crate::dynamics::{MotionInput, StepMotion, integrate};
 use crate::geometry::Vec2;
+use crate::neighbours::{Grid, Neighbours};
 use crate::observation::{FEATURES, Front, Kin, Normaliser, front_of};
 use crate::reward::{RewardTerms, StepFacts, terms};
 use crate::scenario::{AircraftConfig, Attribution, Scenario};
@@ -128,7 +129,18 @@ pub struct Env {
     nmac_now: Vec<bool>,
     prev: Vec<Action>,
     alive: Vec<usize>,
-    d2: Vec<f64>,
+    /// How aircraft near another are found (docs/dense.md).
+    neighbours: Neighbours,
+    /// The alive aircraft's true positions, cells [`Env::cell_m`] wide.
+    grid: Grid,
+    /// The alive aircraft as others see them (disturbed reports), cells as wide.
+    grid_seen: Grid,
+    /// The aircraft present during a step, cells as wide as a pair's reach over it.
+    grid_present: Grid,
+    /// The widest radius a neighbour is looked for at: sensing, or the LoWC distance.
+    cell_m: f64,
+    /// Candidates near one aircraft (scratch).
+    near: Vec<usize>,
     /// Per route, the earliest spawn time of its aircraft not yet launched.
     next_spawn: Vec<f64>,
     /// Commands in force this step (the decided ones unless a command delay holds them).
@@ -195,6 +207,10 @@ impl Env {
         let k = sc.max_intruders();
         let norm = Normaliser::new(&sc.observation);
         let nf = sc.fleets.len();
+        let cell_m = configs
+            .iter()
+            .map(|c| c.sensing_m)
+            .fold(sc.separation.lowc_m, f64::max);
         Self {
             cfg: configs,
             norm,
@@ -229,7 +245,12 @@ impl Env {
             nmac_now: vec![false; n],
             prev: vec![Action::Hold; n],
             alive: Vec::with_capacity(n),
-            d2: vec![0.0; n * n],
+            neighbours: Neighbours::default(),
+            grid: Grid::default(),
+            grid_seen: Grid::default(),
+            grid_present: Grid::default(),
+            cell_m,
+            near: Vec::new(),
             next_spawn: vec![f64::INFINITY; routes],
             applied: vec![Action::Hold; n],
             progress: vec![0.0; n],
@@ -392,13 +413,38 @@ impl Env {
         }
         let sampled = sc.separation.detection_sample_s.is_some();
         self.breaches.clear();
+        let mut near = std::mem::take(&mut self.near);
+        let on_grid = self.neighbours.grid_for(self.present.len());
+        if on_grid {
+            // No pair farther apart than d_NMAC plus both travels can breach.
+            let travel = self
+                .present
+                .iter()
+                .map(|&i| self.motion[i].travel(self.ac[i].s))
+                .fold(0.0, f64::max);
+            let (ac, motion) = (&self.ac, &self.motion);
+            self.grid_present.build(
+                nmac_m + 2.0 * travel,
+                self.present
+                    .iter()
+                    .filter(|&&i| motion[i].len > 0)
+                    .map(|&i| (i, ac[i].pos)),
+            );
+        }
         for (pi, &i) in self.present.iter().enumerate() {
             let mi = &self.motion[i];
             if mi.len == 0 {
                 continue;
             }
             let reach_i = nmac_m + mi.travel(self.ac[i].s);
-            for &j in &self.present[pi + 1..] {
+            near.clear();
+            if on_grid {
+                self.grid_present.near(self.ac[i].pos, &mut near);
+                near.retain(|&j| j > i);
+            } else {
+                near.extend_from_slice(&self.present[pi + 1..]);
+            }
+            for &j in &near {
                 let mj = &self.motion[j];
                 if mj.len == 0 {
                     continue;
@@ -417,6 +463,7 @@ impl Env {
                 }
             }
         }
+        self.near = near;
         self.breaches
             .sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
         self.nmac_now.fill(false);
@@ -486,22 +533,26 @@ impl Env {
 
         // 4. Distances at the end of the step among those still flying, then rewards.
         self.refresh_distances();
-        let n = self.ac.len();
+        let mut near = std::mem::take(&mut self.near);
+        let on_grid = self.neighbours.grid_for(self.alive.len());
         for &i in &self.present {
             if !self.acted[i] {
                 continue;
             }
             let a = &self.ac[i];
             let own_alive = a.status == Status::Active;
+            // Beyond the LoWC distance the closest distance gives no reward term, so the
+            // aircraft within one cell (≥ LoWC) decide it.
+            near.clear();
+            if on_grid {
+                self.grid.near(a.pos, &mut near);
+            } else {
+                near.extend_from_slice(&self.alive);
+            }
             let mut closest2 = f64::INFINITY;
-            for &j in &self.alive {
+            for &j in &near {
                 if j != i {
-                    let d2 = if own_alive {
-                        self.d2[i * n + j]
-                    } else {
-                        (a.pos - self.ac[j].pos).norm2()
-                    };
-                    closest2 = closest2.min(d2);
+                    closest2 = closest2.min((a.pos - self.ac[j].pos).norm2());
                 }
             }
             let facts = StepFacts {
@@ -516,6 +567,7 @@ impl Env {
             };
             self.reward[i] = terms(&sc.reward, &sc.separation, &self.cfg[a.fleet], &facts);
         }
+        self.near = near;
 
         // 5. Truncation at the horizon.
         let fresh = !truncate;
@@ -530,19 +582,24 @@ impl Env {
         self.observe(fresh);
     }
 
-    /// Lists the active aircraft and their pairwise squared distances.
+    /// Lists the active aircraft and indexes their positions.
     fn refresh_distances(&mut self) {
         let n = self.ac.len();
         self.alive.clear();
         self.alive
             .extend((0..n).filter(|&i| self.ac[i].status == Status::Active));
-        for (ai, &i) in self.alive.iter().enumerate() {
-            for &j in &self.alive[ai + 1..] {
-                let d2 = (self.ac[i].pos - self.ac[j].pos).norm2();
-                self.d2[i * n + j] = d2;
-                self.d2[j * n + i] = d2;
-            }
+        if self.neighbours.grid_for(self.alive.len()) {
+            let ac = &self.ac;
+            self.grid
+                .build(self.cell_m, self.alive.iter().map(|&i| (i, ac[i].pos)));
         }
+    }
+
+    /// Finds neighbours with `n` from now on; every choice gives the same episodes
+    /// (`sim/tests/neighbours.rs`).
+    pub fn set_neighbours(&mut self, n: Neighbours) {
+        self.neighbours = n;
+        self.refresh_distances();
     }
 
     /// Recomputes every active aircraft's observation, front list and follower.
@@ -552,7 +609,6 @@ impl Env {
             self.refresh_distances();
         }
         let sc = &*self.sc;
-        let n = self.ac.len();
         let k = self.k;
         // What aircraft see of each other: the truth, or the disturbed reports.
         let reports: Option<&[Report]> = match &mut self.dist {
@@ -562,6 +618,12 @@ impl Env {
             }
             _ => None,
         };
+        let on_grid = self.neighbours.grid_for(self.alive.len());
+        if let (Some(r), true) = (reports, on_grid) {
+            self.grid_seen
+                .build(self.cell_m, self.alive.iter().map(|&j| (j, r[j].pos)));
+        }
+        let mut near = std::mem::take(&mut self.near);
         let ac = &self.ac;
         let seen = |j: usize| match reports {
             Some(r) => r[j],
@@ -609,13 +671,19 @@ impl Env {
             let base = o * k;
             let mut count = 0;
             let mut follower: Option<FrontEntry> = None;
-            for &j in &self.alive {
+            near.clear();
+            match (on_grid, reports) {
+                (false, _) => near.extend_from_slice(&self.alive),
+                (true, Some(_)) => self.grid_seen.near(a.pos, &mut near),
+                (true, None) => self.grid.near(a.pos, &mut near),
+            }
+            for &j in &near {
                 if j == o {
                     continue;
                 }
                 let d2 = match reports {
                     Some(r) => (a.pos - r[j].pos).norm2(),
-                    None => self.d2[o * n + j],
+                    None => (a.pos - ac[j].pos).norm2(),
                 };
                 if d2 > r2 {
                     continue;
@@ -680,6 +748,7 @@ impl Env {
             self.n_intr[o] = slots;
             self.follower[o] = follower;
         }
+        self.near = near;
         for (i, a) in ac.iter().enumerate() {
             if a.status != Status::Active {
                 self.n_front[i] = 0;

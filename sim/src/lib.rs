@@ -5,7 +5,7 @@
 //!   [`Scenario`]);
 //! - the simulator: [`geometry`] of the routes, [`dynamics`] of one step, [`separation`]
 //!   (continuous NMAC detection), [`observation`] (front intruders, normalised features),
-//!   [`reward`] (facts to terms), [`disturbance`] (noise, delays and wind, off by default),
+//!   [`neighbours`] (who is near whom, on a grid), [`reward`] (facts to terms), [`disturbance`] (noise, delays and wind, off by default),
 //!   and [`env`], which steps all of them together;
 //! - the fleet [`policy`]s (random, rule-based, PPOA2C inference) and the network contract
 //!   they share with the learner ([`model`]);
@@ -25,6 +25,7 @@ pub mod env;
 pub mod geometry;
 pub mod metrics;
 pub mod model;
+pub mod neighbours;
 pub mod observation;
 pub mod policy;
 pub mod reward;
