@@ -141,6 +141,8 @@ pub struct Env {
     cell_m: f64,
     /// Candidates near one aircraft (scratch).
     near: Vec<usize>,
+    /// One aircraft's front intruders in range, before the nearest k are kept (scratch).
+    in_front: Vec<FrontEntry>,
     /// Per route, the earliest spawn time of its aircraft not yet launched.
     next_spawn: Vec<f64>,
     /// Commands in force this step (the decided ones unless a command delay holds them).
@@ -251,6 +253,7 @@ impl Env {
             grid_present: Grid::default(),
             cell_m,
             near: Vec::new(),
+            in_front: Vec::new(),
             next_spawn: vec![f64::INFINITY; routes],
             applied: vec![Action::Hold; n],
             progress: vec![0.0; n],
@@ -624,6 +627,7 @@ impl Env {
                 .build(self.cell_m, self.alive.iter().map(|&j| (j, r[j].pos)));
         }
         let mut near = std::mem::take(&mut self.near);
+        let mut in_front = std::mem::take(&mut self.in_front);
         let ac = &self.ac;
         let seen = |j: usize| match reports {
             Some(r) => r[j],
@@ -669,7 +673,6 @@ impl Env {
             };
             let r2 = self.cfg[a.fleet].sensing_m.powi(2);
             let base = o * k;
-            let mut count = 0;
             let mut follower: Option<FrontEntry> = None;
             near.clear();
             match (on_grid, reports) {
@@ -696,14 +699,11 @@ impl Env {
                     s: b.s,
                 };
                 if let Some(front) = front_of(sc, &ko, &kj, clearance) {
-                    if count < k {
-                        self.front[base + count] = FrontEntry {
-                            id: j,
-                            dist: d2.sqrt(),
-                            front,
-                        };
-                        count += 1;
-                    }
+                    in_front.push(FrontEntry {
+                        id: j,
+                        dist: d2.sqrt(),
+                        front,
+                    });
                 } else if let Some(front) = front_of(sc, &kj, &ko, clearance)
                     && follower.is_none_or(|f| front.gap < f.front.gap)
                 {
@@ -714,9 +714,13 @@ impl Env {
                     });
                 }
             }
-            let list = &mut self.front[base..base + count];
-            // Closest first; ties by id keep the order deterministic.
-            list.sort_unstable_by(|x, y| x.dist.total_cmp(&y.dist).then(x.id.cmp(&y.id)));
+            // Closest first; ties by id keep the order deterministic. The nearest k keep a
+            // slot (all of them unless the scenario caps the slots).
+            in_front.sort_unstable_by(|x, y| x.dist.total_cmp(&y.dist).then(x.id.cmp(&y.id)));
+            let count = in_front.len().min(k);
+            self.front[base..base + count].copy_from_slice(&in_front[..count]);
+            in_front.clear();
+            let list = &self.front[base..base + count];
             for (slot, e) in list.iter().enumerate() {
                 let b = seen(e.id);
                 let hdg = sc.routes[ac[e.id].route].geom.heading[b.leg];
@@ -749,6 +753,7 @@ impl Env {
             self.follower[o] = follower;
         }
         self.near = near;
+        self.in_front = in_front;
         for (i, a) in ac.iter().enumerate() {
             if a.status != Status::Active {
                 self.n_front[i] = 0;

@@ -206,6 +206,11 @@ pub struct ObservationFile {
     /// route will launch within this many seconds fills the follower slot, at the route
     /// origin where it will appear (a company knows its own launch schedule). Default 0: off.
     pub pending_follower_s: Option<f64>,
+    /// At most this many intruder slots per observation: the nearest front intruders
+    /// within sensing range (and the follower's slot, if any, among them). Default: one per
+    /// other aircraft, so nobody in range is ever left out (the study's observation); dense
+    /// layouts set it so that an observation's size, and the network's cost, stay bounded.
+    pub max_intruders: Option<u32>,
 }
 
 /// Resolved observation settings.
@@ -227,6 +232,9 @@ pub struct ObservationParams {
     pub include_follower: bool,
     /// See [`ObservationFile::pending_follower_s`] (0: off).
     pub pending_follower_s: f64,
+    /// See [`ObservationFile::max_intruders`] (none: one slot per other aircraft).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_intruders: Option<u32>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -715,6 +723,15 @@ impl Scenario {
                 Some(v) => non_negative("observation.pending_follower_s", v)?,
                 None => 0.0,
             },
+            max_intruders: match o.max_intruders {
+                Some(0) => {
+                    return Err(invalid(
+                        "observation.max_intruders",
+                        "must be at least 1, got 0",
+                    ));
+                }
+                k => k,
+            },
         };
         let nr = routes.len();
         let mut route_bottleneck = vec![None; nr * nr];
@@ -793,9 +810,13 @@ impl Scenario {
     }
 
     /// Intruder slots of every observation: one per other aircraft (at least one), so an
-    /// observation never needs more (`Env` pads to this; the Python spaces use it).
+    /// observation never needs more, or `observation.max_intruders` if fewer (`Env` pads
+    /// to this; the Python spaces use it).
     pub fn max_intruders(&self) -> usize {
-        self.aircraft_count().saturating_sub(1).max(1)
+        let all = self.aircraft_count().saturating_sub(1).max(1);
+        self.observation
+            .max_intruders
+            .map_or(all, |k| all.min(k as usize))
     }
 
     /// Index of the fleet with this name.
@@ -888,6 +909,17 @@ mod tests {
         let e = with(|t| *t = t.replace("routes = [\"II\", \"IV\"]", "routes = [\"II\", \"I\"]"))
             .unwrap_err();
         assert_eq!(field_of(e), "fleets[1].routes[1]");
+    }
+
+    #[test]
+    fn an_intruder_cap_of_zero_is_refused_and_a_cap_bounds_the_slots() {
+        let e = with(|t| t.push_str("\n[observation]\nmax_intruders = 0\n")).unwrap_err();
+        assert_eq!(field_of(e), "observation.max_intruders");
+        let sc = with(|t| t.push_str("\n[observation]\nmax_intruders = 3\n")).unwrap();
+        assert_eq!(
+            (sc.max_intruders(), Scenario::frisco().max_intruders()),
+            (3, 19)
+        );
     }
 
     #[test]

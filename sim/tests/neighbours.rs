@@ -103,3 +103,48 @@ fn the_grid_and_all_pairs_give_the_same_nmacs_observations_and_rewards_on_dense_
         "{nmacs_or_pairs} intruder sightings"
     );
 }
+
+#[test]
+fn a_capped_observation_keeps_the_nearest_front_intruders_of_the_full_one() {
+    let full = dense(30, 8.0, false);
+    let mut capped = (*full).clone();
+    capped.observation.max_intruders = Some(2);
+    let capped = Arc::new(capped);
+    assert_eq!(capped.max_intruders(), 2);
+    let cfg: Vec<_> = ["X", "Y"].iter().map(|c| full.config(c).unwrap()).collect();
+    let (mut a, mut b) = (
+        Env::new(Arc::clone(&full), cfg.clone()),
+        Env::new(capped, cfg),
+    );
+    a.reset(7);
+    b.reset(7);
+    let n = a.aircraft().len();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut cut = 0;
+    while !a.is_over() {
+        let actions: Vec<Action> = (0..n)
+            .map(|_| [Action::Decelerate, Action::Hold, Action::Accelerate][rng.random_range(0..3)])
+            .collect();
+        a.step(&actions);
+        b.step(&actions);
+        for i in 0..n {
+            let (fa, fb) = (a.front_intruders(i), b.front_intruders(i));
+            let keep = fa.len().min(2);
+            let ids =
+                |f: &[skysep_sim::FrontEntry]| f.iter().map(|e| (e.id, e.dist)).collect::<Vec<_>>();
+            assert_eq!(
+                ids(fb),
+                ids(&fa[..keep]),
+                "aircraft {i} at step {}",
+                a.steps()
+            );
+            assert!(b.intruder_count(i) <= 2);
+            assert_eq!(
+                b.intruder_features(i)[..keep],
+                a.intruder_features(i)[..keep]
+            );
+            cut += usize::from(fa.len() > 2);
+        }
+    }
+    assert!(cut > 100, "the cap cut only {cut} observations");
+}
