@@ -63,6 +63,61 @@ pub enum Command {
     /// Several runs' held-out evaluations side by side: a table and a trade-off figure of
     /// fairness against NMACs and mission times.
     Compare(crate::compare::CompareArgs),
+    /// Scenario files.
+    #[command(subcommand)]
+    Scenario(ScenarioCommand),
+}
+
+/// `skysep scenario ...`.
+#[derive(Subcommand, Debug)]
+pub enum ScenarioCommand {
+    /// Write a generated city layout as a scenario file (docs/dense.md#generated-layouts).
+    Generate(GenerateArgs),
+}
+
+/// Layout kinds `skysep scenario generate` makes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LayoutKind {
+    /// One-way east–west and north–south corridors crossing at every intersection.
+    Grid,
+}
+
+/// `skysep scenario generate`.
+#[derive(Args, Debug)]
+pub struct GenerateArgs {
+    /// The layout.
+    #[arg(long, value_enum, default_value_t = LayoutKind::Grid)]
+    pub layout: LayoutKind,
+    /// East–west corridors.
+    #[arg(long, default_value_t = 4)]
+    pub rows: u32,
+    /// North–south corridors.
+    #[arg(long, default_value_t = 4)]
+    pub cols: u32,
+    /// Distance between neighbouring corridors, metres.
+    #[arg(long, default_value_t = 2000.0)]
+    pub spacing_m: f64,
+    /// Companies (fleets A, B, ...); corridors go to them in turn.
+    #[arg(long, default_value_t = 4)]
+    pub companies: u32,
+    /// Aircraft each company launches per corridor and episode.
+    #[arg(long, default_value_t = 5)]
+    pub aircraft_per_route: u32,
+    /// Launch slots per corridor (default: the aircraft per route plus a fifth).
+    #[arg(long)]
+    pub slots: Option<u32>,
+    /// Time between launch slots, seconds.
+    #[arg(long, default_value_t = 5.0)]
+    pub interval_s: f64,
+    /// Cap on intruder slots per observation (`observation.max_intruders`).
+    #[arg(long)]
+    pub max_intruders: Option<u32>,
+    /// The scenario's name (default: from the parameters).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Where to write it (default: stdout).
+    #[arg(long, value_name = "FILE")]
+    pub out: Option<PathBuf>,
 }
 
 /// `skysep export ...`.

@@ -183,6 +183,56 @@ pub fn run_experiment(args: ExperimentArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `skysep scenario generate`: the layout's scenario text, to a file or stdout.
+pub fn run_scenario_generate(args: crate::cli::GenerateArgs) -> anyhow::Result<()> {
+    let crate::cli::LayoutKind::Grid = args.layout;
+    let slots = args
+        .slots
+        .unwrap_or(args.aircraft_per_route + args.aircraft_per_route.div_ceil(5));
+    let layout = skysep_sim::layout::GridLayout {
+        name: args.name.clone().unwrap_or_else(|| {
+            format!(
+                "grid-{}x{}-{}co-{}",
+                args.rows, args.cols, args.companies, args.aircraft_per_route
+            )
+        }),
+        rows: args.rows,
+        cols: args.cols,
+        spacing_m: args.spacing_m,
+        companies: args.companies,
+        aircraft_per_route: args.aircraft_per_route,
+        slots,
+        interval_s: args.interval_s,
+        max_intruders: args.max_intruders,
+    };
+    // The layout's parameter names are the flags' (with dashes).
+    let text = layout.to_toml().map_err(|e| match e {
+        skysep_sim::layout::LayoutError::Invalid { field, message } => {
+            anyhow::anyhow!(
+                "--{}: {message}",
+                field.replace('_', "-").replace(", ", ", --")
+            )
+        }
+        other => other.into(),
+    })?;
+    let sc = skysep_sim::Scenario::from_toml_str(&text, &layout.name)?;
+    match &args.out {
+        Some(p) => {
+            std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
+            eprintln!(
+                "wrote {}: {} corridors, {} crossings, {} companies, {} aircraft per episode",
+                p.display(),
+                sc.routes.len(),
+                sc.bottlenecks.len(),
+                sc.fleets.len(),
+                sc.aircraft_count()
+            );
+        }
+        None => print!("{text}"),
+    }
+    Ok(())
+}
+
 pub fn run_bench_sim(args: BenchSimArgs) -> anyhow::Result<()> {
     let mut sc = args.scenario.load()?;
     if args.episodes == 0 {

@@ -69,5 +69,8 @@ fn main() -> anyhow::Result<()> {
         Command::Export(cli::ExportCommand::Bluesky(args)) => jobs::run_export_bluesky(args),
         Command::Robustness(args) => robustness::run_robustness(args),
         Command::Compare(args) => compare::run_compare(args),
+        Command::Scenario(cli::ScenarioCommand::Generate(args)) => {
+            jobs::run_scenario_generate(args)
+        }
     }
 }

@@ -572,3 +572,59 @@ fn a_run_whose_episodes_do_not_fill_its_batches_is_refused_naming_the_field() {
         "--ppo: batch_episodes: must be in 1..=256",
     );
 }
+
+#[test]
+fn a_generated_grid_layout_is_a_scenario_eval_flies_and_a_bad_parameter_is_named() {
+    let dir = tmpdir("generate");
+    let path = dir.join("grid.toml");
+    let o = skysep(&[
+        "scenario",
+        "generate",
+        "--rows",
+        "2",
+        "--cols",
+        "3",
+        "--companies",
+        "4",
+        "--aircraft-per-route",
+        "3",
+        "--out",
+        path.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&path).unwrap();
+    let sc = skysep_sim::Scenario::from_toml_str(&text, "grid").unwrap();
+    assert_eq!(
+        (sc.routes.len(), sc.fleets.len(), sc.aircraft_count()),
+        (5, 4, 15)
+    );
+    let run = dir.join("eval");
+    let o = skysep(&[
+        "eval",
+        "--scenario",
+        path.to_str().unwrap(),
+        "--fleet",
+        "C=rule-based:X",
+        "--fleet",
+        "D=rule-based:Y",
+        "--episodes",
+        "3",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(run.join("summary.json").exists());
+    let o = skysep(&[
+        "scenario",
+        "generate",
+        "--rows",
+        "1",
+        "--cols",
+        "1",
+        "--companies",
+        "3",
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--companies"), "{err}");
+}

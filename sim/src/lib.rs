@@ -2,7 +2,7 @@
 //! deterministic data-in/data-out code with no I/O, no network and no libtorch.
 //!
 //! - the scenario ([`scenario`]: a TOML file or the built-in Frisco layout, validated into
-//!   [`Scenario`]);
+//!   [`Scenario`]; [`layout`] generates city layouts as scenario files);
 //! - the simulator: [`geometry`] of the routes, [`dynamics`] of one step, [`separation`]
 //!   (continuous NMAC detection), [`observation`] (front intruders, normalised features),
 //!   [`neighbours`] (who is near whom, on a grid), [`reward`] (facts to terms), [`disturbance`] (noise, delays and wind, off by default),
@@ -23,6 +23,7 @@ pub mod disturbance;
 pub mod dynamics;
 pub mod env;
 pub mod geometry;
+pub mod layout;
 pub mod metrics;
 pub mod model;
 pub mod neighbours;
