@@ -31,6 +31,13 @@ fn dense(per_route: u32, interval_s: f64, disturbed: bool) -> Arc<Scenario> {
     Arc::new(sc)
 }
 
+/// One uniformly random action per aircraft.
+fn random_actions(rng: &mut ChaCha8Rng, n: usize) -> Vec<Action> {
+    (0..n)
+        .map(|_| [Action::Decelerate, Action::Hold, Action::Accelerate][rng.random_range(0..3)])
+        .collect()
+}
+
 /// Steps both environments with the same random actions and checks every output agrees.
 fn same_episode(sc: &Arc<Scenario>, seed: u64) -> (usize, u64) {
     let cfg: Vec<_> = ["X", "Y"].iter().map(|c| sc.config(c).unwrap()).collect();
@@ -44,9 +51,7 @@ fn same_episode(sc: &Arc<Scenario>, seed: u64) -> (usize, u64) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let (mut peak, mut pairs_seen) = (0, 0u64);
     while !grid.is_over() {
-        let actions: Vec<Action> = (0..n)
-            .map(|_| [Action::Decelerate, Action::Hold, Action::Accelerate][rng.random_range(0..3)])
-            .collect();
+        let actions = random_actions(&mut rng, n);
         grid.step(&actions);
         all.step(&actions);
         assert_eq!(grid.is_over(), all.is_over());
@@ -122,9 +127,7 @@ fn a_capped_observation_keeps_the_nearest_front_intruders_of_the_full_one() {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let mut cut = 0;
     while !a.is_over() {
-        let actions: Vec<Action> = (0..n)
-            .map(|_| [Action::Decelerate, Action::Hold, Action::Accelerate][rng.random_range(0..3)])
-            .collect();
+        let actions = random_actions(&mut rng, n);
         a.step(&actions);
         b.step(&actions);
         for i in 0..n {
