@@ -6,7 +6,8 @@
 //! private aircraft into one request per learner, waits for the answers (all learners at
 //! once), then steps every episode with them. One request per cycle, not per episode; each
 //! group has its own single-threaded runtime and connections, so a round trip is written,
-//! read and decoded on the group's thread without waking another. An actor runs a few groups per set of private learners, so that one
+//! read and decoded on the group's thread without waking another. An actor runs a few
+//! groups per set of private learners, so that one
 //! simulates while another waits for its decisions (docs/privacy.md#speed).
 //!
 //! Groups are keyed by the private learners their episodes need: a slow learner holds up
@@ -756,13 +757,13 @@ async fn round_trips(
             return None;
         }
         if l.stream.is_none() {
-            if l.client.is_none() {
-                match (l.connect)() {
-                    Ok(c) => l.client = Some(c),
+            let client = match &l.client {
+                Some(c) => c.clone(),
+                None => match (l.connect)() {
+                    Ok(c) => l.client.insert(c).clone(),
                     Err(e) => return Some(Err(e)),
-                }
-            }
-            let client = l.client.clone()?;
+                },
+            };
             match Stream::open(client).await {
                 Ok(s) => l.stream = Some(s),
                 Err(e) => return Some(Err(e)),

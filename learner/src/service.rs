@@ -955,88 +955,86 @@ impl LearnerService {
             }
         };
         let mut resp = v1::ActResponse::default();
-        {
-            for o in req.open {
-                let handle = o.handle;
-                match self.act_open(peer, o, open).await {
-                    Ok(ep) => {
-                        resp.opened.push(v1::ActOpened {
-                            handle,
-                            policy_version: ep.weights.version,
-                        });
-                        open.insert(handle, ep);
-                    }
-                    Err(st) => resp.refused.push(refused(handle, &st)),
-                }
-            }
-            // The request's good steps, grouped by the weights their episodes pinned.
-            let mut groups: Vec<StepGroup> = Vec::new();
-            let mut stepped = HashSet::new();
-            for (k, st) in req.step.iter().enumerate() {
-                let twice = !stepped.insert(st.handle);
-                match self.act_step(st, open.get(&st.handle), twice) {
-                    Ok(rows) => {
-                        let w = Arc::clone(&open[&st.handle].weights);
-                        let g = match groups.iter().position(|g| Arc::ptr_eq(&g.0, &w)) {
-                            Some(g) => g,
-                            None => {
-                                groups.push((w, Vec::new(), convert::ActRows::default()));
-                                groups.len() - 1
-                            }
-                        };
-                        let (_, items, all) = &mut groups[g];
-                        items.push((st.handle, k, rows.len()));
-                        all.own.extend_from_slice(&rows.own);
-                        all.intruders.extend_from_slice(&rows.intruders);
-                        all.counts.extend_from_slice(&rows.counts);
-                    }
-                    Err(e) => {
-                        // A bad step ends its episode; the stream's others go on.
-                        open.remove(&st.handle);
-                        resp.refused.push(refused(st.handle, &e));
-                    }
-                }
-            }
-            let (items, forwards): (Vec<_>, Vec<_>) = groups
-                .into_iter()
-                .map(|(w, items, rows)| (items, s.batcher.forward(w, rows)))
-                .unzip();
-            let forwards = futures::future::join_all(forwards).await;
-            for (items, f) in items.iter().zip(forwards) {
-                let f = f.map_err(Status::unavailable)?;
-                let mut r0 = 0;
-                for &(handle, k, n) in items {
-                    let rows = r0..r0 + n;
-                    r0 += n;
-                    let Some(ep) = open.get_mut(&handle) else {
-                        continue;
-                    };
-                    let (actions, logp) = ep
-                        .sampler
-                        .decide(&f.logits[rows.start * ACTIONS..rows.end * ACTIONS]);
-                    if let Some(o) = &mut ep.ownship {
-                        let st = &req.step[k];
-                        o.record(st.step, &st.aircraft, &st.own, &actions);
-                    }
-                    resp.decision.push(v1::ActDecision {
+        for o in req.open {
+            let handle = o.handle;
+            match self.act_open(peer, o, open).await {
+                Ok(ep) => {
+                    resp.opened.push(v1::ActOpened {
                         handle,
-                        step: ep.next,
-                        actions,
-                        logp,
-                        value: f.values[rows].to_vec(),
-                        batch_rows: f.batch_rows,
+                        policy_version: ep.weights.version,
                     });
-                    ep.next += 1;
+                    open.insert(handle, ep);
+                }
+                Err(st) => resp.refused.push(refused(handle, &st)),
+            }
+        }
+        // The request's good steps, grouped by the weights their episodes pinned.
+        let mut groups: Vec<StepGroup> = Vec::new();
+        let mut stepped = HashSet::new();
+        for (k, st) in req.step.iter().enumerate() {
+            let twice = !stepped.insert(st.handle);
+            match self.act_step(st, open.get(&st.handle), twice) {
+                Ok(rows) => {
+                    let w = Arc::clone(&open[&st.handle].weights);
+                    let g = match groups.iter().position(|g| Arc::ptr_eq(&g.0, &w)) {
+                        Some(g) => g,
+                        None => {
+                            groups.push((w, Vec::new(), convert::ActRows::default()));
+                            groups.len() - 1
+                        }
+                    };
+                    let (_, items, all) = &mut groups[g];
+                    items.push((st.handle, k, rows.len()));
+                    all.own.extend_from_slice(&rows.own);
+                    all.intruders.extend_from_slice(&rows.intruders);
+                    all.counts.extend_from_slice(&rows.counts);
+                }
+                Err(e) => {
+                    // A bad step ends its episode; the stream's others go on.
+                    open.remove(&st.handle);
+                    resp.refused.push(refused(st.handle, &e));
                 }
             }
-            for h in &req.close {
-                open.remove(h);
-            }
-            s.batcher
-                .counters
-                .decisions
-                .fetch_add(resp.decision.len() as u64, Ordering::Relaxed);
         }
+        let (items, forwards): (Vec<_>, Vec<_>) = groups
+            .into_iter()
+            .map(|(w, items, rows)| (items, s.batcher.forward(w, rows)))
+            .unzip();
+        let forwards = futures::future::join_all(forwards).await;
+        for (items, f) in items.iter().zip(forwards) {
+            let f = f.map_err(Status::unavailable)?;
+            let mut r0 = 0;
+            for &(handle, k, n) in items {
+                let rows = r0..r0 + n;
+                r0 += n;
+                let Some(ep) = open.get_mut(&handle) else {
+                    continue;
+                };
+                let (actions, logp) = ep
+                    .sampler
+                    .decide(&f.logits[rows.start * ACTIONS..rows.end * ACTIONS]);
+                if let Some(o) = &mut ep.ownship {
+                    let st = &req.step[k];
+                    o.record(st.step, &st.aircraft, &st.own, &actions);
+                }
+                resp.decision.push(v1::ActDecision {
+                    handle,
+                    step: ep.next,
+                    actions,
+                    logp,
+                    value: f.values[rows].to_vec(),
+                    batch_rows: f.batch_rows,
+                });
+                ep.next += 1;
+            }
+        }
+        for h in &req.close {
+            open.remove(h);
+        }
+        s.batcher
+            .counters
+            .decisions
+            .fetch_add(resp.decision.len() as u64, Ordering::Relaxed);
         Ok(resp)
     }
 

@@ -826,4 +826,35 @@ async fn act_refuses_streams_episodes_rows_steps_and_reopens_past_their_limits_n
     };
     assert_eq!(second.code(), Code::ResourceExhausted, "{second:?}");
     assert!(second.message().contains("--max-act-streams"), "{second:?}");
+    // A client that hangs up frees its stream's slot: the next stream is served.
+    drop((tx, s));
+    let mut served = None;
+    for _ in 0..100 {
+        let (tx3, rx3) = tokio::sync::mpsc::channel(1);
+        tx3.send(v1::ActRequest {
+            open: vec![open(9)],
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+        let r = match c
+            .act(tokio_stream::wrappers::ReceiverStream::new(rx3))
+            .await
+        {
+            Ok(r) => r.into_inner().message().await,
+            Err(e) => Err(e),
+        };
+        match r {
+            Ok(Some(m)) => {
+                served = Some(m);
+                break;
+            }
+            Err(e) if e.code() == Code::ResourceExhausted => {
+                tokio::time::sleep(std::time::Duration::from_millis(50)).await
+            }
+            other => panic!("expected an answer or RESOURCE_EXHAUSTED, got {other:?}"),
+        }
+    }
+    let m = served.expect("the ended stream's slot was never freed");
+    assert_eq!(m.opened.len(), 1, "{m:?}");
 }
