@@ -137,7 +137,8 @@ pub struct Env {
     grid_seen: Grid,
     /// The aircraft present during a step, cells as wide as a pair's reach over it.
     grid_present: Grid,
-    /// The widest radius a neighbour is looked for at: sensing, or the LoWC distance.
+    /// The grids' cell width: the smallest radius a neighbour is looked for at (a sensing
+    /// range or the LoWC distance).
     cell_m: f64,
     /// Candidates near one aircraft (scratch).
     near: Vec<usize>,
@@ -145,6 +146,17 @@ pub struct Env {
     in_front: Vec<FrontEntry>,
     /// Per route, the earliest spawn time of its aircraft not yet launched.
     next_spawn: Vec<f64>,
+    /// Per route, its aircraft in launch order (spawn time, then id): the launched ones are
+    /// always a prefix, so a step looks at the next few only, not at every pending aircraft.
+    launch_order: Vec<Vec<usize>>,
+    /// Per route, where its not-yet-launched aircraft start in `launch_order`.
+    launch_next: Vec<usize>,
+    /// Aircraft not yet launched.
+    pending: usize,
+    /// The aircraft that decided in the last step (active at its start), in id order.
+    acted_ids: Vec<usize>,
+    /// Aircraft launching in this step (scratch).
+    launches: Vec<usize>,
     /// Commands in force this step (the decided ones unless a command delay holds them).
     applied: Vec<Action>,
     /// Fraction of its route each aircraft flew in the last step.
@@ -209,10 +221,12 @@ impl Env {
         let k = sc.max_intruders();
         let norm = Normaliser::new(&sc.observation);
         let nf = sc.fleets.len();
+        // Cells as wide as the smallest radius asked: a query for a wider one (the sensing
+        // range) takes more rings of cells, rather than every query taking the widest.
         let cell_m = configs
             .iter()
             .map(|c| c.sensing_m)
-            .fold(sc.separation.lowc_m, f64::max);
+            .fold(sc.separation.lowc_m, f64::min);
         Self {
             cfg: configs,
             norm,
@@ -255,6 +269,11 @@ impl Env {
             near: Vec::new(),
             in_front: Vec::new(),
             next_spawn: vec![f64::INFINITY; routes],
+            launch_order: vec![Vec::new(); routes],
+            launch_next: vec![0; routes],
+            pending: 0,
+            acted_ids: Vec::new(),
+            launches: Vec::new(),
             applied: vec![Action::Hold; n],
             progress: vec![0.0; n],
             samples: Vec::new(),
@@ -309,7 +328,40 @@ impl Env {
         self.events.clear();
         self.step_events = 0..0;
         self.acted.fill(false);
+        self.acted_ids.clear();
+        self.order_launches();
         self.observe(false);
+    }
+
+    /// Sorts each route's aircraft into launch order and counts those not yet launched
+    /// (after a reset or a staging: the only changes of status outside a step).
+    fn order_launches(&mut self) {
+        for l in &mut self.launch_order {
+            l.clear();
+        }
+        for (i, a) in self.ac.iter().enumerate() {
+            self.launch_order[a.route].push(i);
+        }
+        let ac = &self.ac;
+        for l in &mut self.launch_order {
+            l.sort_by(|&x, &y| ac[x].spawn_s.total_cmp(&ac[y].spawn_s).then(x.cmp(&y)));
+        }
+        self.launch_next.fill(0);
+        self.pending = ac.iter().filter(|a| a.status == Status::Pending).count();
+    }
+
+    /// Moves each route's start of not-yet-launched aircraft past those that launched, and
+    /// notes the earliest spawn time still to come on it.
+    fn skip_launched(&mut self) {
+        for (r, order) in self.launch_order.iter().enumerate() {
+            let next = &mut self.launch_next[r];
+            while *next < order.len() && self.ac[order[*next]].status != Status::Pending {
+                *next += 1;
+            }
+            self.next_spawn[r] = order
+                .get(*next)
+                .map_or(f64::INFINITY, |&i| self.ac[i].spawn_s);
+        }
     }
 
     /// Puts the listed aircraft `(id, s, v)` in flight and parks every other one (never
@@ -331,6 +383,7 @@ impl Env {
             a.accel = 0.0;
             a.last_action = Action::Hold;
         }
+        self.order_launches();
         self.observe(false);
     }
 
@@ -345,13 +398,31 @@ impl Env {
         let t0 = self.t;
         let nmac_m = sc.separation.nmac_m;
 
-        // 1. Motion of everyone present during the step.
-        self.present.clear();
-        self.acted.fill(false);
-        for (i, (a, &action)) in self.ac.iter_mut().zip(actions).enumerate() {
+        // 1. Motion of everyone present during the step: the active aircraft and those
+        // launching, in id order (the pair search and its tie-breaks rely on it).
+        for &i in &self.present {
+            self.acted[i] = false;
+        }
+        self.launches.clear();
+        for (order, &next) in self.launch_order.iter().zip(&self.launch_next) {
+            let due = order[next..]
+                .iter()
+                .take_while(|&&i| self.ac[i].spawn_s <= t0 + dt);
+            self.launches.extend(due);
+        }
+        self.launches.sort_unstable();
+        debug_assert!(
+            self.launches.len() <= self.pending,
+            "launching only pending aircraft"
+        );
+        self.pending = self.pending.saturating_sub(self.launches.len());
+        merge_sorted(&self.alive, &self.launches, &mut self.present);
+        self.acted_ids.clear();
+        for &i in &self.present {
+            let (a, action) = (&mut self.ac[i], actions[i]);
             let t_on = match a.status {
                 Status::Active => 0.0,
-                Status::Pending if a.spawn_s <= t0 + dt => {
+                Status::Pending => {
                     a.s = 0.0;
                     // Launches keep their spacing in ground terms: in wind an aircraft
                     // launches at the initial *ground* speed.
@@ -370,6 +441,7 @@ impl Env {
             let cfg = &self.cfg[a.fleet];
             let accel = if t_on == 0.0 {
                 self.acted[i] = true;
+                self.acted_ids.push(i);
                 self.applied[i] = match &mut self.dist {
                     Some(d) => d.command(i, self.step, action),
                     None => action,
@@ -401,7 +473,6 @@ impl Env {
                 m.v_end = (m.v_end - wind).clamp(cfg.speed_min_mps, cfg.speed_max_mps);
             }
             self.motion[i] = m;
-            self.present.push(i);
         }
 
         // 2. Separation over the step (exactly, or at the sampling times), for pairs that
@@ -418,6 +489,7 @@ impl Env {
         self.breaches.clear();
         let mut near = std::mem::take(&mut self.near);
         let on_grid = self.neighbours.grid_for(self.present.len());
+        let mut reach_max = 0.0;
         if on_grid {
             // No pair farther apart than d_NMAC plus both travels can breach.
             let travel = self
@@ -425,9 +497,10 @@ impl Env {
                 .iter()
                 .map(|&i| self.motion[i].travel(self.ac[i].s))
                 .fold(0.0, f64::max);
+            reach_max = nmac_m + 2.0 * travel;
             let (ac, motion) = (&self.ac, &self.motion);
             self.grid_present.build(
-                nmac_m + 2.0 * travel,
+                reach_max,
                 self.present
                     .iter()
                     .filter(|&&i| motion[i].len > 0)
@@ -442,7 +515,7 @@ impl Env {
             let reach_i = nmac_m + mi.travel(self.ac[i].s);
             near.clear();
             if on_grid {
-                self.grid_present.near(self.ac[i].pos, &mut near);
+                self.grid_present.near(self.ac[i].pos, reach_max, &mut near);
                 near.retain(|&j| j > i);
             } else {
                 near.extend_from_slice(&self.present[pi + 1..]);
@@ -469,7 +542,9 @@ impl Env {
         self.near = near;
         self.breaches
             .sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
-        self.nmac_now.fill(false);
+        for &i in &self.present {
+            self.nmac_now[i] = false;
+        }
         let first_event = self.events.len();
         for &(t_entry, i, j, b) in &self.breaches {
             if self.nmac_now[i] || self.nmac_now[j] {
@@ -535,7 +610,15 @@ impl Env {
         }
 
         // 4. Distances at the end of the step among those still flying, then rewards.
-        self.refresh_distances();
+        let (present, ac) = (&self.present, &self.ac);
+        self.alive.clear();
+        self.alive.extend(
+            present
+                .iter()
+                .copied()
+                .filter(|&i| ac[i].status == Status::Active),
+        );
+        self.index_alive();
         let mut near = std::mem::take(&mut self.near);
         let on_grid = self.neighbours.grid_for(self.alive.len());
         for &i in &self.present {
@@ -545,10 +628,10 @@ impl Env {
             let a = &self.ac[i];
             let own_alive = a.status == Status::Active;
             // Beyond the LoWC distance the closest distance gives no reward term, so the
-            // aircraft within one cell (≥ LoWC) decide it.
+            // aircraft within it decide it.
             near.clear();
             if on_grid {
-                self.grid.near(a.pos, &mut near);
+                self.grid.near(a.pos, sc.separation.lowc_m, &mut near);
             } else {
                 near.extend_from_slice(&self.alive);
             }
@@ -581,16 +664,23 @@ impl Env {
                     a.end_s = self.t;
                 }
             }
+            self.pending = 0;
         }
         self.observe(fresh);
     }
 
-    /// Lists the active aircraft and indexes their positions.
+    /// Lists the active aircraft (looking at every aircraft: after a reset, a staging or
+    /// the horizon) and indexes their positions.
     fn refresh_distances(&mut self) {
         let n = self.ac.len();
         self.alive.clear();
         self.alive
             .extend((0..n).filter(|&i| self.ac[i].status == Status::Active));
+        self.index_alive();
+    }
+
+    /// Indexes the positions of the active aircraft listed in `alive`.
+    fn index_alive(&mut self) {
         if self.neighbours.grid_for(self.alive.len()) {
             let ac = &self.ac;
             self.grid
@@ -611,6 +701,7 @@ impl Env {
         if !distances_fresh {
             self.refresh_distances();
         }
+        self.skip_launched();
         let sc = &*self.sc;
         let k = self.k;
         // What aircraft see of each other: the truth, or the disturbed reports.
@@ -642,24 +733,21 @@ impl Env {
                 }
             }
         };
+        // The aircraft active at the last observation are the only ones whose lists can
+        // be non-empty: clear theirs, then list the active ones by fleet.
         for list in &mut self.fleet_active {
+            for &i in list.iter() {
+                self.n_front[i] = 0;
+                self.n_intr[i] = 0;
+                self.follower[i] = None;
+            }
             list.clear();
         }
-        for (i, a) in ac.iter().enumerate() {
-            if a.status == Status::Active {
-                self.fleet_active[a.fleet].push(i);
-            }
+        for &i in &self.alive {
+            self.fleet_active[ac[i].fleet].push(i);
         }
         let clearance = sc.observation.clearance_m;
         let pending_s = sc.observation.pending_follower_s;
-        if pending_s > 0.0 {
-            self.next_spawn.fill(f64::INFINITY);
-            for a in ac {
-                if a.status == Status::Pending && a.spawn_s < self.next_spawn[a.route] {
-                    self.next_spawn[a.route] = a.spawn_s;
-                }
-            }
-        }
         for &o in &self.alive {
             let a = &ac[o];
             let geom = &sc.routes[a.route].geom;
@@ -671,14 +759,15 @@ impl Env {
                 leg: a.leg,
                 s: a.s,
             };
-            let r2 = self.cfg[a.fleet].sensing_m.powi(2);
+            let sensing = self.cfg[a.fleet].sensing_m;
+            let r2 = sensing.powi(2);
             let base = o * k;
             let mut follower: Option<FrontEntry> = None;
             near.clear();
             match (on_grid, reports) {
                 (false, _) => near.extend_from_slice(&self.alive),
-                (true, Some(_)) => self.grid_seen.near(a.pos, &mut near),
-                (true, None) => self.grid.near(a.pos, &mut near),
+                (true, Some(_)) => self.grid_seen.near(a.pos, sensing, &mut near),
+                (true, None) => self.grid.near(a.pos, sensing, &mut near),
             }
             for &j in &near {
                 if j == o {
@@ -705,7 +794,10 @@ impl Env {
                         front,
                     });
                 } else if let Some(front) = front_of(sc, &kj, &ko, clearance)
-                    && follower.is_none_or(|f| front.gap < f.front.gap)
+                    // Equal gaps: the lower index, whatever order the candidates came in.
+                    && follower.is_none_or(|f| {
+                        front.gap < f.front.gap || (front.gap == f.front.gap && j < f.id)
+                    })
                 {
                     follower = Some(FrontEntry {
                         id: j,
@@ -754,13 +846,6 @@ impl Env {
         }
         self.near = near;
         self.in_front = in_front;
-        for (i, a) in ac.iter().enumerate() {
-            if a.status != Status::Active {
-                self.n_front[i] = 0;
-                self.n_intr[i] = 0;
-                self.follower[i] = None;
-            }
-        }
     }
 
     /// The scenario.
@@ -809,7 +894,12 @@ impl Env {
 
     /// Whether every aircraft has spawned and been removed.
     pub fn is_over(&self) -> bool {
-        self.ac.iter().all(|a| matches!(a.status, Status::Done(_)))
+        self.pending == 0 && self.alive.is_empty()
+    }
+
+    /// The aircraft that decided in the last step (those active at its start), in id order.
+    pub fn acted_ids(&self) -> &[usize] {
+        &self.acted_ids
     }
 
     /// Active aircraft of fleet `f` (those that decide next), in id order.
@@ -874,4 +964,21 @@ impl Env {
     pub fn nmacs(&self) -> &[NmacEvent] {
         &self.events
     }
+}
+
+/// `a` and `b` (each ascending, no common element) merged into `out`, ascending.
+fn merge_sorted(a: &[usize], b: &[usize], out: &mut Vec<usize>) {
+    out.clear();
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        if a[i] < b[j] {
+            out.push(a[i]);
+            i += 1;
+        } else {
+            out.push(b[j]);
+            j += 1;
+        }
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
 }

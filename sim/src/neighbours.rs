@@ -3,16 +3,19 @@
 //!
 //! With cells at least as wide as the largest radius asked, every aircraft within that
 //! radius of a point lies in the 3 × 3 cells around the point's cell; the grid returns those
-//! cells' aircraft, a superset, in ascending index, and the caller applies its exact test
-//! (the same test the all-pairs search applies). So the grid changes which pairs are looked
-//! at, never what any pair gives: the results are those of the all-pairs search, value for
+//! cells' aircraft, a superset, in no particular order, and the caller applies its exact
+//! test (the same test the all-pairs search applies) and breaks every tie by aircraft index,
+//! never by the order it was handed the candidates in. So the grid changes which pairs are
+//! looked at, never what any pair gives: the results are those of the all-pairs search, value for
 //! value, at a cost per aircraft that grows with the local density, not with the number of
 //! aircraft alive ([`Neighbours::AllPairs`] keeps the all-pairs search as the reference the
 //! exactness tests compare with).
 //!
-//! The grid is a sorted list of (cell key, index): the key orders cells row by row, so the
-//! three cells of one row around a point are one contiguous run, found by binary search.
-//! Building it is one sort per step; nothing is allocated once the buffers have grown.
+//! The grid is a table over the points' bounding box, built by a counting sort: each cell's
+//! points are one run of an index list, and the table orders cells column by column, so the
+//! three cells of one column around a point are one contiguous run, found in O(1). Building
+//! it is linear in the points and cells (at most a few cells per point: farther-spread
+//! points get wider cells); nothing is allocated once the buffers have grown.
 
 use crate::geometry::Vec2;
 
@@ -45,53 +48,131 @@ impl Neighbours {
     }
 }
 
-/// Cells per row in the key: more than any layout has (cells are ≥ 1 m wide, so ±2^30 m).
-const ROW: i64 = 1 << 31;
+/// Most cells a grid's table may have per point indexed (plus a floor): beyond it the cells
+/// are widened (a far-off point would otherwise make the table huge); wider cells still
+/// hold everything within one original width, so queries stay exact, only less selective.
+const CELLS_PER_POINT: usize = 16;
+const CELLS_FLOOR: usize = 4096;
+
+/// Cell coordinates are clamped to ±2^30 so no arithmetic on them can overflow.
+const CELL_LIMIT: f64 = (1u64 << 30) as f64;
 
 /// A uniform grid over a set of points (see the module doc).
 #[derive(Debug, Clone, Default)]
 pub struct Grid {
     cell: f64,
-    /// (cell key, point index), sorted.
-    entries: Vec<(i64, usize)>,
+    /// The table's first cell and its size in cells: cell (x, y) is entry
+    /// (x - x0) · ny + (y - y0), so the three cells (x, y - 1 ..= y + 1) are adjacent.
+    x0: i64,
+    y0: i64,
+    nx: i64,
+    ny: i64,
+    /// Where each cell's points start in `ids`, and one past the last cell's end.
+    start: Vec<u32>,
+    /// The points' indices, cell by cell.
+    ids: Vec<usize>,
+    /// Points too far apart for any table (only non-finite positions do that): one cell,
+    /// every query gets every point.
+    one_cell: bool,
+    /// The points being indexed, with their cells (scratch).
+    points: Vec<(usize, Vec2, i64, i64)>,
 }
 
 impl Grid {
-    /// Indexes the points `(index, position)`, cells `cell` metres wide (at least 1 m).
+    /// Indexes the points `(index, position)`, cells `cell` metres wide (at least 1 m, wider
+    /// where the points are spread too far for the table): a counting sort, no comparisons.
     pub fn build(&mut self, cell: f64, points: impl Iterator<Item = (usize, Vec2)>) {
         self.cell = if cell.is_finite() { cell.max(1.0) } else { 1.0 };
-        self.entries.clear();
-        for (i, p) in points {
-            let (cx, cy) = self.cell_of(p);
-            self.entries.push((key(cx, cy), i));
+        self.points.clear();
+        self.points.extend(points.map(|(i, p)| (i, p, 0, 0)));
+        let cap = (self.points.len() * CELLS_PER_POINT + CELLS_FLOOR) as i64;
+        self.one_cell = false;
+        for widened in 0.. {
+            let (mut lo, mut hi) = ((i64::MAX, i64::MAX), (i64::MIN, i64::MIN));
+            for k in 0..self.points.len() {
+                let (cx, cy) = self.cell_of(self.points[k].1);
+                self.points[k].2 = cx;
+                self.points[k].3 = cy;
+                lo = (lo.0.min(cx), lo.1.min(cy));
+                hi = (hi.0.max(cx), hi.1.max(cy));
+            }
+            if self.points.is_empty() {
+                (self.x0, self.y0, self.nx, self.ny) = (0, 0, 0, 0);
+                break;
+            }
+            (self.x0, self.y0) = lo;
+            (self.nx, self.ny) = (hi.0 - lo.0 + 1, hi.1 - lo.1 + 1);
+            if self.nx.saturating_mul(self.ny) <= cap {
+                break;
+            }
+            if widened == 64 {
+                self.one_cell = true;
+                for k in 0..self.points.len() {
+                    (self.points[k].2, self.points[k].3) = (0, 0);
+                }
+                (self.x0, self.y0, self.nx, self.ny) = (0, 0, 1, 1);
+                break;
+            }
+            self.cell *= 2.0;
         }
-        self.entries.sort_unstable();
+        let cells = (self.nx * self.ny) as usize;
+        self.start.clear();
+        self.start.resize(cells + 1, 0);
+        for &(_, _, cx, cy) in &self.points {
+            self.start[((cx - self.x0) * self.ny + (cy - self.y0)) as usize + 1] += 1;
+        }
+        for c in 1..=cells {
+            self.start[c] += self.start[c - 1];
+        }
+        self.ids.clear();
+        self.ids.resize(self.points.len(), 0);
+        // Fill each cell from its start; `start[c]` ends at cell c + 1's start, then the
+        // shift below restores it.
+        for &(i, _, cx, cy) in &self.points {
+            let c = ((cx - self.x0) * self.ny + (cy - self.y0)) as usize;
+            self.ids[self.start[c] as usize] = i;
+            self.start[c] += 1;
+        }
+        for c in (1..=cells).rev() {
+            self.start[c] = self.start[c - 1];
+        }
+        self.start[0] = 0;
     }
 
     fn cell_of(&self, p: Vec2) -> (i64, i64) {
-        // Clamped so a far-off (or non-finite) point cannot overflow the key; such a point
-        // lands in an edge cell and is still returned to every query near that edge.
-        let c =
-            |x: f64| ((x / self.cell).floor()).clamp(-(ROW as f64) / 2.0, ROW as f64 / 2.0) as i64;
+        // Clamped so a far-off (or non-finite) point cannot overflow; such a point lands in
+        // an edge cell and is still returned to every query near that edge.
+        let c = |x: f64| (x / self.cell).floor().clamp(-CELL_LIMIT, CELL_LIMIT) as i64;
         (c(p.x), c(p.y))
     }
 
-    /// Appends to `out`, in ascending index, the points in the 3 × 3 cells around `p`:
-    /// every point within one cell width of `p`, and some farther ones.
-    pub fn near(&self, p: Vec2, out: &mut Vec<usize>) {
-        let start = out.len();
-        let (cx, cy) = self.cell_of(p);
-        for x in cx - 1..=cx + 1 {
-            let lo = self.entries.partition_point(|e| e.0 < key(x, cy - 1));
-            let hi = self.entries.partition_point(|e| e.0 <= key(x, cy + 1));
-            out.extend(self.entries[lo..hi].iter().map(|e| e.1));
+    /// Appends to `out` the points in the cells within `radius` of `p`'s cell (3 × 3 cells
+    /// for a radius up to one cell, 5 × 5 up to two, ...), each once, in no particular order:
+    /// every point within `radius` of `p`, and some farther ones.
+    pub fn near(&self, p: Vec2, radius: f64, out: &mut Vec<usize>) {
+        if self.one_cell {
+            out.extend_from_slice(&self.ids);
+            return;
         }
-        out[start..].sort_unstable();
+        let (cx, cy) = self.cell_of(p);
+        // Rings of cells around p's: a radius of NaN or beyond the table takes the table.
+        let rings = (radius / self.cell).ceil().clamp(1.0, CELL_LIMIT) as i64;
+        let (ylo, yhi) = (
+            (cy - rings).max(self.y0),
+            (cy + rings).min(self.y0 + self.ny - 1),
+        );
+        if ylo > yhi {
+            return;
+        }
+        for x in (cx - rings).max(self.x0)..=(cx + rings).min(self.x0 + self.nx - 1) {
+            let row = (x - self.x0) * self.ny - self.y0;
+            let (a, b) = (
+                self.start[(row + ylo) as usize] as usize,
+                self.start[(row + yhi) as usize + 1] as usize,
+            );
+            out.extend_from_slice(&self.ids[a..b]);
+        }
     }
-}
-
-fn key(cx: i64, cy: i64) -> i64 {
-    cx * ROW + cy
 }
 
 #[cfg(test)]
@@ -102,22 +183,47 @@ mod tests {
 
     proptest! {
         #[test]
-        fn the_grid_returns_every_point_within_one_cell_in_ascending_index(
+        fn the_grid_returns_every_point_within_the_radius_once(
             pts in proptest::collection::vec((-5e4f64..5e4, -5e4f64..5e4), 1..200),
             cell in 10.0f64..5000.0,
+            rings in 0.2f64..3.0,
             q in (-5e4f64..5e4, -5e4f64..5e4),
         ) {
+            let radius = cell * rings;
             let mut g = Grid::default();
             g.build(cell, pts.iter().enumerate().map(|(i, &(x, y))| (i, Vec2::new(x, y))));
             let mut got = Vec::new();
             let p = Vec2::new(q.0, q.1);
-            g.near(p, &mut got);
-            prop_assert!(got.windows(2).all(|w| w[0] < w[1]));
+            g.near(p, radius, &mut got);
+            let mut once = got.clone();
+            once.sort_unstable();
+            once.dedup();
+            prop_assert_eq!(once.len(), got.len(), "a point returned twice");
             for (i, &(x, y)) in pts.iter().enumerate() {
-                if (Vec2::new(x, y) - p).norm() <= cell {
+                if (Vec2::new(x, y) - p).norm() <= radius {
                     prop_assert!(got.contains(&i), "point {i} at {x},{y} missed");
                 }
             }
         }
+    }
+
+    #[test]
+    fn far_off_and_non_finite_points_widen_the_cells_and_miss_nothing() {
+        let pts = [
+            Vec2::new(0.0, 0.0),
+            Vec2::new(30.0, 40.0),
+            Vec2::new(1e12, -1e12),
+            Vec2::new(f64::INFINITY, 0.0),
+            Vec2::new(f64::NAN, 5.0),
+        ];
+        let mut g = Grid::default();
+        g.build(100.0, pts.iter().copied().enumerate());
+        let mut got = Vec::new();
+        g.near(Vec2::new(10.0, 10.0), 100.0, &mut got);
+        assert!(got.contains(&0) && got.contains(&1), "{got:?}");
+        let mut once = got.clone();
+        once.sort_unstable();
+        once.dedup();
+        assert_eq!(once.len(), got.len());
     }
 }

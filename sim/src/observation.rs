@@ -51,13 +51,10 @@ pub struct Front {
 
 /// The next bottleneck of an aircraft and its along-route position, if any remain.
 pub fn next_bottleneck(sc: &Scenario, k: &Kin) -> Option<(usize, f64)> {
-    let r = &sc.routes[k.route];
-    r.bottleneck_s
-        .iter()
-        .enumerate()
-        .filter(|(_, bs)| **bs > k.s)
-        .min_by(|a, b| a.1.total_cmp(b.1))
-        .map(|(b, bs)| (b, *bs))
+    // The first strictly ahead; among bottlenecks at one distance, the lowest index.
+    let along = &sc.routes[k.route].bottlenecks_along;
+    let i = along.partition_point(|&(s, _)| s <= k.s);
+    along.get(i).map(|&(s, b)| (b, s))
 }
 
 /// Whether `j` is in front of `o`, regardless of range (the caller checks sensing).

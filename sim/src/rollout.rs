@@ -165,10 +165,8 @@ impl Runner {
         }
         observe(env, &self.actions);
         env.step(&self.actions);
-        for (i, a) in env.aircraft().iter().enumerate() {
-            if !env.acted(i) {
-                continue;
-            }
+        for &i in env.acted_ids() {
+            let a = &env.aircraft()[i];
             let r = env.reward_terms(i);
             self.rewards[a.fleet] = self.rewards[a.fleet].add(r);
             self.steps[a.fleet] += 1;

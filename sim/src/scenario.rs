@@ -318,6 +318,9 @@ pub struct Route {
     pub geom: RouteGeom,
     /// Along-route distance of each scenario bottleneck on this route (NaN where absent).
     pub bottleneck_s: Vec<f64>,
+    /// This route's bottlenecks as (along-route distance, bottleneck), nearest first (ties
+    /// by index): the next one ahead is a binary search, not a scan of every bottleneck.
+    pub bottlenecks_along: Vec<(f64, usize)>,
     /// Along-route distance at which each scenario leg starts on this route (NaN where absent).
     pub leg_start_s: Vec<f64>,
 }
@@ -573,7 +576,14 @@ impl Scenario {
                             .position(|&w| w == b.waypoint)
                             .map_or(f64::NAN, |k| geom.cum[k])
                     })
+                    .collect::<Vec<f64>>();
+                let mut bottlenecks_along: Vec<(f64, usize)> = bottleneck_s
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, s)| !s.is_nan())
+                    .map(|(b, &s)| (s, b))
                     .collect();
+                bottlenecks_along.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
                 let leg_start_s = (0..legs.len())
                     .map(|l| {
                         geom.legs
@@ -586,6 +596,7 @@ impl Scenario {
                     name: r.name.clone(),
                     geom,
                     bottleneck_s,
+                    bottlenecks_along,
                     leg_start_s,
                 }
             })
