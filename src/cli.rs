@@ -80,6 +80,8 @@ pub enum ScenarioCommand {
 pub enum LayoutKind {
     /// One-way east–west and north–south corridors crossing at every intersection.
     Grid,
+    /// Distribution centres with outbound spokes; neighbouring hubs' spokes cross.
+    Radial,
 }
 
 /// `skysep scenario generate`.
@@ -88,16 +90,28 @@ pub struct GenerateArgs {
     /// The layout.
     #[arg(long, value_enum, default_value_t = LayoutKind::Grid)]
     pub layout: LayoutKind,
-    /// East–west corridors.
-    #[arg(long, default_value_t = 4)]
-    pub rows: u32,
-    /// North–south corridors.
-    #[arg(long, default_value_t = 4)]
-    pub cols: u32,
-    /// Distance between neighbouring corridors, metres.
-    #[arg(long, default_value_t = 2000.0)]
-    pub spacing_m: f64,
-    /// Companies (fleets A, B, ...); corridors go to them in turn.
+    /// Grid: east–west corridors [default: 4].
+    #[arg(long)]
+    pub rows: Option<u32>,
+    /// Grid: north–south corridors [default: 4].
+    #[arg(long)]
+    pub cols: Option<u32>,
+    /// Grid: distance between neighbouring corridors, metres [default: 2000].
+    #[arg(long)]
+    pub spacing_m: Option<f64>,
+    /// Radial: distribution centres, on a square grid [default: 4].
+    #[arg(long)]
+    pub hubs: Option<u32>,
+    /// Radial: distance between neighbouring hubs, metres [default: 6000].
+    #[arg(long)]
+    pub hub_spacing_m: Option<f64>,
+    /// Radial: outbound spokes per hub [default: 12].
+    #[arg(long)]
+    pub spokes: Option<u32>,
+    /// Radial: length of each spoke, metres [default: 5000].
+    #[arg(long)]
+    pub spoke_length_m: Option<f64>,
+    /// Companies (fleets A, B, ...); corridors or spokes go to them in turn.
     #[arg(long, default_value_t = 4)]
     pub companies: u32,
     /// Aircraft each company launches per corridor and episode.
@@ -480,4 +494,9 @@ pub struct BenchSimArgs {
     /// (the reference); all give the same episodes.
     #[arg(long, value_enum, default_value_t = NeighboursArg::Auto)]
     pub neighbours: NeighboursArg,
+    /// Also the cost per aircraft-step of the steps with about these numbers of aircraft
+    /// deciding (within a quarter), e.g. `20,100,500,2000`: one layout's cost against its
+    /// traffic as an episode fills and empties (docs/dense.md#linear-cost).
+    #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    pub alive_at: Vec<u32>,
 }

@@ -185,28 +185,82 @@ pub fn run_experiment(args: ExperimentArgs) -> anyhow::Result<()> {
 
 /// `skysep scenario generate`: the layout's scenario text, to a file or stdout.
 pub fn run_scenario_generate(args: crate::cli::GenerateArgs) -> anyhow::Result<()> {
-    let crate::cli::LayoutKind::Grid = args.layout;
+    use crate::cli::LayoutKind;
     let slots = args
         .slots
         .unwrap_or(args.aircraft_per_route + args.aircraft_per_route.div_ceil(5));
-    let layout = skysep_sim::layout::GridLayout {
-        name: args.name.clone().unwrap_or_else(|| {
-            format!(
-                "grid-{}x{}-{}co-{}",
-                args.rows, args.cols, args.companies, args.aircraft_per_route
-            )
-        }),
-        rows: args.rows,
-        cols: args.cols,
-        spacing_m: args.spacing_m,
-        companies: args.companies,
-        aircraft_per_route: args.aircraft_per_route,
-        slots,
-        interval_s: args.interval_s,
-        max_intruders: args.max_intruders,
+    // A flag of the other layout would be silently ignored: refuse it by name.
+    let (grid_flags, radial_flags) = (
+        [
+            ("--rows", args.rows.is_some()),
+            ("--cols", args.cols.is_some()),
+            ("--spacing-m", args.spacing_m.is_some()),
+        ],
+        [
+            ("--hubs", args.hubs.is_some()),
+            ("--hub-spacing-m", args.hub_spacing_m.is_some()),
+            ("--spokes", args.spokes.is_some()),
+            ("--spoke-length-m", args.spoke_length_m.is_some()),
+        ],
+    );
+    let foreign = match args.layout {
+        LayoutKind::Grid => radial_flags.iter().find(|f| f.1),
+        LayoutKind::Radial => grid_flags.iter().find(|f| f.1),
+    };
+    if let Some((flag, _)) = foreign {
+        let kind = match args.layout {
+            LayoutKind::Grid => "grid",
+            LayoutKind::Radial => "radial",
+        };
+        bail!("{flag}: not a parameter of --layout {kind}");
+    }
+    let (name, made) = match args.layout {
+        LayoutKind::Grid => {
+            let (rows, cols) = (args.rows.unwrap_or(4), args.cols.unwrap_or(4));
+            let name = args.name.clone().unwrap_or_else(|| {
+                format!(
+                    "grid-{rows}x{cols}-{}co-{}",
+                    args.companies, args.aircraft_per_route
+                )
+            });
+            let l = skysep_sim::layout::GridLayout {
+                name: name.clone(),
+                rows,
+                cols,
+                spacing_m: args.spacing_m.unwrap_or(2000.0),
+                companies: args.companies,
+                aircraft_per_route: args.aircraft_per_route,
+                slots,
+                interval_s: args.interval_s,
+                max_intruders: args.max_intruders,
+            };
+            (name, l.to_toml())
+        }
+        LayoutKind::Radial => {
+            let (hubs, spokes) = (args.hubs.unwrap_or(4), args.spokes.unwrap_or(12));
+            let name = args.name.clone().unwrap_or_else(|| {
+                format!(
+                    "radial-{hubs}x{spokes}-{}co-{}",
+                    args.companies, args.aircraft_per_route
+                )
+            });
+            let l = skysep_sim::layout::RadialLayout {
+                name: name.clone(),
+                hubs,
+                hub_spacing_m: args.hub_spacing_m.unwrap_or(6000.0),
+                spokes,
+                spoke_length_m: args.spoke_length_m.unwrap_or(5000.0),
+                companies: args.companies,
+                aircraft_per_route: args.aircraft_per_route,
+                slots,
+                interval_s: args.interval_s,
+                max_intruders: args.max_intruders,
+            };
+            (name, l.to_toml())
+        }
     };
     // The layout's parameter names are the flags' (with dashes).
-    let text = layout.to_toml().map_err(|e| match e {
+    let text = made.map_err(|e| match e {
         skysep_sim::layout::LayoutError::Invalid { field, message } => {
             anyhow::anyhow!(
                 "--{}: {message}",
@@ -215,12 +269,12 @@ pub fn run_scenario_generate(args: crate::cli::GenerateArgs) -> anyhow::Result<(
         }
         other => other.into(),
     })?;
-    let sc = skysep_sim::Scenario::from_toml_str(&text, &layout.name)?;
+    let sc = skysep_sim::Scenario::from_toml_str(&text, &name)?;
     match &args.out {
         Some(p) => {
             std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
             eprintln!(
-                "wrote {}: {} corridors, {} crossings, {} companies, {} aircraft per episode",
+                "wrote {}: {} routes, {} crossings, {} companies, {} aircraft per episode",
                 p.display(),
                 sc.routes.len(),
                 sc.bottlenecks.len(),
@@ -274,6 +328,17 @@ pub fn run_bench_sim(args: BenchSimArgs) -> anyhow::Result<()> {
         r.aircraft_steps as f64 / r.steps.max(1) as f64
     );
     println!("{:.1} ns per aircraft-step", r.ns_per_aircraft_step());
+    if !args.alive_at.is_empty() {
+        println!("peak: {} aircraft deciding at one step", r.peak_alive());
+    }
+    for &n in &args.alive_at {
+        match r.near_alive(n as usize) {
+            Some((steps, mean, ns)) => println!(
+                "at ~{n} alive: {ns:.1} ns per aircraft-step ({steps} steps, {mean:.0} alive on average)"
+            ),
+            None => println!("at ~{n} alive: no step had {n} +/- a quarter aircraft deciding"),
+        }
+    }
     println!(
         "sim: {:.0} ns per {} s decision step, {:.1} episodes/s",
         r.ns_per_step(),

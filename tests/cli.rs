@@ -628,3 +628,59 @@ fn a_generated_grid_layout_is_a_scenario_eval_flies_and_a_bad_parameter_is_named
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("--companies"), "{err}");
 }
+
+#[test]
+fn a_generated_radial_layout_is_a_scenario_eval_flies_and_a_grid_flag_is_refused_by_name() {
+    let dir = tmpdir("generate-radial");
+    let path = dir.join("radial.toml");
+    let o = skysep(&[
+        "scenario",
+        "generate",
+        "--layout",
+        "radial",
+        "--hubs",
+        "4",
+        "--spokes",
+        "6",
+        "--companies",
+        "4",
+        "--aircraft-per-route",
+        "2",
+        "--out",
+        path.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sc =
+        skysep_sim::Scenario::from_toml_str(&std::fs::read_to_string(&path).unwrap(), "r").unwrap();
+    assert_eq!(
+        (sc.routes.len(), sc.fleets.len(), sc.aircraft_count()),
+        (24, 4, 48)
+    );
+    assert!(
+        !sc.bottlenecks.is_empty(),
+        "neighbouring hubs' spokes cross"
+    );
+    let run = dir.join("eval");
+    let o = skysep(&[
+        "eval",
+        "--scenario",
+        path.to_str().unwrap(),
+        "--fleet",
+        "A=rule-based:X",
+        "--fleet",
+        "B=random:Y",
+        "--episodes",
+        "2",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(run.join("summary.json").exists());
+    let o = skysep(&["scenario", "generate", "--layout", "radial", "--rows", "3"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--rows") && err.contains("--layout radial"),
+        "{err}"
+    );
+}
