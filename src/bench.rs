@@ -1,5 +1,6 @@
 //! `skysep bench sim`: simulator speed, the policy's own time excluded.
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -10,7 +11,7 @@ use skysep_sim::trajectory::Transitions;
 use skysep_sim::{Action, Env, Scenario};
 
 /// What `bench sim` measured.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct SimBench {
     /// Episodes run.
     pub episodes: u64,
@@ -20,6 +21,8 @@ pub struct SimBench {
     pub aircraft_steps: u64,
     /// Time inside the simulator (reset + step: dynamics, separation, reward, observations).
     pub sim_time: Duration,
+    /// Per number of aircraft deciding at a step: steps and their time inside `Env::step`.
+    pub by_alive: BTreeMap<usize, (u64, Duration)>,
 }
 
 impl SimBench {
@@ -34,6 +37,28 @@ impl SimBench {
     /// Simulated episodes per second of simulator time.
     pub fn episodes_per_s(&self) -> f64 {
         self.episodes as f64 / self.sim_time.as_secs_f64()
+    }
+    /// The most aircraft deciding at one step.
+    pub fn peak_alive(&self) -> usize {
+        self.by_alive.keys().next_back().copied().unwrap_or(0)
+    }
+    /// Steps with `n` aircraft deciding, give or take a quarter (0.8 n to 1.25 n): how many,
+    /// their mean number of aircraft, and their nanoseconds per aircraft-step.
+    pub fn near_alive(&self, n: usize) -> Option<(u64, f64, f64)> {
+        let (lo, hi) = ((n as f64 * 0.8).ceil() as usize, (n as f64 * 1.25) as usize);
+        let (mut steps, mut ac, mut t) = (0u64, 0u64, Duration::ZERO);
+        for (&a, &(s, d)) in self.by_alive.range(lo.max(1)..=hi) {
+            steps += s;
+            ac += a as u64 * s;
+            t += d;
+        }
+        (steps > 0).then(|| {
+            (
+                steps,
+                ac as f64 / steps as f64,
+                t.as_nanos() as f64 / ac as f64,
+            )
+        })
     }
 }
 
@@ -56,12 +81,14 @@ pub fn sim(
         steps: 0,
         aircraft_steps: 0,
         sim_time: Duration::ZERO,
+        by_alive: BTreeMap::new(),
     };
     for e in 0..episodes {
         let t = Instant::now();
         env.reset(seed::eval_episode(seed, e));
         r.sim_time += t.elapsed();
         while !env.is_over() {
+            let mut alive = 0;
             for (f, p) in policies.iter_mut().enumerate() {
                 let ids = env.fleet_active(f);
                 out.clear();
@@ -70,12 +97,17 @@ pub fn sim(
                 for (&i, &a) in ids.iter().zip(&out) {
                     actions[i] = a;
                 }
-                r.aircraft_steps += ids.len() as u64;
+                alive += ids.len();
             }
             let t = Instant::now();
             env.step(&actions);
-            r.sim_time += t.elapsed();
+            let dt = t.elapsed();
+            r.sim_time += dt;
             r.steps += 1;
+            r.aircraft_steps += alive as u64;
+            let b = r.by_alive.entry(alive).or_default();
+            b.0 += 1;
+            b.1 += dt;
         }
     }
     r

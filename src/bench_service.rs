@@ -82,15 +82,14 @@ fn bench_actor(i: u32) -> String {
 }
 
 /// Runs the three service benchmarks, plaintext and then TLS, and prints one line each.
-pub fn run(
-    episodes: u64,
-    versions: u32,
-    actor_episodes: u64,
-    act_slots: u32,
-    act_groups: u32,
-    act_window_us: u64,
-    private_only: bool,
-) -> anyhow::Result<()> {
+pub fn run(args: &crate::cli::BenchServiceArgs) -> anyhow::Result<()> {
+    let (episodes, versions, actor_episodes) = (args.episodes, args.versions, args.actor_episodes);
+    let act_slots = args.act_slots.max(1);
+    let act_groups = match args.act_groups {
+        0 => skysep_actor::worker::act_groups_for(act_slots),
+        g => g,
+    };
+    let (act_window_us, private_only) = (args.act_window_us, args.private_only);
     ACT_WINDOW_US.store(act_window_us, Ordering::Relaxed);
     tch::set_num_threads(1);
     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -45,18 +45,7 @@ fn main() -> anyhow::Result<()> {
             bench::learner(args.updates, args.samples, args.device)
         }
         Command::Bench(BenchCommand::Policy(args)) => bench::policy(args.iters),
-        Command::Bench(BenchCommand::Service(args)) => bench_service::run(
-            args.episodes,
-            args.versions,
-            args.actor_episodes,
-            args.act_slots.max(1),
-            match args.act_groups {
-                0 => skysep_actor::worker::act_groups_for(args.act_slots.max(1)),
-                g => g,
-            },
-            args.act_window_us,
-            args.private_only,
-        ),
+        Command::Bench(BenchCommand::Service(args)) => bench_service::run(&args),
         Command::Bench(BenchCommand::Flood(args)) => bench_flood::run(args),
         Command::Bench(BenchCommand::Dashboard(args)) => {
             bench_service::dashboard(args.pages, args.episodes)
