@@ -184,7 +184,7 @@ impl Progress {
 }
 
 /// Writes `episodes.csv`, `episodes.json`, `scenario.toml`, `summary.json`, `summary.csv`,
-/// `table.md`.
+/// `table.md`, `companies.md`.
 pub fn write_outputs(
     dir: &Path,
     plan: &EvalPlan,
@@ -284,7 +284,23 @@ pub fn write_outputs(
     let mut f = std::fs::File::create(&path)?;
     f.write_all(markdown_table(plan, &rows).as_bytes())?;
     written.push(path);
+
+    let path = dir.join("companies.md");
+    std::fs::write(&path, companies_table(summary))?;
+    written.push(path);
     Ok(written)
+}
+
+/// One row per company (`Summary::company_rows`) as a Markdown table.
+pub fn companies_table(summary: &Summary) -> String {
+    let mut s = String::new();
+    for (k, row) in summary.company_rows().iter().enumerate() {
+        s.push_str(&format!("| {} |\n", row.join(" | ")));
+        if k == 0 {
+            s.push_str(&format!("|---|{}\n", "---:|".repeat(row.len() - 1)));
+        }
+    }
+    s
 }
 
 /// The summary as a two-column Markdown table headed by the policy combination.

@@ -18,6 +18,9 @@ use skysep_sim::policy::{ActionMode, PolicySpec};
 pub fn run_eval(args: EvalRequest) -> anyhow::Result<()> {
     let done = eval_job(&args, false)?;
     println!("{}", done.table);
+    if let Some(c) = &done.companies {
+        println!("{c}");
+    }
     println!(
         "{} episodes in {:.2} s ({:.1} episodes/s, {} threads)",
         done.episodes,
@@ -40,6 +43,8 @@ pub fn run_eval(args: EvalRequest) -> anyhow::Result<()> {
 pub struct EvalJob {
     /// The Table I column as Markdown.
     pub table: String,
+    /// The per-company table, where there are more than two companies.
+    pub companies: Option<String>,
     /// Files written.
     pub files: Vec<PathBuf>,
     /// Episodes run.
@@ -97,6 +102,7 @@ pub fn eval_job(args: &EvalRequest, quiet: bool) -> anyhow::Result<EvalJob> {
     let files = eval::write_outputs(&out, &plan, &records, &summary)?;
     Ok(EvalJob {
         table: eval::markdown_table(&plan, &summary.table_rows()),
+        companies: (sc.fleets.len() > 2).then(|| eval::companies_table(&summary)),
         files,
         episodes: records.len(),
         wall_s,

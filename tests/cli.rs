@@ -675,7 +675,25 @@ fn a_generated_radial_layout_is_a_scenario_eval_flies_and_a_grid_flag_is_refused
         run.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(run.join("summary.json").exists());
+    // Four companies: a row each in companies.md (printed too), Jain's index in the table.
+    let companies = std::fs::read_to_string(run.join("companies.md")).unwrap();
+    let rows: Vec<&str> = companies.lines().skip(2).collect();
+    assert_eq!(
+        rows.iter().map(|r| &r[..4]).collect::<Vec<_>>(),
+        vec!["| A ", "| B ", "| C ", "| D "],
+        "{companies}"
+    );
+    assert!(
+        rows.iter().all(|r| r.contains("| 12 |")),
+        "12 aircraft each: {companies}"
+    );
+    let printed = String::from_utf8_lossy(&o.stdout);
+    assert!(printed.contains(companies.trim()), "{printed}");
+    let table = std::fs::read_to_string(run.join("table.md")).unwrap();
+    assert!(
+        table.contains("J_t (%)") && table.contains("NMAC per flight-hour"),
+        "{table}"
+    );
     let o = skysep(&["scenario", "generate", "--layout", "radial", "--rows", "3"]);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);

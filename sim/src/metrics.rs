@@ -183,6 +183,12 @@ pub struct FleetSummary {
     pub nmac_losses_per_episode: f64,
     /// Truncated aircraft per episode.
     pub truncated_per_episode: f64,
+    /// Aircraft launched per episode.
+    pub aircraft: u32,
+    /// Hours flown per episode, all its aircraft together (aircraft-steps × Δt).
+    pub flight_hours_per_episode: f64,
+    /// Aircraft lost to NMACs per hour flown (NMAC losses / flight hours).
+    pub nmac_losses_per_flight_hour: f64,
 }
 
 /// The summary of a set of episodes: one column of the paper's Table I.
@@ -207,6 +213,13 @@ pub struct Summary {
     /// Time fairness F_t, percent: F(min T̄, max T̄) over fleets (None unless every fleet
     /// had an arrival).
     pub fairness_pct: Option<f64>,
+    /// Jain's index of the fleets' mean mission times, percent: 100 when every company's
+    /// aircraft take as long, 100/M when one company has all the delay-free time (None
+    /// unless every fleet had an arrival).
+    pub jain_pct: Option<f64>,
+    /// NMACs per hour flown, all fleets: NMACs / (aircraft-steps × Δt), the rate a
+    /// density study compares across traffic levels.
+    pub nmac_per_flight_hour: f64,
 }
 
 /// F(t1, t2) = (1 − |t1 − t2| / max(t1, t2)) × 100.
@@ -214,10 +227,31 @@ pub fn fairness(t1: f64, t2: f64) -> f64 {
     (1.0 - (t1 - t2).abs() / t1.max(t2)) * 100.0
 }
 
+/// Jain's fairness index of `xs`, percent: (Σx)² / (M · Σx²) × 100, from 100/M (one value
+/// non-zero) to 100 (all equal); 100 for no values or all zero.
+pub fn jain(xs: &[f64]) -> f64 {
+    let (s, s2) = xs.iter().fold((0.0, 0.0), |a, &x| (a.0 + x, a.1 + x * x));
+    if s2 == 0.0 {
+        100.0
+    } else {
+        s * s / (xs.len() as f64 * s2) * 100.0
+    }
+}
+
+/// Bottlenecks the table lists one by one; beyond, it lists the [`TABLE_BUSIEST`] busiest.
+const TABLE_BOTTLENECKS: usize = 12;
+const TABLE_BUSIEST: usize = 5;
+
+/// `x` per hour of `hours` (0 when nothing was flown).
+fn per_hour(x: f64, hours: f64) -> f64 {
+    if hours > 0.0 { x / hours } else { 0.0 }
+}
+
 impl Summary {
     /// Summarises `records` of scenario `sc`.
     pub fn of(sc: &Scenario, records: &[EpisodeRecord]) -> Self {
         let n = records.len().max(1) as f64;
+        let hours_per_step = sc.timing.dt_s / 3600.0;
         let per_ep = |f: &dyn Fn(&EpisodeRecord) -> f64| records.iter().map(f).sum::<f64>() / n;
         let nmac_by_pair = pair_names(sc)
             .into_iter()
@@ -266,6 +300,15 @@ impl Summary {
                     mission_time_min: (arrived > 0).then(|| t / arrived as f64 / 60.0),
                     nmac_losses_per_episode: per_ep(&|r| r.fleets[f].nmac_losses as f64),
                     truncated_per_episode: per_ep(&|r| r.fleets[f].truncated as f64),
+                    aircraft: records.first().map_or(0, |r| r.fleets[f].aircraft),
+                    flight_hours_per_episode: steps as f64 * hours_per_step / n,
+                    nmac_losses_per_flight_hour: per_hour(
+                        records
+                            .iter()
+                            .map(|r| f64::from(r.fleets[f].nmac_losses))
+                            .sum(),
+                        steps as f64 * hours_per_step,
+                    ),
                 }
             })
             .collect();
@@ -276,11 +319,14 @@ impl Summary {
                 (acc.0 + f.reward_sum, acc.1 + f.aircraft_steps)
             });
         let times: Option<Vec<f64>> = fleets.iter().map(|f| f.mission_time_min).collect();
-        let fairness_pct = times.filter(|t| !t.is_empty()).map(|t| {
+        let times = times.filter(|t| !t.is_empty());
+        let fairness_pct = times.as_ref().map(|t| {
             let lo = t.iter().copied().fold(f64::INFINITY, f64::min);
             let hi = t.iter().copied().fold(0.0, f64::max);
             fairness(lo, hi)
         });
+        let jain_pct = times.as_deref().map(jain);
+        let nmacs: f64 = records.iter().map(|r| f64::from(r.nmac_total)).sum();
         Self {
             episodes: records.len(),
             aircraft: records
@@ -293,7 +339,37 @@ impl Summary {
             reward_per_step: if steps == 0 { 0.0 } else { r / steps as f64 },
             fleets,
             fairness_pct,
+            jain_pct,
+            nmac_per_flight_hour: per_hour(nmacs, steps as f64 * hours_per_step),
         }
+    }
+
+    /// One row per company: aircraft, arrivals, NMAC losses (per episode and per hour
+    /// flown), truncations, mean mission time and hours flown; the header first.
+    pub fn company_rows(&self) -> Vec<[String; 8]> {
+        let mut rows = vec![[
+            "company".to_string(),
+            "aircraft".into(),
+            "N_s".into(),
+            "NMAC losses".into(),
+            "per flight-hour".into(),
+            "truncated".into(),
+            "T̄ (min)".into(),
+            "flight-hours".into(),
+        ]];
+        for f in &self.fleets {
+            rows.push([
+                f.name.clone(),
+                f.aircraft.to_string(),
+                format!("{:.2} ± {:.2}", f.successes.mean, f.successes.std),
+                format!("{:.3}", f.nmac_losses_per_episode),
+                format!("{:.2}", f.nmac_losses_per_flight_hour),
+                format!("{:.3}", f.truncated_per_episode),
+                f.mission_time_min.map_or("—".into(), |t| format!("{t:.2}")),
+                format!("{:.2}", f.flight_hours_per_episode),
+            ]);
+        }
+        rows
     }
 
     /// The summary as rows `(metric, value)` in the paper's Table I order.
@@ -302,8 +378,23 @@ impl Summary {
         for x in &self.nmac_by_pair {
             rows.push((format!("NMAC {}", x.name), format!("{:.3}", x.per_episode)));
         }
-        for x in &self.nmac_by_bottleneck {
-            rows.push((format!("NMAC {}", x.name), format!("{:.3}", x.per_episode)));
+        if self.nmac_by_bottleneck.len() <= TABLE_BOTTLENECKS {
+            for x in &self.nmac_by_bottleneck {
+                rows.push((format!("NMAC {}", x.name), format!("{:.3}", x.per_episode)));
+            }
+        } else {
+            // A generated city has hundreds: the busiest, then the rest together
+            // (summary.json keeps every one).
+            let mut busiest: Vec<&Named> = self.nmac_by_bottleneck.iter().collect();
+            busiest.sort_by(|a, b| b.per_episode.total_cmp(&a.per_episode));
+            let (top, rest) = busiest.split_at(TABLE_BUSIEST);
+            for x in top {
+                rows.push((format!("NMAC {}", x.name), format!("{:.3}", x.per_episode)));
+            }
+            rows.push((
+                format!("NMAC at the other {} bottlenecks", rest.len()),
+                format!("{:.3}", rest.iter().map(|x| x.per_episode).sum::<f64>()),
+            ));
         }
         rows.push(("NMAC total".into(), format!("{:.3}", self.nmac_total.mean)));
         rows.push((
@@ -324,6 +415,18 @@ impl Summary {
             "F_t (%)".into(),
             self.fairness_pct.map_or("—".into(), |f| format!("{f:.1}")),
         ));
+        if self.fleets.len() > 2 {
+            // For M companies F_t compares the fastest with the slowest; Jain's index
+            // weighs them all. (Two companies keep the paper's table as it was.)
+            rows.push((
+                "J_t (%)".into(),
+                self.jain_pct.map_or("—".into(), |j| format!("{j:.1}")),
+            ));
+            rows.push((
+                "NMAC per flight-hour".into(),
+                format!("{:.2}", self.nmac_per_flight_hour),
+            ));
+        }
         rows
     }
 }
@@ -347,6 +450,60 @@ mod tests {
             assert!(seen.iter().all(|s| *s));
         }
         assert_eq!(pair_names(&Scenario::frisco()), vec!["AA", "AB", "BB"]);
+    }
+
+    #[test]
+    fn jains_index_is_100_for_equal_times_and_falls_to_100_over_m_for_one_company_alone() {
+        assert_eq!(jain(&[6.0, 6.0, 6.0, 6.0]), 100.0);
+        assert!((jain(&[1.0, 0.0, 0.0, 0.0]) - 25.0).abs() < 1e-12);
+        // (5.88 + 7.13)² / (2 · (5.88² + 7.13²)) = 0.99085...
+        assert!((jain(&[5.88, 7.13]) - 99.085).abs() < 0.01);
+        assert_eq!(jain(&[]), 100.0);
+    }
+
+    #[test]
+    fn the_table_adds_jain_and_the_flight_hour_rate_only_beyond_two_companies() {
+        let fleet = |t| FleetSummary {
+            mission_time_min: Some(t),
+            ..Default::default()
+        };
+        let rows = |fleets: Vec<FleetSummary>| {
+            Summary {
+                fleets,
+                jain_pct: Some(90.0),
+                ..Default::default()
+            }
+            .table_rows()
+            .into_iter()
+            .map(|r| r.0)
+            .collect::<Vec<_>>()
+        };
+        let two = rows(vec![fleet(6.0), fleet(7.0)]);
+        assert!(
+            !two.iter().any(|r| r.starts_with("J_t")),
+            "the paper's table: {two:?}"
+        );
+        let three = rows(vec![fleet(6.0), fleet(7.0), fleet(8.0)]);
+        let many = Summary {
+            nmac_by_bottleneck: (0..20)
+                .map(|k| Named {
+                    name: format!("X{k}"),
+                    per_episode: f64::from(k % 7),
+                })
+                .collect(),
+            ..Default::default()
+        }
+        .table_rows();
+        // 20 bottlenecks: the five busiest (6, 6, 5, 5, 5), then the other 15 (sum 30).
+        assert_eq!(many[0], ("NMAC X6".into(), "6.000".into()));
+        assert_eq!(
+            many[5],
+            ("NMAC at the other 15 bottlenecks".into(), "30.000".into())
+        );
+        assert_eq!(
+            &three[three.len() - 3..],
+            ["F_t (%)", "J_t (%)", "NMAC per flight-hour"]
+        );
     }
 
     #[test]
