@@ -220,49 +220,42 @@ pub fn run_scenario_generate(args: crate::cli::GenerateArgs) -> anyhow::Result<(
         };
         bail!("{flag}: not a parameter of --layout {kind}");
     }
+    let traffic = skysep_sim::layout::Traffic {
+        companies: args.companies,
+        aircraft_per_route: args.aircraft_per_route,
+        slots,
+        interval_s: args.interval_s,
+        max_intruders: args.max_intruders,
+    };
+    // The default name: the layout's shape, then the companies and aircraft per route.
+    let named = |shape: String| {
+        args.name
+            .clone()
+            .unwrap_or_else(|| format!("{shape}-{}co-{}", args.companies, args.aircraft_per_route))
+    };
     let (name, made) = match args.layout {
         LayoutKind::Grid => {
             let (rows, cols) = (args.rows.unwrap_or(4), args.cols.unwrap_or(4));
-            let name = args.name.clone().unwrap_or_else(|| {
-                format!(
-                    "grid-{rows}x{cols}-{}co-{}",
-                    args.companies, args.aircraft_per_route
-                )
-            });
             let l = skysep_sim::layout::GridLayout {
-                name: name.clone(),
+                name: named(format!("grid-{rows}x{cols}")),
                 rows,
                 cols,
                 spacing_m: args.spacing_m.unwrap_or(2000.0),
-                companies: args.companies,
-                aircraft_per_route: args.aircraft_per_route,
-                slots,
-                interval_s: args.interval_s,
-                max_intruders: args.max_intruders,
+                traffic,
             };
-            (name, l.to_toml())
+            (l.name.clone(), l.to_toml())
         }
         LayoutKind::Radial => {
             let (hubs, spokes) = (args.hubs.unwrap_or(4), args.spokes.unwrap_or(12));
-            let name = args.name.clone().unwrap_or_else(|| {
-                format!(
-                    "radial-{hubs}x{spokes}-{}co-{}",
-                    args.companies, args.aircraft_per_route
-                )
-            });
             let l = skysep_sim::layout::RadialLayout {
-                name: name.clone(),
+                name: named(format!("radial-{hubs}x{spokes}")),
                 hubs,
                 hub_spacing_m: args.hub_spacing_m.unwrap_or(6000.0),
                 spokes,
                 spoke_length_m: args.spoke_length_m.unwrap_or(5000.0),
-                companies: args.companies,
-                aircraft_per_route: args.aircraft_per_route,
-                slots,
-                interval_s: args.interval_s,
-                max_intruders: args.max_intruders,
+                traffic,
             };
-            (name, l.to_toml())
+            (l.name.clone(), l.to_toml())
         }
     };
     // The layout's parameter names are the flags' (with dashes).

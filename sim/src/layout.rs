@@ -32,16 +32,46 @@ pub struct GridLayout {
     pub cols: u32,
     /// Distance between neighbouring corridors, metres.
     pub spacing_m: f64,
+    /// Who flies it and how much.
+    pub traffic: Traffic,
+}
+
+/// The traffic of a generated layout, whatever its geometry: the companies its routes are
+/// dealt to, the launches per route, their slots, the observation cap.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Traffic {
     /// Companies (fleets), named A, B, C, ...
     pub companies: u32,
-    /// Aircraft each company launches per corridor and episode.
+    /// Aircraft each company launches per route and episode.
     pub aircraft_per_route: u32,
-    /// Launch slots per corridor (at least `aircraft_per_route`), `interval_s` apart.
+    /// Launch slots per route (at least `aircraft_per_route`), `interval_s` apart.
     pub slots: u32,
     /// Time between launch slots, seconds.
     pub interval_s: f64,
     /// `observation.max_intruders`, if any.
     pub max_intruders: Option<u32>,
+}
+
+impl Traffic {
+    /// The flags that make this traffic, as `skysep scenario generate` takes them.
+    fn flags(&self) -> String {
+        format!(
+            "--companies {} --aircraft-per-route {} --slots {} --interval-s {}",
+            self.companies, self.aircraft_per_route, self.slots, self.interval_s
+        )
+    }
+
+    /// Refuses a company count out of 1 to 26 or above the layout's `routes` (named `what`).
+    fn check_companies(&self, routes: u32, what: &str) -> Result<(), LayoutError> {
+        let m = self.companies;
+        if m == 0 || m > 26 || m > routes {
+            return Err(bad(
+                "companies",
+                format!("must be 1 to 26 and at most the {routes} {what}, got {m}"),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Why a layout cannot be made; names the parameter.
@@ -120,35 +150,17 @@ impl GridLayout {
                 (a, b) => routes.extend(a.into_iter().chain(b)),
             }
         }
-        let header = format!(
-            "--layout grid --rows {} --cols {} --spacing-m {} --companies {} \
-             --aircraft-per-route {} --slots {} --interval-s {}",
-            self.rows,
-            self.cols,
-            self.spacing_m,
-            self.companies,
-            self.aircraft_per_route,
-            self.slots,
-            self.interval_s
+        let geometry = format!(
+            "--layout grid --rows {} --cols {} --spacing-m {}",
+            self.rows, self.cols, self.spacing_m
         );
-        let fleets = deal(
-            &routes.iter().map(|r| r.0.clone()).collect::<Vec<_>>(),
-            self.companies,
-        );
-        let traffic = Traffic {
-            name: &self.name,
-            aircraft_per_route: self.aircraft_per_route,
-            slots: self.slots,
-            interval_s: self.interval_s,
-            max_intruders: self.max_intruders,
-        };
         scenario_text(
-            &header,
-            &traffic,
+            &self.name,
+            &geometry,
+            &self.traffic,
             &waypoints,
             &bottlenecks,
             &routes,
-            &fleets,
         )
     }
 
@@ -162,16 +174,8 @@ impl GridLayout {
         if self.rows > 100 || self.cols > 100 {
             return Err(bad("rows, cols", "at most 100 corridors each way".into()));
         }
-        let corridors = self.rows + self.cols;
-        if self.companies == 0 || self.companies > 26 || self.companies > corridors {
-            return Err(bad(
-                "companies",
-                format!(
-                    "must be 1 to 26 and at most the {corridors} corridors, got {}",
-                    self.companies
-                ),
-            ));
-        }
+        self.traffic
+            .check_companies(self.rows + self.cols, "corridors")?;
         if !(self.spacing_m.is_finite() && (200.0..=50_000.0).contains(&self.spacing_m)) {
             return Err(bad(
                 "spacing_m",
@@ -180,15 +184,6 @@ impl GridLayout {
         }
         Ok(())
     }
-}
-
-/// The traffic every generated layout carries: launches per route, their slots, the cap.
-struct Traffic<'a> {
-    name: &'a str,
-    aircraft_per_route: u32,
-    slots: u32,
-    interval_s: f64,
-    max_intruders: Option<u32>,
 }
 
 /// A company's name, its routes and its configuration.
@@ -208,16 +203,19 @@ fn deal(routes: &[String], companies: u32) -> Vec<FleetPlan> {
 }
 
 /// The scenario text of a layout, validated by parsing it back: Frisco's timing,
-/// separation, configurations and reward with this geometry, these fleets and this traffic;
-/// `flags` (the command that makes it) on its first line.
+/// separation, configurations and reward with this geometry and this traffic, the routes
+/// dealt to the companies ([`deal`]); the command that makes it (`geometry`'s flags, then
+/// the traffic's) on its first line.
 fn scenario_text(
-    flags: &str,
+    name: &str,
+    geometry: &str,
     traffic: &Traffic,
     waypoints: &[(String, f64, f64)],
     bottlenecks: &[(String, String)],
     routes: &[(String, Vec<String>)],
-    fleets: &[FleetPlan],
 ) -> Result<String, LayoutError> {
+    let names: Vec<String> = routes.iter().map(|r| r.0.clone()).collect();
+    let fleets = deal(&names, traffic.companies);
     let mut doc: toml::Table = toml::from_str(FRISCO_TOML).map_err(|e| {
         bad(
             "frisco",
@@ -225,7 +223,7 @@ fn scenario_text(
         )
     })?;
     let str_ = |v: &str| toml::Value::String(v.to_string());
-    doc.insert("name".into(), str_(traffic.name));
+    doc.insert("name".into(), str_(name));
     if let Some(toml::Value::Table(sp)) = doc.get_mut("spawn") {
         sp.insert("slots".into(), toml::Value::Integer(traffic.slots.into()));
         sp.insert("interval_s".into(), toml::Value::Float(traffic.interval_s));
@@ -285,13 +283,14 @@ fn scenario_text(
         doc.insert("observation".into(), toml::Value::Table(obs));
     }
     let text = format!(
-        "# Generated by `skysep scenario generate {flags}{}` (docs/dense.md#generated-layouts).\n{}",
+        "# Generated by `skysep scenario generate {geometry} {}{}` (docs/dense.md#generated-layouts).\n{}",
+        traffic.flags(),
         traffic
             .max_intruders
             .map_or(String::new(), |k| format!(" --max-intruders {k}")),
         toml::to_string(&doc).map_err(|e| bad("layout", e.to_string()))?
     );
-    Scenario::from_toml_str(&text, traffic.name)?;
+    Scenario::from_toml_str(&text, name)?;
     Ok(text)
 }
 
@@ -308,16 +307,8 @@ pub struct RadialLayout {
     pub spokes: u32,
     /// Length of each spoke from the hub's exit ring, metres.
     pub spoke_length_m: f64,
-    /// Companies (fleets), named A, B, C, ...
-    pub companies: u32,
-    /// Aircraft each company launches per spoke and episode.
-    pub aircraft_per_route: u32,
-    /// Launch slots per spoke (at least `aircraft_per_route`), `interval_s` apart.
-    pub slots: u32,
-    /// Time between launch slots, seconds.
-    pub interval_s: f64,
-    /// `observation.max_intruders`, if any.
-    pub max_intruders: Option<u32>,
+    /// Who flies it and how much.
+    pub traffic: Traffic,
 }
 
 /// Distance between neighbouring spokes' launch points on a hub's exit ring, metres: three
@@ -413,31 +404,18 @@ impl RadialLayout {
                 .collect();
             routes.push((format!("H{}S{}", h + 1, k + 1), path));
         }
-        let names: Vec<String> = routes
-            .iter()
-            .map(|r: &(String, Vec<String>)| r.0.clone())
-            .collect();
-        let fleets = deal(&names, self.companies);
-        let flags = format!(
-            "--layout radial --hubs {} --hub-spacing-m {} --spokes {} --spoke-length-m {} \
-             --companies {} --aircraft-per-route {} --slots {} --interval-s {}",
-            self.hubs,
-            self.hub_spacing_m,
-            self.spokes,
-            self.spoke_length_m,
-            self.companies,
-            self.aircraft_per_route,
-            self.slots,
-            self.interval_s
+        let geometry = format!(
+            "--layout radial --hubs {} --hub-spacing-m {} --spokes {} --spoke-length-m {}",
+            self.hubs, self.hub_spacing_m, self.spokes, self.spoke_length_m
         );
-        let traffic = Traffic {
-            name: &self.name,
-            aircraft_per_route: self.aircraft_per_route,
-            slots: self.slots,
-            interval_s: self.interval_s,
-            max_intruders: self.max_intruders,
-        };
-        scenario_text(&flags, &traffic, &waypoints, &bottlenecks, &routes, &fleets)
+        scenario_text(
+            &self.name,
+            &geometry,
+            &self.traffic,
+            &waypoints,
+            &bottlenecks,
+            &routes,
+        )
     }
 
     fn check(&self) -> Result<(), LayoutError> {
@@ -450,16 +428,8 @@ impl RadialLayout {
                 format!("must be 2 to 64, got {}", self.spokes),
             ));
         }
-        let routes = self.hubs * self.spokes;
-        if self.companies == 0 || self.companies > 26 || self.companies > routes {
-            return Err(bad(
-                "companies",
-                format!(
-                    "must be 1 to 26 and at most the {routes} spokes, got {}",
-                    self.companies
-                ),
-            ));
-        }
+        self.traffic
+            .check_companies(self.hubs * self.spokes, "spokes")?;
         for (field, v) in [
             ("hub_spacing_m", self.hub_spacing_m),
             ("spoke_length_m", self.spoke_length_m),
@@ -518,7 +488,7 @@ fn crossing(
 
 #[cfg(test)]
 mod tests {
-    use super::{GridLayout, LayoutError, RadialLayout};
+    use super::{GridLayout, LayoutError, RadialLayout, Traffic};
     use crate::Scenario;
 
     fn layout() -> GridLayout {
@@ -527,11 +497,13 @@ mod tests {
             rows: 3,
             cols: 4,
             spacing_m: 2000.0,
-            companies: 4,
-            aircraft_per_route: 6,
-            slots: 20,
-            interval_s: 5.0,
-            max_intruders: Some(8),
+            traffic: Traffic {
+                companies: 4,
+                aircraft_per_route: 6,
+                slots: 20,
+                interval_s: 5.0,
+                max_intruders: Some(8),
+            },
         }
     }
 
@@ -569,7 +541,10 @@ mod tests {
         };
         assert_eq!(
             field(GridLayout {
-                companies: 8,
+                traffic: Traffic {
+                    companies: 8,
+                    ..layout().traffic
+                },
                 ..layout()
             }),
             "companies"
@@ -590,7 +565,10 @@ mod tests {
         );
         // What the scenario itself refuses comes back as its error, with its dotted path.
         match (GridLayout {
-            slots: 2,
+            traffic: Traffic {
+                slots: 2,
+                ..layout().traffic
+            },
             ..layout()
         })
         .to_toml()
@@ -609,11 +587,13 @@ mod tests {
             hub_spacing_m: 6000.0,
             spokes: 6,
             spoke_length_m: 5000.0,
-            companies: 4,
-            aircraft_per_route: 3,
-            slots: 10,
-            interval_s: 10.0,
-            max_intruders: Some(8),
+            traffic: Traffic {
+                companies: 4,
+                aircraft_per_route: 3,
+                slots: 10,
+                interval_s: 10.0,
+                max_intruders: Some(8),
+            },
         }
     }
 
