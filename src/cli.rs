@@ -105,7 +105,7 @@ pub struct GenerateArgs {
     /// Radial: distance between neighbouring hubs, metres [default: 6000].
     #[arg(long)]
     pub hub_spacing_m: Option<f64>,
-    /// Radial: outbound spokes per hub [default: 12].
+    /// Radial: outbound spokes per hub [default: 14].
     #[arg(long)]
     pub spokes: Option<u32>,
     /// Radial: length of each spoke, metres [default: 5000].

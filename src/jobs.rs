@@ -246,7 +246,7 @@ pub fn run_scenario_generate(args: crate::cli::GenerateArgs) -> anyhow::Result<(
             (l.name.clone(), l.to_toml())
         }
         LayoutKind::Radial => {
-            let (hubs, spokes) = (args.hubs.unwrap_or(4), args.spokes.unwrap_or(12));
+            let (hubs, spokes) = (args.hubs.unwrap_or(4), args.spokes.unwrap_or(14));
             let l = skysep_sim::layout::RadialLayout {
                 name: named(format!("radial-{hubs}x{spokes}")),
                 hubs,

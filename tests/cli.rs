@@ -694,6 +694,9 @@ fn a_generated_radial_layout_is_a_scenario_eval_flies_and_a_grid_flag_is_refused
         table.contains("J_t (%)") && table.contains("NMAC per flight-hour"),
         "{table}"
     );
+    // The defaults make a layout (12 spokes would point diagonal hubs' spokes at each other).
+    let o = skysep(&["scenario", "generate", "--layout", "radial"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let o = skysep(&["scenario", "generate", "--layout", "radial", "--rows", "3"]);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
