@@ -14,8 +14,8 @@ use crate::Action;
 use crate::disturbance::{DisturbanceState, Report};
 use crate::dynamics::{MotionInput, StepMotion, integrate};
 use crate::geometry::Vec2;
-use crate::neighbours::{Grid, Neighbours};
-use crate::observation::{FEATURES, Front, Kin, Normaliser, front_of};
+use crate::neighbours::{CUT_MARGIN, Grid, Neighbours};
+use crate::observation::{FEATURES, Front, Kin, Normaliser, front_given, next_bottleneck};
 use crate::reward::{RewardTerms, StepFacts, terms};
 use crate::scenario::{AircraftConfig, Attribution, Scenario};
 use crate::separation::{first_breach, sampled_breach};
@@ -121,6 +121,11 @@ pub struct Env {
     n_front: Vec<usize>,
     n_intr: Vec<usize>,
     follower: Vec<Option<FrontEntry>>,
+    /// Each active aircraft's next bottleneck as the others see it, found at most once per
+    /// observation (the observation count it was found at, then it).
+    next_seen: Vec<(u64, Option<(usize, f64)>)>,
+    /// Observations made, stamping `next_seen`.
+    observations: u64,
     fleet_active: Vec<Vec<usize>>,
     // scratch
     motion: Vec<StepMotion>,
@@ -142,6 +147,8 @@ pub struct Env {
     cell_m: f64,
     /// Candidates near one aircraft (scratch).
     near: Vec<usize>,
+    /// Candidate pairs of the NMAC search (scratch).
+    pairs: Vec<(usize, usize)>,
     /// One aircraft's front intruders in range, before the nearest k are kept (scratch).
     in_front: Vec<FrontEntry>,
     /// Per route, the earliest spawn time of its aircraft not yet launched.
@@ -254,6 +261,8 @@ impl Env {
             n_front: vec![0; n],
             n_intr: vec![0; n],
             follower: vec![None; n],
+            next_seen: vec![(0, None); n],
+            observations: 0,
             fleet_active: vec![Vec::new(); nf],
             motion: vec![StepMotion::default(); n],
             present: Vec::with_capacity(n),
@@ -267,6 +276,7 @@ impl Env {
             grid_present: Grid::default(),
             cell_m,
             near: Vec::new(),
+            pairs: Vec::new(),
             in_front: Vec::new(),
             next_spawn: vec![f64::INFINITY; routes],
             launch_order: vec![Vec::new(); routes],
@@ -487,7 +497,6 @@ impl Env {
         }
         let sampled = sc.separation.detection_sample_s.is_some();
         self.breaches.clear();
-        let mut near = std::mem::take(&mut self.near);
         let on_grid = self.neighbours.grid_for(self.present.len());
         let mut reach_max = 0.0;
         if on_grid {
@@ -499,47 +508,56 @@ impl Env {
                 .fold(0.0, f64::max);
             reach_max = nmac_m + 2.0 * travel;
             let (ac, motion) = (&self.ac, &self.motion);
+            // A hair wider than the reach, so two cells apart is strictly out of reach.
             self.grid_present.build(
-                reach_max,
+                reach_max * (1.0 + CUT_MARGIN),
                 self.present
                     .iter()
                     .filter(|&&i| motion[i].len > 0)
                     .map(|&i| (i, ac[i].pos)),
             );
         }
-        for (pi, &i) in self.present.iter().enumerate() {
-            let mi = &self.motion[i];
-            if mi.len == 0 {
-                continue;
+        // Every pair (i < j) of aircraft that move during the step, from the grid's pairs
+        // or all of them.
+        let (ac, motion, samples) = (&self.ac, &self.motion, &self.samples);
+        let breaches = &mut self.breaches;
+        let reach_of = |i: usize| nmac_m + motion[i].travel(ac[i].s);
+        let mut check = |i: usize, reach_i: f64, j: usize| {
+            let (mi, mj) = (&motion[i], &motion[j]);
+            if mj.len == 0 {
+                return;
             }
-            let reach_i = nmac_m + mi.travel(self.ac[i].s);
-            near.clear();
-            if on_grid {
-                self.grid_present.near(self.ac[i].pos, reach_max, &mut near);
-                near.retain(|&j| j > i);
+            let reach = reach_i + mj.travel(ac[j].s);
+            if (ac[i].pos - ac[j].pos).norm2() >= reach * reach {
+                return;
+            }
+            let breach = if sampled {
+                sampled_breach(mi.segments(), mj.segments(), nmac_m, samples)
             } else {
-                near.extend_from_slice(&self.present[pi + 1..]);
+                first_breach(mi.segments(), mj.segments(), nmac_m)
+            };
+            if let Some(b) = breach {
+                breaches.push((b.t_entry, i, j, b));
             }
-            for &j in &near {
-                let mj = &self.motion[j];
-                if mj.len == 0 {
-                    continue;
-                }
-                let reach = reach_i + mj.travel(self.ac[j].s);
-                if (self.ac[i].pos - self.ac[j].pos).norm2() >= reach * reach {
-                    continue;
-                }
-                let breach = if sampled {
-                    sampled_breach(mi.segments(), mj.segments(), nmac_m, &self.samples)
-                } else {
-                    first_breach(mi.segments(), mj.segments(), nmac_m)
-                };
-                if let Some(b) = breach {
-                    self.breaches.push((b.t_entry, i, j, b));
+        };
+        if on_grid {
+            let mut pairs = std::mem::take(&mut self.pairs);
+            pairs.clear();
+            self.grid_present.pairs(reach_max, &mut pairs);
+            for &(i, j) in &pairs {
+                check(i, reach_of(i), j);
+            }
+            self.pairs = pairs;
+        } else {
+            for (pi, &i) in self.present.iter().enumerate() {
+                if motion[i].len > 0 {
+                    let reach_i = reach_of(i);
+                    for &j in &self.present[pi + 1..] {
+                        check(i, reach_i, j);
+                    }
                 }
             }
         }
-        self.near = near;
         self.breaches
             .sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
         for &i in &self.present {
@@ -746,6 +764,9 @@ impl Env {
         for &i in &self.alive {
             self.fleet_active[ac[i].fleet].push(i);
         }
+        // Where each one flies next, found once rather than for every pair looked at.
+        self.observations += 1;
+        let (stamp, next_seen) = (self.observations, &mut self.next_seen);
         let clearance = sc.observation.clearance_m;
         let pending_s = sc.observation.pending_follower_s;
         for &o in &self.alive {
@@ -759,6 +780,7 @@ impl Env {
                 leg: a.leg,
                 s: a.s,
             };
+            let next_o = next_bottleneck(sc, &ko);
             let sensing = self.cfg[a.fleet].sensing_m;
             let r2 = sensing.powi(2);
             let base = o * k;
@@ -787,13 +809,19 @@ impl Env {
                     leg: b.leg,
                     s: b.s,
                 };
-                if let Some(front) = front_of(sc, &ko, &kj, clearance) {
+                if let Some(front) = front_given(sc, &ko, next_o, &kj, clearance) {
                     in_front.push(FrontEntry {
                         id: j,
                         dist: d2.sqrt(),
                         front,
                     });
-                } else if let Some(front) = front_of(sc, &kj, &ko, clearance)
+                } else if let Some(front) = front_given(sc, &kj, {
+                    let e = &mut next_seen[j];
+                    if e.0 != stamp {
+                        *e = (stamp, next_bottleneck(sc, &kj));
+                    }
+                    e.1
+                }, &ko, clearance)
                     // Equal gaps: the lower index, whatever order the candidates came in.
                     && follower.is_none_or(|f| {
                         front.gap < f.front.gap || (front.gap == f.front.gap && j < f.id)

@@ -2,10 +2,12 @@
 //! the aircraft of its own and the eight adjacent cells instead of at every other one.
 //!
 //! With cells at least as wide as the largest radius asked, every aircraft within that
-//! radius of a point lies in the 3 × 3 cells around the point's cell; the grid returns those
-//! cells' aircraft, a superset, in no particular order, and the caller applies its exact
-//! test (the same test the all-pairs search applies) and breaks every tie by aircraft index,
-//! never by the order it was handed the candidates in. So the grid changes which pairs are
+//! radius of a point lies in the 3 × 3 cells around the point's cell; the grid scans those
+//! cells' positions (kept beside the indices, in cell order, so the scan reads memory in
+//! order) and returns the aircraft within the radius and a hair more, a superset of what
+//! the caller accepts, in no particular order. The caller applies its exact test (the same
+//! test the all-pairs search applies) and breaks every tie by aircraft index, never by the
+//! order it was handed the candidates in. So the grid changes which pairs are
 //! looked at, never what any pair gives: the results are those of the all-pairs search, value for
 //! value, at a cost per aircraft that grows with the local density, not with the number of
 //! aircraft alive ([`Neighbours::AllPairs`] keeps the all-pairs search as the reference the
@@ -71,6 +73,8 @@ pub struct Grid {
     start: Vec<u32>,
     /// The points' indices, cell by cell.
     ids: Vec<usize>,
+    /// The points' positions, in the order of `ids`.
+    pos: Vec<Vec2>,
     /// Points too far apart for any table (only non-finite positions do that): one cell,
     /// every query gets every point.
     one_cell: bool,
@@ -126,11 +130,14 @@ impl Grid {
         }
         self.ids.clear();
         self.ids.resize(self.points.len(), 0);
+        self.pos.clear();
+        self.pos.resize(self.points.len(), Vec2::new(0.0, 0.0));
         // Fill each cell from its start; `start[c]` ends at cell c + 1's start, then the
         // shift below restores it.
-        for &(i, _, cx, cy) in &self.points {
+        for &(i, p, cx, cy) in &self.points {
             let c = ((cx - self.x0) * self.ny + (cy - self.y0)) as usize;
             self.ids[self.start[c] as usize] = i;
+            self.pos[self.start[c] as usize] = p;
             self.start[c] += 1;
         }
         for c in (1..=cells).rev() {
@@ -142,13 +149,18 @@ impl Grid {
     fn cell_of(&self, p: Vec2) -> (i64, i64) {
         // Clamped so a far-off (or non-finite) point cannot overflow; such a point lands in
         // an edge cell and is still returned to every query near that edge.
-        let c = |x: f64| (x / self.cell).floor().clamp(-CELL_LIMIT, CELL_LIMIT) as i64;
-        (c(p.x), c(p.y))
+        (
+            floor_clamped(p.x / self.cell),
+            floor_clamped(p.y / self.cell),
+        )
     }
 
-    /// Appends to `out` the points in the cells within `radius` of `p`'s cell (3 × 3 cells
-    /// for a radius up to one cell, 5 × 5 up to two, ...), each once, in no particular order:
-    /// every point within `radius` of `p`, and some farther ones.
+    /// Appends to `out` each point within `radius` of `p` once, in no particular order, and
+    /// perhaps a few just beyond: the cut keeps a relative margin of [`CUT_MARGIN`] over the
+    /// radius, so no rounding in the caller's own test can lose a point it would accept, and
+    /// keeps points whose distance is not a number (the caller's `d² > r²` keeps them too).
+    /// Only the cells within `radius` of `p`'s cell are looked at (3 × 3 cells for a radius
+    /// up to one cell, 5 × 5 up to two, ...).
     pub fn near(&self, p: Vec2, radius: f64, out: &mut Vec<usize>) {
         if self.one_cell {
             out.extend_from_slice(&self.ids);
@@ -156,7 +168,7 @@ impl Grid {
         }
         let (cx, cy) = self.cell_of(p);
         // Rings of cells around p's: a radius of NaN or beyond the table takes the table.
-        let rings = (radius / self.cell).ceil().clamp(1.0, CELL_LIMIT) as i64;
+        let rings = ceil_clamped(radius / self.cell);
         let (ylo, yhi) = (
             (cy - rings).max(self.y0),
             (cy + rings).min(self.y0 + self.ny - 1),
@@ -164,16 +176,92 @@ impl Grid {
         if ylo > yhi {
             return;
         }
+        // A NaN radius keeps every candidate (NaN > x is false).
+        let cut2 = radius * radius * (1.0 + CUT_MARGIN);
         for x in (cx - rings).max(self.x0)..=(cx + rings).min(self.x0 + self.nx - 1) {
             let row = (x - self.x0) * self.ny - self.y0;
             let (a, b) = (
                 self.start[(row + ylo) as usize] as usize,
                 self.start[(row + yhi) as usize + 1] as usize,
             );
-            out.extend_from_slice(&self.ids[a..b]);
+            for (&i, &q) in self.ids[a..b].iter().zip(&self.pos[a..b]) {
+                let d2 = (p - q).norm2();
+                if d2 <= cut2 || d2.is_nan() {
+                    out.push(i);
+                }
+            }
         }
     }
 }
+
+impl Grid {
+    /// Appends to `out` each pair of points within `radius` of each other once, as (lower
+    /// index, higher), in no particular order, with the margin of [`Grid::near`]. Cells at
+    /// least `radius` wide (as built for it) put every such pair in one cell or two adjacent
+    /// ones, so each cell is paired with itself and four neighbours (the cell above it and
+    /// the three of the next column): every pair looked at once, not once from each end.
+    pub fn pairs(&self, radius: f64, out: &mut Vec<(usize, usize)>) {
+        let cut2 = radius * radius * (1.0 + CUT_MARGIN);
+        let keep = |i: usize, p: Vec2, j: usize, q: Vec2, out: &mut Vec<(usize, usize)>| {
+            let d2 = (p - q).norm2();
+            if d2 <= cut2 || d2.is_nan() {
+                out.push((i.min(j), i.max(j)));
+            }
+        };
+        if self.one_cell || self.cell < radius || radius.is_nan() {
+            // Cells narrower than the radius (or none): each point's neighbours, one end kept.
+            let mut near = Vec::new();
+            for (&i, &p) in self.ids.iter().zip(&self.pos) {
+                near.clear();
+                self.near(p, radius, &mut near);
+                out.extend(near.iter().filter(|&&j| j > i).map(|&j| (i, j)));
+            }
+            return;
+        }
+        let run = |x: i64, ylo: i64, yhi: i64| -> std::ops::Range<usize> {
+            let (ylo, yhi) = (ylo.max(self.y0), yhi.min(self.y0 + self.ny - 1));
+            if x >= self.x0 + self.nx || ylo > yhi {
+                return 0..0;
+            }
+            let row = (x - self.x0) * self.ny - self.y0;
+            self.start[(row + ylo) as usize] as usize..self.start[(row + yhi) as usize + 1] as usize
+        };
+        for x in self.x0..self.x0 + self.nx {
+            for y in self.y0..self.y0 + self.ny {
+                let here = run(x, y, y);
+                if here.is_empty() {
+                    continue;
+                }
+                let (up, next) = (run(x, y + 1, y + 1), run(x + 1, y - 1, y + 1));
+                for a in here.clone() {
+                    let (i, p) = (self.ids[a], self.pos[a]);
+                    for b in (a + 1..here.end).chain(up.clone()).chain(next.clone()) {
+                        keep(i, p, self.ids[b], self.pos[b], out);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// ⌊v⌋ within ±[`CELL_LIMIT`] (0 for NaN), as `v.floor().clamp(..) as i64` gives it, without
+/// the call into libm that `floor` is on the x86-64 baseline (two per query, and they showed).
+fn floor_clamped(v: f64) -> i64 {
+    let v = v.clamp(-CELL_LIMIT, CELL_LIMIT);
+    let t = v as i64;
+    if (t as f64) > v { t - 1 } else { t }
+}
+
+/// ⌈v⌉ within [1, [`CELL_LIMIT`]] (0 for NaN), as `v.ceil().clamp(..) as i64` gives it.
+fn ceil_clamped(v: f64) -> i64 {
+    let v = v.clamp(1.0, CELL_LIMIT);
+    let t = v as i64;
+    if (t as f64) < v { t + 1 } else { t }
+}
+
+/// Relative margin of [`Grid::near`]'s distance cut over the radius squared: far above the
+/// rounding of one squared distance (a few ulps), far below any distance that matters.
+pub const CUT_MARGIN: f64 = 1e-9;
 
 #[cfg(test)]
 mod tests {
@@ -200,10 +288,57 @@ mod tests {
             once.dedup();
             prop_assert_eq!(once.len(), got.len(), "a point returned twice");
             for (i, &(x, y)) in pts.iter().enumerate() {
-                if (Vec2::new(x, y) - p).norm() <= radius {
+                let d = (Vec2::new(x, y) - p).norm();
+                if d <= radius {
                     prop_assert!(got.contains(&i), "point {i} at {x},{y} missed");
+                } else if d > radius * (1.0 + super::CUT_MARGIN) {
+                    prop_assert!(!got.contains(&i), "point {i} at {d} m, beyond {radius} m, returned");
                 }
             }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn the_grid_pairs_every_two_points_within_the_radius_once(
+            pts in proptest::collection::vec((-3e3f64..3e3, -3e3f64..3e3), 1..150),
+            cell in 10.0f64..2000.0,
+            wider in 1.0f64..3.0,
+            narrower in prop::bool::ANY,
+        ) {
+            // Cells at least the radius wide (the fast path), or narrower (the fallback).
+            let radius = if narrower { cell * wider } else { cell / wider };
+            let mut g = Grid::default();
+            g.build(cell, pts.iter().enumerate().map(|(i, &(x, y))| (i, Vec2::new(x, y))));
+            let mut got = Vec::new();
+            g.pairs(radius, &mut got);
+            let mut once = got.clone();
+            once.sort_unstable();
+            once.dedup();
+            prop_assert_eq!(once.len(), got.len(), "a pair returned twice");
+            for &(i, j) in &got {
+                prop_assert!(i < j);
+            }
+            for i in 0..pts.len() {
+                for j in i + 1..pts.len() {
+                    let d = (Vec2::new(pts[i].0, pts[i].1) - Vec2::new(pts[j].0, pts[j].1)).norm();
+                    if d <= radius {
+                        prop_assert!(once.binary_search(&(i, j)).is_ok(), "pair {i},{j} at {d} missed");
+                    } else if d > radius * (1.0 + super::CUT_MARGIN) {
+                        prop_assert!(once.binary_search(&(i, j)).is_err(), "pair {i},{j} at {d} returned");
+                    }
+                }
+            }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn the_inline_floor_and_ceil_are_libms(v in proptest::num::f64::ANY) {
+            let floor = v.floor().clamp(-super::CELL_LIMIT, super::CELL_LIMIT) as i64;
+            let ceil = v.ceil().clamp(1.0, super::CELL_LIMIT) as i64;
+            prop_assert_eq!(super::floor_clamped(v), floor);
+            prop_assert_eq!(super::ceil_clamped(v), ceil);
         }
     }
 

@@ -59,13 +59,23 @@ pub fn next_bottleneck(sc: &Scenario, k: &Kin) -> Option<(usize, f64)> {
 
 /// Whether `j` is in front of `o`, regardless of range (the caller checks sensing).
 pub fn front_of(sc: &Scenario, o: &Kin, j: &Kin, clearance_m: f64) -> Option<Front> {
+    front_given(sc, o, next_bottleneck(sc, o), j, clearance_m)
+}
+
+/// [`front_of`] with o's next bottleneck already found (`o_next`, as [`next_bottleneck`]
+/// gives it): an observation asks it of every aircraft in range, so it finds it once.
+pub fn front_given(
+    sc: &Scenario,
+    o: &Kin,
+    o_next: Option<(usize, f64)>,
+    j: &Kin,
+    clearance_m: f64,
+) -> Option<Front> {
     let ro = &sc.routes[o.route];
     let rj = &sc.routes[j.route];
     let ahead = |gap: f64| gap > 0.0 || (gap == 0.0 && j.id < o.id);
     // Shared leg: project j onto o's route.
-    let leg_j = rj.geom.legs[j.leg];
-    let start_on_o = ro.leg_start_s[leg_j];
-    if !start_on_o.is_nan() {
+    if let Some(start_on_o) = ro.leg_start(rj.geom.legs[j.leg]) {
         let sj_on_o = start_on_o + (j.s - rj.geom.cum[j.leg]);
         let gap = sj_on_o - o.s;
         if ahead(gap) {
@@ -75,11 +85,8 @@ pub fn front_of(sc: &Scenario, o: &Kin, j: &Kin, clearance_m: f64) -> Option<Fro
             });
         }
     }
-    let (b, sb_o) = next_bottleneck(sc, o)?;
-    let sb_j = rj.bottleneck_s[b];
-    if sb_j.is_nan() {
-        return None;
-    }
+    let (b, sb_o) = o_next?;
+    let sb_j = rj.bottleneck_at(b)?;
     let (d_o, d_j) = (sb_o - o.s, sb_j - j.s);
     if d_j > 0.0 {
         let gap = d_o - d_j;

@@ -316,13 +316,30 @@ pub struct Route {
     pub name: String,
     /// Its geometry.
     pub geom: RouteGeom,
-    /// Along-route distance of each scenario bottleneck on this route (NaN where absent).
-    pub bottleneck_s: Vec<f64>,
     /// This route's bottlenecks as (along-route distance, bottleneck), nearest first (ties
     /// by index): the next one ahead is a binary search, not a scan of every bottleneck.
     pub bottlenecks_along: Vec<(f64, usize)>,
-    /// Along-route distance at which each scenario leg starts on this route (NaN where absent).
-    pub leg_start_s: Vec<f64>,
+}
+
+// A route's few legs and bottlenecks are scanned rather than looked up in tables over every
+// leg and bottleneck of the scenario: those tables grow with routes × legs (22 MB on the
+// 64-hub radial layout) and the front test, which reads them for every pair in range, then
+// missed the cache on nearly every read.
+impl Route {
+    /// Along-route distance at which scenario leg `leg` starts on this route, if it flies it.
+    pub fn leg_start(&self, leg: usize) -> Option<f64> {
+        // A route never repeats a waypoint, so it flies a leg at most once.
+        let k = self.geom.legs.iter().position(|&l| l == leg)?;
+        Some(self.geom.cum[k])
+    }
+
+    /// Along-route distance of scenario bottleneck `b` on this route, if it lies on it.
+    pub fn bottleneck_at(&self, b: usize) -> Option<f64> {
+        self.bottlenecks_along
+            .iter()
+            .find(|&&(_, x)| x == b)
+            .map(|&(s, _)| s)
+    }
 }
 
 /// A fleet (company).
@@ -568,36 +585,19 @@ impl Scenario {
             .iter()
             .zip(geoms)
             .map(|(r, geom)| {
-                let bottleneck_s = bottlenecks
-                    .iter()
-                    .map(|b| {
-                        geom.waypoints
-                            .iter()
-                            .position(|&w| w == b.waypoint)
-                            .map_or(f64::NAN, |k| geom.cum[k])
-                    })
-                    .collect::<Vec<f64>>();
-                let mut bottlenecks_along: Vec<(f64, usize)> = bottleneck_s
+                let mut bottlenecks_along: Vec<(f64, usize)> = bottlenecks
                     .iter()
                     .enumerate()
-                    .filter(|(_, s)| !s.is_nan())
-                    .map(|(b, &s)| (s, b))
-                    .collect();
-                bottlenecks_along.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
-                let leg_start_s = (0..legs.len())
-                    .map(|l| {
-                        geom.legs
-                            .iter()
-                            .position(|&x| x == l)
-                            .map_or(f64::NAN, |k| geom.cum[k])
+                    .filter_map(|(b, bn)| {
+                        let k = geom.waypoints.iter().position(|&w| w == bn.waypoint)?;
+                        Some((geom.cum[k], b))
                     })
                     .collect();
+                bottlenecks_along.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
                 Route {
                     name: r.name.clone(),
                     geom,
-                    bottleneck_s,
                     bottlenecks_along,
-                    leg_start_s,
                 }
             })
             .collect();
@@ -815,6 +815,45 @@ impl Scenario {
         Self::compile(f)
     }
 
+    /// This scenario with `m` times its traffic (docs/dense.md#the-density-study): each
+    /// company's aircraft per route and the launch slots `m` times the file's, so the
+    /// launches keep their spacing and the launch window is `m` times as long, and the
+    /// horizon longer by the window added (rounded up to whole steps), so the last aircraft
+    /// launched has the time to fly that the file gives the first ones.
+    pub fn with_traffic_times(&self, m: u32) -> Result<Self, ScenarioError> {
+        if m == 0 {
+            return Err(invalid("traffic multiple", "must be at least 1"));
+        }
+        let mut f = self.source.clone();
+        let too_many = || invalid("traffic multiple", format!("{m} makes too many aircraft"));
+        for fl in &mut f.fleets {
+            fl.aircraft_per_route = fl.aircraft_per_route.checked_mul(m).ok_or_else(too_many)?;
+        }
+        f.spawn.slots = f.spawn.slots.checked_mul(m).ok_or_else(too_many)?;
+        let added = f64::from(m - 1) * f64::from(self.source.spawn.slots) * f.spawn.interval_s;
+        f.timing.horizon_s += (added / f.timing.dt_s - 1e-9).ceil().max(0.0) * f.timing.dt_s;
+        Self::compile(f)
+    }
+
+    /// This scenario observed as `other` is (its scales, clearance and follower slot, written
+    /// out even where `other` derives them), keeping this one's intruder cap: a policy
+    /// trained on `other` then sees this layout in the units it learned in.
+    pub fn with_observation_of(&self, other: &Scenario) -> Result<Self, ScenarioError> {
+        let mut f = self.source.clone();
+        let o = &other.observation;
+        f.observation = ObservationFile {
+            clearance_m: Some(o.clearance_m),
+            waypoint_distance_scale_m: Some(o.waypoint_distance_scale_m),
+            intruder_distance_scale_m: Some(o.intruder_distance_scale_m),
+            speed_scale_mps: Some(o.speed_scale_mps),
+            accel_scale_mps2: Some(o.accel_scale_mps2),
+            include_follower: Some(o.include_follower),
+            pending_follower_s: Some(o.pending_follower_s),
+            max_intruders: self.source.observation.max_intruders,
+        };
+        Self::compile(f)
+    }
+
     /// Total number of aircraft in an episode.
     pub fn aircraft_count(&self) -> usize {
         self.fleets.iter().map(Fleet::aircraft).sum()
@@ -871,9 +910,51 @@ mod tests {
     }
 
     #[test]
+    fn traffic_times_m_multiplies_aircraft_and_slots_and_lengthens_the_horizon_by_the_added_window()
+    {
+        let sc = Scenario::frisco();
+        let x3 = sc.with_traffic_times(3).unwrap();
+        assert_eq!(x3.aircraft_count(), 3 * sc.aircraft_count());
+        assert_eq!(x3.spawn.slots, 3 * sc.spawn.slots);
+        assert_eq!(x3.spawn.interval_s, sc.spawn.interval_s);
+        // Two more windows of 11 slots x 5 s = 110 s, rounded up to 37 steps of 3 s.
+        assert_eq!(x3.timing.horizon_s, 1080.0 + 111.0);
+        assert_eq!(x3.horizon_steps, sc.horizon_steps + 37);
+        assert_eq!(sc.with_traffic_times(1).unwrap().to_toml(), sc.to_toml());
+        assert_eq!(
+            field_of(sc.with_traffic_times(0).unwrap_err()),
+            "traffic multiple"
+        );
+        assert_eq!(
+            field_of(sc.with_traffic_times(u32::MAX).unwrap_err()),
+            "traffic multiple"
+        );
+    }
+
+    #[test]
+    fn observation_of_another_scenario_takes_its_scales_and_follower_slot_and_keeps_the_cap() {
+        let trained = with(|t| {
+            t.push_str("\n[observation]\ninclude_follower = true\npending_follower_s = 10.0\n")
+        })
+        .unwrap();
+        let layout = with(|t| {
+            t.push_str("\n[observation]\nmax_intruders = 3\nwaypoint_distance_scale_m = 77.0\n")
+        })
+        .unwrap();
+        let seen = layout.with_observation_of(&trained).unwrap();
+        let (o, t) = (&seen.observation, &trained.observation);
+        assert!(o.include_follower);
+        assert_eq!(o.pending_follower_s, 10.0);
+        assert_eq!(o.waypoint_distance_scale_m, t.waypoint_distance_scale_m);
+        assert_ne!(o.waypoint_distance_scale_m, 77.0);
+        assert_eq!(o.intruder_distance_scale_m, t.intruder_distance_scale_m);
+        assert_eq!(o.max_intruders, Some(3));
+    }
+
+    #[test]
     fn frisco_bottlenecks_sit_on_the_right_routes() {
         let sc = Scenario::frisco();
-        let on = |route: usize, b: usize| !sc.routes[route].bottleneck_s[b].is_nan();
+        let on = |route: usize, b: usize| sc.routes[route].bottleneck_at(b).is_some();
         // M1 on I, II; M2 on III, IV; IN on all four.
         assert!(on(0, 0) && on(1, 0) && !on(2, 0) && !on(3, 0));
         assert!(!on(0, 1) && !on(1, 1) && on(2, 1) && on(3, 1));
