@@ -60,6 +60,10 @@ pub enum Command {
     /// NMACs against position noise, observation and command delay and wind, for every
     /// policy combination given (docs/scenario.md#disturbances).
     Robustness(crate::robustness::RobustnessArgs),
+    /// NMACs per flight-hour, arrivals per company and fairness against traffic density (the
+    /// scenario's traffic times 1, 2, 5, 10, ...), for every policy combination given
+    /// (docs/dense.md#the-density-study).
+    Density(crate::density::DensityArgs),
     /// Several runs' held-out evaluations side by side: a table and a trade-off figure of
     /// fairness against NMACs and mission times.
     Compare(crate::compare::CompareArgs),

@@ -49,6 +49,40 @@ impl EvalPlan {
     }
 }
 
+/// The plan for `policies` on `sc`: configurations resolved, weights loaded (from each
+/// spec's `@file`), every policy built once to check it.
+pub fn plan_for(
+    sc: Arc<Scenario>,
+    policies: Vec<PolicySpec>,
+    rule: RuleParams,
+    mode: ActionMode,
+    episodes: u64,
+    seed: u64,
+    threads: usize,
+) -> anyhow::Result<EvalPlan> {
+    let configs = policies
+        .iter()
+        .map(|p| p.resolve_config(&sc).map_err(|e| anyhow::anyhow!("{e}")))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let weights = policies
+        .iter()
+        .map(|p| crate::request::load_weights(p, "policy"))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let plan = EvalPlan {
+        scenario: sc,
+        policies,
+        configs,
+        rule,
+        weights,
+        mode,
+        episodes,
+        seed,
+        threads,
+    };
+    plan.check()?;
+    Ok(plan)
+}
+
 /// Runs the plan's episodes on `threads` workers (policies must build: see
 /// [`EvalPlan::check`]). Records come back in episode order, so the result does not depend on
 /// the thread count ([`skysep_sim::rollout::evaluate`]).

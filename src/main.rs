@@ -12,6 +12,7 @@ mod bluesky;
 mod chaos;
 mod cli;
 mod compare;
+mod density;
 mod embedded;
 mod eval;
 mod experiment;
@@ -57,6 +58,7 @@ fn main() -> anyhow::Result<()> {
         Command::Replay(args) => replay::run_replay(args),
         Command::Export(cli::ExportCommand::Bluesky(args)) => jobs::run_export_bluesky(args),
         Command::Robustness(args) => robustness::run_robustness(args),
+        Command::Density(args) => density::run_density(args),
         Command::Compare(args) => compare::run_compare(args),
         Command::Scenario(cli::ScenarioCommand::Generate(args)) => {
             jobs::run_scenario_generate(args)

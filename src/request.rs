@@ -423,6 +423,23 @@ pub fn load_toml<T: serde::de::DeserializeOwned + Default>(
     toml::from_str(&text).map_err(|e| anyhow::anyhow!("{flag} {}: {e}", p.display()))
 }
 
+/// A policy combination, one spec per fleet of `sc` joined by `+` (`rule-based:X+random:Y`).
+pub fn parse_combo(combo: &str, sc: &Scenario) -> anyhow::Result<Vec<PolicySpec>> {
+    let specs = combo
+        .split('+')
+        .map(|s| s.parse::<PolicySpec>())
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    if specs.len() != sc.fleets.len() {
+        anyhow::bail!(
+            "{} policies for the scenario's {} fleets",
+            specs.len(),
+            sc.fleets.len()
+        );
+    }
+    Ok(specs)
+}
+
 /// Loads the ppoa2c weights `spec` points at (None for other kinds or no path).
 pub fn load_weights(
     spec: &PolicySpec,

@@ -13,10 +13,10 @@ use skysep_sim::disturbance::Disturbance;
 use skysep_sim::metrics::Summary;
 use skysep_sim::policy::{ActionMode, PolicySpec, RuleParams};
 
-use crate::eval::{self, EvalPlan, Progress};
+use crate::eval::{self, Progress};
 use crate::experiment::plan::paper_name;
 use crate::plot::{COLORS, decimals, legend, register_font, whole, with_legend_room};
-use crate::request::{ScenarioArgs, load_weights};
+use crate::request::ScenarioArgs;
 
 /// `skysep robustness`.
 #[derive(Args, Debug, Clone)]
@@ -119,18 +119,8 @@ fn subjects(args: &RobustnessArgs) -> anyhow::Result<Vec<Subject>> {
     }
     let base = args.scenario.load()?;
     for c in &args.combo {
-        let specs = c
-            .split('+')
-            .map(|s| s.parse::<PolicySpec>())
-            .collect::<Result<Vec<_>, _>>()
+        let specs = crate::request::parse_combo(c, &base)
             .map_err(|e| anyhow::anyhow!("--combo {c}: {e}"))?;
-        if specs.len() != base.fleets.len() {
-            bail!(
-                "--combo {c}: {} policies for the scenario's {} fleets",
-                specs.len(),
-                base.fleets.len()
-            );
-        }
         out.push(Subject {
             label: paper_name(&specs),
             scenario: Arc::new(base.with_disturbance(Disturbance::default())?),
@@ -205,33 +195,17 @@ pub fn run_robustness(args: RobustnessArgs) -> anyhow::Result<()> {
     );
     let mut points = Vec::new();
     for s in &subjects {
-        let configs = s
-            .policies
-            .iter()
-            .map(|p| {
-                p.resolve_config(&s.scenario)
-                    .map_err(|e| anyhow::anyhow!("{e}"))
-            })
-            .collect::<anyhow::Result<Vec<_>>>()?;
-        let weights = s
-            .policies
-            .iter()
-            .map(|p| load_weights(p, "policy"))
-            .collect::<anyhow::Result<Vec<_>>>()?;
         for (axis, level, dist) in &pts {
             let sc = Arc::new(s.scenario.with_disturbance(*dist)?);
-            let plan = EvalPlan {
-                scenario: Arc::clone(&sc),
-                policies: s.policies.clone(),
-                configs: configs.clone(),
-                rule: s.rule,
-                weights: weights.clone(),
-                mode: ActionMode::Greedy,
-                episodes: args.episodes,
-                seed: args.seed,
+            let plan = eval::plan_for(
+                Arc::clone(&sc),
+                s.policies.clone(),
+                s.rule,
+                ActionMode::Greedy,
+                args.episodes,
+                args.seed,
                 threads,
-            };
-            plan.check()?;
+            )?;
             let records = eval::run(&plan, &progress);
             let sum = Summary::of(&sc, &records);
             let truncated = records

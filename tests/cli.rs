@@ -705,3 +705,72 @@ fn a_generated_radial_layout_is_a_scenario_eval_flies_and_a_grid_flag_is_refused
         "{err}"
     );
 }
+
+#[test]
+fn the_density_study_flies_each_combination_at_each_traffic_multiple_and_its_1x_is_eval() {
+    let dir = tmpdir("density");
+    let out = dir.join("density");
+    let o = skysep(&[
+        "density",
+        "--combo",
+        "rules=rule-based:X+rule-based:Y",
+        "--combo",
+        "random:X+random:Y",
+        "--densities",
+        "3,1",
+        "--episodes",
+        "4",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(table.contains("| rules | 3× | 60 |"), "{table}");
+    let mut rows = csv::Reader::from_path(out.join("density.csv")).unwrap();
+    let rows: Vec<csv::StringRecord> = rows.records().map(|r| r.unwrap()).collect();
+    // Two combinations at two multiples, in increasing order; aircraft three times over.
+    let got: Vec<(&str, &str, &str)> = rows.iter().map(|r| (&r[0], &r[1], &r[2])).collect();
+    assert_eq!(
+        got,
+        [
+            ("rules", "1", "20"),
+            ("rules", "3", "60"),
+            ("Random(X)+Random(Y)", "1", "20"),
+            ("Random(X)+Random(Y)", "3", "60")
+        ]
+    );
+    let companies = std::fs::read_to_string(out.join("density-companies.csv")).unwrap();
+    assert_eq!(companies.lines().count(), 1 + 4 * 2, "{companies}");
+    assert!(out.join("density.png").exists() && out.join("density.md").exists());
+    // The 1x point is the scenario itself: what `skysep eval` gives on the same episodes.
+    let run = dir.join("eval");
+    let o = skysep(&[
+        "eval",
+        "--a",
+        "rule-based:X",
+        "--b",
+        "rule-based:Y",
+        "--episodes",
+        "4",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let sum: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    let nmac: f64 = rows[0][4].parse().unwrap();
+    let arrivals: f64 = rows[0][6].parse().unwrap();
+    assert_eq!(nmac, sum["summary"]["nmac_total"]["mean"].as_f64().unwrap());
+    assert_eq!(
+        arrivals,
+        sum["summary"]["successes"]["mean"].as_f64().unwrap()
+    );
+
+    let o = skysep(&["density", "--combo", "rule-based:X", "--episodes", "1"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("1 policies for the scenario's 2 fleets"),
+        "{}",
+        stderr(&o)
+    );
+}
