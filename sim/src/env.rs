@@ -15,7 +15,9 @@ use crate::disturbance::{DisturbanceState, Report};
 use crate::dynamics::{MotionInput, StepMotion, integrate};
 use crate::geometry::Vec2;
 use crate::neighbours::{CUT_MARGIN, Grid, Neighbours};
-use crate::observation::{FEATURES, Front, Kin, Normaliser, front_given, next_bottleneck};
+use crate::observation::{
+    FEATURES, Front, Kin, Normaliser, front_given, front_of, next_bottleneck,
+};
 use crate::reward::{RewardTerms, StepFacts, terms};
 use crate::scenario::{AircraftConfig, Attribution, Scenario};
 use crate::separation::{first_breach, sampled_breach};
@@ -121,11 +123,6 @@ pub struct Env {
     n_front: Vec<usize>,
     n_intr: Vec<usize>,
     follower: Vec<Option<FrontEntry>>,
-    /// Each active aircraft's next bottleneck as the others see it, found at most once per
-    /// observation (the observation count it was found at, then it).
-    next_seen: Vec<(u64, Option<(usize, f64)>)>,
-    /// Observations made, stamping `next_seen`.
-    observations: u64,
     fleet_active: Vec<Vec<usize>>,
     // scratch
     motion: Vec<StepMotion>,
@@ -261,8 +258,6 @@ impl Env {
             n_front: vec![0; n],
             n_intr: vec![0; n],
             follower: vec![None; n],
-            next_seen: vec![(0, None); n],
-            observations: 0,
             fleet_active: vec![Vec::new(); nf],
             motion: vec![StepMotion::default(); n],
             present: Vec::with_capacity(n),
@@ -518,46 +513,37 @@ impl Env {
             );
         }
         // Every pair (i < j) of aircraft that move during the step, from the grid's pairs
-        // or all of them.
-        let (ac, motion, samples) = (&self.ac, &self.motion, &self.samples);
-        let breaches = &mut self.breaches;
-        let reach_of = |i: usize| nmac_m + motion[i].travel(ac[i].s);
-        let mut check = |i: usize, reach_i: f64, j: usize| {
-            let (mi, mj) = (&motion[i], &motion[j]);
-            if mj.len == 0 {
-                return;
+        // or all of them; one loop over them keeps the test inline.
+        let mut pairs = std::mem::take(&mut self.pairs);
+        pairs.clear();
+        if on_grid {
+            self.grid_present.pairs(reach_max, &mut pairs);
+        } else {
+            for (pi, &i) in self.present.iter().enumerate() {
+                if self.motion[i].len > 0 {
+                    pairs.extend(self.present[pi + 1..].iter().map(|&j| (i, j)));
+                }
             }
-            let reach = reach_i + mj.travel(ac[j].s);
-            if (ac[i].pos - ac[j].pos).norm2() >= reach * reach {
-                return;
+        }
+        for &(i, j) in &pairs {
+            let (mi, mj) = (&self.motion[i], &self.motion[j]);
+            if mj.len == 0 {
+                continue;
+            }
+            let reach = nmac_m + mi.travel(self.ac[i].s) + mj.travel(self.ac[j].s);
+            if (self.ac[i].pos - self.ac[j].pos).norm2() >= reach * reach {
+                continue;
             }
             let breach = if sampled {
-                sampled_breach(mi.segments(), mj.segments(), nmac_m, samples)
+                sampled_breach(mi.segments(), mj.segments(), nmac_m, &self.samples)
             } else {
                 first_breach(mi.segments(), mj.segments(), nmac_m)
             };
             if let Some(b) = breach {
-                breaches.push((b.t_entry, i, j, b));
-            }
-        };
-        if on_grid {
-            let mut pairs = std::mem::take(&mut self.pairs);
-            pairs.clear();
-            self.grid_present.pairs(reach_max, &mut pairs);
-            for &(i, j) in &pairs {
-                check(i, reach_of(i), j);
-            }
-            self.pairs = pairs;
-        } else {
-            for (pi, &i) in self.present.iter().enumerate() {
-                if motion[i].len > 0 {
-                    let reach_i = reach_of(i);
-                    for &j in &self.present[pi + 1..] {
-                        check(i, reach_i, j);
-                    }
-                }
+                self.breaches.push((b.t_entry, i, j, b));
             }
         }
+        self.pairs = pairs;
         self.breaches
             .sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
         for &i in &self.present {
@@ -764,9 +750,6 @@ impl Env {
         for &i in &self.alive {
             self.fleet_active[ac[i].fleet].push(i);
         }
-        // Where each one flies next, found once rather than for every pair looked at.
-        self.observations += 1;
-        let (stamp, next_seen) = (self.observations, &mut self.next_seen);
         let clearance = sc.observation.clearance_m;
         let pending_s = sc.observation.pending_follower_s;
         for &o in &self.alive {
@@ -815,13 +798,7 @@ impl Env {
                         dist: d2.sqrt(),
                         front,
                     });
-                } else if let Some(front) = front_given(sc, &kj, {
-                    let e = &mut next_seen[j];
-                    if e.0 != stamp {
-                        *e = (stamp, next_bottleneck(sc, &kj));
-                    }
-                    e.1
-                }, &ko, clearance)
+                } else if let Some(front) = front_of(sc, &kj, &ko, clearance)
                     // Equal gaps: the lower index, whatever order the candidates came in.
                     && follower.is_none_or(|f| {
                         front.gap < f.front.gap || (front.gap == f.front.gap && j < f.id)

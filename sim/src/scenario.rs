@@ -319,15 +319,28 @@ pub struct Route {
     /// This route's bottlenecks as (along-route distance, bottleneck), nearest first (ties
     /// by index): the next one ahead is a binary search, not a scan of every bottleneck.
     pub bottlenecks_along: Vec<(f64, usize)>,
+    /// Where each scenario leg starts on this route and where each bottleneck lies on it
+    /// (NaN where absent), one table over every leg then every bottleneck, kept only while
+    /// the scenario's tables stay small ([`LOOKUP_TABLES_MAX_BYTES`]); empty beyond.
+    lookup: Vec<f64>,
+    /// Scenario legs (the first part of `lookup`).
+    legs_total: usize,
 }
 
-// A route's few legs and bottlenecks are scanned rather than looked up in tables over every
-// leg and bottleneck of the scenario: those tables grow with routes × legs (22 MB on the
-// 64-hub radial layout) and the front test, which reads them for every pair in range, then
-// missed the cache on nearly every read.
+/// Largest size of all routes' lookup tables together. The front test asks "where does this
+/// route fly leg l" and "where is bottleneck b on it" for every pair in range: a table
+/// answers at once while it stays in cache, but the tables grow with routes × (legs +
+/// bottlenecks) (30 MB on the 64-hub radial layout), and there a scan of the route's own few
+/// legs and bottlenecks, which are in cache, is faster. Both give the same answers.
+pub const LOOKUP_TABLES_MAX_BYTES: usize = 2 << 20;
+
 impl Route {
     /// Along-route distance at which scenario leg `leg` starts on this route, if it flies it.
     pub fn leg_start(&self, leg: usize) -> Option<f64> {
+        if !self.lookup.is_empty() {
+            let s = *self.lookup[..self.legs_total].get(leg)?;
+            return (!s.is_nan()).then_some(s);
+        }
         // A route never repeats a waypoint, so it flies a leg at most once.
         let k = self.geom.legs.iter().position(|&l| l == leg)?;
         Some(self.geom.cum[k])
@@ -335,6 +348,10 @@ impl Route {
 
     /// Along-route distance of scenario bottleneck `b` on this route, if it lies on it.
     pub fn bottleneck_at(&self, b: usize) -> Option<f64> {
+        if !self.lookup.is_empty() {
+            let s = *self.lookup.get(self.legs_total + b)?;
+            return (!s.is_nan()).then_some(s);
+        }
         self.bottlenecks_along
             .iter()
             .find(|&&(_, x)| x == b)
@@ -594,10 +611,26 @@ impl Scenario {
                     })
                     .collect();
                 bottlenecks_along.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+                let tables = f.routes.len() * (legs.len() + bottlenecks.len()) * 8;
+                let lookup = if tables <= LOOKUP_TABLES_MAX_BYTES {
+                    let mut t = vec![f64::NAN; legs.len() + bottlenecks.len()];
+                    // First occurrence, as the scans find it.
+                    for (k, &l) in geom.legs.iter().enumerate().rev() {
+                        t[l] = geom.cum[k];
+                    }
+                    for &(s, b) in bottlenecks_along.iter().rev() {
+                        t[legs.len() + b] = s;
+                    }
+                    t
+                } else {
+                    Vec::new()
+                };
                 Route {
                     name: r.name.clone(),
                     geom,
                     bottlenecks_along,
+                    lookup,
+                    legs_total: legs.len(),
                 }
             })
             .collect();
@@ -949,6 +982,34 @@ mod tests {
         assert_ne!(o.waypoint_distance_scale_m, 77.0);
         assert_eq!(o.intruder_distance_scale_m, t.intruder_distance_scale_m);
         assert_eq!(o.max_intruders, Some(3));
+    }
+
+    #[test]
+    fn a_route_answers_from_its_table_as_its_scan_does() {
+        let sc = Scenario::frisco();
+        for r in &sc.routes {
+            assert!(!r.lookup.is_empty(), "Frisco's tables are small");
+            let scan = Route {
+                lookup: Vec::new(),
+                ..r.clone()
+            };
+            for l in 0..sc.legs.len() + 2 {
+                assert_eq!(
+                    r.leg_start(l),
+                    scan.leg_start(l),
+                    "route {} leg {l}",
+                    r.name
+                );
+            }
+            for b in 0..sc.bottlenecks.len() + 2 {
+                assert_eq!(
+                    r.bottleneck_at(b),
+                    scan.bottleneck_at(b),
+                    "route {} bottleneck {b}",
+                    r.name
+                );
+            }
+        }
     }
 
     #[test]
