@@ -9,10 +9,5 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .file_descriptor_set_path(out.join("skysep_v1_descriptor.bin"))
         .compile_with_config(config, &["skysep/v1/skysep.proto"], &["."])?;
     println!("cargo:rerun-if-changed=skysep/v1/skysep.proto");
-    // TensorBoard's event records (docs/observability.md#tensorboard): messages only.
-    let mut config = prost_build::Config::new();
-    config.protoc_executable(protoc_bin_vendored::protoc_bin_path()?);
-    config.compile_protos(&["tensorboard/event.proto"], &["."])?;
-    println!("cargo:rerun-if-changed=tensorboard/event.proto");
     Ok(())
 }

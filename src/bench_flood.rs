@@ -97,7 +97,7 @@ pub fn run(a: BenchFloodArgs) -> anyhow::Result<()> {
             let chunks = Arc::clone(&chunks);
             let addr = addr.clone();
             tasks.push(tokio::spawn(async move {
-                let ch = skysep_proto::client::channel(&addr)?;
+                let ch = skysep_node::client::channel(&addr)?;
                 let mut c = LearnerClient::new(ch).max_encoding_message_size(64 << 20);
                 let n = chunks.len();
                 let id = format!("flood-{s}");
@@ -130,7 +130,7 @@ pub fn run(a: BenchFloodArgs) -> anyhow::Result<()> {
         let answered = t0.elapsed().as_secs_f64();
         tokio::time::sleep(Duration::from_secs(1)).await;
         let after = rss_mib(pid);
-        let mut c = LearnerClient::new(skysep_proto::client::channel(&addr)?);
+        let mut c = LearnerClient::new(skysep_node::client::channel(&addr)?);
         let real = c
             .push_episode(tokio_stream::iter(convert::chunks("A", "real", 0, &episode(400, 2))))
             .await

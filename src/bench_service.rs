@@ -15,9 +15,9 @@ use skysep_coordinator::{CampaignSpec, Company, Pairing, WeightsMode};
 use skysep_learner::node::{self as learner_node, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
 use skysep_learner::{PpoConfig, Trainer};
+use skysep_node::identity::Identity;
+use skysep_node::tls::{TlsFiles, Transport};
 use skysep_proto::convert;
-use skysep_proto::identity::Identity;
-use skysep_proto::tls::{TlsFiles, Transport};
 use skysep_proto::v1;
 use skysep_proto::v1::coordinator_client::CoordinatorClient;
 use skysep_proto::v1::learner_client::LearnerClient;
@@ -99,7 +99,7 @@ pub fn run(args: &crate::cli::BenchServiceArgs) -> anyhow::Result<()> {
     let pki = std::env::temp_dir().join(format!("skysep-bench-pki-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&pki);
     let actors_ids: Vec<String> = (0..10).map(bench_actor).collect();
-    skysep_proto::pki::dev(&pki, &["A".into(), "B".into()], &actors_ids, 1)?;
+    skysep_node::pki::dev(&pki, &["A".into(), "B".into()], &actors_ids, 1)?;
     let r = rt.block_on(async {
         for sec in [
             Sec { pki: None },
@@ -110,11 +110,11 @@ pub fn run(args: &crate::cli::BenchServiceArgs) -> anyhow::Result<()> {
             if sec.pki.is_none() && !private_only {
                 // Where the broadcast's old ~45 ms tail came from: Nagle on the servers'
                 // accepted sockets (a small last frame waits for the peer's delayed ACK).
-                skysep_proto::server::set_tcp_nodelay(false);
+                skysep_node::server::set_tcp_nodelay(false);
                 let before = "Nagle on accepted sockets, as before";
                 accept(&sec, episodes, before).await?;
                 publish_latency(&sec, versions, before).await?;
-                skysep_proto::server::set_tcp_nodelay(true);
+                skysep_node::server::set_tcp_nodelay(true);
             }
             if !private_only {
                 accept(&sec, episodes, "TCP_NODELAY").await?;
@@ -199,8 +199,8 @@ async fn coordinator(
             heartbeat: Duration::from_secs(1),
             transport: sec.transport(&Identity::Coordinator)?,
             max_actor_sessions: skysep_coordinator::service::MAX_ACTOR_SESSIONS,
-            calls_per_identity: skysep_proto::authz::CallLimits::default().per_identity,
-            streams_per_connection: skysep_proto::server::STREAMS_PER_CONNECTION,
+            calls_per_identity: skysep_node::authz::CallLimits::default().per_identity,
+            streams_per_connection: skysep_node::server::STREAMS_PER_CONNECTION,
             health_listen: None,
             tensorboard: None,
             dashboard_listen: None,

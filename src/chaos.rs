@@ -15,9 +15,9 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
+use skysep_node::identity::Identity;
+use skysep_node::tls::{TlsFiles, Transport};
 use skysep_proto::convert;
-use skysep_proto::identity::Identity;
-use skysep_proto::tls::{TlsFiles, Transport};
 use skysep_proto::v1;
 use skysep_proto::v1::coordinator_client::CoordinatorClient;
 use skysep_proto::v1::learner_client::LearnerClient;
@@ -474,7 +474,7 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
     let (port, port_a) = (free()?, free()?);
     let pki = if args.tls {
         let p = dir.join("pki");
-        skysep_proto::pki::dev(
+        skysep_node::pki::dev(
             &p,
             &["A".into(), "B".into()],
             &["a0".into(), "a1".into()],

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
 use skysep_learner::device::DeviceChoice;
-use skysep_proto::telemetry::LogFormat;
+use skysep_node::telemetry::LogFormat;
 
 use crate::request::{EvalRequest, ScenarioArgs, TrainRequest};
 

@@ -17,7 +17,7 @@ use skysep_actor::worker::{self, WorkerSettings, WorkerStats};
 use skysep_coordinator::{CampaignSpec, Company, Pairing, Phase};
 use skysep_learner::node::{self as learner_node, NodeAddrs};
 use skysep_learner::service::LearnerSettings;
-use skysep_proto::identity::Identity;
+use skysep_node::identity::Identity;
 use tokio_util::sync::CancellationToken;
 
 use crate::eval::Progress;
@@ -86,9 +86,9 @@ async fn run_async(
         fleets,
     };
     campaign.check(sc, "embedded run")?;
-    let pki = skysep_proto::pki::Ephemeral::new()?;
+    let pki = skysep_node::pki::Ephemeral::new()?;
     let http_token = match layout.dashboard {
-        Some(_) => Some(skysep_proto::telemetry::new_token().map_err(anyhow::Error::msg)?),
+        Some(_) => Some(skysep_node::telemetry::new_token().map_err(anyhow::Error::msg)?),
         None => None,
     };
     let service_dir = plan.out.join("service");

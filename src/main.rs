@@ -33,7 +33,7 @@ use crate::request::TrainRequest;
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    skysep_proto::telemetry::init_logs(cli.log_format);
+    skysep_node::telemetry::init_logs(cli.log_format);
     match cli
         .command
         .unwrap_or(Command::Train(TrainRequest::default()))

@@ -8,8 +8,8 @@ use std::time::Duration;
 
 use anyhow::{Context, bail, ensure};
 use serde_json::json;
-use skysep_proto::identity::Identity;
-use skysep_proto::tls::Transport;
+use skysep_node::identity::Identity;
+use skysep_node::tls::Transport;
 use skysep_proto::v1;
 use skysep_proto::v1::coordinator_client::CoordinatorClient;
 use skysep_proto::v1::learner_client::LearnerClient;
@@ -107,7 +107,7 @@ pub fn run_status(a: StatusArgs) -> anyhow::Result<()> {
         let (fleet, url) = l
             .split_once('=')
             .with_context(|| format!("--learner `{l}`: expected FLEET=URL"))?;
-        skysep_proto::identity::check_name("company", fleet)
+        skysep_node::identity::check_name("company", fleet)
             .map_err(|e| anyhow::anyhow!("--learner `{l}`: {e}"))?;
         learners.push((fleet.to_string(), url.to_string()));
     }

@@ -1,8 +1,8 @@
-//! `skysep pki`: the command-line face of `skysep_proto::pki`.
+//! `skysep pki`: the command-line face of `skysep_node::pki`.
 
 use anyhow::Context;
-use skysep_proto::identity::{Identity, check_name};
-use skysep_proto::pki;
+use skysep_node::identity::{Identity, check_name};
+use skysep_node::pki;
 
 use crate::cli::{PkiCommand, PkiIssueArgs, PkiRole};
 

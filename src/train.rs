@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use skysep_learner::{PpoConfig, Trainer, UpdateStats, load_checkpoint, save_checkpoint};
-use skysep_proto::tensorboard::{EventWriter, episode_scalars, write_owned};
+use skysep_node::tensorboard::{EventWriter, episode_scalars, write_owned};
 use skysep_sim::metrics::{EpisodeRecord, Summary};
 use skysep_sim::model::NetSpec;
 use skysep_sim::policy::{ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RuleParams};

@@ -469,7 +469,7 @@ fn separate_learner_and_coordinator_processes_write_one_tensorboard_run_per_comp
             .filter_map(Result::ok)
             .filter(|e| e.file_name().to_string_lossy().contains("learner-A"))
             .map(|e| {
-                skysep_proto::tensorboard::read_events(&std::fs::read(e.path()).unwrap())
+                skysep_node::tensorboard::read_events(&std::fs::read(e.path()).unwrap())
                     .unwrap()
                     .len()
                     .saturating_sub(1)

@@ -11,8 +11,8 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::*;
-use skysep_proto::identity::Identity;
-use skysep_proto::tls::{TlsFiles, Transport};
+use skysep_node::identity::Identity;
+use skysep_node::tls::{TlsFiles, Transport};
 use skysep_proto::v1;
 use skysep_proto::v1::coordinator_client::CoordinatorClient;
 use skysep_proto::v1::learner_client::LearnerClient;

@@ -10,8 +10,8 @@ use std::path::Path;
 use std::time::Duration;
 
 use common::*;
-use skysep_proto::identity::Identity;
-use skysep_proto::tls::{TlsFiles, Transport};
+use skysep_node::identity::Identity;
+use skysep_node::tls::{TlsFiles, Transport};
 use skysep_proto::v1;
 use skysep_proto::v1::coordinator_client::CoordinatorClient;
 use skysep_proto::v1::learner_client::LearnerClient;
@@ -26,7 +26,7 @@ fn tls(pki: &Path, who: &str) -> Transport {
 fn no_cert(pki: &Path, addr: &str, server: &Identity) -> Channel {
     let ca = std::fs::read(pki.join("ca/ca.pem")).unwrap();
     let url = addr.replace("http://", "https://");
-    skysep_proto::client::endpoint(&url)
+    skysep_node::client::endpoint(&url)
         .unwrap()
         .tls_config(
             tonic::transport::ClientTlsConfig::new()
@@ -314,7 +314,7 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
         !la.health.is_empty(),
         "the learner reported no health address"
     );
-    let plain = skysep_proto::client::channel(&format!("http://{}", la.health)).unwrap();
+    let plain = skysep_node::client::channel(&format!("http://{}", la.health)).unwrap();
     let h = tonic_health::pb::health_client::HealthClient::new(plain.clone())
         .check(tonic_health::pb::HealthCheckRequest {
             service: String::new(),

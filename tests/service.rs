@@ -789,7 +789,7 @@ async fn servers_answer_health_and_reflection() {
         (&c.grpc, "skysep.v1.Coordinator"),
         (&l.grpc, "skysep.v1.Learner"),
     ] {
-        let ch = skysep_proto::client::channel(addr).unwrap();
+        let ch = skysep_node::client::channel(addr).unwrap();
         let h = HealthClient::new(ch.clone())
             .check(HealthCheckRequest {
                 service: service.into(),

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use clap::Parser;
 use prometheus_client::metrics::counter::ConstCounter;
 use skysep_actor::worker::{self, WorkerSettings, WorkerStats};
-use skysep_proto::telemetry::{LogFormat, init_logs};
+use skysep_node::telemetry::{LogFormat, init_logs};
 use tokio_util::sync::CancellationToken;
 
 /// A rollout worker.
@@ -119,16 +119,16 @@ async fn main() -> anyhow::Result<()> {
             a.coordinator
         );
     }
-    skysep_proto::client::endpoint(&a.coordinator)
+    skysep_node::client::endpoint(&a.coordinator)
         .map_err(|e| anyhow::anyhow!("--coordinator `{}`: {e}", a.coordinator))?;
     let transport =
-        skysep_proto::tls::Transport::for_role(a.tls_dir.as_deref(), a.insecure, "an actor", |i| {
-            matches!(i, skysep_proto::identity::Identity::Actor { .. })
+        skysep_node::tls::Transport::for_role(a.tls_dir.as_deref(), a.insecure, "an actor", |i| {
+            matches!(i, skysep_node::identity::Identity::Actor { .. })
         })
         .map_err(|e| anyhow::anyhow!("--tls-dir: {e}"))?;
     // Under TLS the actor is who its certificate says.
     let cert_id = match transport.identity() {
-        Some(skysep_proto::identity::Identity::Actor { id }) => Some(id.clone()),
+        Some(skysep_node::identity::Identity::Actor { id }) => Some(id.clone()),
         _ => None,
     };
     let base = match (cert_id, a.id) {
@@ -147,7 +147,7 @@ async fn main() -> anyhow::Result<()> {
             } else {
                 inst.to_string()
             };
-            skysep_proto::identity::instance_session(&base, &inst)
+            skysep_node::identity::instance_session(&base, &inst)
                 .map_err(|e| anyhow::anyhow!("--instance: {e}"))?
         }
     };
@@ -166,8 +166,7 @@ async fn main() -> anyhow::Result<()> {
             "Weights messages received per fleet (none of a private fleet)",
             stats.weights_received.clone(),
         );
-        let bound =
-            skysep_proto::telemetry::serve_metrics(m, Arc::new(r), shutdown.clone()).await?;
+        let bound = skysep_node::telemetry::serve_metrics(m, Arc::new(r), shutdown.clone()).await?;
         tracing::info!(%bound, "metrics");
         // One machine-readable line, as the learner and coordinator print, so scripts and
         // tests find the port picked for `--metrics-listen 127.0.0.1:0`. Only then: an actor
@@ -185,7 +184,7 @@ async fn main() -> anyhow::Result<()> {
     let run = worker::run(settings, Arc::clone(&stats), shutdown.clone());
     tokio::select! {
         _ = run => {}
-        _ = skysep_proto::telemetry::terminated() => shutdown.cancel(),
+        _ = skysep_node::telemetry::terminated() => shutdown.cancel(),
     }
     tracing::info!(
         episodes = stats.episodes.load(std::sync::atomic::Ordering::Relaxed),

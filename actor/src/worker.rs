@@ -12,9 +12,9 @@ use std::time::Duration;
 use prometheus_client::encoding::EncodeLabelSet;
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
-use skysep_proto::client::Backoff;
-use skysep_proto::identity::Identity;
-use skysep_proto::tls::Transport;
+use skysep_node::client::Backoff;
+use skysep_node::identity::Identity;
+use skysep_node::tls::Transport;
 use skysep_proto::v1::{
     self, actor_message::Msg as Out, coordinator_client::CoordinatorClient,
     coordinator_message::Msg as In, learner_client::LearnerClient,

@@ -10,7 +10,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::Parser;
 use skysep_coordinator::{CampaignSpec, CoordinatorSettings, node};
-use skysep_proto::telemetry::{LogFormat, init_logs};
+use skysep_node::telemetry::{LogFormat, init_logs};
 use tokio_util::sync::CancellationToken;
 
 /// The coordinator.
@@ -80,10 +80,10 @@ struct Args {
     #[arg(long, default_value_t = skysep_coordinator::service::MAX_ACTOR_SESSIONS)]
     max_actor_sessions: usize,
     /// Calls one identity (one IP under --insecure) may have open, at most.
-    #[arg(long, default_value_t = skysep_proto::authz::CallLimits::default().per_identity)]
+    #[arg(long, default_value_t = skysep_node::authz::CallLimits::default().per_identity)]
     max_calls_per_identity: usize,
     /// HTTP/2 streams one connection may open, at most.
-    #[arg(long, default_value_t = skysep_proto::server::STREAMS_PER_CONNECTION)]
+    #[arg(long, default_value_t = skysep_node::server::STREAMS_PER_CONNECTION)]
     max_streams_per_connection: u32,
 }
 
@@ -91,16 +91,16 @@ struct Args {
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     init_logs(a.log_format);
-    let transport = skysep_proto::tls::Transport::for_role(
+    let transport = skysep_node::tls::Transport::for_role(
         a.tls_dir.as_deref(),
         a.insecure,
         "the coordinator",
-        |i| *i == skysep_proto::identity::Identity::Coordinator,
+        |i| *i == skysep_node::identity::Identity::Coordinator,
     )
     .context("--tls-dir")?;
     if let Some(addr) = &a.health_check {
-        let me = skysep_proto::identity::Identity::Coordinator;
-        if !skysep_proto::client::run_health_check(&transport, addr, &me).await {
+        let me = skysep_node::identity::Identity::Coordinator;
+        if !skysep_node::health::run_health_check(&transport, addr, &me).await {
             std::process::exit(1);
         }
         return Ok(());
@@ -143,7 +143,7 @@ async fn main() -> anyhow::Result<()> {
     );
     let svc = n.service.clone();
     tokio::select! {
-        _ = skysep_proto::telemetry::terminated() => tracing::info!("shutting down"),
+        _ = skysep_node::telemetry::terminated() => tracing::info!("shutting down"),
         _ = async { svc.wait_finished().await; if a.stay { std::future::pending::<()>().await } } => {
             tracing::info!("campaign finished");
             // Give sessions a moment to deliver `finished` to actors.

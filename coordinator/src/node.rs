@@ -5,11 +5,11 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 
 use prometheus_client::registry::Registry;
-use skysep_proto::authz::{Rule, Rules};
-use skysep_proto::identity::Identity;
-use skysep_proto::server::Guard;
-use skysep_proto::telemetry;
-use skysep_proto::tls::Transport;
+use skysep_node::authz::{Rule, Rules};
+use skysep_node::identity::Identity;
+use skysep_node::server::Guard;
+use skysep_node::telemetry;
+use skysep_node::tls::Transport;
 use skysep_proto::v1::coordinator_server::CoordinatorServer;
 use tokio_util::sync::CancellationToken;
 
@@ -66,13 +66,13 @@ pub async fn start(
     guard.calls.per_identity = settings.calls_per_identity.max(1);
     guard.streams_per_connection = settings.streams_per_connection.max(1);
     if let Some(h) = settings.health_listen {
-        guard.health_listener = Some(skysep_proto::server::bind(h).await?.0);
+        guard.health_listener = Some(skysep_node::server::bind(h).await?.0);
     }
     let transport = settings.transport.clone();
     let dashboard_listen = settings.dashboard_listen;
     let metrics_token = settings.metrics_token.clone();
     let service = CoordinatorService::new(settings, &mut registry, shutdown.clone())?;
-    let (listener, addr) = skysep_proto::server::bind(listen).await?;
+    let (listener, addr) = skysep_node::server::bind(listen).await?;
     let registry = Arc::new(registry);
     let everything = || {
         telemetry::metrics_router(Arc::clone(&registry)).merge(dashboard::router(service.clone()))
@@ -111,7 +111,7 @@ pub async fn start(
             .max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES),
     );
     let done = tokio::spawn(async move {
-        skysep_proto::server::serve::<CoordinatorServer<CoordinatorService>>(
+        skysep_node::server::serve::<CoordinatorServer<CoordinatorService>>(
             listener, routes, shutdown, guard,
         )
         .await?;
@@ -170,8 +170,8 @@ pub async fn start_local(
             heartbeat: std::time::Duration::from_secs(1),
             transport: opts.transport,
             max_actor_sessions: crate::service::MAX_ACTOR_SESSIONS,
-            calls_per_identity: skysep_proto::authz::CallLimits::default().per_identity,
-            streams_per_connection: skysep_proto::server::STREAMS_PER_CONNECTION,
+            calls_per_identity: skysep_node::authz::CallLimits::default().per_identity,
+            streams_per_connection: skysep_node::server::STREAMS_PER_CONNECTION,
             health_listen: None,
             tensorboard: opts.tensorboard,
             dashboard_listen: None,

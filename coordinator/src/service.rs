@@ -17,13 +17,13 @@ use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::registry::Registry;
-use skysep_proto::authz::require_company;
-use skysep_proto::client::{Backoff, request};
+use skysep_node::authz::require_company;
+use skysep_node::client::{Backoff, request};
+use skysep_node::identity::{Identity, Peer, peer_of};
+use skysep_node::tensorboard::{self, EventWriter};
+use skysep_node::ticket::TicketSigner;
+use skysep_node::tls::Transport;
 use skysep_proto::convert;
-use skysep_proto::identity::{Identity, Peer, peer_of};
-use skysep_proto::tensorboard::{self, EventWriter};
-use skysep_proto::ticket::TicketSigner;
-use skysep_proto::tls::Transport;
 use skysep_proto::v1::{self, coordinator_server::Coordinator, learner_client::LearnerClient};
 use skysep_sim::Scenario;
 use skysep_sim::metrics::pair_names;
@@ -1072,11 +1072,11 @@ impl Coordinator for CoordinatorService {
             }
         };
         if hello.actor_id.is_empty()
-            || hello.actor_id.len() > skysep_proto::identity::MAX_SESSION_BYTES
+            || hello.actor_id.len() > skysep_node::identity::MAX_SESSION_BYTES
         {
             return Err(Status::invalid_argument(format!(
                 "hello.actor_id: 1 to {} bytes required",
-                skysep_proto::identity::MAX_SESSION_BYTES
+                skysep_node::identity::MAX_SESSION_BYTES
             )));
         }
         // Under TLS an actor is the id its certificate names (or an instance of it).

@@ -12,7 +12,7 @@ use skysep_learner::device::DeviceChoice;
 use skysep_learner::node::{self, NodeAddrs};
 use skysep_learner::service::{LearnerLimits, LearnerSettings};
 use skysep_learner::{PpoConfig, Trainer, load_checkpoint, load_newest_good};
-use skysep_proto::telemetry::{LogFormat, init_logs};
+use skysep_node::telemetry::{LogFormat, init_logs};
 use skysep_sim::model::NetSpec;
 use tokio_util::sync::CancellationToken;
 
@@ -153,27 +153,27 @@ async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     init_logs(a.log_format);
     if let Some(addr) = &a.health_check {
-        let t = skysep_proto::tls::Transport::for_role(
+        let t = skysep_node::tls::Transport::for_role(
             a.tls_dir.as_deref(),
             a.insecure,
             "a learner",
-            |i| matches!(i, skysep_proto::identity::Identity::Learner { .. }),
+            |i| matches!(i, skysep_node::identity::Identity::Learner { .. }),
         )
         .context("--tls-dir")?;
-        let any = skysep_proto::identity::Identity::learner(a.fleet.as_deref().unwrap_or("A"));
-        if !skysep_proto::client::run_health_check(&t, addr, &any).await {
+        let any = skysep_node::identity::Identity::learner(a.fleet.as_deref().unwrap_or("A"));
+        if !skysep_node::health::run_health_check(&t, addr, &any).await {
             std::process::exit(1);
         }
         return Ok(());
     }
     let fleet = a.fleet.clone().context("--fleet: required")?;
-    skysep_proto::identity::check_name("company", &fleet).context("--fleet")?;
+    skysep_node::identity::check_name("company", &fleet).context("--fleet")?;
     let want = fleet.clone();
-    let transport = skysep_proto::tls::Transport::for_role(
+    let transport = skysep_node::tls::Transport::for_role(
         a.tls_dir.as_deref(),
         a.insecure,
         &format!("company {fleet}'s learner"),
-        move |i| *i == skysep_proto::identity::Identity::learner(&want),
+        move |i| *i == skysep_node::identity::Identity::learner(&want),
     )
     .context("--tls-dir")?;
     let threads = a
@@ -314,7 +314,7 @@ async fn main() -> anyhow::Result<()> {
         n.health_addr.map(|m| m.to_string()).unwrap_or_default()
     );
     tokio::select! {
-        _ = skysep_proto::telemetry::terminated() => {
+        _ = skysep_node::telemetry::terminated() => {
             tracing::info!("shutting down");
             shutdown.cancel();
         }

@@ -7,11 +7,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use prometheus_client::registry::Registry;
-use skysep_proto::authz::{Rule, Rules};
-use skysep_proto::client::{Backoff, request};
-use skysep_proto::identity::Identity;
-use skysep_proto::server::Guard;
-use skysep_proto::tls::Transport;
+use skysep_node::authz::{Rule, Rules};
+use skysep_node::client::{Backoff, request};
+use skysep_node::identity::Identity;
+use skysep_node::server::Guard;
+use skysep_node::tls::Transport;
 use skysep_proto::v1::coordinator_client::CoordinatorClient;
 use skysep_proto::v1::learner_server::LearnerServer;
 use tokio_util::sync::CancellationToken;
@@ -136,10 +136,10 @@ pub async fn start(
     let private = settings.private;
     let (service, task) = LearnerService::start(trainer, settings, &mut registry, shutdown.clone())
         .map_err(anyhow::Error::msg)?;
-    let (listener, addr) = skysep_proto::server::bind(addrs.listen).await?;
+    let (listener, addr) = skysep_node::server::bind(addrs.listen).await?;
     let metrics_addr = match addrs.metrics {
         Some(m) => Some(
-            skysep_proto::telemetry::serve_metrics(m, Arc::new(registry), shutdown.clone()).await?,
+            skysep_node::telemetry::serve_metrics(m, Arc::new(registry), shutdown.clone()).await?,
         ),
         None => None,
     };
@@ -174,13 +174,13 @@ pub async fn start(
     guard.streams_per_connection = limits.streams_per_connection.max(1);
     let mut health_addr = None;
     if let Some(h) = addrs.health {
-        let (l, a) = skysep_proto::server::bind(h).await?;
+        let (l, a) = skysep_node::server::bind(h).await?;
         guard.health_listener = Some(l);
         health_addr = Some(a);
     }
     let sd = shutdown.clone();
     let failing = CancellationToken::new();
-    let server = tokio::spawn(skysep_proto::server::serve_with_health::<
+    let server = tokio::spawn(skysep_node::server::serve_with_health::<
         LearnerServer<LearnerService>,
     >(listener, routes, sd.clone(), failing.clone(), guard));
     let who = fleet.clone();

@@ -17,9 +17,9 @@ use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::registry::Registry;
+use skysep_node::identity::{Identity, Peer, peer_of};
+use skysep_node::ticket::{self, TicketKeys};
 use skysep_proto::convert;
-use skysep_proto::identity::{Identity, Peer, peer_of};
-use skysep_proto::ticket::{self, TicketKeys};
 use skysep_proto::v1::{self, learner_server::Learner};
 use skysep_sim::trajectory::Transitions;
 use tokio::sync::{Semaphore, mpsc, watch};
@@ -28,7 +28,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::act::{ActEpisode, ActLimits, Batcher};
 use crate::ppo::{Trainer, UpdateStats};
-use skysep_proto::tensorboard::EventWriter;
+use skysep_node::tensorboard::EventWriter;
 use skysep_sim::model::ACTIONS;
 use skysep_sim::policy::{ActionMode, Ppoa2cWeights, Sampler};
 
@@ -125,8 +125,8 @@ impl Default for LearnerLimits {
             stream_idle: Duration::from_secs(10),
             weight_watchers: 16,
             remembered_ids: 100_000,
-            calls_per_identity: skysep_proto::authz::CallLimits::default().per_identity,
-            streams_per_connection: skysep_proto::server::STREAMS_PER_CONNECTION,
+            calls_per_identity: skysep_node::authz::CallLimits::default().per_identity,
+            streams_per_connection: skysep_node::server::STREAMS_PER_CONNECTION,
         }
     }
 }

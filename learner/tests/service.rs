@@ -46,7 +46,7 @@ async fn start(
         advertise: None,
         coordinator,
         metrics: None,
-        transport: skysep_proto::tls::Transport::Insecure,
+        transport: skysep_node::tls::Transport::Insecure,
         health: None,
     };
     node::start(trainer, settings, addrs, stop.clone())
@@ -75,7 +75,7 @@ async fn cancelled_pushes_waiting_on_a_full_queue_leave_no_queued_count_behind()
         let chunks = convert::chunks("A", &format!("e{e}"), 0, &ep);
         let addr = addr.clone();
         pushes.push(tokio::spawn(async move {
-            let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+            let mut c = LearnerClient::new(skysep_node::client::channel(&addr).unwrap());
             c.push_episode(tokio_stream::iter(chunks)).await
         }));
     }
@@ -124,7 +124,7 @@ async fn a_learner_whose_checkpoints_fail_reports_not_serving_and_stops_with_the
     };
     let l = start(settings, None, &stop).await;
     let addr = format!("http://{}", l.addr);
-    let ch = skysep_proto::client::channel(&addr).unwrap();
+    let ch = skysep_node::client::channel(&addr).unwrap();
     let status = |ch| async move {
         HealthClient::new(ch)
             .check(HealthCheckRequest {
@@ -209,7 +209,7 @@ async fn a_swapped_in_learner_owns_its_fleet_and_the_old_one_stops_registering()
         ..Default::default()
     };
     let owner = |caddr: String| async move {
-        let mut c = CoordinatorClient::new(skysep_proto::client::channel(&caddr).unwrap());
+        let mut c = CoordinatorClient::new(skysep_node::client::channel(&caddr).unwrap());
         let st = c
             .status(skysep_proto::v1::StatusRequest {})
             .await
@@ -301,7 +301,7 @@ fn hanging_push(
     }
     let addr = addr.to_string();
     let h = tokio::spawn(async move {
-        let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap())
+        let mut c = LearnerClient::new(skysep_node::client::channel(&addr).unwrap())
             .max_encoding_message_size(64 << 20);
         c.push_episode(tokio_stream::wrappers::ReceiverStream::new(rx))
             .await
@@ -357,7 +357,7 @@ async fn a_flood_of_never_finishing_pushes_is_bounded_and_dropped_and_real_pushe
         assert_ne!(st.code(), tonic::Code::ResourceExhausted, "{st:?}");
     }
     // The slots are free again: a real episode is committed and trained on.
-    let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+    let mut c = LearnerClient::new(skysep_node::client::channel(&addr).unwrap());
     let r = c
         .push_episode(tokio_stream::iter(convert::chunks("A", "real", 0, &ep)))
         .await
@@ -397,7 +397,7 @@ async fn a_push_that_stops_sending_is_dropped_after_the_idle_timeout_and_frees_i
         "dropped before the timeout"
     );
     // The one slot is free again.
-    let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+    let mut c = LearnerClient::new(skysep_node::client::channel(&addr).unwrap());
     let r = c
         .push_episode(tokio_stream::iter(convert::chunks("A", "real", 0, &ep)))
         .await
@@ -434,7 +434,7 @@ async fn open_pushes_hold_at_most_the_memory_budget_and_watchers_and_ids_are_bou
         st.message()
     );
     // Its memory is released: a real episode fits.
-    let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+    let mut c = LearnerClient::new(skysep_node::client::channel(&addr).unwrap());
     c.push_episode(tokio_stream::iter(convert::chunks(
         "A",
         "small",
@@ -516,7 +516,7 @@ async fn one_caller_gets_at_most_its_calls_and_a_connection_at_most_its_streams(
         ..Default::default()
     };
     let (_l, addr, _g) = start_limited(limits, false).await;
-    let client = || LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+    let client = || LearnerClient::new(skysep_node::client::channel(&addr).unwrap());
     // Two streams fill one connection; a third call on it waits for one to end.
     let mut one = client();
     let w1 = one.watch_weights(WatchWeightsRequest {}).await.unwrap();
@@ -681,7 +681,7 @@ async fn act_refuses_a_bad_episode_with_its_status_keeps_the_others_and_ends_a_s
 async fn an_episode_of_200000_transitions_lands_and_one_more_is_refused_resource_exhausted() {
     assert_eq!(LearnerSettings::default().max_episode_transitions, 200_000);
     let (_l, addr, _g) = start_limited(Default::default(), false).await;
-    let mut c = LearnerClient::new(skysep_proto::client::channel(&addr).unwrap());
+    let mut c = LearnerClient::new(skysep_node::client::channel(&addr).unwrap());
     let at = c
         .push_episode(tokio_stream::iter(convert::chunks(
             "A",

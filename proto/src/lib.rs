@@ -1,24 +1,11 @@
-//! The skysep wire contract and the plumbing every skysep process shares.
+//! The skysep wire contract, and only it.
 //!
 //! `v1` is package `skysep.v1`, generated from `proto/skysep/v1/skysep.proto` by
 //! tonic-prost-build (never edited by hand); `convert` maps it to and from the domain types
-//! of `skysep-sim`, with the checks every receiver applies. Around it: how servers are served
-//! (health, reflection, graceful drain), how clients connect (deadlines, keepalives,
-//! backoff), who peers are and what they may call (`identity`, `tls`, `authz`, `ticket`,
-//! `pki`; docs/security.md), the logs and Prometheus endpoint each process exposes, and the
-//! TensorBoard event files learners and coordinators write (`tensorboard`).
+//! of `skysep-sim`, with the checks every receiver applies. How processes serve, connect,
+//! authenticate and report around it is `skysep-node`.
 
-pub mod authz;
-pub mod client;
 pub mod convert;
-pub mod https;
-pub mod identity;
-pub mod pki;
-pub mod server;
-pub mod telemetry;
-pub mod tensorboard;
-pub mod ticket;
-pub mod tls;
 
 /// Package `skysep.v1`: learner and coordinator services and every message between processes.
 #[allow(missing_docs, clippy::all, clippy::unwrap_used)]

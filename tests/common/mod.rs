@@ -229,11 +229,11 @@ pub fn actor(dir: &Path, tag: &str, coord: &str, slots: u32) -> Proc {
 }
 
 pub async fn coord_client(addr: &str) -> CoordinatorClient<Channel> {
-    CoordinatorClient::new(skysep_proto::client::channel(addr).unwrap())
+    CoordinatorClient::new(skysep_node::client::channel(addr).unwrap())
 }
 
 pub async fn learner_client(addr: &str) -> LearnerClient<Channel> {
-    LearnerClient::new(skysep_proto::client::channel(addr).unwrap())
+    LearnerClient::new(skysep_node::client::channel(addr).unwrap())
         .max_encoding_message_size(64 * 1024 * 1024)
 }
 

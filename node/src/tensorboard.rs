@@ -9,7 +9,7 @@
 //!
 //! No crate on crates.io writes this format with the prost we already use and without
 //! pulling in image and protobuf-v2 stacks, so the framing (30 lines) is here and the
-//! messages are generated from `proto/tensorboard/event.proto`.
+//! messages are generated from `node/tensorboard/event.proto`.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};

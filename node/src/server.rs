@@ -130,7 +130,7 @@ pub async fn serve_with_health<S: NamedService>(
     // Both reflection versions: grpcurl and other tools ask for v1 or fall back to v1alpha.
     let builder = || {
         tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(crate::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(skysep_proto::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
     if let Some(l) = guard.health_listener.take() {

@@ -12,7 +12,7 @@ use std::collections::VecDeque;
 use prost::Message;
 use ring::signature::{ED25519, Ed25519KeyPair, KeyPair, UnparsedPublicKey};
 
-use crate::v1;
+use skysep_proto::v1;
 
 /// Why a ticket is refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
