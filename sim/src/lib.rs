@@ -19,6 +19,7 @@
 //! docs/architecture.md shows how.
 
 pub mod action;
+pub mod aircraft;
 pub mod disturbance;
 pub mod dynamics;
 pub mod env;
