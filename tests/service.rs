@@ -934,3 +934,55 @@ fn the_binaries_health_check_says_serving_and_fails_on_a_dead_address() {
         }
     }
 }
+
+/// `scripts/component_costs.py` (docs/dense.md#memory-and-time-per-component): each case is a
+/// campaign of separate processes over mutual TLS that finishes exactly, and its row measures
+/// every component.
+#[test]
+fn the_component_cost_benchmark_runs_each_case_as_an_exact_tls_campaign_and_measures_every_component()
+ {
+    let dir = tmpdir("component-costs");
+    let bins = bin("skysep-actor").parent().unwrap().to_path_buf();
+    let o = std::process::Command::new("python3")
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/scripts/component_costs.py"
+        ))
+        .args([
+            "--cases",
+            "2x2,4x2",
+            "--episodes",
+            "4",
+            "--eval-episodes",
+            "2",
+        ])
+        .arg("--out")
+        .arg(&dir)
+        .arg("--bin-dir")
+        .arg(&bins)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let csv = std::fs::read_to_string(dir.join("costs.csv")).unwrap();
+    let mut lines = csv.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 2, "{csv}");
+    let col = |row: &[&str], name: &str| -> f64 {
+        let i = head.iter().position(|h| *h == name).unwrap();
+        row[i].parse().unwrap()
+    };
+    for (row, companies) in rows.iter().zip([2.0, 4.0]) {
+        assert_eq!(col(row, "companies"), companies);
+        // 2 aircraft on each of the grid's 8 corridors.
+        assert_eq!(col(row, "aircraft"), 16.0);
+        assert_eq!(col(row, "episodes"), 6.0);
+        for role in ["coordinator", "learner", "actor"] {
+            assert!(col(row, &format!("{role}_cpu_s")) > 0.0, "{role}: {csv}");
+            assert!(col(row, &format!("{role}_rss_mib")) > 1.0, "{role}: {csv}");
+        }
+    }
+    let md = std::fs::read_to_string(dir.join("costs.md")).unwrap();
+    assert!(md.contains("every journal exact"), "{md}");
+}
