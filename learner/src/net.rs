@@ -38,22 +38,11 @@ fn heads(params: &Params, own: Tensor, ctx: Tensor) -> (Tensor, Tensor) {
     (logits, value)
 }
 
-/// A batch of observations on the network's device: ownship `[B, 4]`, intruders
-/// `[B, K, 4]`, mask `[B, K]` (1 for real intruders).
-#[derive(Debug)]
-pub struct ObsBatch {
-    /// Ownship features.
-    pub own: Tensor,
-    /// Intruder features (padding may hold anything finite).
-    pub intr: Tensor,
-    /// Real-intruder mask, float.
-    pub mask: Tensor,
-}
-
-/// The same observations with only the real intruders, packed: ownship `[B, 4]`, intruder
-/// rows `[M, 4]` and the sample each row belongs to, `owner` `[M]` (int64). Training uses it:
-/// a batch has ~1–2 real intruders per sample against a padded width of up to 20, so packing
-/// shrinks every intruder-sized tensor of the forward and backward passes about tenfold.
+/// A batch of observations with only the real intruders, packed: ownship `[B, 4]`, intruder
+/// rows `[M, 4]` and the sample each row belongs to, `owner` `[M]` (int64). A batch has ~1–2
+/// real intruders per sample against a padded width of up to 20, so packing keeps every
+/// intruder-sized tensor of the forward and backward passes about tenfold smaller than
+/// padding would.
 #[derive(Debug)]
 pub struct PackedObs {
     /// Ownship features.
@@ -117,29 +106,8 @@ impl Ppoa2cNet {
         )
     }
 
-    /// Logits `[B, 3]` and values `[B]`.
-    pub fn forward(&self, obs: &ObsBatch) -> (Tensor, Tensor) {
-        self.forward_with(&self.params(), obs)
-    }
-
-    /// [`Ppoa2cNet::forward`] with prebuilt parameter views.
-    pub fn forward_with(&self, params: &Params, obs: &ObsBatch) -> (Tensor, Tensor) {
-        let p = |q: Param| &params.0[q as usize];
-        let mask = &obs.mask;
-        let own = obs.own.linear(p(OwnEncWeight), Some(p(OwnEncBias))).relu();
-        // Zeroing padded slots first keeps garbage (even huge values) out of the graph.
-        let x = &obs.intr * mask.unsqueeze(-1);
-        let intr = x.linear(p(IntrEncWeight), Some(p(IntrEncBias))).relu();
-        let q = own.linear::<&Tensor>(p(Attention), None);
-        let scores = intr.bmm(&q.unsqueeze(-1)).squeeze_dim(-1) + (mask - 1.0) * 1e9;
-        // Softmax over real intruders only; with none, the product with the mask zeroes the
-        // (uniform) weights and the context is zero.
-        let w = scores.softmax(-1, Kind::Float) * mask;
-        let ctx = w.unsqueeze(1).bmm(&intr).squeeze_dim(1);
-        heads(params, own, ctx)
-    }
-
-    /// [`Ppoa2cNet::forward_with`] on packed intruders; equal up to float rounding.
+    /// Logits `[B, 3]` and values `[B]` of packed observations, with prebuilt parameter views
+    /// (the pure-Rust forward computes the same: `learner/tests/parity.rs`).
     pub fn forward_packed(&self, params: &Params, obs: &PackedObs) -> (Tensor, Tensor) {
         let p = |q: Param| &params.0[q as usize];
         let b = obs.own.size()[0];

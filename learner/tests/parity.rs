@@ -1,11 +1,12 @@
-//! The actors' pure-Rust inference computes what the learner's libtorch network computes.
+//! The actors' pure-Rust inference computes what the learner's libtorch network computes
+//! (its packed forward, the one training differentiates).
 
 #![allow(clippy::unwrap_used)]
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use skysep_learner::Ppoa2cNet;
-use skysep_learner::net::{ObsBatch, PackedObs, tensor_to_vec};
+use skysep_learner::net::{PackedObs, tensor_to_vec};
 use skysep_sim::model::NetSpec;
 use skysep_sim::policy::ppoa2c::{Ppoa2cWeights, Workspace};
 use tch::{Device, Tensor};
@@ -17,40 +18,25 @@ fn check(spec: NetSpec, seed: u64) {
     let weights = Ppoa2cWeights::from_safetensors(&net.to_safetensors(3).unwrap()).unwrap();
     assert_eq!(weights.version, 3);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    // Batches mixing 0, 1 and 19 real intruders, with garbage in the padded slots.
+    // Batches mixing 0, 1 and 19 real intruders.
     let counts: Vec<usize> = (0..24)
         .map(|i| [0, 1, K, rng.random_range(0..K)][i % 4])
         .collect();
     let b = counts.len();
-    let mut own = vec![[0f32; 4]; b];
-    let mut intr = vec![[0f32; 4]; b * K];
-    let mut mask = vec![0f32; b * K];
-    for r in 0..b {
-        own[r] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
-        for j in 0..K {
-            intr[r * K + j] = std::array::from_fn(|_| {
-                if j < counts[r] {
-                    rng.random_range(-1.0..1.0)
-                } else {
-                    rng.random_range(-1e6..1e6)
-                }
-            });
-            mask[r * K + j] = if j < counts[r] { 1.0 } else { 0.0 };
-        }
-    }
-    let flat_own: Vec<f32> = own.iter().flatten().copied().collect();
-    let flat_intr: Vec<f32> = intr.iter().flatten().copied().collect();
-    let obs = ObsBatch {
-        own: Tensor::from_slice(&flat_own).view([b as i64, 4]),
-        intr: Tensor::from_slice(&flat_intr).view([b as i64, K as i64, 4]),
-        mask: Tensor::from_slice(&mask).view([b as i64, K as i64]),
-    };
-    let (logits, values) = tch::no_grad(|| net.forward(&obs));
-    let (want_l, want_v) = (tensor_to_vec(&logits), tensor_to_vec(&values));
-    // The packed form training uses (real intruders only) computes the same.
-    let rows: Vec<f32> = (0..b)
-        .flat_map(|r| intr[r * K..r * K + counts[r]].iter().flatten().copied())
+    let own: Vec<[f32; 4]> = (0..b)
+        .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
         .collect();
+    let intr: Vec<Vec<[f32; 4]>> = counts
+        .iter()
+        .map(|&c| {
+            (0..c)
+                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+                .collect()
+        })
+        .collect();
+    let flat_own: Vec<f32> = own.iter().flatten().copied().collect();
+    // The packed form training uses: the real intruders back to back, each row's sample.
+    let rows: Vec<f32> = intr.iter().flatten().flatten().copied().collect();
     let owner: Vec<i64> = (0..b)
         .flat_map(|r| std::iter::repeat_n(r as i64, counts[r]))
         .collect();
@@ -60,11 +46,9 @@ fn check(spec: NetSpec, seed: u64) {
         owner: Tensor::from_slice(&owner),
         counts: Tensor::from_slice(&counts.iter().map(|&c| c as i64).collect::<Vec<_>>()),
     };
-    let (pl, pv) = tch::no_grad(|| net.forward_packed(&net.params(), &packed));
-    let dl = (&pl - &logits).abs().max().double_value(&[]);
-    let dv = (&pv - &values).abs().max().double_value(&[]);
-    assert!(dl <= 1e-5 && dv <= 1e-5, "packed: {dl:e} {dv:e}");
-    let lists: Vec<&[[f32; 4]]> = (0..b).map(|r| &intr[r * K..r * K + counts[r]]).collect();
+    let (logits, values) = tch::no_grad(|| net.forward_packed(&net.params(), &packed));
+    let (want_l, want_v) = (tensor_to_vec(&logits), tensor_to_vec(&values));
+    let lists: Vec<&[[f32; 4]]> = intr.iter().map(Vec::as_slice).collect();
     let (mut got_l, mut got_v) = (Vec::new(), Vec::new());
     weights.forward(
         &own,
