@@ -134,8 +134,8 @@ def edges_of(crate_dir):
                 while q and q[0] == "super":  # super::super::
                     b, q = b[:-1], q[1:]
                 t = resolve(mods, b + q)
-                if t and t != f and not by_file[t] == ():
-                    # Naming the crate root (lib.rs) is not an import of a sibling file.
+                # Naming the crate root (lib.rs) is not an import of a sibling file.
+                if t and t != f and by_file[t] != ():
                     edges[f].add(t)
     return edges
 
