@@ -102,20 +102,9 @@ impl Ppoa2cWeights {
             .map_err(|e| WeightsError::Format(format!("metadata {VERSION_KEY}: {e}")))?;
         let st =
             SafeTensors::deserialize(bytes).map_err(|e| WeightsError::Format(e.to_string()))?;
-        let shape_of = |name: &str| {
-            st.tensor(name)
-                .map(|t| t.shape().to_vec())
-                .map_err(|_| WeightsError::Missing(name.into()))
-        };
-        let own_shape = shape_of(Param::OwnEncWeight.name())?;
-        let fc1_shape = shape_of(Param::Fc1Weight.name())?;
-        let spec = NetSpec {
-            embed: own_shape.first().copied().unwrap_or(0),
-            hidden: fc1_shape.first().copied().unwrap_or(0),
-        };
-        let mut t: HashMap<Param, Vec<f32>> = HashMap::new();
+        let mut tensors = Vec::with_capacity(Param::ALL.len());
         for p in Param::ALL {
-            let (name, want) = (p.name(), p.shape(spec));
+            let name = p.name();
             let view = st
                 .tensor(name)
                 .map_err(|_| WeightsError::Missing(name.into()))?;
@@ -125,31 +114,86 @@ impl Ppoa2cWeights {
                     dtype: format!("{:?}", view.dtype()),
                 });
             }
-            if view.shape() != want.as_slice() {
-                return Err(WeightsError::Shape {
-                    name: name.into(),
-                    got: view.shape().to_vec(),
-                    want,
-                });
-            }
             let data: Vec<f32> = view
                 .data()
                 .chunks_exact(4)
                 .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
                 .collect();
-            if data.iter().any(|x| !x.is_finite()) {
-                return Err(WeightsError::NonFinite(name.into()));
-            }
-            t.insert(p, data);
+            tensors.push((name.to_string(), view.shape().to_vec(), data));
         }
+        let w = Self::from_tensors(&tensors, version)?;
         for name in st.names() {
             // A learner checkpoint also carries its optimizer state; that is not weights.
             if !Param::ALL.iter().any(|p| p.name() == name) && !name.starts_with("adam.") {
                 return Err(WeightsError::Unexpected(name.to_string()));
             }
         }
+        Ok(w)
+    }
+
+    /// Validates weights given as `(name, shape, data)` (what a learner's network exports):
+    /// every parameter present once, of its shape for the sizes read from the encoder and
+    /// first layer, finite; nothing else. The learner's `Act` decides with these, taken
+    /// straight from its tensors rather than through safetensors bytes.
+    pub fn from_tensors(
+        tensors: &[(String, Vec<usize>, Vec<f32>)],
+        version: u64,
+    ) -> Result<Self, WeightsError> {
+        let find = |name: &str| {
+            tensors
+                .iter()
+                .find(|t| t.0 == name)
+                .ok_or_else(|| WeightsError::Missing(name.into()))
+        };
+        let spec = NetSpec {
+            embed: find(Param::OwnEncWeight.name())?
+                .1
+                .first()
+                .copied()
+                .unwrap_or(0),
+            hidden: find(Param::Fc1Weight.name())?
+                .1
+                .first()
+                .copied()
+                .unwrap_or(0),
+        };
+        let mut t: HashMap<Param, &[f32]> = HashMap::new();
+        for p in Param::ALL {
+            let (name, want) = (p.name(), p.shape(spec));
+            let (_, shape, data) = find(name)?;
+            if *shape != want {
+                return Err(WeightsError::Shape {
+                    name: name.into(),
+                    got: shape.clone(),
+                    want,
+                });
+            }
+            if data.len() != want.iter().product::<usize>() {
+                return Err(WeightsError::Format(format!(
+                    "tensor `{name}`: {} values for shape {want:?}",
+                    data.len()
+                )));
+            }
+            if data.iter().any(|x| !x.is_finite()) {
+                return Err(WeightsError::NonFinite(name.into()));
+            }
+            t.insert(p, data);
+        }
+        if let Some((name, _, _)) = tensors
+            .iter()
+            .find(|(n, _, _)| !Param::ALL.iter().any(|p| p.name() == n))
+        {
+            return Err(WeightsError::Unexpected(name.clone()));
+        }
+        if tensors.len() != Param::ALL.len() {
+            return Err(WeightsError::Format(format!(
+                "{} tensors for the network's {} parameters",
+                tensors.len(),
+                Param::ALL.len()
+            )));
+        }
         let (e, h) = (spec.embed, spec.hidden);
-        let g = |p: Param| t.get(&p).map(Vec::as_slice).unwrap_or(&[]);
+        let g = |p: Param| t.get(&p).copied().unwrap_or(&[]);
         use Param::*;
         Ok(Self {
             spec,
@@ -450,6 +494,46 @@ mod tests {
         assert!(matches!(
             Ppoa2cWeights::from_safetensors(b"not a file"),
             Err(WeightsError::Format(_))
+        ));
+    }
+
+    #[test]
+    fn weights_from_tensors_decide_as_their_safetensors_bytes_and_bad_ones_are_named() {
+        let t = random_weights(NetSpec::default(), 3);
+        let direct = Ppoa2cWeights::from_tensors(&t, 9).unwrap();
+        let parsed = Ppoa2cWeights::from_safetensors(&to_safetensors(&t, 9).unwrap()).unwrap();
+        assert_eq!((direct.version, direct.spec), (parsed.version, parsed.spec));
+        let own = [[0.5, 0.4, 0.5, 0.0], [0.1, 0.2, -0.3, 1.0]];
+        let a: [[f32; 4]; 2] = [[0.3, 0.5, 0.5, 0.0], [0.9, 0.1, 0.0, -1.0]];
+        let mut ws = Workspace::default();
+        let (mut l1, mut v1, mut l2, mut v2) = (vec![], vec![], vec![], vec![]);
+        direct.forward(&own, &[&a, &[]], &mut ws, &mut l1, &mut v1);
+        parsed.forward(&own, &[&a, &[]], &mut ws, &mut l2, &mut v2);
+        assert_eq!((l1, v1), (l2, v2));
+
+        let mut short = t.clone();
+        short[0].2.pop();
+        assert!(matches!(
+            Ppoa2cWeights::from_tensors(&short, 1),
+            Err(WeightsError::Format(m)) if m.contains("values for shape")
+        ));
+        let mut twice = t.clone();
+        twice.push(t[1].clone());
+        assert!(matches!(
+            Ppoa2cWeights::from_tensors(&twice, 1),
+            Err(WeightsError::Format(_))
+        ));
+        let mut extra = t.clone();
+        extra.push(("head.weight".into(), vec![1], vec![0.0]));
+        assert_eq!(
+            Ppoa2cWeights::from_tensors(&extra, 1).unwrap_err(),
+            WeightsError::Unexpected("head.weight".into())
+        );
+        let mut inf = t;
+        inf[2].2[0] = f32::INFINITY;
+        assert!(matches!(
+            Ppoa2cWeights::from_tensors(&inf, 1),
+            Err(WeightsError::NonFinite(_))
         ));
     }
 
