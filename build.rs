@@ -1,5 +1,4 @@
-//! Links the umbrella binary against libtorch through the learner (see learner/build_link.rs),
-//! and records `git describe` so experiment results name the code that produced them.
+//! Links the umbrella binary against libtorch through the learner (see learner/build_link.rs).
 include!("learner/build_link.rs");
 
 fn main() {
@@ -8,50 +7,5 @@ fn main() {
     {
         link_libtorch(&lib);
     }
-    // Re-run when HEAD moves (a commit, a checkout) or a source changes (so `--dirty` is
-    // current). Not on .git/index: `git describe --dirty` refreshes and rewrites it, so the next
-    // cargo run would rebuild the crate for nothing (the images' build after the tests did).
     println!("cargo:rerun-if-env-changed=DEP_SKYSEP_LEARNER_LIBTORCH_LIB");
-    let mut watch = vec![".git/HEAD".to_string(), ".git/packed-refs".to_string()];
-    if let Ok(head) = std::fs::read_to_string(".git/HEAD")
-        && let Some(r) = head.trim().strip_prefix("ref: ")
-    {
-        watch.push(format!(".git/{r}"));
-    }
-    for p in watch {
-        if std::path::Path::new(&p).exists() {
-            println!("cargo:rerun-if-changed={p}");
-        }
-    }
-    for p in [
-        "Cargo.toml",
-        "Cargo.lock",
-        "build.rs",
-        "src",
-        "sim",
-        "learner",
-        "coordinator",
-        "actor",
-        "proto",
-        "docs/experiments",
-    ] {
-        println!("cargo:rerun-if-changed={p}");
-    }
-    let describe = std::process::Command::new("git")
-        .args([
-            "--no-optional-locks",
-            "describe",
-            "--always",
-            "--dirty",
-            "--tags",
-        ])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .and_then(|o| String::from_utf8(o.stdout).ok())
-        .map(|s| s.trim().to_string())
-        .filter(|s| !s.is_empty());
-    if let Some(d) = describe {
-        println!("cargo:rustc-env=SKYSEP_GIT_DESCRIBE={d}");
-    }
 }

@@ -1,5 +1,5 @@
 //! The `skysep` command line: the clap surface (commands and their flags). The flags of
-//! `train` and `eval` are request types of their own ([`crate::request`]), so the experiment
+//! `train` and `eval` are request types of their own (`skysep_lab::request`), so the experiment
 //! runner builds the same values and records them as command lines.
 
 use std::path::PathBuf;
@@ -8,7 +8,10 @@ use clap::{Args, Parser, Subcommand};
 use skysep_learner::device::DeviceChoice;
 use skysep_node::telemetry::LogFormat;
 
-use crate::request::{EvalRequest, ScenarioArgs, TrainRequest};
+use skysep_lab::bench_flood::BenchFloodArgs;
+use skysep_lab::bench_service::BenchServiceArgs;
+use skysep_lab::chaos::ChaosArgs;
+use skysep_lab::request::{EvalRequest, ScenarioArgs, TrainRequest};
 
 /// `skysep`.
 #[derive(Parser, Debug)]
@@ -53,20 +56,20 @@ pub enum Command {
     Journal(JournalCommand),
     /// One episode re-simulated and drawn: an animated GIF and a self-contained HTML player
     /// (docs/observability.md#replays).
-    Replay(crate::replay::ReplayArgs),
+    Replay(skysep_lab::replay::ReplayArgs),
     /// Write an episode in another tool's format.
     #[command(subcommand)]
     Export(ExportCommand),
     /// NMACs against position noise, observation and command delay and wind, for every
     /// policy combination given (docs/scenario.md#disturbances).
-    Robustness(crate::robustness::RobustnessArgs),
+    Robustness(skysep_lab::robustness::RobustnessArgs),
     /// NMACs per flight-hour, arrivals per company and fairness against traffic density (the
     /// scenario's traffic times 1, 2, 5, 10, ...), for every policy combination given
     /// (docs/dense.md#the-density-study).
-    Density(crate::density::DensityArgs),
+    Density(skysep_lab::density::DensityArgs),
     /// Several runs' held-out evaluations side by side: a table and a trade-off figure of
     /// fairness against NMACs and mission times.
-    Compare(crate::compare::CompareArgs),
+    Compare(skysep_lab::compare::CompareArgs),
     /// Scenario files.
     #[command(subcommand)]
     Scenario(ScenarioCommand),
@@ -150,7 +153,7 @@ pub enum ExportCommand {
 #[derive(Args, Debug)]
 pub struct ExportBlueskyArgs {
     #[command(flatten)]
-    pub episode: crate::replay::EpisodeArgs,
+    pub episode: skysep_lab::replay::EpisodeArgs,
     /// The `.scn` file to write (default: RUN/replays/ep<N>/episode.scn, or runs/replay/s<SEED>/episode.scn).
     #[arg(long, value_name = "FILE")]
     pub out: Option<PathBuf>,
@@ -283,63 +286,6 @@ pub enum PkiRole {
     Operator,
 }
 
-/// `skysep chaos`: the defaults are the short form CI runs; `--long` the one run by hand.
-#[derive(Args, Debug, Clone)]
-pub struct ChaosArgs {
-    /// Seed of the fault schedule and of the campaign.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Training episodes of the campaign.
-    #[arg(long, default_value_t = 300)]
-    pub episodes: u64,
-    /// Evaluation episodes of the campaign.
-    #[arg(long, default_value_t = 20)]
-    pub eval_episodes: u64,
-    /// kill -9 and restart of an actor, this many times.
-    #[arg(long, default_value_t = 2)]
-    pub actor_kills: u32,
-    /// kill -9 and restart of fleet A's learner (from its checkpoint), this many times.
-    #[arg(long, default_value_t = 1)]
-    pub learner_kills: u32,
-    /// kill -9 and restart of the coordinator (same port and journal), this many times.
-    #[arg(long, default_value_t = 2)]
-    pub coordinator_kills: u32,
-    /// Swap fleet B's learner (the old one left running).
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-    pub swap: bool,
-    /// Give up (and fail) after this many seconds.
-    #[arg(long, default_value_t = 600)]
-    pub timeout_s: u64,
-    /// Directory for logs, journal, checkpoints and summary.json (default runs/chaos/seed-N).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// The long form: 3,000 + 100 episodes, 6 actor, 3 learner and 6 coordinator kills, a
-    /// 30-minute limit (in place of those flags).
-    #[arg(long)]
-    pub long: bool,
-    /// Every process over mutual TLS with its own identity (certificates made in OUT/pki):
-    /// restarts then also change the coordinator's ticket key and the learner's generation.
-    #[arg(long)]
-    pub tls: bool,
-    /// PPO settings (TOML) for every learner, e.g. one update per several episodes
-    /// (`batch_episodes`), so that a kill lands mid-batch.
-    #[arg(long, value_name = "FILE")]
-    pub ppo: Option<PathBuf>,
-}
-
-impl ChaosArgs {
-    /// The long form's settings.
-    pub fn long_form(mut self) -> Self {
-        self.episodes = 3000;
-        self.eval_episodes = 100;
-        self.actor_kills = 6;
-        self.learner_kills = 3;
-        self.coordinator_kills = 6;
-        self.timeout_s = 1800;
-        self
-    }
-}
-
 #[derive(Args, Debug)]
 pub struct ExperimentArgs {
     /// `paper` (the built-in study, docs/study.md#6-the-experiments-and-the-table) or an experiment TOML file.
@@ -398,45 +344,6 @@ pub struct BenchDashboardArgs {
     /// Episodes per leg.
     #[arg(long, default_value_t = 400)]
     pub episodes: u64,
-}
-
-#[derive(Args, Debug)]
-pub struct BenchFloodArgs {
-    /// Never-finishing PushEpisode streams opened at once.
-    #[arg(long, default_value_t = 200)]
-    pub streams: u32,
-    /// Transitions each stream sends (and never ends).
-    #[arg(long, default_value_t = 3600)]
-    pub transitions: usize,
-    /// Intruders per transition.
-    #[arg(long, default_value_t = 256)]
-    pub intruders: usize,
-}
-
-#[derive(Args, Debug)]
-pub struct BenchServiceArgs {
-    /// Episodes pushed into the learner for the acceptance figure.
-    #[arg(long, default_value_t = 200)]
-    pub episodes: u64,
-    /// Weight versions timed for the latency figure.
-    #[arg(long, default_value_t = 30)]
-    pub versions: u32,
-    /// Episodes per actor-count setting.
-    #[arg(long, default_value_t = 200)]
-    pub actor_episodes: u64,
-    /// Slots per actor process for the private-against-shared figure.
-    #[arg(long, default_value_t = 8)]
-    pub act_slots: u32,
-    /// Threads per actor process stepping the private episodes (`skysep-actor --act-groups`;
-    /// 0: one per 32 slots, 1 to 4).
-    #[arg(long, default_value_t = skysep_actor::worker::DEFAULT_ACT_GROUPS, value_parser = clap::value_parser!(u32).range(0..=64))]
-    pub act_groups: u32,
-    /// The learners' `Act` batching window (`skysep-learner --act-window-us`).
-    #[arg(long, default_value_t = skysep_learner::act::ActLimits::default().window.as_micros() as u64)]
-    pub act_window_us: u64,
-    /// Only the private-inference figures (the `Act` round trip and private against shared).
-    #[arg(long)]
-    pub private_only: bool,
 }
 
 #[derive(Args, Debug)]
@@ -503,4 +410,93 @@ pub struct BenchSimArgs {
     /// traffic as an episode fills and empties (docs/dense.md#linear-cost).
     #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     pub alive_at: Vec<u32>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+    use skysep_lab::request::{
+        ActionArg, AttributionArg, DisturbanceArgs, EvalRequest, FleetArgs, ScenarioArgs,
+        TrainMode, TrainRequest,
+    };
+    use skysep_learner::device::DeviceChoice;
+
+    fn parse(cmd: &[String]) -> Command {
+        Cli::try_parse_from(cmd)
+            .unwrap_or_else(|e| panic!("{}: {e}", cmd.join(" ")))
+            .command
+            .expect("a subcommand")
+    }
+
+    #[test]
+    fn a_train_request_parses_back_from_its_command_line() {
+        let r = TrainRequest {
+            scenario: ScenarioArgs {
+                scenario: Some("runs/x/scenario.toml".into()),
+            },
+            fleets: FleetArgs {
+                a: None,
+                b: Some("rule-based:Y".parse().unwrap()),
+                fleet: vec![("A".into(), "ppoa2c:X@runs/a.safetensors".parse().unwrap())],
+            },
+            episodes: 50,
+            seed: 3,
+            eval_episodes: 20,
+            device: DeviceChoice::Cpu,
+            ppo: Some("ppo.toml".into()),
+            embed: 32,
+            checkpoint_every: 10,
+            validate_every: 5,
+            validation_episodes: 7,
+            fairness: 1.5,
+            out: Some("runs/cell".into()),
+            mode: TrainMode::Sync,
+            actors: 2,
+            slots: 3,
+            no_lockstep: true,
+            max_policy_lag: 7,
+            threads: Some(1),
+            ..TrainRequest::default()
+        };
+        match parse(&r.to_command_line()) {
+            Command::Train(back) => assert_eq!(back, r),
+            other => panic!("{other:?}"),
+        }
+        match parse(&TrainRequest::default().to_command_line()) {
+            Command::Train(back) => assert_eq!(back, TrainRequest::default()),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn an_eval_request_parses_back_from_its_command_line() {
+        let r = EvalRequest {
+            fleets: FleetArgs {
+                a: Some("random:X".parse().unwrap()),
+                b: None,
+                fleet: Vec::new(),
+            },
+            episodes: 9,
+            seed: 2,
+            threads: Some(2),
+            rule_params: Some("rule.toml".into()),
+            out: Some("runs/e".into()),
+            ppo_actions: ActionArg::Sample,
+            disturbance: DisturbanceArgs {
+                position_noise_m: Some(10.0),
+                observation_delay_steps: Some(1),
+                command_delay_steps: None,
+                wind_mps: Some(2.5),
+                detection_sample_s: Some(3.0),
+                attribution: Some(AttributionArg::Routes),
+                dead_reckoning: true,
+            },
+            ..EvalRequest::default()
+        };
+        match parse(&r.to_command_line()) {
+            Command::Eval(back) => assert_eq!(back, r),
+            other => panic!("{other:?}"),
+        }
+    }
 }

@@ -3,33 +3,19 @@
 //! default job (`skysep train` with its defaults: PPOA2C(X) + PPOA2C(Y) through the embedded
 //! services, then a held-out evaluation).
 //!
-//! `cli` is the clap surface, `request` the train/eval requests, `jobs` what each command does.
+//! `cli` is the clap surface, `commands` what each command prints around its job, `ops` the
+//! operator commands and `pki` the certificates; the jobs themselves are `skysep-lab`'s.
 
-mod bench;
-mod bench_flood;
-mod bench_service;
-mod bluesky;
-mod chaos;
 mod cli;
-mod compare;
-mod density;
-mod embedded;
-mod eval;
-mod experiment;
-mod jobs;
+mod commands;
 mod ops;
 mod pki;
-mod plot;
-mod replay;
-mod request;
-mod robustness;
-mod train;
-mod validation;
 
 use clap::Parser;
 
 use crate::cli::{BenchCommand, Cli, Command};
-use crate::request::TrainRequest;
+use skysep_lab::request::TrainRequest;
+use skysep_lab::{bench, bench_flood, bench_service, chaos, compare, density, replay, robustness};
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
@@ -38,10 +24,10 @@ fn main() -> anyhow::Result<()> {
         .command
         .unwrap_or(Command::Train(TrainRequest::default()))
     {
-        Command::Eval(args) => jobs::run_eval(args),
-        Command::Train(args) => jobs::run_train(args),
-        Command::Experiment(args) => jobs::run_experiment(args),
-        Command::Bench(BenchCommand::Sim(args)) => jobs::run_bench_sim(args),
+        Command::Eval(args) => commands::run_eval(args),
+        Command::Train(args) => commands::run_train(args),
+        Command::Experiment(args) => commands::run_experiment(args),
+        Command::Bench(BenchCommand::Sim(args)) => commands::run_bench_sim(args),
         Command::Bench(BenchCommand::Learner(args)) => {
             bench::learner(args.updates, args.samples, args.device)
         }
@@ -56,12 +42,12 @@ fn main() -> anyhow::Result<()> {
         Command::Status(args) => ops::run_status(args),
         Command::Journal(cli::JournalCommand::Check(args)) => ops::run_journal_check(args),
         Command::Replay(args) => replay::run_replay(args),
-        Command::Export(cli::ExportCommand::Bluesky(args)) => jobs::run_export_bluesky(args),
+        Command::Export(cli::ExportCommand::Bluesky(args)) => commands::run_export_bluesky(args),
         Command::Robustness(args) => robustness::run_robustness(args),
         Command::Density(args) => density::run_density(args),
         Command::Compare(args) => compare::run_compare(args),
         Command::Scenario(cli::ScenarioCommand::Generate(args)) => {
-            jobs::run_scenario_generate(args)
+            commands::run_scenario_generate(args)
         }
     }
 }

@@ -25,9 +25,10 @@ use tokio_util::sync::CancellationToken;
 use skysep_proto::convert;
 use skysep_sim::policy::{ActionMode, Policy, PolicySpec, Ppoa2cWeights, RuleParams};
 use skysep_sim::rollout::{Episode, Runner};
+use skysep_sim::setup::EpisodeSetup;
 
 use crate::remote::{ActCounters, Groups, LocalFleet, PrivateEpisode, PrivateFleet, RemotePolicy};
-use skysep_sim::{Env, Scenario};
+use skysep_sim::Scenario;
 
 /// How an actor runs.
 #[derive(Debug, Clone)]
@@ -365,8 +366,10 @@ impl Job {
         }
         // Checked before any policy opens a stream: a bad weight refuses the whole episode.
         let scales = progress_scales(&a.fleets)?;
+        // Every slot goes into the episode's set-up (as a replay or the dashboard builds it
+        // again); a private slot's policy is the learner's, reached through `remote`.
+        let mut setup = EpisodeSetup::new(Arc::clone(&sc), self.rule).with_progress_scales(scales);
         let mut policies: Vec<Box<dyn Policy>> = Vec::new();
-        let mut configs = Vec::new();
         let mut names = Vec::new();
         let mut versions = Vec::new();
         let mut record = Vec::new();
@@ -378,7 +381,7 @@ impl Job {
                 convert::policy_kind(&p).map_err(|e| anyhow::anyhow!(e))?,
                 p.config.clone(),
             );
-            configs.push(spec.resolve_config(&sc)?);
+            spec.resolve_config(&sc)?; // refused before any weights are fetched
             let mode = if fa.sample {
                 ActionMode::Sample
             } else {
@@ -406,6 +409,7 @@ impl Job {
                     slot,
                 });
                 versions.push(0); // the version the learner pins, from the outcome
+                setup = setup.slot(spec, None, mode);
                 policies.push(Box::new(policy));
                 names.push(p.fleet);
                 continue;
@@ -419,7 +423,8 @@ impl Job {
                 None
             };
             let v = weights.as_ref().map_or(0, |w| w.version);
-            let pol = spec.build(self.rule, weights.as_ref(), mode)?;
+            setup = setup.slot(spec, weights.clone(), mode);
+            let pol = setup.policy(policies.len())?;
             if let Some(w) = &weights {
                 shared_nets.push((policies.len(), Arc::clone(w), mode));
             }
@@ -445,10 +450,9 @@ impl Job {
         }
         let (episode, seed) = (a.episode, a.seed);
         let rec_mask = record.clone();
+        let mut env = setup.env()?;
         let (rec, flights, failure) = if private.is_empty() {
             tokio::task::spawn_blocking(move || {
-                let mut env = Env::new(sc, configs);
-                env.set_progress_scales(&scales);
                 let (rec, flights) = Runner::default().run_recording(
                     &mut env,
                     &mut policies,
@@ -463,8 +467,6 @@ impl Job {
         } else {
             // A private fleet decides through its learner: the episode joins one of the
             // threads that step many such episodes at once (crate::remote).
-            let mut env = Env::new(sc, configs);
-            env.set_progress_scales(&scales);
             let (reply, outcome) = tokio::sync::oneshot::channel();
             let e = PrivateEpisode {
                 episode: Episode::start(env, policies, rec_mask, episode, seed),

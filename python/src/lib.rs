@@ -791,24 +791,16 @@ fn evaluate_json(
             fleets[f]
         )));
     }
-    let make = || -> Result<Vec<Box<dyn SimPolicy>>, ()> {
-        fl.fixed().into_iter().map(|p| p.ok_or(())).collect()
-    };
+    let specs: Vec<PolicySpec> = fl.specs.iter().flatten().cloned().collect();
+    let setup = skysep_sim::setup::EpisodeSetup::new(Arc::clone(&sc), fl.rule).with_slots(
+        &specs,
+        &fl.weights,
+        fl.mode,
+    );
     let records = py
-        .detach(|| {
-            skysep_sim::rollout::evaluate(
-                &sc,
-                &fl.configs,
-                &make,
-                episodes,
-                seed,
-                threads,
-                &mut |_| {},
-            )
-        })
-        .map_err(|()| PyRuntimeError::new_err("a policy could not be built"))?;
+        .detach(|| skysep_sim::rollout::evaluate(&setup, episodes, seed, threads, &mut |_| {}))
+        .map_err(|e| value_error(format!("fleets: {e}")))?;
     let summary = Summary::of(&sc, &records);
-    let specs: Vec<&PolicySpec> = fl.specs.iter().flatten().collect();
     let meta = serde_json::json!({
         "scenario": sc.name,
         "policies": sc.fleets.iter().zip(&specs).map(|(f, p)| (f.name.clone(), p.to_string())).collect::<std::collections::BTreeMap<_, _>>(),

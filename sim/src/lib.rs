@@ -35,6 +35,7 @@ pub mod rollout;
 pub mod scenario;
 pub mod seed;
 pub mod separation;
+pub mod setup;
 pub mod stepper;
 pub mod track;
 pub mod trajectory;

@@ -1,13 +1,12 @@
 //! Running whole episodes: fleet policies decide, the simulator steps, records come out.
 
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, mpsc};
+use std::sync::mpsc;
 
-use crate::Scenario;
 use crate::metrics::EpisodeRecord;
 use crate::policy::Policy;
 use crate::reward::RewardTerms;
-use crate::scenario::AircraftConfig;
+use crate::setup::{EpisodeSetup, SetupError};
 use crate::track::{Track, TrackRecorder};
 use crate::trajectory::Transitions;
 use crate::{Action, Env};
@@ -262,28 +261,27 @@ impl Episode {
     }
 }
 
-/// Runs episodes `0..episodes` (episode `i` with seed [`crate::seed::eval_episode`]`(seed, i)`)
-/// on `threads` threads, each with its own environment and the policies `make` builds (an
-/// error from `make` stops the run and is returned); `done` sees each record as it arrives,
-/// on the caller's thread. Records come back in episode order, so the result does not depend
-/// on the thread count: what `skysep eval` and Python's `skysep.evaluate` run.
-pub fn evaluate<E: Send>(
-    sc: &Arc<Scenario>,
-    configs: &[AircraftConfig],
-    make: &(dyn Fn() -> Result<Vec<Box<dyn Policy>>, E> + Sync),
+/// Runs episodes `0..episodes` of `setup` (episode `i` with seed
+/// [`crate::seed::eval_episode`]`(seed, i)`) on `threads` threads, each with its own
+/// environment and policies (a set-up that does not build stops the run and is returned);
+/// `done` sees each record as it arrives, on the caller's thread. Records come back in episode
+/// order, so the result does not depend on the thread count: what `skysep eval` and Python's
+/// `skysep.evaluate` run.
+pub fn evaluate(
+    setup: &EpisodeSetup,
     episodes: u64,
     seed: u64,
     threads: usize,
     done: &mut dyn FnMut(&EpisodeRecord),
-) -> Result<Vec<EpisodeRecord>, E> {
+) -> Result<Vec<EpisodeRecord>, SetupError> {
     let sets = (0..threads.max(1))
-        .map(|_| make())
-        .collect::<Result<Vec<_>, E>>()?;
+        .map(|_| setup.build())
+        .collect::<Result<Vec<_>, _>>()?;
     let next = AtomicU64::new(0);
     let (tx, rx) = mpsc::channel::<EpisodeRecord>();
     let mut records: Vec<Option<EpisodeRecord>> = vec![None; episodes as usize];
-    let work = |mut policies: Vec<Box<dyn Policy>>, tx: mpsc::Sender<EpisodeRecord>| {
-        let mut env = Env::new(Arc::clone(sc), configs.to_vec());
+    let work = |(mut env, mut policies): (Env, Vec<Box<dyn Policy>>),
+                tx: mpsc::Sender<EpisodeRecord>| {
         let mut runner = Runner::default();
         loop {
             let i = next.fetch_add(1, Ordering::Relaxed);
@@ -303,9 +301,9 @@ pub fn evaluate<E: Send>(
     };
     let work = &work;
     std::thread::scope(|s| {
-        for policies in sets {
+        for set in sets {
             let tx = tx.clone();
-            s.spawn(move || work(policies, tx));
+            s.spawn(move || work(set, tx));
         }
         drop(tx);
         for rec in rx {
@@ -320,8 +318,10 @@ pub fn evaluate<E: Send>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Scenario;
     use crate::model::{NetSpec, random_weights, to_safetensors};
     use crate::policy::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights, RulePolicy};
+    use std::sync::Arc;
 
     fn setup() -> (Env, Vec<Box<dyn Policy>>) {
         let sc = Arc::new(Scenario::frisco());

@@ -16,9 +16,9 @@ use axum::response::{Html, IntoResponse};
 use axum::routing::get;
 use serde_json::{Value, json};
 use skysep_proto::v1;
-use skysep_sim::Env;
 use skysep_sim::policy::{ActionMode, PolicySpec, Ppoa2cWeights, RuleParams};
 use skysep_sim::rollout::Runner;
+use skysep_sim::setup::EpisodeSetup;
 
 use super::CoordinatorService;
 use crate::campaign::{Finished, Phase};
@@ -370,16 +370,16 @@ impl CoordinatorService {
             Phase::Train => ActionMode::Sample,
             Phase::Eval => ActionMode::Greedy,
         };
-        let mut policies = Vec::new();
-        let mut configs = Vec::new();
+        // Built as the actor built it (the same set-up, progress weights included), so the
+        // episode re-flies exactly.
+        let mut setup = EpisodeSetup::new(Arc::clone(sc), RuleParams::default())
+            .with_progress_scales(f.progress_scales.clone());
         for (slot, company) in f.fleets.iter().enumerate() {
             let c = spec
                 .fleets
                 .iter()
                 .find(|c| &c.name == company)
                 .ok_or_else(|| format!("company {company} is not in the campaign"))?;
-            let ps = PolicySpec::new(c.policy, c.config.clone());
-            configs.push(ps.resolve_config(sc).map_err(|e| e.to_string())?);
             let w = if c.policy.is_learnable() {
                 if c.is_private() {
                     return Err(format!(
@@ -395,18 +395,11 @@ impl CoordinatorService {
             } else {
                 None
             };
-            policies.push(
-                ps.build(RuleParams::default(), w.as_ref(), mode)
-                    .map_err(|e| e.to_string())?,
-            );
+            setup = setup.slot(PolicySpec::new(c.policy, c.config.clone()), w, mode);
         }
-        let mut env = Env::new(Arc::clone(sc), configs);
-        if !f.progress_scales.is_empty() {
-            if f.progress_scales.len() != f.fleets.len() {
-                return Err("the episode's progress weights do not match its slots".into());
-            }
-            env.set_progress_scales(&f.progress_scales);
-        }
+        let (mut env, mut policies) = setup
+            .build()
+            .map_err(|e| format!("the episode cannot be set up again: {e}"))?;
         let (rec, track) =
             Runner::default().run_tracked(&mut env, &mut policies, f.record.episode, f.record.seed);
         if rec != f.record {

@@ -12,7 +12,20 @@ use skysep_proto::v1::learner_client::LearnerClient;
 use skysep_sim::trajectory::Transitions;
 
 use crate::chaos::Proc;
-use crate::cli::BenchFloodArgs;
+
+/// `skysep bench flood`.
+#[derive(clap::Args, Debug)]
+pub struct BenchFloodArgs {
+    /// Never-finishing PushEpisode streams opened at once.
+    #[arg(long, default_value_t = 200)]
+    pub streams: u32,
+    /// Transitions each stream sends (and never ends).
+    #[arg(long, default_value_t = 3600)]
+    pub transitions: usize,
+    /// Intruders per transition.
+    #[arg(long, default_value_t = 256)]
+    pub intruders: usize,
+}
 
 /// Resident set of `pid` in MiB (Linux `/proc`).
 fn rss_mib(pid: u32) -> f64 {

@@ -13,15 +13,15 @@ use skysep_sim::policy::RuleParams;
 use skysep_sim::policy::{PolicyKind, PolicySpec};
 
 /// The built-in `paper` experiment and the files it names, shipped in the binary.
-const PAPER: &str = include_str!("../../docs/experiments/paper.toml");
+const PAPER: &str = include_str!("../../../docs/experiments/paper.toml");
 const BUILTIN_FILES: [(&str, &str); 2] = [
     (
         "frisco-steady.toml",
-        include_str!("../../docs/experiments/frisco-steady.toml"),
+        include_str!("../../../docs/experiments/frisco-steady.toml"),
     ),
     (
         "ppoa2c-steady.toml",
-        include_str!("../../docs/experiments/ppoa2c-steady.toml"),
+        include_str!("../../../docs/experiments/ppoa2c-steady.toml"),
     ),
 ];
 

@@ -29,6 +29,7 @@ pub struct RobustnessArgs {
     /// `ppoa2c:X@A.safetensors+ppoa2c:Y@B.safetensors`), in --scenario; repeatable.
     #[arg(long, value_name = "SPEC+SPEC")]
     pub combo: Vec<String>,
+    /// The scenario file (the built-in Frisco layout when absent).
     #[command(flatten)]
     pub scenario: ScenarioArgs,
     /// Episodes per point.

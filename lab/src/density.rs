@@ -25,6 +25,7 @@ pub struct DensityArgs {
     /// labelled `LABEL=...`; repeatable.
     #[arg(long, value_name = "[LABEL=]SPEC+SPEC...", required = true)]
     pub combo: Vec<String>,
+    /// The scenario file (the built-in Frisco layout when absent).
     #[command(flatten)]
     pub scenario: ScenarioArgs,
     /// Traffic multiples of the scenario's: each company's aircraft per route and the launch

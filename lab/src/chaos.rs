@@ -25,7 +25,62 @@ use skysep_sim::policy::Ppoa2cWeights;
 use skysep_sim::seed;
 use skysep_sim::trajectory::Transitions;
 
-use crate::cli::ChaosArgs;
+/// `skysep chaos`: the defaults are the short form CI runs; `--long` the one run by hand.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ChaosArgs {
+    /// Seed of the fault schedule and of the campaign.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Training episodes of the campaign.
+    #[arg(long, default_value_t = 300)]
+    pub episodes: u64,
+    /// Evaluation episodes of the campaign.
+    #[arg(long, default_value_t = 20)]
+    pub eval_episodes: u64,
+    /// kill -9 and restart of an actor, this many times.
+    #[arg(long, default_value_t = 2)]
+    pub actor_kills: u32,
+    /// kill -9 and restart of fleet A's learner (from its checkpoint), this many times.
+    #[arg(long, default_value_t = 1)]
+    pub learner_kills: u32,
+    /// kill -9 and restart of the coordinator (same port and journal), this many times.
+    #[arg(long, default_value_t = 2)]
+    pub coordinator_kills: u32,
+    /// Swap fleet B's learner (the old one left running).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub swap: bool,
+    /// Give up (and fail) after this many seconds.
+    #[arg(long, default_value_t = 600)]
+    pub timeout_s: u64,
+    /// Directory for logs, journal, checkpoints and summary.json (default runs/chaos/seed-N).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// The long form: 3,000 + 100 episodes, 6 actor, 3 learner and 6 coordinator kills, a
+    /// 30-minute limit (in place of those flags).
+    #[arg(long)]
+    pub long: bool,
+    /// Every process over mutual TLS with its own identity (certificates made in OUT/pki):
+    /// restarts then also change the coordinator's ticket key and the learner's generation.
+    #[arg(long)]
+    pub tls: bool,
+    /// PPO settings (TOML) for every learner, e.g. one update per several episodes
+    /// (`batch_episodes`), so that a kill lands mid-batch.
+    #[arg(long, value_name = "FILE")]
+    pub ppo: Option<PathBuf>,
+}
+
+impl ChaosArgs {
+    /// The long form's settings.
+    pub fn long_form(mut self) -> Self {
+        self.episodes = 3000;
+        self.eval_episodes = 100;
+        self.actor_kills = 6;
+        self.learner_kills = 3;
+        self.coordinator_kills = 6;
+        self.timeout_s = 1800;
+        self
+    }
+}
 
 /// One fault of the schedule.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -485,7 +540,7 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
         None
     };
     // Checked here, before any process starts, so a bad file is one error naming the flag.
-    crate::request::load_toml::<skysep_learner::PpoConfig>(&args.ppo, "--ppo")?
+    crate::load::load_toml::<skysep_learner::PpoConfig>(&args.ppo, "--ppo")?
         .validate()
         .map_err(|e| anyhow::anyhow!("--ppo: {e}"))?;
     let ppo = args.ppo.as_ref().map(|p| p.canonicalize()).transpose()?;
@@ -649,11 +704,11 @@ async fn campaign(args: &ChaosArgs) -> anyhow::Result<Summary> {
     Ok(s)
 }
 
-/// The journal holds exactly the target ([`crate::ops::check_journal`]).
+/// The journal holds exactly the target ([`crate::journal_check::check_journal`]).
 fn verify_journal(dir: &Path, args: &ChaosArgs, s: &mut Summary) -> anyhow::Result<()> {
     let path = dir.join("out/episodes.jsonl");
     let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
-    let c = crate::ops::check_journal(
+    let c = crate::journal_check::check_journal(
         &text,
         &path.display().to_string(),
         args.seed,

@@ -13,15 +13,16 @@ use std::sync::Arc;
 use anyhow::{Context, bail};
 use clap::Args;
 use plotters::prelude::*;
+use skysep_sim::Scenario;
 use skysep_sim::metrics::EpisodeRecord;
 use skysep_sim::policy::{ActionMode, PolicySpec, RuleParams};
 use skysep_sim::rollout::Runner;
-use skysep_sim::scenario::AircraftConfig;
+use skysep_sim::setup::EpisodeSetup;
 use skysep_sim::track::Track;
-use skysep_sim::{Env, Scenario};
 
+use crate::load::{load_toml, load_weights};
 use crate::plot::{COLORS, register_font};
-use crate::request::{ActionArg, FleetArgs, ScenarioArgs, load_toml, load_weights};
+use crate::request::{ActionArg, FleetArgs, ScenarioArgs};
 
 /// Which episode: one of a run's evaluation episodes, or any seed with given policies.
 #[derive(Args, Debug, Clone)]
@@ -40,8 +41,10 @@ pub struct EpisodeArgs {
     /// episode with the policies given by --a/--b/--fleet.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// The scenario file (the built-in Frisco layout when absent).
     #[command(flatten)]
     pub scenario: ScenarioArgs,
+    /// Each fleet's policy.
     #[command(flatten)]
     pub fleets: FleetArgs,
     /// Rule-based thresholds as a TOML file (without --run).
@@ -55,6 +58,7 @@ pub struct EpisodeArgs {
 /// `skysep replay`.
 #[derive(Args, Debug, Clone)]
 pub struct ReplayArgs {
+    /// Which episode.
     #[command(flatten)]
     pub episode: EpisodeArgs,
     /// Output directory (default: RUN/replays/ep<N>, or runs/replay/s<SEED>).
@@ -157,19 +161,11 @@ fn build_and_run(
     episode: u64,
     seed: u64,
 ) -> anyhow::Result<(EpisodeRecord, Track)> {
-    let configs = policies
-        .iter()
-        .map(|p| {
-            sc.config(&p.config)
-                .with_context(|| format!("configuration {} is not in the scenario", p.config))
-        })
-        .collect::<anyhow::Result<Vec<AircraftConfig>>>()?;
-    let mut built = Vec::new();
+    let mut setup = EpisodeSetup::new(Arc::clone(sc), rule);
     for p in policies {
-        let w = load_weights(p, "checkpoint")?;
-        built.push(p.build(rule, w.as_ref(), mode)?);
+        setup = setup.slot(p.clone(), load_weights(p, "checkpoint")?, mode);
     }
-    let mut env = Env::new(Arc::clone(sc), configs);
+    let (mut env, mut built) = setup.build()?;
     Ok(Runner::default().run_tracked(&mut env, &mut built, episode, seed))
 }
 

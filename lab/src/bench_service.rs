@@ -27,6 +27,33 @@ use skysep_sim::policy::{PolicyKind, Ppoa2cWeights};
 use skysep_sim::trajectory::Transitions;
 use tokio_util::sync::CancellationToken;
 
+/// `skysep bench service`.
+#[derive(clap::Args, Debug)]
+pub struct BenchServiceArgs {
+    /// Episodes pushed into the learner for the acceptance figure.
+    #[arg(long, default_value_t = 200)]
+    pub episodes: u64,
+    /// Weight versions timed for the latency figure.
+    #[arg(long, default_value_t = 30)]
+    pub versions: u32,
+    /// Episodes per actor-count setting.
+    #[arg(long, default_value_t = 200)]
+    pub actor_episodes: u64,
+    /// Slots per actor process for the private-against-shared figure.
+    #[arg(long, default_value_t = 8)]
+    pub act_slots: u32,
+    /// Threads per actor process stepping the private episodes (`skysep-actor --act-groups`;
+    /// 0: one per 32 slots, 1 to 4).
+    #[arg(long, default_value_t = skysep_actor::worker::DEFAULT_ACT_GROUPS, value_parser = clap::value_parser!(u32).range(0..=64))]
+    pub act_groups: u32,
+    /// The learners' `Act` batching window (`skysep-learner --act-window-us`).
+    #[arg(long, default_value_t = skysep_learner::act::ActLimits::default().window.as_micros() as u64)]
+    pub act_window_us: u64,
+    /// Only the private-inference figures (the `Act` round trip and private against shared).
+    #[arg(long)]
+    pub private_only: bool,
+}
+
 const LOOPBACK: SocketAddr =
     SocketAddr::new(std::net::IpAddr::V4(std::net::Ipv4Addr::LOCALHOST), 0);
 
@@ -82,7 +109,7 @@ fn bench_actor(i: u32) -> String {
 }
 
 /// Runs the three service benchmarks, plaintext and then TLS, and prints one line each.
-pub fn run(args: &crate::cli::BenchServiceArgs) -> anyhow::Result<()> {
+pub fn run(args: &BenchServiceArgs) -> anyhow::Result<()> {
     let (episodes, versions, actor_episodes) = (args.episodes, args.versions, args.actor_episodes);
     let act_slots = args.act_slots.max(1);
     let act_groups = match args.act_groups {

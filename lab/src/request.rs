@@ -134,6 +134,7 @@ pub struct FleetArgs {
     pub fleet: Vec<(String, PolicySpec)>,
 }
 
+/// Parses `--fleet NAME=KIND:CONFIG[@WEIGHTS]`.
 pub fn parse_fleet_spec(s: &str) -> Result<(String, PolicySpec), String> {
     let (name, spec) = s
         .split_once('=')
@@ -209,8 +210,10 @@ impl FleetArgs {
 /// `skysep eval`: evaluation episodes of one policy combination.
 #[derive(Args, Debug, Clone, PartialEq)]
 pub struct EvalRequest {
+    /// The scenario file (the built-in Frisco layout when absent).
     #[command(flatten)]
     pub scenario: ScenarioArgs,
+    /// Each fleet's policy.
     #[command(flatten)]
     pub fleets: FleetArgs,
     /// Number of evaluation episodes.
@@ -231,6 +234,7 @@ pub struct EvalRequest {
     /// How ppoa2c policies pick actions when evaluated.
     #[arg(long, value_enum, default_value_t = ActionArg::Greedy)]
     pub ppo_actions: ActionArg,
+    /// Disturbances on top of the scenario's.
     #[command(flatten)]
     pub disturbance: DisturbanceArgs,
 }
@@ -256,8 +260,10 @@ impl From<ActionArg> for ActionMode {
 /// `skysep train`: train the learnable fleets, then evaluate.
 #[derive(Args, Debug, Clone, PartialEq)]
 pub struct TrainRequest {
+    /// The scenario file (the built-in Frisco layout when absent).
     #[command(flatten)]
     pub scenario: ScenarioArgs,
+    /// Each fleet's policy.
     #[command(flatten)]
     pub fleets: FleetArgs,
     /// Training episodes.
@@ -410,19 +416,6 @@ impl Default for EvalRequest {
     }
 }
 
-/// Reads an optional TOML file given by `flag` (defaults when absent); errors name the flag.
-pub fn load_toml<T: serde::de::DeserializeOwned + Default>(
-    path: &Option<PathBuf>,
-    flag: &str,
-) -> anyhow::Result<T> {
-    let Some(p) = path else {
-        return Ok(T::default());
-    };
-    let text = std::fs::read_to_string(p)
-        .with_context(|| format!("{flag}: cannot read {}", p.display()))?;
-    toml::from_str(&text).map_err(|e| anyhow::anyhow!("{flag} {}: {e}", p.display()))
-}
-
 /// A policy combination, one spec per fleet of `sc` joined by `+` (`rule-based:X+random:Y`).
 pub fn parse_combo(combo: &str, sc: &Scenario) -> anyhow::Result<Vec<PolicySpec>> {
     let specs = combo
@@ -438,21 +431,6 @@ pub fn parse_combo(combo: &str, sc: &Scenario) -> anyhow::Result<Vec<PolicySpec>
         );
     }
     Ok(specs)
-}
-
-/// Loads the ppoa2c weights `spec` points at (None for other kinds or no path).
-pub fn load_weights(
-    spec: &PolicySpec,
-    flag: &str,
-) -> anyhow::Result<Option<std::sync::Arc<skysep_sim::policy::Ppoa2cWeights>>> {
-    let Some(path) = &spec.checkpoint else {
-        return Ok(None);
-    };
-    let bytes =
-        std::fs::read(path).with_context(|| format!("{flag}: cannot read {}", path.display()))?;
-    let w = skysep_sim::policy::Ppoa2cWeights::from_safetensors(&bytes)
-        .with_context(|| format!("{flag}: {}", path.display()))?;
-    Ok(Some(std::sync::Arc::new(w)))
 }
 
 /// Appends `flag value`.
@@ -605,90 +583,5 @@ impl EvalRequest {
             cmd.push("--dead-reckoning".into());
         }
         cmd
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::cli::{Cli, Command};
-    use clap::Parser;
-
-    fn parse(cmd: &[String]) -> Command {
-        Cli::try_parse_from(cmd)
-            .unwrap_or_else(|e| panic!("{}: {e}", cmd.join(" ")))
-            .command
-            .expect("a subcommand")
-    }
-
-    #[test]
-    fn a_train_request_parses_back_from_its_command_line() {
-        let r = TrainRequest {
-            scenario: ScenarioArgs {
-                scenario: Some("runs/x/scenario.toml".into()),
-            },
-            fleets: FleetArgs {
-                a: None,
-                b: Some("rule-based:Y".parse().unwrap()),
-                fleet: vec![("A".into(), "ppoa2c:X@runs/a.safetensors".parse().unwrap())],
-            },
-            episodes: 50,
-            seed: 3,
-            eval_episodes: 20,
-            device: DeviceChoice::Cpu,
-            ppo: Some("ppo.toml".into()),
-            embed: 32,
-            checkpoint_every: 10,
-            validate_every: 5,
-            validation_episodes: 7,
-            fairness: 1.5,
-            out: Some("runs/cell".into()),
-            mode: TrainMode::Sync,
-            actors: 2,
-            slots: 3,
-            no_lockstep: true,
-            max_policy_lag: 7,
-            threads: Some(1),
-            ..TrainRequest::default()
-        };
-        match parse(&r.to_command_line()) {
-            Command::Train(back) => assert_eq!(back, r),
-            other => panic!("{other:?}"),
-        }
-        match parse(&TrainRequest::default().to_command_line()) {
-            Command::Train(back) => assert_eq!(back, TrainRequest::default()),
-            other => panic!("{other:?}"),
-        }
-    }
-
-    #[test]
-    fn an_eval_request_parses_back_from_its_command_line() {
-        let r = EvalRequest {
-            fleets: FleetArgs {
-                a: Some("random:X".parse().unwrap()),
-                b: None,
-                fleet: Vec::new(),
-            },
-            episodes: 9,
-            seed: 2,
-            threads: Some(2),
-            rule_params: Some("rule.toml".into()),
-            out: Some("runs/e".into()),
-            ppo_actions: ActionArg::Sample,
-            disturbance: DisturbanceArgs {
-                position_noise_m: Some(10.0),
-                observation_delay_steps: Some(1),
-                command_delay_steps: None,
-                wind_mps: Some(2.5),
-                detection_sample_s: Some(3.0),
-                attribution: Some(AttributionArg::Routes),
-                dead_reckoning: true,
-            },
-            ..EvalRequest::default()
-        };
-        match parse(&r.to_command_line()) {
-            Command::Eval(back) => assert_eq!(back, r),
-            other => panic!("{other:?}"),
-        }
     }
 }

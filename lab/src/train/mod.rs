@@ -1,6 +1,9 @@
 //! `skysep train`: in one process, episodes run, each learnable fleet's learner updates on its
 //! own fleet's transitions only, and new weights go back to the acting policies as
-//! safetensors bytes (the same path they take between processes).
+//! safetensors bytes (the same path they take between processes). What a run is asked to do
+//! is [`plan`].
+
+pub mod plan;
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -9,57 +12,17 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
-use skysep_learner::{PpoConfig, Trainer, UpdateStats, load_checkpoint, save_checkpoint};
+use skysep_learner::{Trainer, UpdateStats, load_checkpoint, save_checkpoint};
 use skysep_node::tensorboard::{EventWriter, episode_scalars, write_owned};
+use skysep_sim::Scenario;
 use skysep_sim::metrics::{EpisodeRecord, Summary};
-use skysep_sim::model::NetSpec;
-use skysep_sim::policy::{ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RuleParams};
+use skysep_sim::policy::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights};
 use skysep_sim::rollout::Runner;
-use skysep_sim::scenario::AircraftConfig;
-use skysep_sim::{Env, Scenario};
-use tch::Device;
+use skysep_sim::setup::EpisodeSetup;
 
 use crate::eval::Progress;
-use skysep_sim::policy::PolicySpec;
 
-/// What to train.
-#[derive(Debug, Clone)]
-pub struct TrainPlan {
-    /// The scenario.
-    pub scenario: Arc<Scenario>,
-    /// Policy of each fleet.
-    pub policies: Vec<PolicySpec>,
-    /// Configuration of each fleet.
-    pub configs: Vec<AircraftConfig>,
-    /// Rule-based thresholds for fixed rule-based fleets.
-    pub rule: RuleParams,
-    /// Training episodes.
-    pub episodes: u64,
-    /// Base seed.
-    pub seed: u64,
-    /// PPO hyperparameters.
-    pub ppo: PpoConfig,
-    /// `ppo` was given by the user: it also replaces a resumed checkpoint's settings.
-    pub ppo_explicit: bool,
-    /// Network sizes of fresh learners.
-    pub net: NetSpec,
-    /// Learner device.
-    pub device: Device,
-    /// Checkpoint every this many episodes (and at the end).
-    pub checkpoint_every: u64,
-    /// Validation checks every this many episodes (0: none; see [`crate::validation`]).
-    pub validate_every: u64,
-    /// Validation episodes per check.
-    pub validation_episodes: u64,
-    /// Fairness κ of the campaign (embedded runs; 0: off).
-    pub fairness: f64,
-    /// Run directory.
-    pub out: PathBuf,
-    /// Cores the run may use (the learners split them).
-    pub cores: usize,
-    /// Companies whose weights stay with their learners (embedded runs; docs/privacy.md).
-    pub private: Vec<String>,
-}
+pub use plan::TrainPlan;
 
 /// Per-fleet numbers of one training episode.
 #[derive(Debug, Clone, Default)]
@@ -136,21 +99,19 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
     let start = Instant::now();
     let sc = &plan.scenario;
     let nf = sc.fleets.len();
-    let mut policies: Vec<Box<dyn Policy>> = Vec::new();
     let mut trainers: Vec<Option<Box<Trainer>>> = Vec::new();
+    let mut setup = EpisodeSetup::new(Arc::clone(sc), plan.rule);
     for (f, spec) in plan.policies.iter().enumerate() {
         if spec.kind.is_learnable() {
             let trainer = make_trainer(plan, f)?;
-            policies.push(Box::new(Ppoa2cPolicy::new(
-                publish(&trainer)?,
-                ActionMode::Sample,
-            )));
+            setup = setup.slot(spec.clone(), Some(publish(&trainer)?), ActionMode::Sample);
             trainers.push(Some(Box::new(trainer)));
         } else {
-            policies.push(spec.build(plan.rule, None, ActionMode::Greedy)?);
+            setup = setup.slot(spec.clone(), None, ActionMode::Greedy);
             trainers.push(None);
         }
     }
+    let (mut env, mut policies) = setup.build()?;
     let record: Vec<bool> = trainers.iter().map(Option::is_some).collect();
     let learnable = record.iter().filter(|&&r| r).count();
     // Learnable fleets update in parallel, one libtorch thread each; a single one gets all.
@@ -175,7 +136,6 @@ pub fn run(plan: &TrainPlan, progress: &Progress) -> anyhow::Result<TrainOutcome
             },
         )?));
     }
-    let mut env = Env::new(Arc::clone(sc), plan.configs.clone());
     let mut runner = Runner::default();
     let mut records = Vec::new();
     let mut validator = (plan.validate_every > 0).then(|| {

@@ -267,7 +267,7 @@ fn run_cell(
             no_dashboard: true,
             ..TrainRequest::default()
         };
-        let done = crate::jobs::train_job(&req, Some(progress), cores)?;
+        let done = crate::job::train_job(&req, Some(progress), cores)?;
         (
             done.train_wall_s,
             cell.dir.join("eval"),
@@ -285,7 +285,7 @@ fn run_cell(
             out: Some(eval_dir.clone()),
             ..EvalRequest::default()
         };
-        crate::jobs::eval_job(&req, true)?;
+        crate::job::eval_job(&req, true)?;
         (0.0, eval_dir, req.to_command_line())
     };
     let record = CellRecord {

@@ -7,7 +7,7 @@ use skysep_sim::policy::PolicySpec;
 use super::plan::ExperimentPlan;
 use super::results::CellData;
 
-const PAPER_CSV: &str = include_str!("../../assets/paper-table1.csv");
+const PAPER_CSV: &str = include_str!("../../../assets/paper-table1.csv");
 
 /// The paper's Table I as printed.
 #[derive(Debug, Clone)]

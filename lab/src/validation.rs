@@ -19,7 +19,7 @@ use skysep_sim::metrics::Summary;
 use skysep_sim::policy::{ActionMode, Ppoa2cWeights};
 
 use crate::eval::{self, EvalPlan, Progress};
-use crate::train::TrainPlan;
+use crate::train::plan::TrainPlan;
 
 /// Aircraft not home per validation episode that a check may lose and still compete on speed
 /// (about 0.1 NMACs per episode, under half the paper's 0.22; on 200 validation episodes two

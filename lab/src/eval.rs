@@ -13,6 +13,7 @@ use skysep_sim::metrics::{EpisodeRecord, Summary, pair_names};
 use skysep_sim::policy::{ActionMode, Ppoa2cWeights, RuleParams};
 use skysep_sim::rollout::evaluate;
 use skysep_sim::scenario::AircraftConfig;
+use skysep_sim::setup::EpisodeSetup;
 
 use skysep_sim::policy::PolicySpec;
 
@@ -40,11 +41,18 @@ pub struct EvalPlan {
 }
 
 impl EvalPlan {
+    /// The set-up every episode of the plan flies.
+    pub fn setup(&self) -> EpisodeSetup {
+        EpisodeSetup::new(Arc::clone(&self.scenario), self.rule).with_slots(
+            &self.policies,
+            &self.weights,
+            self.mode,
+        )
+    }
+
     /// Whether every fleet's policy can be built.
     pub fn check(&self) -> anyhow::Result<()> {
-        for (p, w) in self.policies.iter().zip(&self.weights) {
-            p.build(self.rule, w.as_ref(), self.mode)?;
-        }
+        self.setup().build()?;
         Ok(())
     }
 }
@@ -66,7 +74,7 @@ pub fn plan_for(
         .collect::<anyhow::Result<Vec<_>>>()?;
     let weights = policies
         .iter()
-        .map(|p| crate::request::load_weights(p, "policy"))
+        .map(|p| crate::load::load_weights(p, "policy"))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let plan = EvalPlan {
         scenario: sc,
@@ -87,17 +95,8 @@ pub fn plan_for(
 /// [`EvalPlan::check`]). Records come back in episode order, so the result does not depend on
 /// the thread count ([`skysep_sim::rollout::evaluate`]).
 pub fn run(plan: &EvalPlan, progress: &Progress) -> Vec<EpisodeRecord> {
-    let make = || {
-        plan.policies
-            .iter()
-            .zip(&plan.weights)
-            .map(|(p, w)| p.build(plan.rule, w.as_ref(), plan.mode))
-            .collect::<Result<Vec<_>, _>>()
-    };
     let records = evaluate(
-        &plan.scenario,
-        &plan.configs,
-        &make,
+        &plan.setup(),
         plan.episodes,
         plan.seed,
         plan.threads,

@@ -9,7 +9,8 @@ use plotters::style::FontStyle;
 use skysep_sim::Scenario;
 use skysep_sim::metrics::EpisodeRecord;
 
-const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+const FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
+/// The figures' series colours (matplotlib's first four), in fleet or policy order.
 pub const COLORS: [RGBColor; 4] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
@@ -17,6 +18,7 @@ pub const COLORS: [RGBColor; 4] = [
     RGBColor(214, 39, 40),
 ];
 
+/// Registers the bundled font as plotters' sans-serif (once per process).
 pub fn register_font() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {

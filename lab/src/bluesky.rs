@@ -170,25 +170,24 @@ mod tests {
     use std::collections::HashMap;
     use std::sync::Arc;
 
+    use skysep_sim::Scenario;
     use skysep_sim::policy::{ActionMode, PolicySpec, RuleParams};
     use skysep_sim::rollout::Runner;
-    use skysep_sim::{Env, Scenario};
+    use skysep_sim::setup::EpisodeSetup;
 
     use super::*;
 
     fn episode(seed: u64) -> (Arc<Scenario>, Track) {
         let sc = Arc::new(Scenario::frisco());
-        let configs = vec![sc.config("X").expect("X"), sc.config("Y").expect("Y")];
-        let mut env = Env::new(Arc::clone(&sc), configs);
-        let mut policies: Vec<_> = ["random:X", "rule-based:Y"]
-            .iter()
-            .map(|s| {
-                s.parse::<PolicySpec>()
-                    .expect("spec")
-                    .build(RuleParams::default(), None, ActionMode::Greedy)
-                    .expect("builds")
-            })
-            .collect();
+        let mut setup = EpisodeSetup::new(Arc::clone(&sc), RuleParams::default());
+        for s in ["random:X", "rule-based:Y"] {
+            setup = setup.slot(
+                s.parse::<PolicySpec>().expect("spec"),
+                None,
+                ActionMode::Greedy,
+            );
+        }
+        let (mut env, mut policies) = setup.build().expect("builds");
         let (_, track) = Runner::default().run_tracked(&mut env, &mut policies, 0, seed);
         (sc, track)
     }
