@@ -91,6 +91,25 @@ def expand(text, pos):
         return paths, pos
 
 
+def inline_mods(code):
+    """(start, end, name) of every inline `mod name { ... }` block in `code` (no comments or
+    strings left), so paths inside one resolve from that module: `super::` in a file's
+    `mod tests { use super::*; }` is the file itself, not its parent."""
+    out = []
+    for m in re.finditer(r"\bmod\s+([A-Za-z_][A-Za-z0-9_]*)\s*\{", code):
+        depth, i = 1, m.end()
+        while i < len(code) and depth:
+            depth += {"{": 1, "}": -1}.get(code[i], 0)
+            i += 1
+        out.append((m.end(), i, m.group(1)))
+    return out
+
+
+def scope_at(me, blocks, pos):
+    """The module path at `pos`: the file's module and the inline modules around `pos`."""
+    return list(me) + [name for (a, b, name) in sorted(blocks) if a <= pos < b]
+
+
 def module_files(src_dir):
     """Module path (tuple) -> file, for every .rs file under src_dir."""
     mods = {}
@@ -125,10 +144,13 @@ def edges_of(crate_dir):
     for f, me in by_file.items():
         with open(f, encoding="utf-8") as fh:
             code = strip_comments(fh.read())
-        # A `mod x;` file's own module for `self::`; `super::` is its parent.
+        blocks = inline_mods(code)
+        # A `mod x;` file's own module for `self::`; `super::` is its parent (from inside an
+        # inline module, that module's parent).
         for m in re.finditer(r"(?<!::)\b(crate|super|self)::", code):
             paths, _ = expand(code, m.end())
-            base = {"crate": [], "self": list(me), "super": list(me[:-1])}[m.group(1)]
+            here = scope_at(me, blocks, m.start())
+            base = {"crate": [], "self": here, "super": here[:-1]}[m.group(1)]
             for p in paths:
                 b, q = list(base), list(p)
                 while q and q[0] == "super":  # super::super::
@@ -136,6 +158,17 @@ def edges_of(crate_dir):
                 t = resolve(mods, b + q)
                 # Naming the crate root (lib.rs) is not an import of a sibling file.
                 if t and t != f and by_file[t] != ():
+                    edges[f].add(t)
+        # A path relative to this module through one of its own child modules
+        # (`use child::X;`, `child::f()`) imports that child as surely as `self::child` does.
+        for m in re.finditer(r"(?<![:\w])([A-Za-z_][A-Za-z0-9_]*)::", code):
+            child = tuple(scope_at(me, blocks, m.start())) + (m.group(1),)
+            if child not in mods:
+                continue
+            paths, _ = expand(code, m.end())
+            for p in paths:
+                t = resolve(mods, list(child) + p)
+                if t and t != f:
                     edges[f].add(t)
     return edges
 
@@ -199,6 +232,20 @@ def self_test():
             fh.write("fn h() { crate::a::q(); }\n")
         got = [rel(c) for c in sccs(edges_of(d))]
         assert got == [["src/a.rs", "src/b/inner.rs", "src/c.rs"]], got
+        # A parent that names its child by a relative path, and the child that reads the
+        # parent back (`use super::*`), is a circle too.
+        with open(os.path.join(d, "src", "b", "mod.rs"), "a") as fh:
+            fh.write("use inner::Y;\npub struct W;\n")
+        with open(os.path.join(d, "src", "b", "inner.rs"), "a") as fh:
+            fh.write("use super::*;\n")
+        got = [rel(c) for c in sccs(edges_of(d))]
+        assert any({"src/b/inner.rs", "src/b/mod.rs"} <= set(c) for c in got), got
+        # Inside an inline module, `super::` is the file's own module.
+        with open(os.path.join(d, "src", "lib.rs"), "a") as fh:
+            fh.write("pub mod d;\n")
+        with open(os.path.join(d, "src", "d.rs"), "w") as fh:
+            fh.write("pub fn k() {}\n#[cfg(test)]\nmod tests {\n    use super::*;\n    fn t() { k(); }\n}\n")
+        assert edges_of(d)[os.path.join(d, "src", "d.rs")] == set(), "tests' super is the file"
     print("import_cycles self-test: ok")
 
 

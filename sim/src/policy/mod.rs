@@ -1,38 +1,15 @@
-//! Fleet policies: one decision for every active aircraft of a fleet at once.
+//! Fleet policies: one decision for every active aircraft of a fleet at once. The contract is
+//! [`decide::Policy`]; the kinds are `random`, `rule` and `ppoa2c`, and `spec` names and builds
+//! them.
 
+pub mod decide;
 pub mod ppoa2c;
 pub mod random;
 pub mod rule;
 pub mod spec;
 
-use crate::{Action, Env};
-
+pub use decide::Policy;
 pub use ppoa2c::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights, Sampler, choose};
 pub use random::RandomPolicy;
 pub use rule::{RuleParams, RulePolicy};
 pub use spec::{PolicyKind, PolicySpec, SpecError};
-
-/// A fleet's policy, shared by all its aircraft and asked for all of them in one batch.
-pub trait Policy: Send {
-    /// Short name, e.g. `rule-based`.
-    fn name(&self) -> &str;
-
-    /// Prepares for a new episode; stochastic policies reseed from `seed`.
-    fn reset(&mut self, seed: u64);
-
-    /// Chooses `out[k]` for aircraft `ids[k]` from the current state of `env`.
-    fn act(&mut self, env: &Env, ids: &[usize], out: &mut [Action]);
-
-    /// For learnable policies: log π(action) and V(s) of each aircraft of the last
-    /// [`Policy::act`] call, which training needs; `None` for fixed policies.
-    fn learning_outputs(&self) -> Option<(&[f32], &[f32])> {
-        None
-    }
-
-    /// Why this policy could not decide (a remote policy whose learner went away), once it
-    /// could not: the runner stops the episode there and its caller discards it. Local
-    /// policies never fail.
-    fn failure(&self) -> Option<String> {
-        None
-    }
-}

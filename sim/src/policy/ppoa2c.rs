@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 use safetensors::{Dtype, SafeTensors};
 
 use crate::model::{ACTIONS, FEATURES, NetSpec, Param, VERSION_KEY, WeightsError, dot, gemm};
-use crate::policy::Policy;
+use crate::policy::decide::Policy;
 use crate::{Action, Env};
 
 /// A dense layer stored transposed (`[in, out]`, row-major) for the batched product, and

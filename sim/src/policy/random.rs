@@ -3,7 +3,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::policy::Policy;
+use crate::policy::decide::Policy;
 use crate::{Action, Env};
 
 /// Picks each aircraft's action uniformly at random.

@@ -15,7 +15,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::policy::Policy;
+use crate::policy::decide::Policy;
 use crate::{Action, Env};
 
 /// Thresholds of the rule-based policy.

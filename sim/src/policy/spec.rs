@@ -8,9 +8,10 @@ use std::str::FromStr;
 use std::sync::Arc;
 
 use crate::Scenario;
-use crate::policy::{
-    ActionMode, Policy, Ppoa2cPolicy, Ppoa2cWeights, RandomPolicy, RuleParams, RulePolicy,
-};
+use crate::policy::decide::Policy;
+use crate::policy::ppoa2c::{ActionMode, Ppoa2cPolicy, Ppoa2cWeights};
+use crate::policy::random::RandomPolicy;
+use crate::policy::rule::{RuleParams, RulePolicy};
 use crate::scenario::AircraftConfig;
 
 /// A kind of fleet policy.
