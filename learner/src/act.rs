@@ -296,11 +296,7 @@ fn run(
         counters.rows.fetch_add(rows as u64, Ordering::Relaxed);
         // One forward per weights version among the batch (streams pin theirs at open; all
         // but a handful of steps around an update share one).
-        while !jobs.is_empty() {
-            let w = Arc::clone(&jobs[0].weights);
-            let (group, rest): (Vec<Job>, Vec<Job>) =
-                jobs.into_iter().partition(|j| Arc::ptr_eq(&j.weights, &w));
-            jobs = rest;
+        for (w, group) in group_by_weights(jobs.into_iter().map(|j| (Arc::clone(&j.weights), j))) {
             let rows_of: Vec<&ActRows> = group.iter().map(|j| &j.rows).collect();
             forward_rows(&w, &rows_of, &mut ws, &mut own, &mut logits, &mut values);
             let mut r0 = 0;
@@ -315,6 +311,23 @@ fn run(
             }
         }
     }
+}
+
+/// `items` grouped by the weights they decide with (the same `Arc`): groups in the order
+/// their weights first appear, items in their own order within each, so that every group
+/// is one forward and its outputs slice back in order. The learner's request handler and
+/// its batching thread both group this way.
+pub fn group_by_weights<T>(
+    items: impl IntoIterator<Item = (Arc<Ppoa2cWeights>, T)>,
+) -> Vec<(Arc<Ppoa2cWeights>, Vec<T>)> {
+    let mut groups: Vec<(Arc<Ppoa2cWeights>, Vec<T>)> = Vec::new();
+    for (w, item) in items {
+        match groups.iter_mut().find(|g| Arc::ptr_eq(&g.0, &w)) {
+            Some(g) => g.1.push(item),
+            None => groups.push((w, vec![item])),
+        }
+    }
+    groups
 }
 
 /// One open episode of an `Act` stream.
@@ -448,6 +461,21 @@ mod tests {
         assert!(b.open_stream(2).is_none());
         drop(s1);
         assert!(b.open_stream(2).is_some());
+    }
+
+    #[test]
+    fn rows_group_by_the_very_weights_they_pinned_in_first_seen_order() {
+        let (a, b) = (weights(1), weights(1));
+        // Equal values but two versions pinned apart: two groups, not one.
+        let items = [(&a, 0), (&b, 1), (&a, 2), (&b, 3), (&a, 4)].map(|(w, i)| (Arc::clone(w), i));
+        let g = group_by_weights(items);
+        assert_eq!(g.len(), 2);
+        assert!(Arc::ptr_eq(&g[0].0, &a) && Arc::ptr_eq(&g[1].0, &b));
+        assert_eq!(
+            (g[0].1.clone(), g[1].1.clone()),
+            (vec![0, 2, 4], vec![1, 3])
+        );
+        assert!(group_by_weights(Vec::<(Arc<Ppoa2cWeights>, u8)>::new()).is_empty());
     }
 
     #[test]
