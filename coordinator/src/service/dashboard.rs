@@ -7,7 +7,7 @@
 //! an episode with a private company's fleet cannot be (its weights never come here).
 
 use std::collections::VecDeque;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::Router;
@@ -20,46 +20,11 @@ use skysep_sim::policy::{ActionMode, PolicySpec, Ppoa2cWeights, RuleParams};
 use skysep_sim::rollout::Runner;
 use skysep_sim::setup::EpisodeSetup;
 
-use super::CoordinatorService;
-use crate::campaign::{Finished, Phase};
-
-/// An `/api/state` answer younger than this is answered again: however many pages (or
-/// requests) come, the coordinator builds at most a few per second.
-pub const STATE_EVERY: Duration = Duration::from_millis(500);
-/// How often the dashboard asks each learner for its `Info`, at most.
-pub const INFO_EVERY: Duration = Duration::from_secs(2);
-/// Points per learning curve sent to a page (longer runs are thinned evenly).
-pub const CURVE_POINTS: usize = 1500;
-/// NMACs of recent episodes put on the map.
-pub const RECENT_NMACS: usize = 300;
-/// Training episodes the policy lag on the page is the mean over.
-pub const LAG_WINDOW: usize = 100;
-/// Relayed weights kept per shared company, to re-simulate the latest episodes.
-pub const WEIGHTS_KEPT: usize = 4;
+use super::cache::*;
+use super::state::CoordinatorService;
 
 const PAGE: &str = include_str!("dashboard.html");
-
-/// Learners as (fleet, address), sorted.
-type Learners = Vec<(String, String)>;
-
-/// What the dashboard keeps between polls.
-#[derive(Default)]
-pub struct DashboardCache {
-    /// Learners' `Info`, when it was asked, and of which learners (fleet, address).
-    info: Option<(Instant, Learners, Value)>,
-    /// The latest re-simulated episode: its id and the page's JSON for it.
-    latest: Option<(String, Value)>,
-    /// The last `/api/state` answer and when it was made.
-    state: Option<(Instant, Arc<String>)>,
-}
-
-/// The dashboard's state in the service: the cache, and a gate so that one re-simulation
-/// runs at a time however many pages ask (the others then find it in the cache).
-#[derive(Default)]
-pub struct SharedCache {
-    cache: Mutex<DashboardCache>,
-    resim: Mutex<()>,
-}
+use crate::campaign::{Finished, Phase};
 
 /// The routes: `/` (the page), `/api/state` (campaign, curves, learners, NMACs) and
 /// `/api/latest` (the latest episode's track, when it can be re-simulated).
