@@ -1,0 +1,238 @@
+//! Groups: one thread each, keyed by the private learners their episodes need, with their
+//! own runtime and connections; an episode goes to the least loaded group of its key, and an
+//! idle group ends.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use skysep_proto::v1::{self};
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+use crate::remote::cycle::Cycle;
+use crate::remote::episode::{ActCounters, LearnerKey, PrivateEpisode};
+use crate::remote::link::{Link, Stream};
+
+/// How long a group with no episodes waits for one before its thread ends.
+pub(super) const GROUP_IDLE: Duration = Duration::from_secs(10);
+
+/// The group threads of one session, by the private learners their episodes need.
+#[derive(Clone, Default)]
+pub struct Groups {
+    pub(super) inner: Arc<Mutex<HashMap<Vec<LearnerKey>, Vec<Group>>>>,
+}
+
+/// One group thread's entry point.
+#[derive(Clone)]
+pub(super) struct Group {
+    pub(super) tx: mpsc::UnboundedSender<PrivateEpisode>,
+    pub(super) load: Arc<AtomicUsize>,
+}
+
+impl Groups {
+    /// Runs `e` in the least loaded of the `per_key` groups for its learners (started as
+    /// needed); its outcome arrives on its reply.
+    pub fn submit(
+        &self,
+        e: PrivateEpisode,
+        per_key: usize,
+        stop: &CancellationToken,
+        counters: &Arc<ActCounters>,
+    ) -> Result<(), String> {
+        let mut key: Vec<LearnerKey> = e.private.iter().map(|p| p.learner.clone()).collect();
+        key.sort();
+        let mut m = self.inner.lock().map_err(|_| "group registry poisoned")?;
+        let groups = m.entry(key.clone()).or_default();
+        while groups.len() < per_key.max(1) {
+            let (tx, rx) = mpsc::unbounded_channel();
+            // The group's own runtime: its connections' tasks run on its thread, polled
+            // while it waits for answers.
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .map_err(|e| format!("starting a private rollout runtime: {e}"))?;
+            let load = Arc::new(AtomicUsize::new(0));
+            let g = Group {
+                tx,
+                load: Arc::clone(&load),
+            };
+            let (reg, stop, counters) = (self.clone(), stop.clone(), Arc::clone(counters));
+            let id = groups.len();
+            let k = key.clone();
+            std::thread::Builder::new()
+                .name(format!("private-rollout-{id}"))
+                .spawn(move || run_group(rx, load, rt, stop, counters, reg, k))
+                .map_err(|e| format!("starting a private rollout thread: {e}"))?;
+            groups.push(g);
+        }
+        let g = groups
+            .iter()
+            .min_by_key(|g| g.load.load(Ordering::Relaxed))
+            .ok_or("no private rollout group")?;
+        g.load.fetch_add(1, Ordering::Relaxed);
+        g.tx.send(e)
+            .map_err(|_| "private rollout group stopped".to_string())
+    }
+
+    /// Forgets the group whose load is `load` (its thread is ending), under the lock, so no
+    /// episode is sent to it after it has taken its last.
+    fn retire(&self, key: &[LearnerKey], load: &Arc<AtomicUsize>) -> bool {
+        let Ok(mut m) = self.inner.lock() else {
+            return true;
+        };
+        if load.load(Ordering::Relaxed) != 0 {
+            return false;
+        }
+        if let Some(v) = m.get_mut(key) {
+            v.retain(|g| !Arc::ptr_eq(&g.load, load));
+            if v.is_empty() {
+                m.remove(key);
+            }
+        }
+        true
+    }
+}
+
+/// A group thread: runs its episodes in step until the session ends, or until it has had
+/// none for [`GROUP_IDLE`].
+pub(super) fn run_group(
+    mut rx: mpsc::UnboundedReceiver<PrivateEpisode>,
+    load: Arc<AtomicUsize>,
+    rt: tokio::runtime::Runtime,
+    stop: CancellationToken,
+    counters: Arc<ActCounters>,
+    registry: Groups,
+    key: Vec<LearnerKey>,
+) {
+    // Channels made here (the links' clients) spawn their tasks on the group's runtime.
+    let _in_rt = rt.enter();
+    let mut c = Cycle::default();
+    let mut idle_since = Instant::now();
+    loop {
+        if c.running.is_empty() {
+            // Nothing open: the streams go (the learner forgets their episodes).
+            for l in &mut c.links {
+                l.stream = None;
+                l.closing.clear();
+            }
+            // Waiting on the runtime keeps the idle connections answering keepalives.
+            match rt.block_on(tokio::time::timeout(Duration::from_millis(100), rx.recv())) {
+                Ok(Some(e)) => c.add(e),
+                Err(_) => {
+                    if stop.is_cancelled()
+                        || (idle_since.elapsed() > GROUP_IDLE && registry.retire(&key, &load))
+                    {
+                        return;
+                    }
+                    continue;
+                }
+                Ok(None) => return,
+            }
+        }
+        while let Ok(e) = rx.try_recv() {
+            c.add(e);
+        }
+        let before = c.running.len();
+        if stop.is_cancelled() {
+            c.fail_all("session ended");
+            load.fetch_sub(before, Ordering::Relaxed);
+            return;
+        }
+        let reqs = c.requests();
+        let answers = rt.block_on(round_trips(&mut c.links, reqs, &stop, &counters));
+        c.dispatch(answers);
+        c.step();
+        load.fetch_sub(before - c.running.len(), Ordering::Relaxed);
+        idle_since = Instant::now();
+    }
+}
+
+/// Sends each learner its request (those with anything in it) and waits for all answers at
+/// once; `None` for a learner sent nothing.
+pub(super) async fn round_trips(
+    links: &mut [Link],
+    reqs: Vec<v1::ActRequest>,
+    stop: &CancellationToken,
+    counters: &ActCounters,
+) -> Vec<Option<Result<v1::ActResponse, String>>> {
+    let t0 = Instant::now();
+    let n = links.len();
+    let calls = links.iter_mut().zip(reqs).map(|(l, req)| async move {
+        if req.open.is_empty() && req.step.is_empty() {
+            // Closes alone wait for the next request (or the stream's end).
+            l.closing.extend(req.close);
+            return None;
+        }
+        if l.stream.is_none() {
+            let client = match &l.client {
+                Some(c) => c.clone(),
+                None => match (l.connect)() {
+                    Ok(c) => l.client.insert(c).clone(),
+                    Err(e) => return Some(Err(e)),
+                },
+            };
+            match Stream::open(client).await {
+                Ok(s) => l.stream = Some(s),
+                Err(e) => return Some(Err(e)),
+            }
+        }
+        counters.requests.fetch_add(1, Ordering::Relaxed);
+        let s = l.stream.as_mut()?;
+        Some(s.round_trip(req).await)
+    });
+    let answers = tokio::select! {
+        a = futures::future::join_all(calls) => a,
+        _ = stop.cancelled() => return (0..n).map(|_| Some(Err("session ended".to_string()))).collect(),
+    };
+    let ns = t0.elapsed().as_nanos() as u64;
+    for r in answers.iter().flatten().flatten() {
+        let k = r.decision.len() as u64;
+        counters.steps.fetch_add(k, Ordering::Relaxed);
+        counters.rtt_ns.fetch_add(k * ns, Ordering::Relaxed);
+        counters.batch_rows.fetch_add(
+            r.decision.iter().map(|d| u64::from(d.batch_rows)).sum(),
+            Ordering::Relaxed,
+        );
+    }
+    answers
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn group() -> Group {
+        let (tx, _rx) = mpsc::unbounded_channel();
+        Group {
+            tx,
+            load: Arc::new(AtomicUsize::new(0)),
+        }
+    }
+
+    #[test]
+    fn a_group_still_holding_episodes_stays_and_an_idle_one_is_forgotten_with_its_key() {
+        let key: Vec<LearnerKey> = vec![("A".into(), "https://a:1".into())];
+        let (busy, idle) = (group(), group());
+        busy.load.store(2, Ordering::Relaxed);
+        let groups = Groups::default();
+        groups
+            .inner
+            .lock()
+            .unwrap()
+            .insert(key.clone(), vec![busy.clone(), idle.clone()]);
+        assert!(
+            !groups.retire(&key, &busy.load),
+            "busy: its thread must keep running"
+        );
+        assert!(groups.retire(&key, &idle.load));
+        assert_eq!(groups.inner.lock().unwrap()[&key].len(), 1);
+        busy.load.store(0, Ordering::Relaxed);
+        assert!(groups.retire(&key, &busy.load));
+        assert!(
+            !groups.inner.lock().unwrap().contains_key(&key),
+            "last group: key dropped"
+        );
+    }
+}
