@@ -9,7 +9,8 @@
 //!   and [`env`], which steps all of them together;
 //! - the fleet [`policy`]s (random, rule-based, PPOA2C inference) and the network contract
 //!   they share with the learner ([`model`]);
-//! - [`rollout`] (whole episodes), [`stepper`] (episodes stepped by a caller, e.g. Python,
+//! - [`setup`] (one episode's fleets, built alike by everyone who flies or re-flies it),
+//!   [`rollout`] (whole episodes), [`stepper`] (episodes stepped by a caller, e.g. Python,
 //!   with flat observation arrays), the columnar [`trajectory`] they record, the episode
 //!   [`metrics`], the [`track`] of an episode (what a replay draws), and every seed
 //!   derivation ([`seed`]).

@@ -8,6 +8,11 @@ use skysep_sim::rollout::Runner;
 use skysep_sim::setup::{EpisodeSetup, SetupError};
 use skysep_sim::{Env, Scenario};
 
+/// Why a set-up was refused (the built policies have no Debug, so no `unwrap_err`).
+fn refused(s: &EpisodeSetup) -> SetupError {
+    s.build().err().expect("refused")
+}
+
 fn frisco() -> Arc<Scenario> {
     Arc::new(Scenario::frisco())
 }
@@ -70,7 +75,7 @@ fn a_wrong_slot_count_an_unknown_config_missing_weights_or_scales_are_refused() 
         ActionMode::Greedy,
     );
     assert!(matches!(
-        one.build().unwrap_err(),
+        refused(&one),
         SetupError::Slots { got: 1, want: 2 }
     ));
     let unknown = one.clone().slot(
@@ -78,7 +83,7 @@ fn a_wrong_slot_count_an_unknown_config_missing_weights_or_scales_are_refused() 
         None,
         ActionMode::Greedy,
     );
-    let e = unknown.build().unwrap_err();
+    let e = refused(&unknown);
     assert!(
         e.to_string()
             .starts_with("fleet slot 1: unknown aircraft configuration `Z`"),
@@ -90,7 +95,7 @@ fn a_wrong_slot_count_an_unknown_config_missing_weights_or_scales_are_refused() 
         ActionMode::Greedy,
     );
     assert!(matches!(
-        unweighted.build().unwrap_err(),
+        refused(&unweighted),
         SetupError::Spec {
             slot: 1,
             source: SpecError::NoWeights { .. }
@@ -98,7 +103,7 @@ fn a_wrong_slot_count_an_unknown_config_missing_weights_or_scales_are_refused() 
     ));
     let scales = rule_vs_random(&sc).with_progress_scales(vec![1.0]);
     assert!(matches!(
-        scales.build().unwrap_err(),
+        refused(&scales),
         SetupError::ProgressScales { got: 1, want: 2 }
     ));
 }
