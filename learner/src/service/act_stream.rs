@@ -291,28 +291,13 @@ pub(super) struct ActStream {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use prometheus_client::registry::Registry;
-    use skysep_sim::model::{FEATURES, NetSpec};
-    use tokio_util::sync::CancellationToken;
+    use skysep_sim::model::FEATURES;
 
-    use crate::ppo::{PpoConfig, Trainer};
     use crate::service::settings::LearnerSettings;
+    use crate::service::testing;
 
     fn learner() -> LearnerService {
-        let t = Trainer::new(
-            NetSpec::default(),
-            PpoConfig::default(),
-            0,
-            tch::Device::Cpu,
-        );
-        let (svc, _task) = LearnerService::start(
-            t,
-            LearnerSettings::default(),
-            &mut Registry::default(),
-            CancellationToken::new(),
-        )
-        .unwrap();
-        svc
+        testing::learner(LearnerSettings::default())
     }
 
     fn episode(

@@ -17,6 +17,8 @@ mod metrics;
 mod push;
 mod settings;
 mod state;
+#[cfg(test)]
+mod testing;
 mod train_loop;
 
 pub use metrics::LearnerMetrics;

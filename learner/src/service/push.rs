@@ -219,12 +219,8 @@ impl Drop for QueuedSlot<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use prometheus_client::registry::Registry;
-    use skysep_sim::model::NetSpec;
-    use tokio_util::sync::CancellationToken;
-
-    use crate::ppo::{PpoConfig, Trainer};
     use crate::service::settings::LearnerSettings;
+    use crate::service::testing;
 
     fn chunk(fleet: &str, id: &str, version: u64, seq: u32) -> v1::TrajectoryChunk {
         v1::TrajectoryChunk {
@@ -272,19 +268,7 @@ mod tests {
 
     #[tokio::test]
     async fn an_episode_dropped_before_the_queue_takes_it_is_uncounted_and_forgotten() {
-        let t = Trainer::new(
-            NetSpec::default(),
-            PpoConfig::default(),
-            0,
-            tch::Device::Cpu,
-        );
-        let (svc, _task) = LearnerService::start(
-            t,
-            LearnerSettings::default(),
-            &mut Registry::default(),
-            CancellationToken::new(),
-        )
-        .unwrap();
+        let svc = testing::learner(LearnerSettings::default());
         let s = &svc.shared;
         assert!(s.seen.lock().unwrap().insert("e1", u64::MAX, 0));
         let slot = QueuedSlot::enter(s, "e1");

@@ -171,23 +171,8 @@ pub(super) fn checkpoint(s: &LearnerSettings, t: &Trainer) -> Result<(), String>
 #[cfg(test)]
 mod tests {
     use super::*;
-    use prometheus_client::registry::Registry;
-    use skysep_sim::model::NetSpec;
-    use tokio_util::sync::CancellationToken;
-
-    use crate::ppo::PpoConfig;
     use crate::service::state::LearnerService;
-
-    fn trainer(version: u64) -> Trainer {
-        let mut t = Trainer::new(
-            NetSpec::default(),
-            PpoConfig::default(),
-            0,
-            tch::Device::Cpu,
-        );
-        t.version = version;
-        t
-    }
+    use crate::service::testing::{self, trainer};
 
     /// A service of its own (its training task idle, nothing queued) and a weights channel
     /// to publish into.
@@ -196,13 +181,7 @@ mod tests {
             snapshot_every,
             ..Default::default()
         };
-        let (svc, _task) = LearnerService::start(
-            trainer(0),
-            settings,
-            &mut Registry::default(),
-            CancellationToken::new(),
-        )
-        .unwrap();
+        let svc = testing::learner(settings);
         let (first, _) = weights_of("A", &trainer(0)).unwrap();
         (svc, watch::channel(Arc::new(first)).0)
     }
