@@ -273,13 +273,7 @@ pub fn load(path: &Path, device: Device) -> Result<(Trainer, Checkpoint), Checkp
         tensors.push((name.to_string(), shape, data));
     }
     // Same validation as weights from the network (finite values, consistent sizes).
-    let weights = skysep_sim::model::to_safetensors(&tensors, version).map_err(|source| {
-        CheckpointError::Weights {
-            path: p.clone(),
-            source,
-        }
-    })?;
-    Ppoa2cWeights::from_safetensors(&weights).map_err(|source| CheckpointError::Weights {
+    Ppoa2cWeights::from_tensors(&tensors, version).map_err(|source| CheckpointError::Weights {
         path: p.clone(),
         source,
     })?;
