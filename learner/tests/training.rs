@@ -95,6 +95,44 @@ fn corrupt_checkpoints_are_refused() {
 }
 
 #[test]
+fn a_checkpoint_whose_weights_hold_a_nan_is_refused_naming_the_tensor() {
+    use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+    let dir = std::env::temp_dir().join(format!("skysep-nan-{}", std::process::id()));
+    let path = dir.join("A.safetensors");
+    let t = Trainer::new(NetSpec::default(), cfg(), 1, Device::Cpu);
+    save_checkpoint(&t, &HashMap::new(), &path).unwrap();
+    // The same file (every tensor, the metadata) with one weight made NaN, as a bad disk or
+    // a hand edit could leave it.
+    let bytes = std::fs::read(&path).unwrap();
+    let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let mut data: Vec<(String, Vec<usize>, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| (n, v.shape().to_vec(), v.data().to_vec()))
+        .collect();
+    let bad = data.iter_mut().find(|d| d.0 == "fc2.weight").unwrap();
+    bad.2[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let views: Vec<(String, TensorView)> = data
+        .iter()
+        .map(|(n, s, d)| {
+            (
+                n.clone(),
+                TensorView::new(Dtype::F32, s.clone(), d).unwrap(),
+            )
+        })
+        .collect();
+    let edited = safetensors::serialize(views, meta.metadata().clone()).unwrap();
+    std::fs::write(&path, edited).unwrap();
+    let e = load_checkpoint(&path, Device::Cpu).unwrap_err().to_string();
+    assert!(
+        e.contains("A.safetensors") && e.contains("fc2.weight"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
 fn binaries_link_libtorch_cuda_when_libtorch_has_it() {
     let lib = std::path::PathBuf::from(env!("SKYSEP_LIBTORCH_LIB"));
     if !lib.join("libtorch_cuda.so").exists() {
