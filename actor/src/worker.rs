@@ -450,9 +450,11 @@ impl Job {
         }
         let (episode, seed) = (a.episode, a.seed);
         let rec_mask = record.clone();
-        let mut env = setup.env()?;
         let (rec, flights, failure) = if private.is_empty() {
+            // The environment is made on the blocking thread too (a dense layout's lookup
+            // tables take a while), not on the session's runtime.
             tokio::task::spawn_blocking(move || {
+                let mut env = setup.env()?;
                 let (rec, flights) = Runner::default().run_recording(
                     &mut env,
                     &mut policies,
@@ -461,12 +463,13 @@ impl Job {
                     seed,
                 );
                 let failure = policies.iter().find_map(|p| p.failure());
-                (rec, flights, failure)
+                anyhow::Ok((rec, flights, failure))
             })
-            .await?
+            .await??
         } else {
             // A private fleet decides through its learner: the episode joins one of the
             // threads that step many such episodes at once (crate::remote).
+            let env = setup.env()?;
             let (reply, outcome) = tokio::sync::oneshot::channel();
             let e = PrivateEpisode {
                 episode: Episode::start(env, policies, rec_mask, episode, seed),
