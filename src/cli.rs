@@ -89,6 +89,8 @@ pub enum LayoutKind {
     Grid,
     /// Distribution centres with outbound spokes; neighbouring hubs' spokes cross.
     Radial,
+    /// Routes through random shared merge points, each in one general direction.
+    Random,
 }
 
 /// `skysep scenario generate`.
@@ -118,7 +120,22 @@ pub struct GenerateArgs {
     /// Radial: length of each spoke, metres [default: 5000].
     #[arg(long)]
     pub spoke_length_m: Option<f64>,
-    /// Companies (fleets A, B, ...); corridors or spokes go to them in turn.
+    /// Random: the generator's seed [default: 1].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Random: merge points scattered over the square, at least 1 km apart [default: 60].
+    #[arg(long)]
+    pub points: Option<u32>,
+    /// Random: routes [default: 120].
+    #[arg(long)]
+    pub routes: Option<u32>,
+    /// Random: merge points each route flies through [default: 4].
+    #[arg(long)]
+    pub hops: Option<u32>,
+    /// Random: side of the square the merge points lie in, metres [default: 16000].
+    #[arg(long)]
+    pub area_m: Option<f64>,
+    /// Companies (fleets A, B, ...); corridors, spokes or routes go to them in turn.
     #[arg(long, default_value_t = 4)]
     pub companies: u32,
     /// Aircraft each company launches per corridor and episode.

@@ -121,28 +121,34 @@ pub fn run_scenario_generate(args: crate::cli::GenerateArgs) -> anyhow::Result<(
     let slots = args
         .slots
         .unwrap_or(args.aircraft_per_route + args.aircraft_per_route.div_ceil(5));
-    // A flag of the other layout would be silently ignored: refuse it by name.
-    let (grid_flags, radial_flags) = (
-        [
-            ("--rows", args.rows.is_some()),
-            ("--cols", args.cols.is_some()),
-            ("--spacing-m", args.spacing_m.is_some()),
-        ],
-        [
-            ("--hubs", args.hubs.is_some()),
-            ("--hub-spacing-m", args.hub_spacing_m.is_some()),
-            ("--spokes", args.spokes.is_some()),
-            ("--spoke-length-m", args.spoke_length_m.is_some()),
-        ],
-    );
-    let foreign = match args.layout {
-        LayoutKind::Grid => radial_flags.iter().find(|f| f.1),
-        LayoutKind::Radial => grid_flags.iter().find(|f| f.1),
-    };
-    if let Some((flag, _)) = foreign {
+    // A flag of another layout would be silently ignored: refuse it by name.
+    let flags = [
+        (LayoutKind::Grid, "--rows", args.rows.is_some()),
+        (LayoutKind::Grid, "--cols", args.cols.is_some()),
+        (LayoutKind::Grid, "--spacing-m", args.spacing_m.is_some()),
+        (LayoutKind::Radial, "--hubs", args.hubs.is_some()),
+        (
+            LayoutKind::Radial,
+            "--hub-spacing-m",
+            args.hub_spacing_m.is_some(),
+        ),
+        (LayoutKind::Radial, "--spokes", args.spokes.is_some()),
+        (
+            LayoutKind::Radial,
+            "--spoke-length-m",
+            args.spoke_length_m.is_some(),
+        ),
+        (LayoutKind::Random, "--seed", args.seed.is_some()),
+        (LayoutKind::Random, "--points", args.points.is_some()),
+        (LayoutKind::Random, "--routes", args.routes.is_some()),
+        (LayoutKind::Random, "--hops", args.hops.is_some()),
+        (LayoutKind::Random, "--area-m", args.area_m.is_some()),
+    ];
+    if let Some((_, flag, _)) = flags.iter().find(|f| f.2 && f.0 != args.layout) {
         let kind = match args.layout {
             LayoutKind::Grid => "grid",
             LayoutKind::Radial => "radial",
+            LayoutKind::Random => "random",
         };
         bail!("{flag}: not a parameter of --layout {kind}");
     }
@@ -179,6 +185,19 @@ pub fn run_scenario_generate(args: crate::cli::GenerateArgs) -> anyhow::Result<(
                 hub_spacing_m: args.hub_spacing_m.unwrap_or(6000.0),
                 spokes,
                 spoke_length_m: args.spoke_length_m.unwrap_or(5000.0),
+                traffic,
+            };
+            (l.name.clone(), l.to_toml())
+        }
+        LayoutKind::Random => {
+            let (points, routes) = (args.points.unwrap_or(60), args.routes.unwrap_or(120));
+            let l = skysep_sim::layout::RandomLayout {
+                name: named(format!("random-{points}p{routes}r")),
+                seed: args.seed.unwrap_or(1),
+                points,
+                routes,
+                hops: args.hops.unwrap_or(4),
+                area_m: args.area_m.unwrap_or(16_000.0),
                 traffic,
             };
             (l.name.clone(), l.to_toml())

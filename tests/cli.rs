@@ -707,6 +707,73 @@ fn a_generated_radial_layout_is_a_scenario_eval_flies_and_a_grid_flag_is_refused
 }
 
 #[test]
+fn a_generated_random_routes_layout_is_seeded_eval_flies_it_and_a_radial_flag_is_refused_by_name() {
+    let dir = tmpdir("generate-random");
+    let gen_ = |seed: &str, name: &str| {
+        let path = dir.join(name);
+        let o = skysep(&[
+            "scenario",
+            "generate",
+            "--layout",
+            "random",
+            "--seed",
+            seed,
+            "--points",
+            "20",
+            "--routes",
+            "24",
+            "--area-m",
+            "10000",
+            "--aircraft-per-route",
+            "2",
+            "--out",
+            path.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        (path.clone(), std::fs::read_to_string(&path).unwrap())
+    };
+    let (path, text) = gen_("3", "a.toml");
+    assert_eq!(gen_("3", "b.toml").1, text, "one seed, one file");
+    assert_ne!(gen_("4", "c.toml").1, text, "another seed, another layout");
+    let sc = skysep_sim::Scenario::from_toml_str(&text, "r").unwrap();
+    assert_eq!(
+        (sc.routes.len(), sc.fleets.len(), sc.aircraft_count()),
+        (24, 4, 48)
+    );
+    assert!(!sc.bottlenecks.is_empty(), "routes meet at merge points");
+    let run = dir.join("eval");
+    let o = skysep(&[
+        "eval",
+        "--scenario",
+        path.to_str().unwrap(),
+        "--fleet",
+        "A=rule-based:X",
+        "--fleet",
+        "B=random:Y",
+        "--episodes",
+        "2",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let companies = std::fs::read_to_string(run.join("companies.md")).unwrap();
+    assert_eq!(companies.lines().skip(2).count(), 4, "{companies}");
+    let o = skysep(&[
+        "scenario", "generate", "--layout", "random", "--spokes", "6",
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--spokes") && err.contains("--layout random"),
+        "{err}"
+    );
+    let o = skysep(&["scenario", "generate", "--layout", "random", "--hops", "0"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--hops: must be 1 to 16"), "{err}");
+}
+
+#[test]
 fn the_density_study_flies_each_combination_at_each_traffic_multiple_and_its_1x_is_eval() {
     let dir = tmpdir("density");
     let out = dir.join("density");
