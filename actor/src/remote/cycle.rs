@@ -201,7 +201,7 @@ impl Cycle {
     /// Decides the shared learning fleets of every episode: one forward per set of weights
     /// over all their aircraft alive now, then each episode's draws from its own generator
     /// in aircraft order, as its local policy would.
-    fn decide_locally(&mut self) {
+    pub(super) fn decide_locally(&mut self) {
         let Cycle {
             running,
             ws,
@@ -260,9 +260,10 @@ impl Cycle {
         }
     }
 
-    /// Steps every episode once, then hands back those that ended.
+    /// Steps every episode once with the decisions handed to its policies (the private
+    /// fleets' by [`Cycle::dispatch`], the shared ones' by [`Cycle::decide_locally`]), then
+    /// hands back those that ended.
     pub(super) fn step(&mut self) {
-        self.decide_locally();
         for r in &mut self.running {
             r.episode.step();
         }
@@ -394,6 +395,7 @@ mod tests {
             }
             let a = answer(&reqs[0]);
             c.dispatch(vec![Some(Ok(a))]);
+            c.decide_locally();
             c.step();
         }
         panic!("no private aircraft in 1000 steps");
@@ -417,6 +419,7 @@ mod tests {
             vec![0, 1]
         );
         c.dispatch(vec![Some(Ok(answer(&first[0])))]);
+        c.decide_locally();
         c.step();
         let req = cycle_until_stepping(&mut c);
         assert!(req.open.is_empty(), "an episode is opened once");
@@ -432,6 +435,7 @@ mod tests {
             message: "ticket revoked".into(),
         });
         c.dispatch(vec![Some(Ok(a))]);
+        c.decide_locally();
         c.step();
         let o1 = r1.try_recv().expect("episode 1 ended");
         let why = o1.failure.expect("episode 1 failed");
@@ -453,6 +457,7 @@ mod tests {
         c.add(e0);
         let first = c.requests();
         c.dispatch(vec![Some(Ok(answer(&first[0])))]);
+        c.decide_locally();
         c.step();
         let _ = cycle_until_stepping(&mut c);
         c.dispatch(vec![Some(Err("Unavailable: connection reset".into()))]);
@@ -460,6 +465,7 @@ mod tests {
             c.links[0].stream.is_none(),
             "the stream is dropped, to be reopened"
         );
+        c.decide_locally();
         c.step();
         let o = r0.try_recv().expect("the episode ended");
         let why = o.failure.expect("it failed");
@@ -479,6 +485,7 @@ mod tests {
         let mut a = answer(&first[0]);
         a.opened.clear();
         c.dispatch(vec![Some(Ok(a))]);
+        c.decide_locally();
         c.step();
         cycle_until_done(&mut c);
         let o = r0.try_recv().expect("the episode ended");
@@ -498,6 +505,7 @@ mod tests {
             let reqs = c.requests();
             let a = answer(&reqs[0]);
             c.dispatch(vec![Some(Ok(a))]);
+            c.decide_locally();
             c.step();
         }
         panic!("the episode did not end");

@@ -140,8 +140,12 @@ pub(super) fn run_group(
             load.fetch_sub(before, Ordering::Relaxed);
             return;
         }
+        // While the learners decide the private fleets, the thread decides the shared ones:
+        // their forward needs only this step's observations, not the answers.
         let reqs = c.requests();
-        let answers = rt.block_on(round_trips(&mut c.links, reqs, &stop, &counters));
+        let sent = rt.block_on(send(&mut c.links, reqs, &counters));
+        c.decide_locally();
+        let answers = rt.block_on(receive(&mut c.links, sent, &stop, &counters));
         c.dispatch(answers);
         c.step();
         load.fetch_sub(before - c.running.len(), Ordering::Relaxed);
@@ -149,16 +153,26 @@ pub(super) fn run_group(
     }
 }
 
-/// Sends each learner its request (those with anything in it) and waits for all answers at
-/// once; `None` for a learner sent nothing.
-pub(super) async fn round_trips(
+/// The requests of one cycle on their way: for each learner, whether one was sent (or why
+/// it could not be), and when.
+pub(super) struct Sent {
+    links: Vec<Option<Result<(), String>>>,
+    at: Instant,
+}
+
+/// Yields that let the group's runtime write out what [`send`] queued before the thread
+/// turns to its own work: the first runs the request body's task, which hands the message
+/// to the connection's task, which the next writes to the socket; the rest are to spare.
+const FLUSH_YIELDS: u32 = 2;
+
+/// Sends each learner its request (those with anything in it), opening its stream first if
+/// needed, and lets the runtime write them out; [`receive`] takes the answers.
+pub(super) async fn send(
     links: &mut [Link],
     reqs: Vec<v1::ActRequest>,
-    stop: &CancellationToken,
     counters: &ActCounters,
-) -> Vec<Option<Result<v1::ActResponse, String>>> {
-    let t0 = Instant::now();
-    let n = links.len();
+) -> Sent {
+    let at = Instant::now();
     let calls = links.iter_mut().zip(reqs).map(|(l, req)| async move {
         if req.open.is_empty() && req.step.is_empty() {
             // Closes alone wait for the next request (or the stream's end).
@@ -180,13 +194,38 @@ pub(super) async fn round_trips(
         }
         counters.requests.fetch_add(1, Ordering::Relaxed);
         let s = l.stream.as_mut()?;
-        Some(s.round_trip(req).await)
+        Some(s.send(req).await)
+    });
+    let links = futures::future::join_all(calls).await;
+    for _ in 0..FLUSH_YIELDS {
+        tokio::task::yield_now().await;
+    }
+    Sent { links, at }
+}
+
+/// Waits for the answers of every learner [`send`] reached, all at once; `None` for a
+/// learner sent nothing.
+pub(super) async fn receive(
+    links: &mut [Link],
+    sent: Sent,
+    stop: &CancellationToken,
+    counters: &ActCounters,
+) -> Vec<Option<Result<v1::ActResponse, String>>> {
+    let n = links.len();
+    let calls = links.iter_mut().zip(sent.links).map(|(l, s)| async move {
+        match s? {
+            Err(e) => Some(Err(e)),
+            Ok(()) => match l.stream.as_mut() {
+                Some(s) => Some(s.receive().await),
+                None => Some(Err("Act stream closed".to_string())),
+            },
+        }
     });
     let answers = tokio::select! {
         a = futures::future::join_all(calls) => a,
         _ = stop.cancelled() => return (0..n).map(|_| Some(Err("session ended".to_string()))).collect(),
     };
-    let ns = t0.elapsed().as_nanos() as u64;
+    let ns = sent.at.elapsed().as_nanos() as u64;
     for r in answers.iter().flatten().flatten() {
         let k = r.decision.len() as u64;
         counters.steps.fetch_add(k, Ordering::Relaxed);

@@ -30,14 +30,17 @@ impl Stream {
         }
     }
 
-    pub(super) async fn round_trip(
-        &mut self,
-        req: v1::ActRequest,
-    ) -> Result<v1::ActResponse, String> {
+    /// Queues `req` on the stream; the group's runtime writes it out while the group next
+    /// waits on it.
+    pub(super) async fn send(&mut self, req: v1::ActRequest) -> Result<(), String> {
         self.tx
             .send(req)
             .await
-            .map_err(|_| "Act stream closed".to_string())?;
+            .map_err(|_| "Act stream closed".to_string())
+    }
+
+    /// The answer to the oldest request sent and not yet answered.
+    pub(super) async fn receive(&mut self) -> Result<v1::ActResponse, String> {
         match tokio::time::timeout(ACT_STEP_DEADLINE, self.rx.message()).await {
             Ok(Ok(Some(r))) => Ok(r),
             Ok(Ok(None)) => Err("the learner ended the Act stream".into()),

@@ -3,8 +3,10 @@
 //!
 //! The rollout is vectorised, as SEED RL's actors are: a [`Group`] is one thread that
 //! advances many episodes in step. Each cycle it gathers the observations of every episode's
-//! private aircraft into one request per learner, waits for the answers (all learners at
-//! once), then steps every episode with them. One request per cycle, not per episode; each
+//! private aircraft into one request per learner, runs the shared learning fleets' forward
+//! while the learners decide (it needs only this step's observations), waits for the answers
+//! (all learners at once), then steps every episode with them. One request per cycle, not per
+//! episode; each
 //! group has its own single-threaded runtime and connections, so a round trip is written,
 //! read and decoded on the group's thread without waking another. An actor runs a few
 //! groups per set of private learners, so that one
