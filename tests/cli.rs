@@ -629,6 +629,26 @@ fn a_generated_grid_layout_is_a_scenario_eval_flies_and_a_bad_parameter_is_named
     assert!(err.contains("--companies"), "{err}");
 }
 
+/// `skysep eval` of two episodes on a generated layout, A rule-based and B random (the
+/// other companies as the layout has them); fails the test if it fails.
+fn eval_generated(scenario: &std::path::Path, out: &std::path::Path) -> Output {
+    let o = skysep(&[
+        "eval",
+        "--scenario",
+        scenario.to_str().unwrap(),
+        "--fleet",
+        "A=rule-based:X",
+        "--fleet",
+        "B=random:Y",
+        "--episodes",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    o
+}
+
 #[test]
 fn a_generated_radial_layout_is_a_scenario_eval_flies_and_a_grid_flag_is_refused_by_name() {
     let dir = tmpdir("generate-radial");
@@ -661,20 +681,7 @@ fn a_generated_radial_layout_is_a_scenario_eval_flies_and_a_grid_flag_is_refused
         "neighbouring hubs' spokes cross"
     );
     let run = dir.join("eval");
-    let o = skysep(&[
-        "eval",
-        "--scenario",
-        path.to_str().unwrap(),
-        "--fleet",
-        "A=rule-based:X",
-        "--fleet",
-        "B=random:Y",
-        "--episodes",
-        "2",
-        "--out",
-        run.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = eval_generated(&path, &run);
     // Four companies: a row each in companies.md (printed too), Jain's index in the table.
     let companies = std::fs::read_to_string(run.join("companies.md")).unwrap();
     let rows: Vec<&str> = companies.lines().skip(2).collect();
@@ -742,20 +749,7 @@ fn a_generated_random_routes_layout_is_seeded_eval_flies_it_and_a_radial_flag_is
     );
     assert!(!sc.bottlenecks.is_empty(), "routes meet at merge points");
     let run = dir.join("eval");
-    let o = skysep(&[
-        "eval",
-        "--scenario",
-        path.to_str().unwrap(),
-        "--fleet",
-        "A=rule-based:X",
-        "--fleet",
-        "B=random:Y",
-        "--episodes",
-        "2",
-        "--out",
-        run.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = eval_generated(&path, &run);
     let companies = std::fs::read_to_string(run.join("companies.md")).unwrap();
     assert_eq!(companies.lines().skip(2).count(), 4, "{companies}");
     let o = skysep(&[

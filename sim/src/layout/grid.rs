@@ -113,7 +113,7 @@ impl GridLayout {
 mod tests {
     use super::GridLayout;
     use crate::Scenario;
-    use crate::layout::text::{LayoutError, Traffic};
+    use crate::layout::text::{LayoutError, Traffic, refused_field};
 
     fn layout() -> GridLayout {
         GridLayout {
@@ -159,10 +159,7 @@ mod tests {
 
     #[test]
     fn a_layout_out_of_range_names_the_parameter() {
-        let field = |l: GridLayout| match l.to_toml() {
-            Err(LayoutError::Invalid { field, .. }) => field,
-            other => panic!("expected an invalid parameter, got {other:?}"),
-        };
+        let field = |l: GridLayout| refused_field(l.to_toml());
         assert_eq!(
             field(GridLayout {
                 traffic: Traffic {

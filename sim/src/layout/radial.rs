@@ -159,7 +159,7 @@ impl RadialLayout {
 mod tests {
     use super::RadialLayout;
     use crate::Scenario;
-    use crate::layout::text::{LayoutError, Traffic};
+    use crate::layout::text::{Traffic, refused_field};
 
     fn radial() -> RadialLayout {
         RadialLayout {
@@ -227,10 +227,7 @@ mod tests {
 
     #[test]
     fn a_radial_layout_whose_spokes_would_run_along_each_other_is_refused_by_name() {
-        let field = |l: RadialLayout| match l.to_toml() {
-            Err(LayoutError::Invalid { field, .. }) => field,
-            other => panic!("expected an invalid parameter, got {other:?}"),
-        };
+        let field = |l: RadialLayout| refused_field(l.to_toml());
         // 3 x 3 hubs with 4 spokes: hubs 1 and 3 of the first row point spokes at each
         // other along the row; 12 km reaches.
         let long = RadialLayout {

@@ -355,7 +355,7 @@ impl RandomLayout {
 mod tests {
     use super::RandomLayout;
     use crate::Scenario;
-    use crate::layout::text::{LayoutError, Traffic};
+    use crate::layout::text::{Traffic, refused_field};
 
     fn random() -> RandomLayout {
         RandomLayout {
@@ -439,10 +439,7 @@ mod tests {
 
     #[test]
     fn a_random_layout_that_cannot_be_drawn_names_the_parameter() {
-        let field = |l: RandomLayout| match l.to_toml() {
-            Err(LayoutError::Invalid { field, .. }) => field,
-            other => panic!("expected an invalid parameter, got {other:?}"),
-        };
+        let field = |l: RandomLayout| refused_field(l.to_toml());
         // 100 points 1 km apart do not fit in a 4 km square.
         assert_eq!(
             field(RandomLayout {

@@ -168,3 +168,12 @@ pub(super) fn scenario_text(
     Scenario::from_toml_str(&text, name)?;
     Ok(text)
 }
+
+/// The parameter a layout's refusal names (tests).
+#[cfg(test)]
+pub(super) fn refused_field(made: Result<String, LayoutError>) -> &'static str {
+    match made {
+        Err(LayoutError::Invalid { field, .. }) => field,
+        other => panic!("expected an invalid parameter, got {other:?}"),
+    }
+}
