@@ -143,7 +143,7 @@ pub(super) fn run_group(
         // While the learners decide the private fleets, the thread decides the shared ones:
         // their forward needs only this step's observations, not the answers.
         let reqs = c.requests();
-        let sent = rt.block_on(send(&mut c.links, reqs, &counters));
+        let sent = rt.block_on(send(&mut c.links, reqs, &stop, &counters));
         c.decide_locally();
         let answers = rt.block_on(receive(&mut c.links, sent, &stop, &counters));
         c.dispatch(answers);
@@ -161,8 +161,9 @@ pub(super) struct Sent {
 }
 
 /// Yields that let the group's runtime write out what [`send`] queued before the thread
-/// turns to its own work: the first runs the request body's task, which hands the message
-/// to the connection's task, which the next writes to the socket; the rest are to spare.
+/// turns to its own work: at a yield the runtime runs its ready tasks, the request body's
+/// (which hands the message on) and then the connection's (which writes it to the socket).
+/// One was enough in docs/privacy.md#speed's measurements; the second is a margin.
 const FLUSH_YIELDS: u32 = 2;
 
 /// Sends each learner its request (those with anything in it), opening its stream first if
@@ -170,8 +171,10 @@ const FLUSH_YIELDS: u32 = 2;
 pub(super) async fn send(
     links: &mut [Link],
     reqs: Vec<v1::ActRequest>,
+    stop: &CancellationToken,
     counters: &ActCounters,
 ) -> Sent {
+    let n = links.len();
     let at = Instant::now();
     let calls = links.iter_mut().zip(reqs).map(|(l, req)| async move {
         if req.open.is_empty() && req.step.is_empty() {
@@ -196,7 +199,11 @@ pub(super) async fn send(
         let s = l.stream.as_mut()?;
         Some(s.send(req).await)
     });
-    let links = futures::future::join_all(calls).await;
+    // Opening a stream waits for the learner (up to its deadline): the session's end cuts it.
+    let links = tokio::select! {
+        l = futures::future::join_all(calls) => l,
+        _ = stop.cancelled() => (0..n).map(|_| Some(Err("session ended".to_string()))).collect(),
+    };
     for _ in 0..FLUSH_YIELDS {
         tokio::task::yield_now().await;
     }
@@ -273,5 +280,49 @@ mod tests {
             !groups.inner.lock().unwrap().contains_key(&key),
             "last group: key dropped"
         );
+    }
+
+    #[test]
+    fn the_sessions_end_cuts_a_stream_open_the_learner_never_answers() {
+        // A "learner" that accepts the connection and never speaks: the open would wait out
+        // its whole deadline.
+        let silent = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = format!("http://{}", silent.local_addr().unwrap());
+        let held = std::thread::spawn(move || silent.accept().map(|(s, _)| s));
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let _in_rt = rt.enter();
+        let mut links = vec![Link {
+            connect: Arc::new(move || {
+                let ch = tonic::transport::Endpoint::from_shared(addr.clone())
+                    .map_err(|e| e.to_string())?
+                    .connect_lazy();
+                Ok(skysep_proto::v1::learner_client::LearnerClient::new(ch))
+            }),
+            client: None,
+            stream: None,
+            next_handle: 0,
+            closing: Vec::new(),
+        }];
+        let req = v1::ActRequest {
+            open: vec![v1::ActOpen::default()],
+            ..Default::default()
+        };
+        let stop = CancellationToken::new();
+        let cut = stop.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(200));
+            cut.cancel();
+        });
+        let sent = rt.block_on(send(&mut links, vec![req], &stop, &ActCounters::default()));
+        match &sent.links[0] {
+            Some(Err(why)) => assert_eq!(why, "session ended", "cut by the stop, not the deadline"),
+            other => panic!("expected the open cut by the session's end, got {other:?}"),
+        }
+        let answers = rt.block_on(receive(&mut links, sent, &stop, &ActCounters::default()));
+        assert!(matches!(&answers[0], Some(Err(w)) if w == "session ended"));
+        drop(held);
     }
 }
