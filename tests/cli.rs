@@ -749,7 +749,7 @@ fn a_generated_random_routes_layout_is_seeded_eval_flies_it_and_a_radial_flag_is
     );
     assert!(!sc.bottlenecks.is_empty(), "routes meet at merge points");
     let run = dir.join("eval");
-    let o = eval_generated(&path, &run);
+    eval_generated(&path, &run);
     let companies = std::fs::read_to_string(run.join("companies.md")).unwrap();
     assert_eq!(companies.lines().skip(2).count(), 4, "{companies}");
     let o = skysep(&[
