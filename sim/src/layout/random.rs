@@ -59,18 +59,44 @@ struct Drawn {
     end: (f64, f64),
 }
 
+/// One straight leg of a route: its ends, and the merge points at them (none at a launch or a
+/// destination).
+#[derive(Clone, Copy)]
+struct Leg {
+    a: (f64, f64),
+    b: (f64, f64),
+    from: Option<usize>,
+    to: Option<usize>,
+}
+
+impl Leg {
+    /// Whether `o` is this very leg between two merge points: flown the same way
+    /// (`Some(true)`), the other way (`Some(false)`), or another leg (`None`).
+    fn shared_with(&self, o: &Leg) -> Option<bool> {
+        let between = self.from.is_some() && self.to.is_some();
+        if between && (self.from, self.to) == (o.from, o.to) {
+            Some(true)
+        } else if between && (self.from, self.to) == (o.to, o.from) {
+            Some(false)
+        } else {
+            None
+        }
+    }
+}
+
 impl Drawn {
-    /// Its legs as (start, end, start's merge point, end's merge point).
-    #[allow(clippy::type_complexity)]
-    fn legs(
-        &self,
-        pts: &[(f64, f64)],
-    ) -> Vec<((f64, f64), (f64, f64), Option<usize>, Option<usize>)> {
+    /// Its legs in flying order.
+    fn legs(&self, pts: &[(f64, f64)]) -> Vec<Leg> {
         let mut at: Vec<((f64, f64), Option<usize>)> = vec![(self.launch, None)];
         at.extend(self.merges.iter().map(|&m| (pts[m], Some(m))));
         at.push((self.end, None));
         at.windows(2)
-            .map(|w| (w[0].0, w[1].0, w[0].1, w[1].1))
+            .map(|w| Leg {
+                a: w[0].0,
+                b: w[1].0,
+                from: w[0].1,
+                to: w[1].1,
+            })
             .collect()
     }
 }
@@ -106,16 +132,8 @@ impl RandomLayout {
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
         let pts = self.merge_points(&mut rng)?;
         let mut drawn: Vec<Drawn> = Vec::new();
-        // Every leg so far: (route, leg index, start, end, start merge, end merge).
-        #[allow(clippy::type_complexity)]
-        let mut legs: Vec<(
-            usize,
-            usize,
-            (f64, f64),
-            (f64, f64),
-            Option<usize>,
-            Option<usize>,
-        )> = Vec::new();
+        // Every leg so far: (route, its index along the route, the leg).
+        let mut legs: Vec<(usize, usize, Leg)> = Vec::new();
         let mut crossings: Vec<Crossing> = Vec::new();
         for r in 0..self.routes as usize {
             let mut placed = false;
@@ -127,10 +145,10 @@ impl RandomLayout {
                 if pts.iter().any(|&p| dist(p, d.launch) < LAUNCH_GAP_M)
                     || legs
                         .iter()
-                        .any(|l| to_segment(d.launch, l.2, l.3) < LAUNCH_GAP_M)
+                        .any(|(_, _, l)| to_segment(d.launch, l.a, l.b) < LAUNCH_GAP_M)
                     || drawn.iter().any(|o| {
                         mine.iter()
-                            .any(|l| to_segment(o.launch, l.0, l.1) < LAUNCH_GAP_M)
+                            .any(|l| to_segment(o.launch, l.a, l.b) < LAUNCH_GAP_M)
                     })
                 {
                     continue;
@@ -139,16 +157,14 @@ impl RandomLayout {
                 // Crossings already made that this route's legs pass through too (where it
                 // crosses a leg another route shares): (crossing, this route's leg, t).
                 let mut joins: Vec<(usize, (usize, usize, f64))> = Vec::new();
-                let clash = mine.iter().enumerate().any(|(li, &(a0, a1, ma, mb))| {
-                    legs.iter().any(|&(q, lj, b0, b1, mc, md)| {
-                        let between = ma.is_some() && mb.is_some();
-                        if between && (ma, mb) == (mc, md) {
-                            return false; // the same leg, flown the same way: a merge
+                let clash = mine.iter().enumerate().any(|(li, l)| {
+                    legs.iter().any(|&(q, lj, o)| {
+                        match l.shared_with(&o) {
+                            Some(true) => return false, // one leg flown one way: a merge
+                            Some(false) => return true, // one leg flown both ways
+                            None => {}
                         }
-                        if between && (ma, mb) == (md, mc) {
-                            return true; // the same leg flown both ways
-                        }
-                        match crossing(a0, a1, b0, b1) {
+                        match crossing(l.a, l.b, o.a, o.b) {
                             Err(()) => true,
                             Ok(None) => false,
                             Ok(Some((t, u, x, y))) => {
@@ -179,11 +195,7 @@ impl RandomLayout {
                 if clash {
                     continue;
                 }
-                legs.extend(
-                    mine.iter()
-                        .enumerate()
-                        .map(|(li, &(a0, a1, ma, mb))| (r, li, a0, a1, ma, mb)),
-                );
+                legs.extend(mine.iter().enumerate().map(|(li, &l)| (r, li, l)));
                 for (k, on) in joins {
                     crossings[k].on.push(on);
                 }
