@@ -204,8 +204,10 @@ pub(super) async fn send(
         l = futures::future::join_all(calls) => l,
         _ = stop.cancelled() => (0..n).map(|_| Some(Err("session ended".to_string()))).collect(),
     };
-    for _ in 0..FLUSH_YIELDS {
-        tokio::task::yield_now().await;
+    if links.iter().any(|l| matches!(l, Some(Ok(())))) {
+        for _ in 0..FLUSH_YIELDS {
+            tokio::task::yield_now().await;
+        }
     }
     Sent { links, at }
 }
