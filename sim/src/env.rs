@@ -93,10 +93,10 @@ pub struct Env {
     /// The grids' cell width: the smallest radius a neighbour is looked for at (a sensing
     /// range or the LoWC distance).
     cell_m: f64,
-    /// Candidates near one aircraft (scratch).
-    near: Vec<usize>,
     /// Candidate pairs of the NMAC search (scratch).
     pairs: Vec<(usize, usize)>,
+    /// The candidates one observation looks at, with their squared distances (scratch).
+    near: Vec<(usize, f64)>,
     /// One aircraft's front intruders in range, before the nearest k are kept (scratch).
     in_front: Vec<FrontEntry>,
     /// Per route, the earliest spawn time of its aircraft not yet launched.
@@ -221,8 +221,8 @@ impl Env {
             grid_seen: Grid::default(),
             grid_present: Grid::default(),
             cell_m,
-            near: Vec::new(),
             pairs: Vec::new(),
+            near: Vec::new(),
             in_front: Vec::new(),
             next_spawn: vec![f64::INFINITY; routes],
             launch_order: vec![Vec::new(); routes],
@@ -508,16 +508,7 @@ impl Env {
             self.nmac_now[i] = true;
             self.nmac_now[j] = true;
             let bottleneck = match sc.separation.attribution {
-                Attribution::Nearest => sc
-                    .bottlenecks
-                    .iter()
-                    .enumerate()
-                    .min_by(|x, y| {
-                        let dx = (sc.waypoints[x.1.waypoint].pos - b.midpoint).norm2();
-                        let dy = (sc.waypoints[y.1.waypoint].pos - b.midpoint).norm2();
-                        dx.total_cmp(&dy)
-                    })
-                    .map(|(k, _)| k),
+                Attribution::Nearest => sc.nearest_bottleneck(b.midpoint),
                 Attribution::Routes => {
                     sc.route_bottleneck[self.ac[i].route * sc.routes.len() + self.ac[j].route]
                 }
@@ -574,7 +565,6 @@ impl Env {
                 .filter(|&i| ac[i].status == Status::Active),
         );
         self.index_alive();
-        let mut near = std::mem::take(&mut self.near);
         let on_grid = self.neighbours.grid_for(self.alive.len());
         for &i in &self.present {
             if !self.acted[i] {
@@ -584,18 +574,15 @@ impl Env {
             let own_alive = a.status == Status::Active;
             // Beyond the LoWC distance the closest distance gives no reward term, so the
             // aircraft within it decide it.
-            near.clear();
-            if on_grid {
-                self.grid.near(a.pos, sc.separation.lowc_m, &mut near);
+            let closest2 = if on_grid {
+                self.grid.nearest_d2(a.pos, sc.separation.lowc_m, i)
             } else {
-                near.extend_from_slice(&self.alive);
-            }
-            let mut closest2 = f64::INFINITY;
-            for &j in &near {
-                if j != i {
-                    closest2 = closest2.min((a.pos - self.ac[j].pos).norm2());
-                }
-            }
+                self.alive
+                    .iter()
+                    .filter(|&&j| j != i)
+                    .map(|&j| (a.pos - self.ac[j].pos).norm2())
+                    .fold(f64::INFINITY, f64::min)
+            };
             let facts = StepFacts {
                 nmac: self.nmac_now[i],
                 closest_m: closest2.sqrt(),
@@ -608,7 +595,6 @@ impl Env {
             };
             self.reward[i] = terms(&sc.reward, &sc.separation, &self.cfg[a.fleet], &facts);
         }
-        self.near = near;
 
         // 5. Truncation at the horizon.
         let fresh = !truncate;
@@ -672,8 +658,8 @@ impl Env {
             self.grid_seen
                 .build(self.cell_m, self.alive.iter().map(|&j| (j, r[j].pos)));
         }
-        let mut near = std::mem::take(&mut self.near);
         let mut in_front = std::mem::take(&mut self.in_front);
+        let mut near = std::mem::take(&mut self.near);
         let ac = &self.ac;
         let seen = |j: usize| match reports {
             Some(r) => r[j],
@@ -719,23 +705,34 @@ impl Env {
             let r2 = sensing.powi(2);
             let base = o * k;
             let mut follower: Option<FrontEntry> = None;
+            // The candidates in range (a distance that is not a number too, as before the
+            // grid) on a route related to o's, with their squared distances (the grid hands
+            // them over as computed below). Neither in front nor behind when o's and j's
+            // routes share nothing.
+            let wanted = |j: usize, d2: f64| {
+                j != o && (d2 <= r2 || d2.is_nan()) && sc.routes_related(a.route, ac[j].route)
+            };
             near.clear();
+            let mut gather = |j: usize, d2: f64| {
+                if wanted(j, d2) {
+                    near.push((j, d2));
+                }
+            };
             match (on_grid, reports) {
-                (false, _) => near.extend_from_slice(&self.alive),
-                (true, Some(_)) => self.grid_seen.near(a.pos, sensing, &mut near),
-                (true, None) => self.grid.near(a.pos, sensing, &mut near),
+                (false, Some(r)) => {
+                    for &j in &self.alive {
+                        gather(j, (a.pos - r[j].pos).norm2());
+                    }
+                }
+                (false, None) => {
+                    for &j in &self.alive {
+                        gather(j, (a.pos - ac[j].pos).norm2());
+                    }
+                }
+                (true, Some(_)) => self.grid_seen.near_each(a.pos, sensing, gather),
+                (true, None) => self.grid.near_each(a.pos, sensing, gather),
             }
-            for &j in &near {
-                if j == o {
-                    continue;
-                }
-                let d2 = match reports {
-                    Some(r) => (a.pos - r[j].pos).norm2(),
-                    None => (a.pos - ac[j].pos).norm2(),
-                };
-                if d2 > r2 {
-                    continue;
-                }
+            for &(j, d2) in &near {
                 let b = seen(j);
                 let kj = Kin {
                     id: j,
@@ -800,8 +797,8 @@ impl Env {
             self.n_intr[o] = slots;
             self.follower[o] = follower;
         }
-        self.near = near;
         self.in_front = in_front;
+        self.near = near;
     }
 
     /// The scenario.

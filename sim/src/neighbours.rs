@@ -146,6 +146,11 @@ impl Grid {
         self.start[0] = 0;
     }
 
+    /// The cells' width, metres (as built: perhaps wider than asked).
+    pub fn cell_m(&self) -> f64 {
+        self.cell
+    }
+
     fn cell_of(&self, p: Vec2) -> (i64, i64) {
         // Clamped so a far-off (or non-finite) point cannot overflow; such a point lands in
         // an edge cell and is still returned to every query near that edge.
@@ -162,8 +167,30 @@ impl Grid {
     /// Only the cells within `radius` of `p`'s cell are looked at (3 × 3 cells for a radius
     /// up to one cell, 5 × 5 up to two, ...).
     pub fn near(&self, p: Vec2, radius: f64, out: &mut Vec<usize>) {
+        self.near_each(p, radius, |i, _| out.push(i));
+    }
+
+    /// The smallest squared distance from `p` to a point of [`Grid::near`] other than
+    /// point `skip` (infinity when there is none; a distance that is not a number is
+    /// passed over, as `f64::min` passes it over).
+    pub fn nearest_d2(&self, p: Vec2, radius: f64, skip: usize) -> f64 {
+        let mut best = f64::INFINITY;
+        self.near_each(p, radius, |i, d2| {
+            if i != skip {
+                best = best.min(d2);
+            }
+        });
+        best
+    }
+
+    /// Calls `f(index, d²)` for each point of [`Grid::near`], `d²` its squared distance
+    /// from `p` as `(p - position).norm2()` gives it: a caller that wants the distance gets
+    /// it here instead of fetching the point's position from wherever it keeps it.
+    pub fn near_each(&self, p: Vec2, radius: f64, mut f: impl FnMut(usize, f64)) {
         if self.one_cell {
-            out.extend_from_slice(&self.ids);
+            for (&i, &q) in self.ids.iter().zip(&self.pos) {
+                f(i, (p - q).norm2());
+            }
             return;
         }
         let (cx, cy) = self.cell_of(p);
@@ -187,7 +214,7 @@ impl Grid {
             for (&i, &q) in self.ids[a..b].iter().zip(&self.pos[a..b]) {
                 let d2 = (p - q).norm2();
                 if d2 <= cut2 || d2.is_nan() {
-                    out.push(i);
+                    f(i, d2);
                 }
             }
         }
@@ -295,6 +322,31 @@ mod tests {
                     prop_assert!(!got.contains(&i), "point {i} at {d} m, beyond {radius} m, returned");
                 }
             }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn the_nearest_distance_on_the_grid_is_the_least_one_within_the_radius(
+            pts in proptest::collection::vec((-5e3f64..5e3, -5e3f64..5e3), 1..200),
+            cell in 10.0f64..2000.0,
+            rings in 0.2f64..3.0,
+            q in (-6e3f64..6e3, -6e3f64..6e3),
+            skip in 0usize..200,
+        ) {
+            let radius = cell * rings;
+            let mut g = Grid::default();
+            g.build(cell, pts.iter().enumerate().map(|(i, &(x, y))| (i, Vec2::new(x, y))));
+            let p = Vec2::new(q.0, q.1);
+            let cut2 = radius * radius * (1.0 + super::CUT_MARGIN);
+            let want = pts
+                .iter()
+                .enumerate()
+                .filter(|&(i, _)| i != skip)
+                .map(|(_, &(x, y))| (p - Vec2::new(x, y)).norm2())
+                .filter(|&d2| d2 <= cut2)
+                .fold(f64::INFINITY, f64::min);
+            prop_assert_eq!(g.nearest_d2(p, radius, skip), want);
         }
     }
 

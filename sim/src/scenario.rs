@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::disturbance::Disturbance;
 use crate::geometry::{RouteGeom, Vec2};
+use crate::neighbours::Grid;
 
 /// The Frisco scenario file that ships inside the binary.
 pub const FRISCO_TOML: &str = include_str!("frisco.toml");
@@ -327,6 +328,67 @@ pub struct Route {
     legs_total: usize,
 }
 
+/// One bit per pair of routes: set when the two share a leg or a bottleneck. Only such a
+/// pair can be in front of one another or follow one another (the front test asks "is j's
+/// leg on o's route" and "is o's next bottleneck on j's route", and the follower test the
+/// same with the two swapped), so an observation can pass over every aircraft of an
+/// unrelated route with one bit read instead of the front test's scans.
+#[derive(Debug, Clone, Default)]
+struct RouteRelation {
+    /// Words per route's row.
+    words: usize,
+    bits: Vec<u64>,
+}
+
+impl RouteRelation {
+    fn new(routes: &[Route], route_bottleneck: &[Option<usize>]) -> Self {
+        let nr = routes.len();
+        let words = nr.div_ceil(64);
+        let mut bits = vec![0u64; nr * words];
+        for r in 0..nr {
+            for q in 0..nr {
+                let shares_leg = || {
+                    routes[r]
+                        .geom
+                        .legs
+                        .iter()
+                        .any(|&l| routes[q].leg_start(l).is_some())
+                };
+                if r == q || route_bottleneck[r * nr + q].is_some() || shares_leg() {
+                    bits[r * words + q / 64] |= 1 << (q % 64);
+                }
+            }
+        }
+        Self { words, bits }
+    }
+
+    fn get(&self, r: usize, q: usize) -> bool {
+        self.bits
+            .get(r * self.words + q / 64)
+            .is_some_and(|w| w >> (q % 64) & 1 == 1)
+    }
+}
+
+/// Bottlenecks up to which [`Scenario::nearest_bottleneck`] scans them all: a grid search
+/// costs more than comparing a few dozen distances (Frisco has 6).
+const NEAREST_BOTTLENECK_SCAN_UP_TO: usize = 32;
+
+/// A grid over the bottlenecks' waypoints, cells wide enough for about one bottleneck each.
+fn bottleneck_grid(waypoints: &[Waypoint], bottlenecks: &[Bottleneck]) -> Grid {
+    let pos = |b: &Bottleneck| waypoints[b.waypoint].pos;
+    let (mut lo, mut hi) = (Vec2::new(f64::MAX, f64::MAX), Vec2::new(f64::MIN, f64::MIN));
+    for b in bottlenecks {
+        let p = pos(b);
+        lo = Vec2::new(lo.x.min(p.x), lo.y.min(p.y));
+        hi = Vec2::new(hi.x.max(p.x), hi.y.max(p.y));
+    }
+    let area = ((hi.x - lo.x) * (hi.y - lo.y)).max(1.0);
+    let cell = (area / bottlenecks.len().max(1) as f64).sqrt();
+    let mut grid = Grid::default();
+    grid.build(cell, bottlenecks.iter().map(pos).enumerate());
+    grid
+}
+
 /// Largest size of all routes' lookup tables together. The front test asks "where does this
 /// route fly leg l" and "where is bottleneck b on it" for every pair in range: a table
 /// answers at once while it stays in cache, but the tables grow with routes × (legs +
@@ -412,6 +474,11 @@ pub struct Scenario {
     pub observation: ObservationParams,
     /// `route_bottleneck[r1 * routes + r2]`: the first bottleneck routes r1 and r2 share.
     pub route_bottleneck: Vec<Option<usize>>,
+    /// Which routes share a leg or a bottleneck with which, one bit per pair (see
+    /// [`Scenario::routes_related`]).
+    related: RouteRelation,
+    /// The bottlenecks' positions on a grid, for [`Scenario::nearest_bottleneck`].
+    bottleneck_grid: Grid,
     /// Disturbances every episode of this scenario runs under (none by default).
     pub disturbance: Disturbance,
     source: ScenarioFile,
@@ -461,6 +528,48 @@ fn unique_names<'a>(
 }
 
 impl Scenario {
+    /// Whether routes `r` and `q` share a leg or a bottleneck (every route is related to
+    /// itself): when not, no aircraft of one is in front of or behind one of the other
+    /// ([`crate::observation::front_of`] gives `None` both ways), whatever their positions.
+    pub fn routes_related(&self, r: usize, q: usize) -> bool {
+        self.related.get(r, q)
+    }
+
+    /// The bottleneck nearest to `p` (the lowest index among equally near ones), `None`
+    /// without bottlenecks: the answer of a scan of every bottleneck, found on a grid of
+    /// them by a search that widens until it holds a bottleneck. Every bottleneck within
+    /// the radius searched is a candidate, so the nearest, found among them, is the
+    /// nearest of all.
+    pub fn nearest_bottleneck(&self, p: Vec2) -> Option<usize> {
+        // Equally near: the lower index, as a scan in index order keeps the first.
+        let keep = |best: &mut Option<(f64, usize)>, b: usize, d2: f64| {
+            if best.is_none_or(|(bd, bi)| d2.total_cmp(&bd).then(b.cmp(&bi)).is_lt()) {
+                *best = Some((d2, b));
+            }
+        };
+        if self.bottlenecks.len() > NEAREST_BOTTLENECK_SCAN_UP_TO
+            && p.x.is_finite()
+            && p.y.is_finite()
+        {
+            let mut radius = self.bottleneck_grid.cell_m();
+            // Past 2^40 times a cell the radius covers any scenario a file can hold.
+            for _ in 0..40 {
+                let mut best = None;
+                self.bottleneck_grid
+                    .near_each(p, radius, |b, d2| keep(&mut best, b, d2));
+                if let Some((_, b)) = best {
+                    return Some(b);
+                }
+                radius *= 2.0;
+            }
+        }
+        let mut best = None;
+        for (b, bn) in self.bottlenecks.iter().enumerate() {
+            keep(&mut best, b, (p - self.waypoints[bn.waypoint].pos).norm2());
+        }
+        best.map(|(_, b)| b)
+    }
+
     /// The built-in Frisco scenario (docs/study.md#1-the-scenario).
     pub fn frisco() -> Self {
         // The built-in file is covered by tests; failing here is a build defect, not input.
@@ -806,6 +915,8 @@ impl Scenario {
         }
         non_negative("reward.psi_progress", r.psi_progress)?;
 
+        let related = RouteRelation::new(&routes, &route_bottleneck);
+        let bottleneck_grid = bottleneck_grid(&waypoints, &bottlenecks);
         Ok(Self {
             name: f.name.clone(),
             geo: f.geo,
@@ -821,6 +932,8 @@ impl Scenario {
             fleets,
             reward: f.reward,
             observation,
+            related,
+            bottleneck_grid,
             route_bottleneck,
             disturbance: f.disturbance,
             source: f,

@@ -1,5 +1,7 @@
 //! The grid search for neighbours gives the all-pairs search's episodes, value for value, on
-//! dense random traffic (with and without disturbed reports).
+//! dense random traffic (with and without disturbed reports); the shortcuts beside it (the
+//! route relation an observation skips unrelated aircraft by, the nearest-bottleneck grid)
+//! give what the full tests give.
 
 #![allow(clippy::unwrap_used)]
 
@@ -8,7 +10,9 @@ use std::sync::Arc;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use skysep_sim::disturbance::Disturbance;
+use skysep_sim::geometry::Vec2;
 use skysep_sim::neighbours::Neighbours;
+use skysep_sim::observation::{Kin, front_of};
 use skysep_sim::{Action, Env, Scenario};
 
 /// Frisco with `per_route` aircraft on every route, launched `interval_s` apart at most.
@@ -150,4 +154,123 @@ fn a_capped_observation_keeps_the_nearest_front_intruders_of_the_full_one() {
         }
     }
     assert!(cut > 100, "the cap cut only {cut} observations");
+}
+
+/// A random-routes layout: merges and crossings at shared points, and many route pairs that
+/// share nothing.
+fn random_layout(seed: u64) -> Scenario {
+    let text = skysep_sim::layout::RandomLayout {
+        name: "relation-test".into(),
+        seed,
+        points: 30,
+        routes: 40,
+        hops: 3,
+        area_m: 12_000.0,
+        traffic: skysep_sim::layout::Traffic {
+            companies: 4,
+            aircraft_per_route: 3,
+            slots: 6,
+            interval_s: 10.0,
+            max_intruders: Some(8),
+        },
+    }
+    .to_toml()
+    .unwrap();
+    Scenario::from_toml_str(&text, "relation-test").unwrap()
+}
+
+/// Aircraft at the start, a third, two thirds and the end of every leg of every route.
+fn kins_along_routes(sc: &Scenario) -> Vec<Kin> {
+    let mut out = Vec::new();
+    for (route, r) in sc.routes.iter().enumerate() {
+        for leg in 0..r.geom.legs.len() {
+            let (s0, s1) = (r.geom.cum[leg], r.geom.cum[leg + 1]);
+            for f in [0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0 - 1e-9] {
+                out.push(Kin {
+                    id: out.len(),
+                    route,
+                    leg,
+                    s: s0 + f * (s1 - s0),
+                });
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn aircraft_of_routes_that_share_no_leg_or_bottleneck_are_never_in_front_of_or_behind_each_other() {
+    for seed in [1, 2, 3] {
+        let sc = random_layout(seed);
+        let kins = kins_along_routes(&sc);
+        let clearance = sc.observation.clearance_m;
+        let (mut unrelated, mut related_seen) = (0, 0);
+        for o in &kins {
+            for j in &kins {
+                let related = sc.routes_related(o.route, j.route);
+                assert_eq!(related, sc.routes_related(j.route, o.route), "symmetric");
+                let seen = front_of(&sc, o, j, clearance).is_some()
+                    || front_of(&sc, j, o, clearance).is_some();
+                if !related {
+                    unrelated += 1;
+                    assert!(
+                        !seen,
+                        "seed {seed}: routes {} and {} share nothing, yet one aircraft sees the other",
+                        o.route, j.route
+                    );
+                } else if o.route != j.route {
+                    related_seen += usize::from(seen);
+                }
+            }
+        }
+        // The relation passes over pairs, and keeps pairs of different routes that matter.
+        assert!(
+            unrelated > kins.len() * kins.len() / 2,
+            "{unrelated} unrelated pairs"
+        );
+        assert!(related_seen > 1000, "{related_seen} related pairs seen");
+    }
+}
+
+#[test]
+fn the_nearest_bottleneck_from_the_grid_is_the_one_a_scan_of_all_finds() {
+    let sc = random_layout(4);
+    assert!(
+        sc.bottlenecks.len() > 32,
+        "the grid search, not the short scan"
+    );
+    let scan = |p: Vec2| {
+        let d2 = |b: usize| (sc.waypoints[sc.bottlenecks[b].waypoint].pos - p).norm2();
+        // The first of the nearest, as the scan the simulator had kept it.
+        (0..sc.bottlenecks.len()).min_by(|&x, &y| d2(x).total_cmp(&d2(y)))
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    for k in 0..20_000 {
+        // Inside the layout, around it, far away, and exactly on bottlenecks.
+        let p = match k % 4 {
+            0 => sc.waypoints[sc.bottlenecks[k % sc.bottlenecks.len()].waypoint].pos,
+            1 => Vec2::new(rng.random_range(-2e4..2e4), rng.random_range(-2e4..2e4)),
+            2 => Vec2::new(rng.random_range(-1e7..1e7), rng.random_range(-1e7..1e7)),
+            _ => Vec2::new(rng.random_range(-1e3..1e3), rng.random_range(-1e3..1e3)),
+        };
+        assert_eq!(sc.nearest_bottleneck(p), scan(p), "at {p:?}");
+    }
+    // Midpoints halfway between two bottlenecks: a tie, which the lower index wins.
+    for b in 1..sc.bottlenecks.len() {
+        let (p, q) = (
+            sc.waypoints[sc.bottlenecks[b - 1].waypoint].pos,
+            sc.waypoints[sc.bottlenecks[b].waypoint].pos,
+        );
+        let mid = Vec2::new((p.x + q.x) / 2.0, (p.y + q.y) / 2.0);
+        assert_eq!(
+            sc.nearest_bottleneck(mid),
+            scan(mid),
+            "between {} and {b}",
+            b - 1
+        );
+    }
+    assert_eq!(
+        sc.nearest_bottleneck(Vec2::new(f64::NAN, 0.0)),
+        scan(Vec2::new(f64::NAN, 0.0))
+    );
 }
