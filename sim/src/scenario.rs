@@ -1078,6 +1078,22 @@ mod tests {
     }
 
     #[test]
+    fn the_committed_five_times_grid_is_the_grid_at_five_times_its_traffic() {
+        let read = |name: &str| {
+            let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/experiments/");
+            let text = std::fs::read_to_string(format!("{path}{name}")).unwrap();
+            Scenario::from_toml_str(&text, name).unwrap()
+        };
+        let x1 = read("dense-grid-4x4-steady.toml");
+        let x5 = read("dense-grid-4x4-steady-x5.toml");
+        assert_eq!(x5.aircraft_count(), 5 * x1.aircraft_count());
+        assert_eq!(
+            x5.to_toml().replacen("-x5\"", "\"", 1),
+            x1.with_traffic_times(5).unwrap().to_toml()
+        );
+    }
+
+    #[test]
     fn observation_of_another_scenario_takes_its_scales_and_follower_slot_and_keeps_the_cap() {
         let trained = with(|t| {
             t.push_str("\n[observation]\ninclude_follower = true\npending_follower_s = 10.0\n")
