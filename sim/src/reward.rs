@@ -6,7 +6,8 @@ use crate::scenario::{AircraftConfig, RewardParams, Separation};
 /// The five reward terms of one aircraft's step.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RewardTerms {
-    /// Loss of separation: −1 on NMAC, a ramp from −α at d_NMAC to 0 at d_LoWC.
+    /// Loss of separation: −1 on NMAC (−`nmac_penalty`), a ramp from −α at d_NMAC to 0 at
+    /// d_LoWC.
     pub los: f64,
     /// Speed-limit penalty.
     pub speed: f64,
@@ -72,7 +73,7 @@ pub struct StepFacts {
 /// R_LoS for a closest distance `d` (no NMAC).
 pub fn los_term(p: &RewardParams, sep: &Separation, d: f64) -> f64 {
     if d < sep.nmac_m {
-        -1.0
+        -p.nmac_penalty
     } else if d <= sep.lowc_m {
         p.alpha * (-1.0 + (d - sep.nmac_m) / (sep.lowc_m - sep.nmac_m))
     } else {
@@ -90,7 +91,7 @@ pub fn terms(
     // −1 exactly when the continuous check found an NMAC; otherwise the ramp, clamped at
     // d_NMAC so float noise at exactly 100 m cannot turn into a phantom collision.
     let los = if f.nmac {
-        -1.0
+        -p.nmac_penalty
     } else {
         los_term(p, sep, f.closest_m.max(sep.nmac_m))
     };
@@ -188,6 +189,29 @@ mod tests {
             .los,
             -1.0
         );
+    }
+
+    #[test]
+    fn an_nmac_costs_the_scenarios_nmac_penalty_and_the_ramp_is_unchanged_by_it() {
+        let mut sc = Scenario::frisco();
+        sc.reward.nmac_penalty = 5.0;
+        let x = sc.config("X").expect("X");
+        let los = |nmac, d| {
+            terms(
+                &sc.reward,
+                &sc.separation,
+                &x,
+                &StepFacts {
+                    nmac,
+                    closest_m: d,
+                    ..facts()
+                },
+            )
+            .los
+        };
+        assert_eq!(los(true, 400.0), -5.0);
+        assert!((los(false, 300.0) - 0.1 * (-1.0 + 0.5)).abs() < 1e-12);
+        assert_eq!(los_term(&sc.reward, &sc.separation, 99.0), -5.0);
     }
 
     #[test]

@@ -161,6 +161,22 @@ pub struct RewardParams {
     /// under discounting the earlier the better (docs/learning.md).
     #[serde(skip_serializing_if = "is_zero")]
     pub psi_progress: f64,
+    /// Penalty of an NMAC, R_LoS's −1 in the paper (not in it: other values; 1 is left out of
+    /// written files).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub nmac_penalty: f64,
+}
+
+/// The largest NMAC penalty a scenario may set: beyond it one NMAC outweighs ten thousand
+/// flights' progress and mission rewards, and returns lose float precision.
+const MAX_NMAC_PENALTY: f64 = 1000.0;
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
 }
 
 fn is_zero(v: &f64) -> bool {
@@ -181,6 +197,7 @@ impl Default for RewardParams {
             psi_time: 1e-4,
             truncation_penalty: 1.0,
             psi_progress: 0.0,
+            nmac_penalty: 1.0,
         }
     }
 }
@@ -914,6 +931,12 @@ impl Scenario {
             finite(&format!("reward.{k}"), v)?;
         }
         non_negative("reward.psi_progress", r.psi_progress)?;
+        if non_negative("reward.nmac_penalty", r.nmac_penalty)? > MAX_NMAC_PENALTY {
+            return Err(invalid(
+                "reward.nmac_penalty",
+                format!("must be at most {MAX_NMAC_PENALTY}, got {}", r.nmac_penalty),
+            ));
+        }
 
         let related = RouteRelation::new(&routes, &route_bottleneck);
         let bottleneck_grid = bottleneck_grid(&waypoints, &bottlenecks);
@@ -1202,6 +1225,20 @@ mod tests {
             (sc.max_intruders(), Scenario::frisco().max_intruders()),
             (3, 19)
         );
+    }
+
+    #[test]
+    fn an_nmac_penalty_outside_zero_to_a_thousand_is_refused_and_one_is_the_papers() {
+        assert_eq!(Scenario::frisco().reward.nmac_penalty, 1.0);
+        for bad in ["-1.0", "1001.0", "nan"] {
+            let e = with(|t| {
+                *t = t.replace("[reward]\n", &format!("[reward]\nnmac_penalty = {bad}\n"))
+            })
+            .unwrap_err();
+            assert_eq!(field_of(e), "reward.nmac_penalty", "{bad}");
+        }
+        let sc = with(|t| *t = t.replace("[reward]\n", "[reward]\nnmac_penalty = 5.0\n")).unwrap();
+        assert_eq!(sc.reward.nmac_penalty, 5.0);
     }
 
     #[test]
