@@ -11,6 +11,7 @@ pub mod board;
 pub mod checkpoint;
 pub mod device;
 pub mod fused;
+pub mod imitate;
 pub mod net;
 pub mod node;
 pub mod ownship;

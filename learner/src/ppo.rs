@@ -332,7 +332,7 @@ impl Batch {
 /// by `seed`) of `n` samples, each cut into minibatches of `cfg.minibatch` handed to `step`
 /// as sample indices; `step` returns `Break` to end the update there (the KL stop). Returns
 /// the number of minibatches stepped.
-fn for_each_minibatch(
+pub(crate) fn for_each_minibatch(
     n: usize,
     cfg: &PpoConfig,
     seed: u64,
@@ -509,12 +509,24 @@ impl Trainer {
     /// Value and log-probability of each row's action under the current weights (the CPU
     /// forward of [`crate::fused`], in chunks).
     pub fn evaluate(&self, t: &Transitions) -> (Vec<f32>, Vec<f32>) {
+        let (mut value, mut logp) = (Vec::with_capacity(t.len()), Vec::with_capacity(t.len()));
+        self.heads_each(t, |i, z, v| {
+            let zmax = z.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let lse = zmax + z.iter().map(|v| (v - zmax).exp()).sum::<f32>().ln();
+            logp.push(z[t.actions[i] as usize] - lse);
+            value.push(v);
+        });
+        (value, logp)
+    }
+
+    /// Calls `f(row, logits, value)` for every row of `t` in order, under the current weights
+    /// (the CPU forward of [`crate::fused`], in chunks).
+    pub fn heads_each(&self, t: &Transitions, mut f: impl FnMut(usize, &[f32], f32)) {
         const CHUNK: usize = 1024;
         let lay = FlatLayout::new(self.net.spec);
         let params = crate::net::tensor_to_vec(&self.net.flat);
         let starts = t.intruder_starts();
         let (mut ws, mut mb) = (Workspace::default(), Minibatch::default());
-        let (mut value, mut logp) = (Vec::with_capacity(t.len()), Vec::with_capacity(t.len()));
         let nh = skysep_sim::model::ACTIONS + 1;
         for lo in (0..t.len()).step_by(CHUNK) {
             let hi = (lo + CHUNK).min(t.len());
@@ -527,15 +539,10 @@ impl Trainer {
             mb.starts
                 .extend(starts[lo + 1..=hi].iter().map(|s| s - starts[lo]));
             let head = fused::forward(&params, &lay, &mb, &mut ws);
-            for (row, &a) in head.chunks_exact(nh).zip(&t.actions[lo..hi]) {
-                let z = &row[..nh - 1];
-                let zmax = z.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                let lse = zmax + z.iter().map(|v| (v - zmax).exp()).sum::<f32>().ln();
-                logp.push(z[a as usize] - lse);
-                value.push(row[nh - 1]);
+            for (k, row) in head.chunks_exact(nh).enumerate() {
+                f(lo + k, &row[..nh - 1], row[nh - 1]);
             }
         }
-        (value, logp)
     }
 
     /// Runs the configured epochs of minibatch PPO on `batch` and bumps the version: on the
@@ -668,14 +675,7 @@ impl Trainer {
         }
         self.adam.lr = self.cfg.lr_at(self.version);
         let t = &batch.transitions;
-        let n = batch.len() as i64;
-        let rows_all = batch.intruder_starts[batch.len()] as i64;
-        let own_all = Tensor::from_slice(&t.own)
-            .view([n, FEATURES as i64])
-            .to_device(dev);
-        let intr_all = Tensor::from_slice(&t.intruders)
-            .view([rows_all, FEATURES as i64])
-            .to_device(dev);
+        let cols = DeviceColumns::new(batch, dev);
         let actions: Vec<i64> = t.actions.iter().map(|&a| a as i64).collect();
         let actions = Tensor::from_slice(&actions).to_device(dev);
         let old_logp = Tensor::from_slice(&batch.prox_logp).to_device(dev);
@@ -702,25 +702,7 @@ impl Trainer {
         };
         let (net, adam) = (&mut self.net, &mut self.adam);
         let count = for_each_minibatch(batch.len(), &cfg, seed, |chunk| {
-            let (mut idx, mut rows, mut owner, mut counts) =
-                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-            for (local, &i) in chunk.iter().enumerate() {
-                let (a, b) = (
-                    batch.intruder_starts[i] as i64,
-                    batch.intruder_starts[i + 1] as i64,
-                );
-                idx.push(i as i64);
-                rows.extend(a..b);
-                owner.extend(std::iter::repeat_n(local as i64, (b - a) as usize));
-                counts.push(b - a);
-            }
-            let sel = Tensor::from_slice(&idx).to_device(dev);
-            let obs = PackedObs {
-                own: own_all.index_select(0, &sel),
-                intr: intr_all.index_select(0, &Tensor::from_slice(&rows).to_device(dev)),
-                owner: Tensor::from_slice(&owner).to_device(dev),
-                counts: Tensor::from_slice(&counts).to_device(dev),
-            };
+            let (obs, sel) = cols.pack(batch, chunk);
             let (logits, value) = net.forward_packed(&params, &obs);
             let old = old_logp.index_select(0, &sel);
             let LossTerms {
@@ -795,6 +777,58 @@ impl Trainer {
             return self.skip(batch, start);
         }
         self.finish(batch, sums, count, start)
+    }
+}
+
+/// A batch's observation columns on the update's device, from which minibatches are packed
+/// (the autograd paths: PPO's and imitation's).
+pub(crate) struct DeviceColumns {
+    own: Tensor,
+    intr: Tensor,
+    dev: Device,
+}
+
+impl DeviceColumns {
+    /// `batch`'s ownship and intruder features on `dev`.
+    pub(crate) fn new(batch: &Batch, dev: Device) -> Self {
+        let t = &batch.transitions;
+        let rows = batch.intruder_starts[batch.len()] as i64;
+        Self {
+            own: Tensor::from_slice(&t.own)
+                .view([batch.len() as i64, FEATURES as i64])
+                .to_device(dev),
+            intr: Tensor::from_slice(&t.intruders)
+                .view([rows, FEATURES as i64])
+                .to_device(dev),
+            dev,
+        }
+    }
+
+    /// The packed observations of samples `chunk` and their indices as a tensor.
+    pub(crate) fn pack(&self, batch: &Batch, chunk: &[usize]) -> (PackedObs, Tensor) {
+        let dev = self.dev;
+        let (mut idx, mut rows, mut owner, mut counts) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (local, &i) in chunk.iter().enumerate() {
+            let (a, b) = (
+                batch.intruder_starts[i] as i64,
+                batch.intruder_starts[i + 1] as i64,
+            );
+            idx.push(i as i64);
+            rows.extend(a..b);
+            owner.extend(std::iter::repeat_n(local as i64, (b - a) as usize));
+            counts.push(b - a);
+        }
+        let sel = Tensor::from_slice(&idx).to_device(dev);
+        let obs = PackedObs {
+            own: self.own.index_select(0, &sel),
+            intr: self
+                .intr
+                .index_select(0, &Tensor::from_slice(&rows).to_device(dev)),
+            owner: Tensor::from_slice(&owner).to_device(dev),
+            counts: Tensor::from_slice(&counts).to_device(dev),
+        };
+        (obs, sel)
     }
 }
 

@@ -24,6 +24,10 @@ const TRAINER_STREAM: u64 = 100;
 const VALIDATION_STREAM: u64 = 0x7A11_0000_0000_0004;
 /// Stream of an episode's disturbance draws (noise, winds).
 const DISTURBANCE_STREAM: u64 = 0xD157_0000_0000_0003;
+/// Stream of demonstration episodes (imitation's warm start), disjoint from the others.
+const DEMO_STREAM: u64 = 0xDE30_0000_0000_0005;
+/// Stream of the minibatch order of imitation (a trainer's PPO updates use its versions).
+const IMITATION_ORDER_STREAM: u64 = 0x1A17_0000_0000_0006;
 /// Mixed into an episode seed for the company-to-slot draw.
 const PAIRING_MIX: u64 = 0x9A1E_D0C5_0000_0001;
 
@@ -35,6 +39,16 @@ pub fn eval_episode(base: u64, i: u64) -> u64 {
 /// Seed of training episode `i` of a run with base seed `base`.
 pub fn train_episode(base: u64, i: u64) -> u64 {
     derive(derive(base, TRAIN_STREAM), i)
+}
+
+/// Seed of demonstration episode `i` of a warm start with base seed `base`.
+pub fn demo_episode(base: u64, i: u64) -> u64 {
+    derive(derive(base, DEMO_STREAM), i)
+}
+
+/// Seed of the minibatch shuffles of a trainer's imitation.
+pub fn imitation_order(trainer: u64) -> u64 {
+    derive(trainer, IMITATION_ORDER_STREAM)
 }
 
 /// Seed with which fleet `f`'s policy is reset for the episode with seed `episode`.
@@ -91,6 +105,14 @@ mod tests {
             .collect();
         assert!((0..100_000).all(|i| !val.contains(&train_episode(0, i))));
         assert!((0..100_000).all(|i| !val.contains(&eval_episode(0, i))));
+    }
+
+    #[test]
+    fn demonstration_seeds_meet_no_evaluation_or_validation_seed() {
+        let demo: std::collections::HashSet<u64> =
+            (0..10_000).map(|i| demo_episode(0, i)).collect();
+        assert!((0..100_000).all(|i| !demo.contains(&eval_episode(0, i))));
+        assert!((0..10_000).all(|i| !demo.contains(&eval_episode(validation_base(0), i))));
     }
 
     #[test]
