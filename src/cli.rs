@@ -34,6 +34,10 @@ pub enum Command {
     Eval(EvalRequest),
     /// Train learnable fleets (ppoa2c) against each other or fixed policies, then evaluate.
     Train(TrainRequest),
+    /// Clone the rule-based policy into each ppoa2c fleet's network from demonstration
+    /// episodes, and write learner checkpoints that `train` starts from
+    /// (docs/learning.md#a-warm-start-from-the-rule-based-policy).
+    Imitate(skysep_lab::imitate::ImitateArgs),
     /// Run a whole study: every policy combination × seed trained (learnable ones) and
     /// evaluated, then Table I beside the paper's, figures and a report.
     Experiment(ExperimentArgs),

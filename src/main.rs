@@ -27,6 +27,7 @@ fn main() -> anyhow::Result<()> {
         Command::Eval(args) => commands::run_eval(args),
         Command::Train(args) => commands::run_train(args),
         Command::Experiment(args) => commands::run_experiment(args),
+        Command::Imitate(args) => skysep_lab::imitate::run_imitate(args),
         Command::Bench(BenchCommand::Sim(args)) => commands::run_bench_sim(args),
         Command::Bench(BenchCommand::Learner(args)) => {
             bench::learner(args.updates, args.samples, args.device)

@@ -835,3 +835,127 @@ fn the_density_study_flies_each_combination_at_each_traffic_multiple_and_its_1x_
         stderr(&o)
     );
 }
+
+#[test]
+fn imitate_clones_the_rule_based_policy_into_a_checkpoint_that_eval_flies_and_train_resumes() {
+    let dir = tmpdir("imitate");
+    let out = dir.join("bc");
+    let o = skysep(&[
+        "imitate",
+        "--a",
+        "ppoa2c:X",
+        "--b",
+        "rule-based:Y",
+        "--demos",
+        "40",
+        "--held-out",
+        "10",
+        "--epochs",
+        "20",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("imitation.json")).unwrap())
+            .unwrap();
+    let fleets = report["fleets"].as_array().unwrap();
+    assert_eq!(fleets.len(), 1, "only the ppoa2c fleet is cloned: {report}");
+    assert_eq!(fleets[0]["fleet"], "A");
+    let held = fleets[0]["held_out_agreement"].as_f64().unwrap();
+    assert!(held > 0.85, "held-out agreement {held}");
+    let ckpt = out.join("checkpoints/A.safetensors");
+    assert!(!out.join("checkpoints/B.safetensors").exists());
+
+    // The clone flies about as the rule-based policy it copies, and far better than chance.
+    let arrivals = |spec: &str, name: &str| -> f64 {
+        let run = dir.join(name);
+        let o = skysep(&[
+            "eval",
+            "--a",
+            spec,
+            "--b",
+            "rule-based:Y",
+            "--episodes",
+            "40",
+            "--out",
+            run.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap())
+                .unwrap();
+        s["summary"]["successes"]["mean"].as_f64().unwrap()
+    };
+    let clone = arrivals(&format!("ppoa2c:X@{}", ckpt.display()), "clone");
+    let rule = arrivals("rule-based:X", "rule");
+    let random = arrivals("random:X", "random");
+    assert!(
+        (clone - rule).abs() < 1.0 && clone > random + 3.0,
+        "arrivals: clone {clone}, rule-based {rule}, random {random}"
+    );
+
+    // train starts PPO from it at version 0.
+    let o = skysep(&[
+        "train",
+        "--a",
+        &format!("ppoa2c:X@{}", ckpt.display()),
+        "--b",
+        "rule-based:Y",
+        "--episodes",
+        "2",
+        "--eval-episodes",
+        "2",
+        "--validate-every",
+        "0",
+        "--mode",
+        "sync",
+        "--out",
+        dir.join("tuned").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let csv = std::fs::read_to_string(dir.join("tuned/episodes.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let v = header
+        .iter()
+        .position(|c| *c == "A_policy_version")
+        .unwrap();
+    let versions: Vec<&str> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(v).unwrap())
+        .collect();
+    assert_eq!(versions, ["0", "1"]);
+}
+
+#[test]
+fn imitate_refuses_a_run_with_nothing_to_clone_or_a_bad_rate_naming_the_flag() {
+    let dir = tmpdir("imitate-bad");
+    let o = skysep(&[
+        "imitate",
+        "--a",
+        "rule-based:X",
+        "--b",
+        "random:Y",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no ppoa2c fleet"), "{}", stderr(&o));
+    let o = skysep(&[
+        "imitate",
+        "--a",
+        "ppoa2c:X",
+        "--lr",
+        "0",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--lr") && stderr(&o).contains("(0, 1]"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!dir.join("checkpoints").exists(), "nothing written");
+}

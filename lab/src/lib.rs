@@ -1,7 +1,7 @@
 //! `skysep-lab`: the study tools behind the `skysep` CLI. Each job here takes a request value
 //! and writes its outputs: training (`train`, the synchronous loop; `embedded`, the services
 //! in one process) with checkpoint selection (`validation`), evaluation (`eval`), whole studies
-//! (`experiment`), robustness and density sweeps, comparisons, replays and the BlueSky export,
+//! (`experiment`), PPO's warm start by cloning the rule-based policy (`imitate`), robustness and density sweeps, comparisons, replays and the BlueSky export,
 //! figures (`plot`), the benchmarks and the chaos harness. The CLI (`src/`) parses flags into
 //! these requests, calls the job and prints what it returns.
 //!
@@ -18,6 +18,7 @@ pub mod density;
 pub mod embedded;
 pub mod eval;
 pub mod experiment;
+pub mod imitate;
 pub mod job;
 pub mod journal_check;
 pub mod load;
