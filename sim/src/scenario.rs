@@ -1117,6 +1117,27 @@ mod tests {
     }
 
     #[test]
+    fn the_committed_nmac5_files_are_their_base_files_with_only_the_nmac_penalty_raised_to_5() {
+        let read = |name: &str| {
+            let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/experiments/");
+            let text = std::fs::read_to_string(format!("{path}{name}")).unwrap();
+            Scenario::from_toml_str(&text, name).unwrap()
+        };
+        for base in ["dense-grid-4x4-steady", "dense-grid-4x4-steady-x5"] {
+            let b = read(&format!("{base}.toml"));
+            let p5 = read(&format!("{base}-nmac5.toml"));
+            assert_eq!((b.reward.nmac_penalty, p5.reward.nmac_penalty), (1.0, 5.0));
+            assert_eq!(
+                p5.to_toml()
+                    .replacen("-nmac5\"", "\"", 1)
+                    .replacen("nmac_penalty = 5.0\n", "", 1),
+                b.to_toml(),
+                "{base}"
+            );
+        }
+    }
+
+    #[test]
     fn observation_of_another_scenario_takes_its_scales_and_follower_slot_and_keeps_the_cap() {
         let trained = with(|t| {
             t.push_str("\n[observation]\ninclude_follower = true\npending_follower_s = 10.0\n")
