@@ -1100,13 +1100,15 @@ mod tests {
         );
     }
 
+    /// A scenario file committed in docs/experiments.
+    fn read(name: &str) -> Scenario {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/experiments/");
+        let text = std::fs::read_to_string(format!("{path}{name}")).unwrap();
+        Scenario::from_toml_str(&text, name).unwrap()
+    }
+
     #[test]
     fn the_committed_five_times_grid_is_the_grid_at_five_times_its_traffic() {
-        let read = |name: &str| {
-            let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/experiments/");
-            let text = std::fs::read_to_string(format!("{path}{name}")).unwrap();
-            Scenario::from_toml_str(&text, name).unwrap()
-        };
         let x1 = read("dense-grid-4x4-steady.toml");
         let x5 = read("dense-grid-4x4-steady-x5.toml");
         assert_eq!(x5.aircraft_count(), 5 * x1.aircraft_count());
@@ -1118,11 +1120,6 @@ mod tests {
 
     #[test]
     fn the_committed_nmac5_files_are_their_base_files_with_only_the_nmac_penalty_raised_to_5() {
-        let read = |name: &str| {
-            let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/experiments/");
-            let text = std::fs::read_to_string(format!("{path}{name}")).unwrap();
-            Scenario::from_toml_str(&text, name).unwrap()
-        };
         for base in ["dense-grid-4x4-steady", "dense-grid-4x4-steady-x5"] {
             let b = read(&format!("{base}.toml"));
             let p5 = read(&format!("{base}-nmac5.toml"));
