@@ -10,12 +10,16 @@ use skysep_sim::Scenario;
 use skysep_sim::metrics::EpisodeRecord;
 
 const FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
-/// The figures' series colours (matplotlib's first four), in fleet or policy order.
-pub const COLORS: [RGBColor; 4] = [
+/// The figures' series colours (matplotlib's first eight), in fleet or policy order.
+pub const COLORS: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
     RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
 ];
 
 /// Registers the bundled font as plotters' sans-serif (once per process).
