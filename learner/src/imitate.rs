@@ -34,7 +34,7 @@ pub struct ImitationConfig {
 impl Default for ImitationConfig {
     fn default() -> Self {
         Self {
-            epochs: 10,
+            epochs: 40,
             minibatch: 512,
             lr: 1e-3,
             value_coef: 0.5,
