@@ -929,7 +929,8 @@ fn imitate_clones_the_rule_based_policy_into_a_checkpoint_that_eval_flies_and_tr
 }
 
 #[test]
-fn imitate_refuses_a_run_with_nothing_to_clone_or_a_bad_rate_naming_the_flag() {
+fn imitate_refuses_a_run_with_nothing_to_clone_a_bad_rate_or_weights_to_clone_into_naming_the_flag()
+{
     let dir = tmpdir("imitate-bad");
     let o = skysep(&[
         "imitate",
@@ -954,6 +955,19 @@ fn imitate_refuses_a_run_with_nothing_to_clone_or_a_bad_rate_naming_the_flag() {
     assert!(!o.status.success());
     assert!(
         stderr(&o).contains("--lr") && stderr(&o).contains("(0, 1]"),
+        "{}",
+        stderr(&o)
+    );
+    let o = skysep(&[
+        "imitate",
+        "--a",
+        "ppoa2c:X@weights.safetensors",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--fleet A") && stderr(&o).contains("takes no @weights.safetensors"),
         "{}",
         stderr(&o)
     );

@@ -29,8 +29,8 @@ pub struct ImitateArgs {
     /// The scenario file (the built-in Frisco layout when absent).
     #[command(flatten)]
     pub scenario: ScenarioArgs,
-    /// Each fleet's policy: every `ppoa2c` fleet is cloned from the rule-based policy of its
-    /// configuration; the others fly as given.
+    /// Each fleet's policy: every `ppoa2c` fleet (without weights) is cloned from the
+    /// rule-based policy of its configuration; the others fly as given.
     #[command(flatten)]
     pub fleets: FleetArgs,
     /// Demonstration episodes to clone from.
@@ -155,6 +155,21 @@ pub fn run_imitate(args: ImitateArgs) -> anyhow::Result<()> {
     let record: Vec<bool> = policies.iter().map(|p| p.kind.is_learnable()).collect();
     if !record.iter().any(|&r| r) {
         bail!("--fleet: no ppoa2c fleet to clone (every fleet flies a fixed policy)");
+    }
+    if let Some((f, p)) = sc
+        .fleets
+        .iter()
+        .zip(&policies)
+        .find(|(_, p)| p.kind.is_learnable() && p.checkpoint.is_some())
+    {
+        bail!(
+            "--fleet {}: a ppoa2c fleet is cloned into a fresh network, so it takes no @{} (give it as ppoa2c:{})",
+            f.name,
+            p.checkpoint
+                .as_ref()
+                .map_or(String::new(), |c| c.display().to_string()),
+            p.config
+        );
     }
     if args.embed == 0 || args.hidden == 0 {
         bail!("--embed/--hidden: must be at least 1");
