@@ -20,48 +20,17 @@ episode).
 
 import argparse
 import csv
-import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 import tomllib
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import tls_campaign  # noqa: E402
+
+ROOT = tls_campaign.ROOT
 B = os.path.join(ROOT, "target", "release")  # --bin-dir
-TICK = os.sysconf("SC_CLK_TCK")
-
-
-def sample(pid):
-    """(CPU seconds, peak RSS in MiB) of a live process, or None once it is gone."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        cpu = (int(fields[11]) + int(fields[12])) / TICK
-        hwm = 0
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    hwm = int(line.split()[1]) / 1024
-        return cpu, hwm
-    except (OSError, IndexError, ValueError):
-        return None
-
-
-def wait_for_addr(path, proc, what, timeout=60):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if os.path.exists(path) and os.path.getsize(path) > 0:
-            try:
-                return json.load(open(path))["grpc"]
-            except (json.JSONDecodeError, KeyError):
-                pass
-        if proc.poll() is not None:
-            sys.exit(f"{what} exited with {proc.returncode} before serving; see its log")
-        time.sleep(0.05)
-    sys.exit(f"{what} did not print its address in {timeout} s")
 
 
 def run_case(out, companies, per_route, episodes, evals, actors):
@@ -86,94 +55,12 @@ def run_case(out, companies, per_route, episodes, evals, actors):
     sc = tomllib.load(open(scenario, "rb"))
     fleets = [(f["name"], f["config"]) for f in sc["fleets"]]
     aircraft = sum(f["aircraft_per_route"] * len(f["routes"]) for f in sc["fleets"])
-    actor_names = [f"a{i + 1}" for i in range(actors)]
-    subprocess.run(
-        [f"{B}/skysep", "pki", "dev", "--out", f"{d}/pki", "--companies",
-         ",".join(n for n, _ in fleets), "--actors", ",".join(actor_names)],
-        check=True, stdout=subprocess.DEVNULL)
-    with open(f"{d}/campaign.toml", "w") as f:
-        f.write(f'scenario = "{scenario}"\nepisodes = {episodes}\neval_episodes = {evals}\n'
-                'seed = 0\npairing = "fixed"\nlockstep = true\n')
-        for n, c in fleets:
-            f.write(f'[[fleets]]\nname = "{n}"\npolicy = "ppoa2c"\nconfig = "{c}"\n')
-    logs = []
-
-    def spawn(role, args, addr=None):
-        log = open(f"{d}/{role}.log", "w")
-        logs.append(log)
-        stdout = open(addr, "w") if addr else subprocess.DEVNULL
-        return subprocess.Popen(args, stdout=stdout, stderr=log)
-
-    t0 = time.time()
-    coord = spawn("coordinator",
-                  [f"{B}/skysep-coordinator", "--tls-dir", f"{d}/pki/coordinator", "--campaign",
-                   f"{d}/campaign.toml", "--listen", "127.0.0.1:0", "--out", f"{d}/coordinator"],
-                  f"{d}/coordinator.addr")
-    c_url = "https://" + wait_for_addr(f"{d}/coordinator.addr", coord, "coordinator")
-    procs = {"coordinator": [coord], "learner": [], "actor": []}
-    for n, c in fleets:
-        low = n.lower()
-        procs["learner"].append(spawn(
-            f"learner-{low}",
-            [f"{B}/skysep-learner", "--tls-dir", f"{d}/pki/learner-{low}", "--fleet", n,
-             "--config", c, "--listen", "127.0.0.1:0", "--coordinator", c_url, "--device", "cpu",
-             "--threads", "1", "--ppo", f"{ROOT}/docs/experiments/ppoa2c-steady.toml",
-             "--checkpoint", f"{d}/{n}.safetensors"],
-            f"{d}/learner-{low}.addr"))
-    for a in actor_names:
-        procs["actor"].append(spawn(
-            a, [f"{B}/skysep-actor", "--tls-dir", f"{d}/pki/actor-{a}", "--coordinator", c_url,
-                "--slots", "1"]))
-    last = {}
-
-    def keep(pid):
-        # Both only grow; an exited, not yet reaped process reports no VmHWM.
-        s = sample(pid)
-        if s:
-            c, h = last.get(pid, (0.0, 0.0))
-            last[pid] = (max(c, s[0]), max(h, s[1]))
-
-    last_print = time.time()
-    while coord.poll() is None:
-        for ps in procs.values():
-            for p in ps:
-                keep(p.pid)
-        time.sleep(0.2)
-        if time.time() - last_print > 30:
-            last_print = time.time()
-            n = sum(1 for _ in open(f"{d}/coordinator/episodes.jsonl")) if os.path.exists(
-                f"{d}/coordinator/episodes.jsonl") else 0
-            print(f"  {companies}x{per_route}: {n} of {episodes + evals} episodes journaled, "
-                  f"{last_print - t0:.0f} s", file=sys.stderr, flush=True)
-    wall = time.time() - t0
-    for ps in procs.values():
-        for p in ps:
-            keep(p.pid)
-    for role in ("learner", "actor"):
-        for p in procs[role]:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-    for role in ("learner", "actor"):
-        for p in procs[role]:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-    for log in logs:
-        log.close()
-    if coord.returncode != 0:
-        sys.exit(f"coordinator exited with {coord.returncode}; see {d}/coordinator.log")
-    recs = [json.loads(line) for line in open(f"{d}/coordinator/episodes.jsonl")]
-    train = [r["episode_id"] for r in recs if r["phase"] == "train"]
-    ev = [r["episode_id"] for r in recs if r["phase"] == "eval"]
-    ids = train + ev
-    exact = len(set(ids)) == len(ids) and len(train) == episodes and len(ev) == evals
-    if not exact:
-        sys.exit(f"{d}: the journal is not exact ({len(train)} train, {len(ev)} eval)")
+    r = tls_campaign.run(f"{d}/campaign", scenario, fleets, episodes, evals, B, actors,
+                         label=f"{companies}x{per_route}")
+    wall = r["wall_s"]
 
     def agg(role):
-        xs = [last.get(p.pid, (0.0, 0.0)) for p in procs[role]]
+        xs = r["cost"][role]
         return (sum(x[0] for x in xs) / len(xs), max(x[1] for x in xs))
 
     row = {"companies": companies, "aircraft": aircraft, "episodes": episodes + evals,
@@ -199,9 +86,7 @@ def main():
     ap.add_argument("--bin-dir", default=B, help="where the four binaries are")
     a = ap.parse_args()
     B = os.path.abspath(a.bin_dir)
-    for exe in ("skysep", "skysep-coordinator", "skysep-learner", "skysep-actor"):
-        if not os.path.exists(f"{B}/{exe}"):
-            sys.exit(f"{B}/{exe} not found: cargo build --release --workspace --bins")
+    tls_campaign.check_bins(B)
     out = os.path.abspath(a.out)
     os.makedirs(out, exist_ok=True)
     rows = []

@@ -986,3 +986,106 @@ fn the_component_cost_benchmark_runs_each_case_as_an_exact_tls_campaign_and_meas
     let md = std::fs::read_to_string(dir.join("costs.md")).unwrap();
     assert!(md.contains("every journal exact"), "{md}");
 }
+
+/// The version a learner checkpoint holds and the `lr_anneal_updates` of its PPO settings.
+fn checkpoint_version_and_anneal(path: &std::path::Path) -> (u64, u64) {
+    let bytes = std::fs::read(path).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let meta = &header["__metadata__"];
+    let ppo: serde_json::Value =
+        serde_json::from_str(meta["ppo_config"].as_str().unwrap()).unwrap();
+    (
+        meta["skysep.version"].as_str().unwrap().parse().unwrap(),
+        ppo["lr_anneal_updates"].as_u64().unwrap(),
+    )
+}
+
+/// `scripts/tls_campaign.py` (docs/dense.md#one-policy-for-1x-and-5x): a campaign of separate
+/// processes over mutual TLS that finishes exactly, whose learners, started again from its
+/// checkpoints with `--init-from`, go on from the versions they reached, with the learning
+/// rate the `--ppo` file gives there; a missing checkpoint is refused by its path.
+#[test]
+fn a_tls_campaign_finishes_exactly_and_one_started_from_its_checkpoints_goes_on_from_their_versions()
+ {
+    let dir = tmpdir("tls-campaign");
+    let bins = bin("skysep-actor").parent().unwrap().to_path_buf();
+    let scenario = dir.join("grid.toml");
+    let o = std::process::Command::new(bin("skysep"))
+        .args(["scenario", "generate", "--layout", "grid", "--rows", "4"])
+        .args(["--cols", "4", "--spacing-m", "2000", "--companies", "2"])
+        .args(["--aircraft-per-route", "2", "--max-intruders", "8", "--out"])
+        .arg(&scenario)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let campaign = |out: &str, extra: &[&str]| {
+        std::process::Command::new("python3")
+            .arg(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/scripts/tls_campaign.py"
+            ))
+            .arg("--scenario")
+            .arg(&scenario)
+            .args(["--fleet", "A=X", "--fleet", "B=Y", "--episodes", "4"])
+            .args(["--eval-episodes", "2", "--fairness", "8", "--out"])
+            .arg(dir.join(out))
+            .arg("--bin-dir")
+            .arg(&bins)
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap()
+    };
+    let first = campaign("first", &[]);
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    let from = dir.join("first/checkpoints");
+    let tune = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/docs/experiments/ppoa2c-steady-tune.toml"
+    );
+    let second = campaign(
+        "second",
+        &["--init-from", from.to_str().unwrap(), "--ppo", tune],
+    );
+    assert!(
+        second.status.success(),
+        "{}",
+        String::from_utf8_lossy(&second.stderr)
+    );
+    for (run, version, anneal) in [("first", 4, 2500), ("second", 8, 3000)] {
+        let summary: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join(run).join("campaign.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(summary["exact"], true, "{run}: {summary}");
+        let flown: u64 = summary["train_episodes_by_actor"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|v| v.as_u64().unwrap())
+            .sum();
+        assert_eq!(flown, 4, "{run}: {summary}");
+        for fleet in ["A", "B"] {
+            let p = dir
+                .join(run)
+                .join(format!("checkpoints/{fleet}.safetensors"));
+            assert_eq!(
+                checkpoint_version_and_anneal(&p),
+                (version, anneal),
+                "{run} {fleet}"
+            );
+        }
+    }
+    let missing = campaign("third", &["--init-from", dir.to_str().unwrap()]);
+    assert!(!missing.status.success());
+    let why = String::from_utf8_lossy(&missing.stderr);
+    assert!(
+        why.contains("--init-from") && why.contains("A.safetensors"),
+        "{why}"
+    );
+}
