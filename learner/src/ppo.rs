@@ -851,6 +851,26 @@ mod tests {
     }
 
     #[test]
+    fn the_tune_file_resumes_the_steady_settings_at_version_2500_at_two_thirds_of_their_first_rate_and_ends_at_zero()
+     {
+        let read = |s: &str| -> PpoConfig { toml::from_str(s).unwrap() };
+        let steady = read(include_str!("../../docs/experiments/ppoa2c-steady.toml"));
+        let tune = read(include_str!(
+            "../../docs/experiments/ppoa2c-steady-tune.toml"
+        ));
+        tune.validate().unwrap();
+        assert_eq!(steady.lr_at(2500), 0.0, "why the tune file exists");
+        assert!((tune.lr_at(2500) - 2.0 / 3.0 * steady.lr).abs() < 1e-12);
+        assert_eq!(tune.lr_at(3000), 0.0);
+        let only_the_rate = PpoConfig {
+            lr: steady.lr,
+            lr_anneal_updates: steady.lr_anneal_updates,
+            ..tune
+        };
+        assert_eq!(only_the_rate, steady, "the rest is the steady file's");
+    }
+
+    #[test]
     fn the_entropy_bonus_anneals_on_its_own_schedule() {
         let c = PpoConfig {
             entropy: 0.01,
