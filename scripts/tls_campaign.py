@@ -76,6 +76,15 @@ def run(d, scenario, fleets, episodes, evals, bins, actors=2, seed=0, fairness=0
     Returns {"wall_s", "cost": {role: [(cpu_s, peak_mib)] per process}, "journal": records};
     exits with a message if a process fails or the journal is not exact."""
     label = label or os.path.basename(d)
+    # Every starting checkpoint is checked before any process starts, so a missing one
+    # leaves nothing running.
+    init = {}
+    for n, _ in fleets:
+        if init_from:
+            p = os.path.join(init_from, f"{n}.safetensors")
+            if not os.path.exists(p):
+                sys.exit(f"--init-from: {p} not found")
+            init[n] = ["--init-from", p]
     ppo = ppo or os.path.join(ROOT, "docs", "experiments", "ppoa2c-steady.toml")
     shutil.rmtree(d, ignore_errors=True)
     os.makedirs(d)
@@ -108,18 +117,12 @@ def run(d, scenario, fleets, episodes, evals, bins, actors=2, seed=0, fairness=0
     procs = {"coordinator": [coord], "learner": [], "actor": []}
     for n, c in fleets:
         low = n.lower()
-        init = []
-        if init_from:
-            p = os.path.join(init_from, f"{n}.safetensors")
-            if not os.path.exists(p):
-                sys.exit(f"--init-from: {p} not found")
-            init = ["--init-from", p]
         procs["learner"].append(spawn(
             f"learner-{low}",
             [f"{bins}/skysep-learner", "--tls-dir", f"{d}/pki/learner-{low}", "--fleet", n,
              "--config", c, "--listen", "127.0.0.1:0", "--coordinator", c_url, "--device",
              "cpu", "--threads", "1", "--ppo", ppo, "--checkpoint", f"{d}/{n}.safetensors",
-             *init],
+             *init.get(n, [])],
             f"{d}/learner-{low}.addr"))
     for a in actor_names:
         procs["actor"].append(spawn(

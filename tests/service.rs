@@ -1004,7 +1004,8 @@ fn checkpoint_version_and_anneal(path: &std::path::Path) -> (u64, u64) {
 /// `scripts/tls_campaign.py` (docs/dense.md#one-policy-for-1x-and-5x): a campaign of separate
 /// processes over mutual TLS that finishes exactly, whose learners, started again from its
 /// checkpoints with `--init-from`, go on from the versions they reached, with the learning
-/// rate the `--ppo` file gives there; a missing checkpoint is refused by its path.
+/// rate the `--ppo` file gives there; a missing checkpoint is refused by its path before any
+/// process starts.
 #[test]
 fn a_tls_campaign_finishes_exactly_and_one_started_from_its_checkpoints_goes_on_from_their_versions()
  {
@@ -1088,4 +1089,13 @@ fn a_tls_campaign_finishes_exactly_and_one_started_from_its_checkpoints_goes_on_
         why.contains("--init-from") && why.contains("A.safetensors"),
         "{why}"
     );
+    // Refused before any process started: none is left running for the third campaign.
+    let third = dir.join("third").display().to_string();
+    let left: Vec<String> = std::fs::read_dir("/proc")
+        .unwrap()
+        .filter_map(|e| std::fs::read(e.ok()?.path().join("cmdline")).ok())
+        .map(|c| String::from_utf8_lossy(&c).replace('\0', " "))
+        .filter(|c| c.contains(&third))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
 }
