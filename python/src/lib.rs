@@ -40,6 +40,22 @@ struct Scenario {
     inner: Arc<skysep_sim::Scenario>,
 }
 
+impl Scenario {
+    /// `sc`, unless it has a traffic mix: the arrays `Episode` and `Batch` hand out have one
+    /// size per scenario, and a mix changes the aircraft with each episode.
+    fn fixed_traffic(sc: skysep_sim::Scenario) -> PyResult<Self> {
+        if !sc.traffic_multiples().is_empty() {
+            return Err(value_error(
+                "traffic.multiples: the Python bindings fly one traffic per scenario; \
+                 load the file without its [traffic] mix (or one file per multiple)",
+            ));
+        }
+        Ok(Self {
+            inner: Arc::new(sc),
+        })
+    }
+}
+
 #[pymethods]
 impl Scenario {
     /// The built-in Frisco scenario (path None), or the scenario TOML file at `path`.
@@ -56,9 +72,7 @@ impl Scenario {
                     .map_err(|e| value_error(e.to_string()))?
             }
         };
-        Ok(Self {
-            inner: Arc::new(sc),
-        })
+        Self::fixed_traffic(sc)
     }
 
     /// A scenario from TOML text (`origin` names it in errors).
@@ -67,9 +81,7 @@ impl Scenario {
     fn from_toml(text: &str, origin: &str) -> PyResult<Self> {
         let sc = skysep_sim::Scenario::from_toml_str(text, origin)
             .map_err(|e| value_error(e.to_string()))?;
-        Ok(Self {
-            inner: Arc::new(sc),
-        })
+        Self::fixed_traffic(sc)
     }
 
     /// Its name.

@@ -4,6 +4,7 @@ the errors bad input gets."""
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import gymnasium
 import numpy as np
@@ -146,6 +147,10 @@ def test_bad_fleets_scenarios_and_policies_are_refused_naming_the_field(tmp_path
         skysep.parallel_env(ppo_actions="best")
     with pytest.raises(ValueError, match="episodes: 0"):
         skysep.evaluate(["rule-based:X", "rule-based:Y"], episodes=0)
+    # A traffic mix changes the aircraft with each episode; the arrays have one size.
+    mixed = Path(__file__).parents[2] / "docs/experiments/dense-grid-4x4-steady-mix-nmac5.toml"
+    with pytest.raises(ValueError, match=r"traffic\.multiples: the Python bindings fly one"):
+        skysep.parallel_env(scenario=mixed)
 
 
 def test_a_policy_acts_only_for_aircraft_that_decide_now():

@@ -122,6 +122,9 @@ pub struct Env {
     dist: Option<DisturbanceState>,
     /// Per fleet, the weight of its progress reward (1: the scenario's ψp).
     progress_scale: Vec<f64>,
+    /// The scenario with a traffic mix this environment was made for: each reset flies
+    /// the multiple its seed draws ([`Scenario::for_episode`]), which `sc` then is.
+    mixed: Option<Arc<Scenario>>,
 }
 
 /// Airspeed at launch: the initial speed, or in wind the airspeed that gives it as ground
@@ -236,12 +239,31 @@ impl Env {
             dist: (!sc.disturbance.is_none())
                 .then(|| DisturbanceState::new(sc.disturbance, n, routes)),
             progress_scale: vec![1.0; nf],
+            mixed: (!sc.traffic_multiples().is_empty()).then(|| Arc::clone(&sc)),
             sc,
         }
     }
 
-    /// Starts a new episode whose spawn times are drawn from `seed`.
+    /// Under a traffic mix, makes this the environment of the scenario the episode of
+    /// `seed` flies, keeping the settings made after [`Env::new`].
+    fn fly_traffic_of(&mut self, seed: u64) {
+        let Some(v) = self.mixed.as_ref().and_then(|m| m.for_episode(seed)) else {
+            return;
+        };
+        if Arc::ptr_eq(v, &self.sc) {
+            return;
+        }
+        let mut e = Env::new(Arc::clone(v), std::mem::take(&mut self.cfg));
+        e.neighbours = self.neighbours;
+        e.progress_scale = std::mem::take(&mut self.progress_scale);
+        e.mixed = self.mixed.take();
+        *self = e;
+    }
+
+    /// Starts a new episode whose spawn times are drawn from `seed` (and under a traffic
+    /// mix, its traffic: the aircraft, launch slots and horizon then change with the seed).
     pub fn reset(&mut self, seed: u64) {
+        self.fly_traffic_of(seed);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let spawn = self.sc.spawn;
         let mut i = 0;

@@ -99,6 +99,8 @@ impl Runner {
 
     /// Resets `env` and `policies` for an episode of `seed` and clears the buffers.
     fn begin(&mut self, env: &mut Env, policies: &mut [Box<dyn Policy>], seed: u64) {
+        // First: under a traffic mix the reset sets how many aircraft the episode has.
+        env.reset(seed);
         let nf = env.scenario().fleets.len();
         let n = env.aircraft().len();
         self.actions.clear();
@@ -115,7 +117,6 @@ impl Runner {
         self.done.resize_with(nf, Transitions::default);
         self.flights.clear();
         self.flights.resize(nf, 0);
-        env.reset(seed);
         for (f, p) in policies.iter_mut().enumerate() {
             p.reset(crate::seed::policy(seed, f));
         }

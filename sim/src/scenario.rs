@@ -6,6 +6,7 @@
 //! (documented in `docs/scenario.md`).
 
 use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
@@ -307,7 +308,23 @@ struct ScenarioFile {
     observation: ObservationFile,
     #[serde(default, skip_serializing_if = "Disturbance::is_none")]
     disturbance: Disturbance,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    traffic: Option<TrafficFile>,
 }
+
+/// A mix of densities (docs/dense.md#a-mix-of-densities-episode-by-episode): each episode
+/// flies the file's traffic times one of `multiples`, the one its seed draws.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrafficFile {
+    /// The multiples an episode draws from, equally likely (repeat one to weight it).
+    multiples: Vec<u32>,
+}
+
+/// Largest multiple a traffic mix may name (100x the file's traffic).
+pub const MAX_TRAFFIC_MULTIPLE: u32 = 100;
+/// Most entries a traffic mix may list.
+pub const MAX_TRAFFIC_MIX: usize = 16;
 
 /// A named waypoint.
 #[derive(Debug, Clone)]
@@ -498,6 +515,10 @@ pub struct Scenario {
     bottleneck_grid: Grid,
     /// Disturbances every episode of this scenario runs under (none by default).
     pub disturbance: Disturbance,
+    /// Under a traffic mix, the scenario of each entry of `traffic.multiples` (empty
+    /// otherwise); this scenario is then the largest of them, an upper bound on every
+    /// episode's aircraft and steps.
+    mix: Vec<Arc<Scenario>>,
     source: ScenarioFile,
 }
 
@@ -609,6 +630,10 @@ impl Scenario {
     }
 
     fn compile(f: ScenarioFile) -> Result<Self, ScenarioError> {
+        if let Some(t) = &f.traffic {
+            let multiples = t.multiples.clone();
+            return Self::compile_mix(f, &multiples);
+        }
         if f.name.trim().is_empty() {
             return Err(invalid("name", "must not be empty"));
         }
@@ -959,8 +984,97 @@ impl Scenario {
             bottleneck_grid,
             route_bottleneck,
             disturbance: f.disturbance,
+            mix: Vec::new(),
             source: f,
         })
+    }
+
+    /// A scenario under a traffic mix: the file without it at each multiple, and as the
+    /// scenario itself the largest of them (so that bounds taken from it hold for every
+    /// episode). Every episode must observe through as many intruder slots, so the file
+    /// caps them, at no more than the smallest multiple's traffic fills.
+    fn compile_mix(f: ScenarioFile, multiples: &[u32]) -> Result<Self, ScenarioError> {
+        if multiples.is_empty() || multiples.len() > MAX_TRAFFIC_MIX {
+            return Err(invalid(
+                "traffic.multiples",
+                format!(
+                    "must list 1 to {MAX_TRAFFIC_MIX} multiples, got {}",
+                    multiples.len()
+                ),
+            ));
+        }
+        for (i, &m) in multiples.iter().enumerate() {
+            if !(1..=MAX_TRAFFIC_MULTIPLE).contains(&m) {
+                return Err(invalid(
+                    format!("traffic.multiples[{i}]"),
+                    format!("must be from 1 to {MAX_TRAFFIC_MULTIPLE}, got {m}"),
+                ));
+            }
+        }
+        let mut plain = f.clone();
+        plain.traffic = None;
+        let base = Self::compile(plain)?;
+        if f.observation.max_intruders.is_none() {
+            return Err(invalid(
+                "observation.max_intruders",
+                "a traffic mix needs a cap on intruder slots, so that every episode's \
+                 observation has the same size",
+            ));
+        }
+        let mut mix: Vec<Arc<Scenario>> = Vec::with_capacity(multiples.len());
+        for (i, &m) in multiples.iter().enumerate() {
+            let same = multiples[..i].iter().position(|&x| x == m);
+            let v = match same {
+                Some(j) => Arc::clone(&mix[j]),
+                None => Arc::new(base.with_traffic_times(m).map_err(|e| match e {
+                    ScenarioError::Invalid { message, .. } => {
+                        invalid(format!("traffic.multiples[{i}]"), message)
+                    }
+                    other => other,
+                })?),
+            };
+            mix.push(v);
+        }
+        let slots = mix.iter().map(|v| v.max_intruders()).min().unwrap_or(0);
+        if mix.iter().any(|v| v.max_intruders() != slots) {
+            return Err(invalid(
+                "observation.max_intruders",
+                format!(
+                    "must be at most {slots} (one per other aircraft at the mix's smallest \
+                     traffic), so that every episode observes through as many intruder slots"
+                ),
+            ));
+        }
+        let largest = mix
+            .iter()
+            .max_by_key(|v| (v.aircraft_count(), v.horizon_steps))
+            .map(|v| (**v).clone())
+            .ok_or_else(|| invalid("traffic.multiples", "must not be empty"))?;
+        Ok(Self {
+            mix,
+            source: f,
+            ..largest
+        })
+    }
+
+    /// The multiples of this scenario's traffic mix (empty: every episode flies the file's
+    /// traffic).
+    pub fn traffic_multiples(&self) -> &[u32] {
+        self.source
+            .traffic
+            .as_ref()
+            .map_or(&[], |t| t.multiples.as_slice())
+    }
+
+    /// Under a traffic mix, the scenario the episode of `seed` flies: the file at the
+    /// multiple the seed draws (docs/dense.md#a-mix-of-densities-episode-by-episode). None
+    /// without a mix (every episode flies this scenario).
+    pub fn for_episode(&self, seed: u64) -> Option<&Arc<Scenario>> {
+        if self.mix.is_empty() {
+            return None;
+        }
+        let k = (crate::seed::traffic_draw(seed) % self.mix.len() as u64) as usize;
+        self.mix.get(k)
     }
 
     /// This scenario under other disturbance levels (checked; recorded in [`Scenario::to_toml`]).
@@ -1288,5 +1402,73 @@ mod tests {
         let again = Scenario::from_toml_str(&sc.to_toml(), "round trip").unwrap();
         assert_eq!(again.routes.len(), sc.routes.len());
         assert_eq!(again.aircraft_count(), sc.aircraft_count());
+    }
+
+    /// The committed mix file, and its text without the `[traffic]` table.
+    fn mix_and_plain() -> (Scenario, Scenario) {
+        let mix = read("dense-grid-4x4-steady-mix-nmac5.toml");
+        let text = mix.to_toml();
+        let plain = text[..text.find("[traffic]").unwrap()].to_string();
+        (mix, Scenario::from_toml_str(&plain, "plain").unwrap())
+    }
+
+    #[test]
+    fn a_traffic_mix_flies_each_episode_at_the_multiple_its_seed_draws_and_is_bounded_by_the_largest()
+     {
+        let (mix, plain) = mix_and_plain();
+        assert_eq!(mix.traffic_multiples(), &[1, 5]);
+        assert!(plain.traffic_multiples().is_empty() && plain.for_episode(3).is_none());
+        let x5 = plain.with_traffic_times(5).unwrap();
+        // The scenario itself bounds every episode: the 5x one's aircraft and steps.
+        assert_eq!(mix.aircraft_count(), x5.aircraft_count());
+        assert_eq!(mix.horizon_steps, x5.horizon_steps);
+        let (one, five) = (plain.to_toml(), x5.to_toml());
+        let mut at = [0, 0];
+        for seed in 0..400 {
+            let ep = mix.for_episode(seed).unwrap().to_toml();
+            at[usize::from(ep == five)] += 1;
+            assert!(
+                ep == one || ep == five,
+                "seed {seed} flies neither multiple"
+            );
+            assert_eq!(mix.for_episode(seed).unwrap().max_intruders(), 8);
+        }
+        // Equally likely: 200 of 400 each, give or take 3 standard deviations (30).
+        assert!(at.iter().all(|&n| (170..=230).contains(&n)), "{at:?}");
+        // The mix travels as text (an actor's session start) and draws the same.
+        let again = Scenario::from_toml_str(&mix.to_toml(), "round trip").unwrap();
+        for seed in 0..50 {
+            assert_eq!(
+                again.for_episode(seed).unwrap().to_toml(),
+                mix.for_episode(seed).unwrap().to_toml()
+            );
+        }
+    }
+
+    #[test]
+    fn a_traffic_mix_names_the_field_it_cannot_take() {
+        let (mix, _) = mix_and_plain();
+        let text = mix.to_toml();
+        let with = |line: &str| text.replace("multiples = [1, 5]", line);
+        let bad = |t: String| field_of(Scenario::from_toml_str(&t, "t").unwrap_err());
+        assert_eq!(bad(with("multiples = []")), "traffic.multiples");
+        assert_eq!(bad(with("multiples = [1, 0]")), "traffic.multiples[1]");
+        assert_eq!(bad(with("multiples = [5, 101]")), "traffic.multiples[1]");
+        let seventeen = format!("multiples = [{}]", ["1"; 17].join(", "));
+        assert_eq!(bad(with(&seventeen)), "traffic.multiples");
+        // Without a cap on intruder slots, or one the 1x traffic cannot fill, episodes
+        // would observe through different numbers of slots.
+        assert_eq!(
+            bad(text.replace("max_intruders = 8\n", "")),
+            "observation.max_intruders"
+        );
+        assert_eq!(
+            bad(text.replace("max_intruders = 8", "max_intruders = 60")),
+            "observation.max_intruders"
+        );
+        assert!(matches!(
+            Scenario::from_toml_str(&with("multiples = [1]\nweights = [1]"), "t"),
+            Err(ScenarioError::Parse { .. })
+        ));
     }
 }

@@ -28,8 +28,15 @@ const DISTURBANCE_STREAM: u64 = 0xD157_0000_0000_0003;
 const DEMO_STREAM: u64 = 0xDE30_0000_0000_0005;
 /// Stream of the minibatch order of imitation (a trainer's PPO updates use its versions).
 const IMITATION_ORDER_STREAM: u64 = 0x1A17_0000_0000_0006;
+/// Stream of an episode's draw from its scenario's traffic mix.
+const TRAFFIC_STREAM: u64 = 0x7AF1_0000_0000_0007;
 /// Mixed into an episode seed for the company-to-slot draw.
 const PAIRING_MIX: u64 = 0x9A1E_D0C5_0000_0001;
+
+/// The draw that picks the multiple of a traffic mix an episode of `seed` flies.
+pub fn traffic_draw(seed: u64) -> u64 {
+    derive(seed, TRAFFIC_STREAM)
+}
 
 /// Seed of evaluation episode `i` of a run with base seed `base`.
 pub fn eval_episode(base: u64, i: u64) -> u64 {

@@ -97,6 +97,12 @@ impl Stepper {
         self.episode = episode;
         self.seed = seed;
         self.env.reset(seed);
+        // Under a traffic mix the episode's aircraft follow from its seed.
+        let n = self.env.aircraft().len();
+        self.reward.resize(n, 0.0);
+        self.acted.resize(n, false);
+        self.ended.resize(n, false);
+        self.actions.resize(n, Action::Hold);
         for (f, p) in self.fixed.iter_mut().enumerate() {
             if let Some(p) = p {
                 p.reset(crate::seed::policy(seed, f));

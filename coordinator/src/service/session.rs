@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use skysep_node::tensorboard::{self, EventWriter};
 use skysep_proto::convert;
 use skysep_proto::v1::{self};
+use skysep_sim::Scenario;
 use skysep_sim::metrics::pair_names;
 use tokio::sync::{broadcast, mpsc};
 use tonic::{Status, Streaming};
@@ -15,6 +16,28 @@ use tonic::{Status, Streaming};
 use crate::campaign::{Finished, LearnerView, Next, Phase};
 use crate::service::settings::TICKET_GRACE;
 use crate::service::state::{CoordinatorService, lock_err, unix_ms};
+
+/// What a ticket lets its holder ask of `fleet`'s learner in the episode of `seed`: that
+/// episode's decision steps, the fleet's aircraft in it (under a traffic mix, those of the
+/// multiple the seed draws) and its configuration's speed change over one step, in the
+/// units of the speed feature (docs/privacy.md).
+fn grant_bounds(
+    sc: &Scenario,
+    seed: u64,
+    fleet: &str,
+    config: &str,
+    claims: &mut v1::TicketClaims,
+) {
+    let sc = sc.for_episode(seed).map_or(sc, |v| &**v);
+    claims.max_steps = sc.horizon_steps;
+    claims.max_rows = sc
+        .fleet_index(fleet)
+        .map_or(0, |f| sc.fleets[f].aircraft() as u32);
+    claims.max_speed_change = sc.config(config).map_or(0.0, |c| {
+        (c.accel_mps2 * sc.timing.dt_s / sc.observation.speed_scale_mps) as f32
+    });
+    claims.command_delay_steps = sc.disturbance.command_delay_steps;
+}
 
 impl CoordinatorService {
     /// Signs a ticket for each learning fleet of `a`, held by `actor` (under TLS).
@@ -30,25 +53,17 @@ impl CoordinatorService {
             let (Some(p), false) = (&fa.policy, fa.learner_address.is_empty()) else {
                 continue;
             };
-            fa.ticket = Some(
-                signer.sign(v1::TicketClaims {
-                    episode_id: a.episode_id.clone(),
-                    fleet: p.fleet.clone(),
-                    learner_generation: fa.learner_generation,
-                    seed: a.seed,
-                    actor_id: actor.to_string(),
-                    expires_unix_ms: expires,
-                    key_id: Vec::new(),
-                    max_steps: sc.horizon_steps,
-                    max_rows: sc
-                        .fleet_index(&p.fleet)
-                        .map_or(0, |f| sc.fleets[f].aircraft() as u32),
-                    max_speed_change: sc.config(&p.config).map_or(0.0, |c| {
-                        (c.accel_mps2 * sc.timing.dt_s / sc.observation.speed_scale_mps) as f32
-                    }),
-                    command_delay_steps: sc.disturbance.command_delay_steps,
-                }),
-            );
+            let mut claims = v1::TicketClaims {
+                episode_id: a.episode_id.clone(),
+                fleet: p.fleet.clone(),
+                learner_generation: fa.learner_generation,
+                seed: a.seed,
+                actor_id: actor.to_string(),
+                expires_unix_ms: expires,
+                ..Default::default()
+            };
+            grant_bounds(sc, a.seed, &p.fleet, &p.config, &mut claims);
+            fa.ticket = Some(signer.sign(claims));
         }
     }
 
@@ -366,6 +381,33 @@ mod tests {
     use skysep_sim::setup::EpisodeSetup;
 
     use crate::service::testing::coordinator;
+
+    #[test]
+    fn a_ticket_under_a_traffic_mix_grants_the_steps_and_aircraft_of_the_multiple_its_seed_draws() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../docs/experiments/dense-grid-4x4-steady-mix-nmac5.toml"
+        );
+        let text = std::fs::read_to_string(path).unwrap();
+        let sc = Scenario::from_toml_str(&text, path).unwrap();
+        let mut seen = HashSet::new();
+        for seed in 0..20 {
+            let mut c = v1::TicketClaims::default();
+            grant_bounds(&sc, seed, "C", "X", &mut c);
+            let own = sc.for_episode(seed).unwrap();
+            // C flies 2 routes: 5 aircraft per route at 1x, 25 at 5x.
+            assert_eq!(c.max_rows as usize, own.fleets[2].aircraft());
+            assert_eq!(c.max_steps, own.horizon_steps);
+            assert!(c.max_speed_change > 0.0);
+            seen.insert((c.max_rows, c.max_steps));
+        }
+        // Both multiples' bounds, each below the largest's where the 1x draws it.
+        assert_eq!(seen.len(), 2, "{seen:?}");
+        assert!(
+            seen.iter()
+                .any(|&(r, s)| r < sc.fleets[2].aircraft() as u32 && s < sc.horizon_steps)
+        );
+    }
 
     /// What an actor reports for `a`: the episode flown by the rule, as assigned.
     fn fly(c: &CoordinatorService, a: &v1::Assignment) -> v1::EpisodeReport {
