@@ -1446,6 +1446,29 @@ mod tests {
     }
 
     #[test]
+    fn the_committed_mix_files_are_the_nmac5_grid_with_only_a_traffic_mix_added() {
+        let base = read("dense-grid-4x4-steady-nmac5.toml").to_toml();
+        for (name, multiples) in [
+            ("dense-grid-4x4-steady-mix-nmac5", &[1, 5][..]),
+            (
+                "dense-grid-4x4-steady-mix-balanced-nmac5",
+                &[1, 1, 1, 1, 1, 5][..],
+            ),
+        ] {
+            let mix = read(&format!("{name}.toml"));
+            assert_eq!(mix.traffic_multiples(), multiples, "{name}");
+            let text = mix.to_toml();
+            let plain = &text[..text.find("[traffic]").unwrap()];
+            assert_eq!(
+                plain
+                    .replacen(name, "dense-grid-4x4-steady-nmac5", 1)
+                    .trim_end(),
+                base.trim_end()
+            );
+        }
+    }
+
+    #[test]
     fn a_traffic_mix_names_the_field_it_cannot_take() {
         let (mix, _) = mix_and_plain();
         let text = mix.to_toml();
