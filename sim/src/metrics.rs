@@ -183,7 +183,7 @@ pub struct FleetSummary {
     pub nmac_losses_per_episode: f64,
     /// Truncated aircraft per episode.
     pub truncated_per_episode: f64,
-    /// Aircraft launched per episode.
+    /// Aircraft launched per episode (the mean, rounded, under a traffic mix).
     pub aircraft: u32,
     /// Hours flown per episode, all its aircraft together (aircraft-steps × Δt).
     pub flight_hours_per_episode: f64,
@@ -196,7 +196,7 @@ pub struct FleetSummary {
 pub struct Summary {
     /// Episodes summarised.
     pub episodes: usize,
-    /// Aircraft per episode.
+    /// Aircraft per episode (the mean, rounded, under a traffic mix).
     pub aircraft: u32,
     /// NMACs per episode by fleet pair.
     pub nmac_by_pair: Vec<Named>,
@@ -300,7 +300,7 @@ impl Summary {
                     mission_time_min: (arrived > 0).then(|| t / arrived as f64 / 60.0),
                     nmac_losses_per_episode: per_ep(&|r| r.fleets[f].nmac_losses as f64),
                     truncated_per_episode: per_ep(&|r| r.fleets[f].truncated as f64),
-                    aircraft: records.first().map_or(0, |r| r.fleets[f].aircraft),
+                    aircraft: per_ep(&|r| f64::from(r.fleets[f].aircraft)).round() as u32,
                     flight_hours_per_episode: steps as f64 * hours_per_step / n,
                     nmac_losses_per_flight_hour: per_hour(
                         records
@@ -329,9 +329,8 @@ impl Summary {
         let nmacs: f64 = records.iter().map(|r| f64::from(r.nmac_total)).sum();
         Self {
             episodes: records.len(),
-            aircraft: records
-                .first()
-                .map_or(0, |r| r.fleets.iter().map(|f| f.aircraft).sum()),
+            aircraft: per_ep(&|r| r.fleets.iter().map(|f| f64::from(f.aircraft)).sum()).round()
+                as u32,
             nmac_by_pair,
             nmac_by_bottleneck,
             nmac_total: MeanStd::of(records.iter().map(|r| r.nmac_total as f64)),

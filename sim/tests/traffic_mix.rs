@@ -6,6 +6,7 @@
 
 use std::sync::Arc;
 
+use skysep_sim::metrics::Summary;
 use skysep_sim::policy::{Policy, RuleParams, RulePolicy};
 use skysep_sim::rollout::Runner;
 use skysep_sim::{Env, Scenario};
@@ -61,5 +62,27 @@ fn an_episode_of_a_traffic_mix_is_exactly_the_episode_of_the_multiple_its_seed_d
     assert!(
         aircraft.windows(2).filter(|w| w[0] != w[1]).count() >= 2,
         "{aircraft:?}"
+    );
+}
+
+#[test]
+fn a_summary_over_a_traffic_mix_counts_the_mean_aircraft_per_episode() {
+    let sc = mix();
+    let mut e = env(&sc);
+    let records: Vec<_> = (0..6)
+        .map(|seed| Runner::default().run(&mut e, &mut rule(sc.fleets.len()), seed, seed))
+        .collect();
+    let sizes: Vec<u32> = (0..6)
+        .map(|seed| sc.for_episode(seed).unwrap().aircraft_count() as u32)
+        .collect();
+    assert!(sizes.contains(&40) && sizes.contains(&200), "{sizes:?}");
+    let s = Summary::of(&sc, &records);
+    let mean = f64::from(sizes.iter().sum::<u32>()) / 6.0;
+    assert_eq!(s.aircraft, mean.round() as u32);
+    // Each company flies a quarter of every episode's aircraft.
+    assert!(
+        s.fleets
+            .iter()
+            .all(|f| f.aircraft == (mean / 4.0).round() as u32)
     );
 }
