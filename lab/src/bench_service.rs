@@ -490,6 +490,32 @@ fn actor_binary() -> anyhow::Result<PathBuf> {
     Ok(p)
 }
 
+/// Waits for `finished`, failing as soon as one of `kids` exits before it: an actor that died
+/// (a panic at start, a flag it refused) would otherwise leave the bench waiting for
+/// episodes nobody runs.
+async fn until_finished_or_an_actor_exits(
+    finished: impl std::future::Future<Output = ()>,
+    kids: &mut [tokio::process::Child],
+) -> anyhow::Result<()> {
+    tokio::pin!(finished);
+    let mut tick = tokio::time::interval(Duration::from_millis(100));
+    loop {
+        tokio::select! {
+            () = &mut finished => return Ok(()),
+            _ = tick.tick() => {
+                for (i, k) in (0u32..).zip(kids.iter_mut()) {
+                    if let Some(status) = k.try_wait()? {
+                        anyhow::bail!(
+                            "{} exited ({status}) before the bench's episodes finished; its log is above",
+                            bench_actor(i)
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Episodes per second through `n` actor processes (A's weights private if `private`).
 async fn actors(
     sec: &Sec,
@@ -550,7 +576,7 @@ async fn actors(
                 .spawn()?,
         );
     }
-    coord.service.wait_finished().await;
+    until_finished_or_an_actor_exits(coord.service.wait_finished(), &mut kids).await?;
     let dt = t0.elapsed().as_secs_f64();
     for mut k in kids {
         let _ = tokio::time::timeout(Duration::from_secs(5), k.wait()).await;
@@ -786,4 +812,36 @@ pub fn dashboard(pages: u32, episodes: u64) -> anyhow::Result<()> {
         }
         anyhow::Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spawn(program: &str, args: &[&str]) -> tokio::process::Child {
+        tokio::process::Command::new(program)
+            .args(args)
+            .kill_on_drop(true)
+            .spawn()
+            .expect("spawn")
+    }
+
+    #[tokio::test]
+    async fn the_bench_fails_naming_an_actor_that_exited_instead_of_waiting_for_its_episodes() {
+        let mut kids = vec![spawn("sleep", &["30"]), spawn("sh", &["-c", "exit 3"])];
+        let e = tokio::time::timeout(
+            Duration::from_secs(20),
+            until_finished_or_an_actor_exits(std::future::pending(), &mut kids),
+        )
+        .await
+        .expect("an error, not a wait")
+        .expect_err("the second actor exited");
+        let msg = e.to_string();
+        assert!(msg.contains("bench-actor-1") && msg.contains('3'), "{msg}");
+        // While they all run, the campaign's end is what it waits for.
+        let mut kids = vec![spawn("sleep", &["30"])];
+        until_finished_or_an_actor_exits(async {}, &mut kids)
+            .await
+            .expect("finished");
+    }
 }
