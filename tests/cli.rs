@@ -468,6 +468,39 @@ fn a_private_company_under_delays_wind_and_noise_flies_what_the_plain_loop_flies
 }
 
 #[test]
+fn a_private_company_under_a_traffic_mix_flies_what_the_plain_loop_flies() {
+    // Under a mix each episode's ticket grants that episode's own decision steps and
+    // aircraft (a 1x or a 5x one here): the private learner's checks must let every real
+    // episode through, whichever size it is, so the private run equals the plain loop.
+    let dir = tmpdir("mixprivate");
+    let sc = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/docs/experiments/dense-grid-4x4-steady-mix-nmac5.toml"
+    );
+    let fleets = [
+        "--scenario",
+        sc,
+        "--fleet",
+        "C=ppoa2c:X",
+        "--fleet",
+        "D=ppoa2c:Y",
+    ];
+    let sync = train_rows(&dir.join("sync"), "sync", &fleets);
+    assert_eq!(sync.len(), 6);
+    let private = train_rows(
+        &dir.join("private"),
+        "embedded",
+        &[&fleets[..], &["--private", "A"]].concat(),
+    );
+    assert_eq!(sync, private);
+    // Both sizes flew through Act: 10 or 50 aircraft per company.
+    let journal = std::fs::read_to_string(dir.join("private/service/episodes.jsonl")).unwrap();
+    for size in ["\"aircraft\":10,", "\"aircraft\":50,"] {
+        assert!(journal.contains(size), "no episode with {size}");
+    }
+}
+
+#[test]
 fn batched_updates_and_validation_checks_are_the_same_through_the_services_as_in_the_plain_loop() {
     // Two episodes per update (versions still count episodes) and a check every 2 episodes:
     // the embedded run checks the weights of exactly version 2, 4, 6 — the learners keep
