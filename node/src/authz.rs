@@ -107,8 +107,9 @@ struct Open {
     calls: Mutex<HashMap<Caller, usize>>,
 }
 
-/// Holds one open call of a caller; dropped when the response body ends.
-struct OpenCall {
+/// Holds one open call of a caller; dropped when the response body (or the connection of a
+/// protocol beside gRPC, [`crate::server::SideProtocol`]) ends.
+pub struct OpenCall {
     open: Arc<Open>,
     caller: Caller,
 }
@@ -165,10 +166,30 @@ impl AuthzLayer {
         if path.starts_with("/grpc.health.v1.Health/") {
             return Ok((Peer::Insecure, None));
         }
-        let info = ext.get::<TlsConnectInfo<TcpConnectInfo>>();
-        let (peer, caller) = if st.tls {
-            let certs = info.and_then(|i| i.peer_certs());
-            let Some(leaf) = certs.as_ref().and_then(|c| c.first()) else {
+        if st.tls {
+            let certs = ext
+                .get::<TlsConnectInfo<TcpConnectInfo>>()
+                .and_then(|i| i.peer_certs());
+            return self.admit_certs(path, certs.as_deref().map(|c| c.as_slice()));
+        }
+        let ip = ext
+            .get::<TcpConnectInfo>()
+            .and_then(|i| i.remote_addr())
+            .map(|a| a.ip())
+            .unwrap_or(IpAddr::from([0, 0, 0, 0]));
+        self.count(path, Peer::Insecure, Caller::Ip(ip))
+    }
+
+    /// The decision on a caller of `path` under TLS whose verified chain is `certs` (leaf
+    /// first): the rule of `path` decides its identity, and the call is counted against it.
+    pub fn admit_certs(
+        &self,
+        path: &str,
+        certs: Option<&[rustls::pki_types::CertificateDer<'static>]>,
+    ) -> Result<(Peer, Option<OpenCall>), tonic::Status> {
+        let st = &self.inner;
+        let (peer, caller) = {
+            let Some(leaf) = certs.and_then(|c| c.first()) else {
                 return Err(self.refuse(
                     path,
                     "(no certificate)",
@@ -188,14 +209,18 @@ impl AuthzLayer {
                 .decide(path, &id)
                 .map_err(|s| self.refuse(path, &id.uri(), s))?;
             (Peer::Verified(id.clone()), Caller::Identity(id))
-        } else {
-            let ip = ext
-                .get::<TcpConnectInfo>()
-                .and_then(|i| i.remote_addr())
-                .map(|a| a.ip())
-                .unwrap_or(IpAddr::from([0, 0, 0, 0]));
-            (Peer::Insecure, Caller::Ip(ip))
         };
+        self.count(path, peer, caller)
+    }
+
+    /// Counts one more open call of `caller`, within the per-identity bound.
+    fn count(
+        &self,
+        path: &str,
+        peer: Peer,
+        caller: Caller,
+    ) -> Result<(Peer, Option<OpenCall>), tonic::Status> {
+        let st = &self.inner;
         let mut m = st
             .open
             .calls

@@ -25,6 +25,16 @@ const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// The rustls server side: own certificate, and a client certificate from the CA required.
 pub fn server_config(files: &TlsFiles) -> Result<rustls::ServerConfig, String> {
+    config(files, false)
+}
+
+/// As [`server_config`], with the client certificate optional at the handshake, as on the
+/// gRPC ports (the authorization layer refuses calls without one; health needs none).
+pub fn grpc_server_config(files: &TlsFiles) -> Result<rustls::ServerConfig, String> {
+    config(files, true)
+}
+
+fn config(files: &TlsFiles, client_optional: bool) -> Result<rustls::ServerConfig, String> {
     // ring, as tonic's TLS in every skysep process (its lack of post-quantum key exchange is
     // why rustls deprecates the constructor; the gRPC ports have the same provider).
     #[allow(deprecated)]
@@ -38,7 +48,12 @@ pub fn server_config(files: &TlsFiles) -> Result<rustls::ServerConfig, String> {
     let verifier = rustls::server::WebPkiClientVerifier::builder_with_provider(
         Arc::new(roots),
         Arc::clone(&provider),
-    )
+    );
+    let verifier = if client_optional {
+        verifier.allow_unauthenticated()
+    } else {
+        verifier
+    }
     .build()
     .map_err(|e| format!("client verifier: {e}"))?;
     let certs = CertificateDer::pem_slice_iter(&files.cert_pem)

@@ -6,11 +6,12 @@
 //! per-call rules and cost bounds, as a tower layer), `ticket` (the coordinator's signed
 //! episode grants), `pki` (issuing a deployment's certificates). Serving and connecting:
 //! `server` (health, reflection, authorization and graceful drain around a tonic service),
-//! `client` (deadlines, keepalives, backoff), `health` (is a server serving), `https` (operators-only HTTPS for the
+//! `client` (deadlines, keepalives, backoff), `act_wire` (the Act connection's frames beside gRPC), `health` (is a server serving), `https` (operators-only HTTPS for the
 //! dashboard and metrics). Reporting: `telemetry` (logs and the Prometheus endpoint) and
 //! `tensorboard` (event files learners and coordinators write). The wire contract itself is
 //! `skysep-proto`.
 
+pub mod act_wire;
 pub mod authz;
 pub mod client;
 pub mod health;

@@ -1,18 +1,61 @@
 //! Serving a gRPC service the skysep way: on a bound listener (so tests can use port 0), with
 //! gRPC health and reflection beside it, mutual TLS and the authorization layer in front of
-//! it, bounded streams per connection, and a drain deadline at shutdown.
+//! it, bounded streams per connection, and a drain deadline at shutdown. A server may serve a
+//! protocol beside gRPC on the same TLS port, picked by ALPN ([`SideProtocol`]: the learner's
+//! Act connection); TLS then ends here rather than in tonic.
 
 use std::net::SocketAddr;
+use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::net::TcpListener;
+use futures::future::BoxFuture;
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{Semaphore, mpsc};
+use tokio_rustls::server::TlsStream;
 use tokio_util::sync::CancellationToken;
 use tonic::server::NamedService;
 use tonic::service::Routes;
 use tonic::transport::server::TcpIncoming;
 
 use crate::authz::{AuthzLayer, CallLimits, Rules};
-use crate::tls::Transport;
+use crate::identity::Peer;
+use crate::tls::{TlsFiles, Transport};
+
+/// Serves one connection of a [`SideProtocol`]: the stream after its handshake, and whom the
+/// protocol's rule admitted (or the refusal, for the protocol to say in its own terms before
+/// it closes).
+pub type SideServe = Arc<
+    dyn Fn(TlsStream<TcpStream>, Result<Peer, tonic::Status>) -> BoxFuture<'static, ()>
+        + Send
+        + Sync,
+>;
+
+/// A protocol served beside gRPC on the same TLS port, chosen by the client's ALPN (the
+/// learner's Act connection, [`crate::act_wire`]). Its connections are authorized by the rule
+/// of one gRPC path and counted against the caller's open calls as long as they last.
+pub struct SideProtocol {
+    /// The ALPN protocol name that selects it.
+    pub alpn: &'static [u8],
+    /// The gRPC path whose rule admits its callers.
+    pub path: &'static str,
+    /// Serves one connection; it must end on the server's shutdown by itself.
+    pub serve: SideServe,
+}
+
+impl std::fmt::Debug for SideProtocol {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SideProtocol")
+            .field("alpn", &String::from_utf8_lossy(self.alpn))
+            .field("path", &self.path)
+            .finish()
+    }
+}
+
+/// TLS handshakes in progress at once on a server with a side protocol, at most; more
+/// connections wait in the kernel's backlog.
+const HANDSHAKES: usize = 64;
+/// A handshake that takes longer is dropped.
+const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// How a server is guarded.
 #[derive(Debug)]
@@ -28,6 +71,9 @@ pub struct Guard {
     /// A second listener that serves only gRPC health, in plaintext, for probes that cannot
     /// speak TLS (Kubernetes' native gRPC probes); `--health-listen`.
     pub health_listener: Option<TcpListener>,
+    /// A protocol beside gRPC on the same port, chosen by ALPN (TLS only; ignored under
+    /// plaintext).
+    pub side: Option<SideProtocol>,
 }
 
 /// Whether servers started from now on turn Nagle off on accepted sockets (the default). Only
@@ -56,6 +102,7 @@ impl Guard {
             streams_per_connection: STREAMS_PER_CONNECTION,
             calls: CallLimits::default(),
             health_listener: None,
+            side: None,
         }
     }
 }
@@ -155,22 +202,49 @@ pub async fn serve_with_health<S: NamedService>(
     // tonic binds itself, and with Nagle on a small trailing frame waits for the peer's
     // delayed ACK (~40 ms: the weights broadcast's tail).
     let nodelay = TCP_NODELAY.load(std::sync::atomic::Ordering::SeqCst);
-    let incoming = TcpIncoming::from(listener).with_nodelay(Some(nodelay));
     let drain = shutdown.clone();
-    let mut builder = tonic::transport::Server::builder()
+    let builder = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
         .http2_keepalive_timeout(Some(Duration::from_secs(20)))
         .max_concurrent_streams(guard.streams_per_connection);
-    if let Some(tls) = guard.transport.server_config() {
-        builder = builder
-            .tls_config(tls)
-            .map_err(|e| ServeError::Tls(e.to_string()))?;
-    }
     let authz = AuthzLayer::new(S::NAME, guard.transport.is_tls(), guard.rules, guard.calls);
-    let server = builder
-        .layer(authz)
-        .add_routes(routes)
-        .serve_with_incoming_shutdown(incoming, async move { drain.cancelled().await });
+    let stop = async move { drain.cancelled().await };
+    let server: BoxFuture<'static, Result<(), tonic::transport::Error>> =
+        match (&guard.transport, guard.side) {
+            // TLS ends here, not in tonic, so that ALPN can pick the side protocol.
+            (Transport::Tls(files), Some(side)) => {
+                let incoming = accept_tls(
+                    listener,
+                    files,
+                    nodelay,
+                    side,
+                    authz.clone(),
+                    shutdown.clone(),
+                )
+                .map_err(ServeError::Tls)?;
+                Box::pin(
+                    builder
+                        .layer(authz)
+                        .add_routes(routes)
+                        .serve_with_incoming_shutdown(incoming, stop),
+                )
+            }
+            (transport, _) => {
+                let mut builder = builder;
+                if let Some(tls) = transport.server_config() {
+                    builder = builder
+                        .tls_config(tls)
+                        .map_err(|e| ServeError::Tls(e.to_string()))?;
+                }
+                let incoming = TcpIncoming::from(listener).with_nodelay(Some(nodelay));
+                Box::pin(
+                    builder
+                        .layer(authz)
+                        .add_routes(routes)
+                        .serve_with_incoming_shutdown(incoming, stop),
+                )
+            }
+        };
     tokio::pin!(server);
     tokio::select! {
         r = &mut server => r?,
@@ -184,4 +258,84 @@ pub async fn serve_with_health<S: NamedService>(
         }
     }
     Ok(())
+}
+
+/// Accepts TLS connections on `listener` until `shutdown`, each handshake in its own task:
+/// those that negotiated `side`'s ALPN are authorized by its rule and served by it, the rest
+/// (HTTP/2) are handed to tonic through the returned stream.
+fn accept_tls(
+    listener: TcpListener,
+    files: &TlsFiles,
+    nodelay: bool,
+    side: SideProtocol,
+    authz: AuthzLayer,
+    shutdown: CancellationToken,
+) -> Result<
+    impl futures::Stream<Item = Result<TlsStream<TcpStream>, std::io::Error>> + Send + 'static,
+    String,
+> {
+    let mut config = crate::https::grpc_server_config(files)?;
+    config.alpn_protocols = vec![b"h2".to_vec(), side.alpn.to_vec()];
+    let acceptor = tokio_rustls::TlsAcceptor::from(Arc::new(config));
+    let (tx, rx) = mpsc::channel(HANDSHAKES);
+    let permits = Arc::new(Semaphore::new(HANDSHAKES));
+    let side = Arc::new(side);
+    tokio::spawn(async move {
+        loop {
+            let permit = tokio::select! {
+                p = Arc::clone(&permits).acquire_owned() => match p {
+                    Ok(p) => p,
+                    Err(_) => return,
+                },
+                _ = shutdown.cancelled() => return,
+            };
+            let (sock, addr) = tokio::select! {
+                r = listener.accept() => match r {
+                    Ok(c) => c,
+                    Err(e) => {
+                        // Out of descriptors and the like: keep serving the open connections.
+                        tracing::debug!(error = %e, "accept failed");
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                        continue;
+                    }
+                },
+                _ = shutdown.cancelled() => return,
+            };
+            let _ = sock.set_nodelay(nodelay);
+            let (acceptor, tx, side, authz) = (
+                acceptor.clone(),
+                tx.clone(),
+                Arc::clone(&side),
+                authz.clone(),
+            );
+            tokio::spawn(async move {
+                let stream =
+                    match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(sock)).await {
+                        Ok(Ok(s)) => s,
+                        Ok(Err(e)) => {
+                            tracing::debug!(%addr, error = %e, "TLS handshake failed");
+                            return;
+                        }
+                        Err(_) => {
+                            tracing::debug!(%addr, "TLS handshake timed out");
+                            return;
+                        }
+                    };
+                drop(permit);
+                let conn = stream.get_ref().1;
+                if conn.alpn_protocol() == Some(side.alpn) {
+                    let (peer, open) = match authz.admit_certs(side.path, conn.peer_certificates())
+                    {
+                        Ok((p, open)) => (Ok(p), open),
+                        Err(st) => (Err(st), None),
+                    };
+                    (side.serve)(stream, peer).await;
+                    drop(open);
+                } else {
+                    let _ = tx.send(Ok(stream)).await;
+                }
+            });
+        }
+    });
+    Ok(tokio_stream::wrappers::ReceiverStream::new(rx))
 }
