@@ -172,6 +172,7 @@ pub async fn start(
     let mut guard = Guard::new(addrs.transport.clone(), rules(&fleet, private));
     guard.calls.per_identity = limits.calls_per_identity.max(1);
     guard.streams_per_connection = limits.streams_per_connection.max(1);
+    guard.side = Some(service.act_side_protocol());
     let mut health_addr = None;
     if let Some(h) = addrs.health {
         let (l, a) = skysep_node::server::bind(h).await?;

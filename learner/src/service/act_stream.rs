@@ -31,14 +31,19 @@ impl LearnerService {
         &self,
         inbound: &mut Streaming<v1::ActRequest>,
     ) -> Result<Option<v1::ActRequest>, Status> {
+        self.act_wait(inbound.message()).await?
+    }
+
+    /// Waits for an actor's next request (`next`), within the idle bound and until shutdown.
+    pub(super) async fn act_wait<T>(&self, next: impl Future<Output = T>) -> Result<T, Status> {
         let idle = self.shared.settings.limits.stream_idle;
         tokio::select! {
-            m = tokio::time::timeout(idle, inbound.message()) => m.map_err(|_| {
+            m = tokio::time::timeout(idle, next) => m.map_err(|_| {
                 Status::deadline_exceeded(format!(
                     "no Act request for {} s (--stream-idle-s); stream ended",
                     idle.as_secs_f64()
                 ))
-            })?,
+            }),
             _ = self.shared.shutdown.cancelled() => Err(Status::unavailable("learner is shutting down")),
         }
     }

@@ -7,10 +7,11 @@
 //!
 //! One file per concern: `settings` (what a learner is, the bounds on a peer), `state` (what
 //! the handlers and the training task share), `metrics`, `grant` (episodes taken once; what a
-//! ticket grants), `push` (`PushEpisode`), `act_stream` (`Act`, private inference) and
+//! ticket grants), `push` (`PushEpisode`), `act_stream` (`Act`, private inference), `act_conn` (the same on the Act connection) and
 //! `train_loop` (updates and publishing). This file starts the service and answers the RPCs
 //! by calling them.
 
+mod act_conn;
 mod act_stream;
 mod grant;
 mod metrics;
