@@ -38,6 +38,10 @@ struct Args {
     /// (docs/privacy.md#speed).
     #[arg(long, env = "SKYSEP_ACT_GROUPS", default_value_t = worker::DEFAULT_ACT_GROUPS, value_parser = clap::value_parser!(u32).range(0..=64))]
     act_groups: u32,
+    /// Ask private learners over the gRPC `Act` stream even where they offer the Act
+    /// connection (its own TLS protocol on the learner's port; docs/privacy.md#the-act-connection).
+    #[arg(long, env = "SKYSEP_ACT_STREAM_ONLY")]
+    act_stream_only: bool,
     /// Stay connected after the campaign is finished.
     #[arg(long)]
     stay: bool,
@@ -180,6 +184,7 @@ async fn main() -> anyhow::Result<()> {
         exit_when_finished: !a.stay,
         transport,
         act_groups: a.act_groups,
+        act_stream_only: a.act_stream_only,
     };
     let run = worker::run(settings, Arc::clone(&stats), shutdown.clone());
     tokio::select! {

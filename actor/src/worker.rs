@@ -46,6 +46,9 @@ pub struct WorkerSettings {
     /// Threads stepping the episodes of each set of private learners; 0: [`act_groups_for`]
     /// the slots (docs/privacy.md#speed).
     pub act_groups: u32,
+    /// Act over the gRPC `Act` stream even where the learner offers the Act connection
+    /// (docs/privacy.md#the-act-connection).
+    pub act_stream_only: bool,
 }
 
 /// Threads per set of private learners unless told: 0, chosen from the slots.
@@ -209,6 +212,7 @@ async fn session(
                                 0 => act_groups_for(settings.slots),
                                 g => g,
                             } as usize,
+                            act_stream_only: settings.act_stream_only,
                             transport: settings.transport.clone(),
                             out: out_tx.clone(),
                             stats: Arc::clone(stats),
@@ -264,6 +268,8 @@ struct Job {
     learners: LearnerClients,
     groups: Groups,
     act_groups: usize,
+    /// Act over the gRPC stream even where the learner offers the Act connection.
+    act_stream_only: bool,
     transport: Transport,
     out: mpsc::Sender<v1::ActorMessage>,
     stats: Arc<WorkerStats>,
@@ -606,11 +612,22 @@ impl Job {
     fn connector(&self, fleet: &str, addr: &str) -> crate::remote::Connector {
         let (transport, fleet, addr) =
             (self.transport.clone(), fleet.to_string(), addr.to_string());
+        let connection = !self.act_stream_only;
         Arc::new(move || {
+            let id = Identity::learner(&fleet);
             let ch = transport
-                .channel(&addr, &Identity::learner(&fleet))
+                .channel(&addr, &id)
                 .map_err(|e| format!("learner {fleet} ({addr}): {e}"))?;
-            Ok(LearnerClient::new(ch).max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES))
+            Ok(crate::remote::Route {
+                grpc: LearnerClient::new(ch)
+                    .max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES),
+                connection: match &transport {
+                    Transport::Tls(files) if connection => {
+                        Some((Arc::clone(files), addr.clone(), id))
+                    }
+                    _ => None,
+                },
+            })
         })
     }
 

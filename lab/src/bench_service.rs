@@ -52,6 +52,10 @@ pub struct BenchServiceArgs {
     /// Only the private-inference figures (the `Act` round trip and private against shared).
     #[arg(long)]
     pub private_only: bool,
+    /// Actors ask over the gRPC `Act` stream even under TLS, where the learner offers the Act
+    /// connection (`skysep-actor --act-stream-only`): the transport before it.
+    #[arg(long)]
+    pub act_stream_only: bool,
 }
 
 const LOOPBACK: SocketAddr =
@@ -93,6 +97,8 @@ impl Sec {
 
 /// The learners' `Act` batching window in this run (`--act-window-us`).
 static ACT_WINDOW_US: AtomicU64 = AtomicU64::new(250);
+/// `--act-stream-only`, for the actor processes.
+static ACT_STREAM_ONLY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// Alternating shared and private legs per actor count.
 const PRIVATE_ROUNDS: usize = 3;
@@ -118,6 +124,7 @@ pub fn run(args: &BenchServiceArgs) -> anyhow::Result<()> {
     };
     let (act_window_us, private_only) = (args.act_window_us, args.private_only);
     ACT_WINDOW_US.store(act_window_us, Ordering::Relaxed);
+    ACT_STREAM_ONLY.store(args.act_stream_only, Ordering::Relaxed);
     tch::set_num_threads(1);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -571,6 +578,11 @@ async fn actors(
                     &private_groups.unwrap_or(1).to_string(),
                 ])
                 .args(sec.actor_flags(&bench_actor(i)))
+                .args(
+                    ACT_STREAM_ONLY
+                        .load(Ordering::Relaxed)
+                        .then_some("--act-stream-only"),
+                )
                 .env("RUST_LOG", "warn")
                 .kill_on_drop(true)
                 .spawn()?,
@@ -717,6 +729,55 @@ async fn act_latency(sec: &Sec, steps: u32) -> anyhow::Result<()> {
             lat[lat.len() * 9 / 10],
             lat.len(),
             (after.0 - before.0) as f64 / batches
+        );
+    }
+    if let Transport::Tls(files) = &t {
+        // The same lone episode over the Act connection (what actors use under TLS).
+        let mut c = skysep_node::act_wire::connect(files, &addr, &Identity::learner("A"))
+            .await
+            .map_err(anyhow::Error::msg)?
+            .context("the learner did not offer the Act connection")?;
+        let open = v1::ActRequest {
+            open: vec![v1::ActOpen {
+                handle: 0,
+                fleet: "A".into(),
+                episode_id: "bench-act-connection".into(),
+                ticket: None,
+                seed: 0,
+                sample: true,
+                min_version: 0,
+            }],
+            ..Default::default()
+        };
+        let (mut out, mut inb) = (Vec::new(), Vec::new());
+        let mut lat = Vec::new();
+        for (k, r) in std::iter::once(open)
+            .chain((0..steps).map(step))
+            .enumerate()
+        {
+            let t0 = Instant::now();
+            skysep_node::act_wire::write_frame(&mut c, &r, &mut out).await?;
+            anyhow::ensure!(
+                skysep_node::act_wire::read_frame(
+                    &mut c,
+                    skysep_proto::MAX_MESSAGE_BYTES,
+                    &mut inb
+                )
+                .await?,
+                "the learner ended the Act connection"
+            );
+            let f = <v1::ActFrame as prost::Message>::decode(&inb[..])?;
+            anyhow::ensure!(f.response.is_some(), "Act connection ended: {:?}", f.end);
+            if k > 0 {
+                lat.push(t0.elapsed().as_secs_f64() * 1e6);
+            }
+        }
+        lat.sort_by(f64::total_cmp);
+        println!(
+            "service act [tls, Act connection]: 1 episode, 10 aircraft per step: round trip median {:.0} µs, p90 {:.0} µs over {} steps",
+            lat[lat.len() / 2],
+            lat[lat.len() * 9 / 10],
+            lat.len()
         );
     }
     Ok(())

@@ -165,6 +165,7 @@ async fn run_async(
                 exit_when_finished: true,
                 transport: pki.transport(&Identity::actor(&format!("embedded-{i}")))?,
                 act_groups: skysep_actor::worker::DEFAULT_ACT_GROUPS,
+                act_stream_only: false,
             },
             Arc::clone(&stats),
             shutdown.clone(),

@@ -335,7 +335,10 @@ mod tests {
             connect: Arc::new(|| {
                 let ch =
                     tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
-                Ok(LearnerClient::new(ch))
+                Ok(crate::remote::Route {
+                    grpc: LearnerClient::new(ch),
+                    connection: None,
+                })
             }),
             open: v1::ActOpen {
                 fleet: "A".into(),

@@ -5,14 +5,14 @@ use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use skysep_proto::v1::{self, learner_client::LearnerClient};
+use skysep_proto::v1;
 use skysep_sim::metrics::EpisodeRecord;
 use skysep_sim::policy::{ActionMode, Ppoa2cWeights};
 use skysep_sim::rollout::Episode;
 use skysep_sim::trajectory::Transitions;
 use tokio::sync::oneshot;
-use tonic::transport::Channel;
 
+use crate::remote::link::Route;
 use crate::remote::policy::DecisionSlot;
 
 /// Deadline of one `Act` round trip (open or step).
@@ -37,7 +37,7 @@ pub type LearnerKey = (String, String);
 /// Makes a client of one private learner on the calling thread's runtime: each group
 /// owns its connection, so a round trip runs on the group's thread alone (no hand-off to
 /// the process's runtime and back).
-pub type Connector = Arc<dyn Fn() -> Result<LearnerClient<Channel>, String> + Send + Sync>;
+pub type Connector = Arc<dyn Fn() -> Result<Route, String> + Send + Sync>;
 
 /// One private fleet of an episode handed to a group.
 pub struct PrivateFleet {

@@ -183,14 +183,13 @@ pub(super) async fn send(
             return None;
         }
         if l.stream.is_none() {
-            let client = match &l.client {
-                Some(c) => c.clone(),
-                None => match (l.connect)() {
-                    Ok(c) => l.client.insert(c).clone(),
+            if l.client.is_none() {
+                match (l.connect)() {
+                    Ok(c) => l.client = Some(c),
                     Err(e) => return Some(Err(e)),
-                },
-            };
-            match Stream::open(client).await {
+                }
+            }
+            match Stream::open(l.client.as_mut()?).await {
                 Ok(s) => l.stream = Some(s),
                 Err(e) => return Some(Err(e)),
             }
@@ -200,16 +199,21 @@ pub(super) async fn send(
         Some(s.send(req).await)
     });
     // Opening a stream waits for the learner (up to its deadline): the session's end cuts it.
-    let links = tokio::select! {
+    let sent: Vec<Option<Result<(), String>>> = tokio::select! {
         l = futures::future::join_all(calls) => l,
         _ = stop.cancelled() => (0..n).map(|_| Some(Err("session ended".to_string()))).collect(),
     };
-    if links.iter().any(|l| matches!(l, Some(Ok(())))) {
+    // What went on the Act connection is on the wire already; the `Act` stream's tasks
+    // write only when the runtime runs them.
+    let queued = sent.iter().zip(links.iter()).any(|(s, l)| {
+        matches!(s, Some(Ok(()))) && l.stream.as_ref().is_some_and(Stream::writes_later)
+    });
+    if queued {
         for _ in 0..FLUSH_YIELDS {
             tokio::task::yield_now().await;
         }
     }
-    Sent { links, at }
+    Sent { links: sent, at }
 }
 
 /// Waits for the answers of every learner [`send`] reached, all at once; `None` for a
@@ -301,7 +305,10 @@ mod tests {
                 let ch = tonic::transport::Endpoint::from_shared(addr.clone())
                     .map_err(|e| e.to_string())?
                     .connect_lazy();
-                Ok(skysep_proto::v1::learner_client::LearnerClient::new(ch))
+                Ok(crate::remote::Route {
+                    grpc: skysep_proto::v1::learner_client::LearnerClient::new(ch),
+                    connection: None,
+                })
             }),
             client: None,
             stream: None,

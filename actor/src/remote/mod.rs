@@ -1,5 +1,6 @@
 //! A private fleet's policy as an actor sees it (docs/privacy.md): the actor holds no
-//! weights, and every decision comes from the fleet's learner over its `Act` stream.
+//! weights, and every decision comes from the fleet's learner over `Act` (the Act connection
+//! under TLS, else the `Act` stream).
 //!
 //! The rollout is vectorised, as SEED RL's actors are: a [`Group`] is one thread that
 //! advances many episodes in step. Each cycle it gathers the observations of every episode's
@@ -18,7 +19,7 @@
 //! group goes on with the others.
 //!
 //! Files: `episode` (what the worker hands over and gets back), `policy` (the private
-//! fleet's policy in the episode), `link` (one learner's stream), `cycle` (one group's
+//! fleet's policy in the episode), `link` (one learner's connection or stream), `cycle` (one group's
 //! step of all its episodes), `group` (the threads).
 
 mod cycle;
@@ -32,4 +33,5 @@ pub use episode::{
     PrivateFleet,
 };
 pub use group::Groups;
+pub use link::Route;
 pub use policy::{DecisionSlot, RemotePolicy};
