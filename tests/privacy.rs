@@ -564,3 +564,164 @@ async fn an_actor_gets_one_open_per_ticket_and_at_most_its_episodes_steps_aircra
     })
     .await;
 }
+
+/// One frame of an Act connection sent, and the learner's answer to it.
+async fn frame_answer(
+    c: &mut (impl tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin),
+    req: &v1::ActRequest,
+) -> v1::ActFrame {
+    use prost::Message;
+    let mut buf = Vec::new();
+    skysep_node::act_wire::write_frame(c, req, &mut buf)
+        .await
+        .unwrap();
+    let read = skysep_node::act_wire::read_frame(c, 1 << 24, &mut buf);
+    assert!(tokio::time::timeout(T, read).await.unwrap().unwrap());
+    v1::ActFrame::decode(&buf[..]).unwrap()
+}
+
+/// The learner's last frame on `c`: the status that ended the connection.
+async fn end_of(c: &mut (impl tokio::io::AsyncRead + Unpin)) -> (Code, String) {
+    use prost::Message;
+    let mut buf = Vec::new();
+    let read = skysep_node::act_wire::read_frame(c, 1 << 24, &mut buf);
+    assert!(tokio::time::timeout(T, read).await.unwrap().unwrap());
+    let end = v1::ActFrame::decode(&buf[..])
+        .unwrap()
+        .end
+        .expect("an end frame");
+    (Code::from(end.code), end.message)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_act_connection_answers_only_actors_and_ends_a_hostile_frame_with_its_status() {
+    use rustls::pki_types::pem::PemObject;
+    use skysep_node::act_wire;
+    use tokio::io::AsyncWriteExt;
+    let dir = tmpdir("actconn");
+    let pki = pki_dev(&dir, "A,B", "a1");
+    let la = learner(
+        &dir,
+        "la",
+        "A",
+        None,
+        &["--tls-dir", &tls_dir(&pki, "learner-a"), "--private"],
+    );
+    let files = |who: &str| TlsFiles::load(&pki.join(who)).unwrap();
+    let dial = |who: &str| {
+        let f = files(who);
+        let addr = la.grpc.clone();
+        async move {
+            act_wire::connect(&f, &addr, &Identity::learner("A"))
+                .await
+                .unwrap()
+                .expect("the learner offers the Act connection")
+        }
+    };
+    // No client certificate: the handshake passes (health needs none on this port), the
+    // connection is ended UNAUTHENTICATED before anything is read.
+    let mut roots = rustls::RootCertStore::empty();
+    for c in rustls::pki_types::CertificateDer::pem_slice_iter(&files("actor-a1").ca_pem) {
+        roots.add(c.unwrap()).unwrap();
+    }
+    #[allow(deprecated)]
+    let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
+    let mut anon = rustls::ClientConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .unwrap()
+        .with_root_certificates(roots)
+        .with_no_client_auth();
+    anon.alpn_protocols = vec![act_wire::ALPN.to_vec()];
+    let tcp = tokio::net::TcpStream::connect(la.grpc.trim_start_matches("http://"))
+        .await
+        .unwrap();
+    let name = rustls::pki_types::ServerName::try_from("learner.a.skysep").unwrap();
+    let mut c = tokio_rustls::TlsConnector::from(std::sync::Arc::new(anon))
+        .connect(name, tcp)
+        .await
+        .unwrap();
+    let (code, msg) = end_of(&mut c).await;
+    assert_eq!(code, Code::Unauthenticated, "{msg}");
+    assert!(msg.contains("a client certificate is required"), "{msg}");
+    // A verified identity the rule does not name (the coordinator's): PERMISSION_DENIED.
+    let mut c = dial("coordinator").await;
+    let (code, msg) = end_of(&mut c).await;
+    assert_eq!(code, Code::PermissionDenied, "{msg}");
+    assert!(msg.contains("may not call /skysep.v1.Learner/Act"), "{msg}");
+    // An actor: answered, one request after another, as on the Act stream.
+    let mut c = dial("actor-a1").await;
+    let open = v1::ActRequest {
+        open: vec![v1::ActOpen {
+            handle: 1,
+            fleet: "A".into(),
+            episode_id: "conn-1".into(),
+            ticket: None,
+            seed: 1,
+            sample: true,
+            min_version: 0,
+        }],
+        ..Default::default()
+    };
+    let r = frame_answer(&mut c, &open).await.response.unwrap();
+    assert_eq!(r.opened.len(), 1, "{r:?}");
+    let step = |k: u32| v1::ActRequest {
+        step: vec![v1::ActStep {
+            handle: 1,
+            step: k,
+            features: 4,
+            own: vec![0.5, 0.3, 0.2, 0.0],
+            intruder_counts: vec![0],
+            intruders: vec![],
+            aircraft: vec![0],
+        }],
+        ..Default::default()
+    };
+    for k in 0..3 {
+        let r = frame_answer(&mut c, &step(k)).await.response.unwrap();
+        assert_eq!((r.decision.len(), r.decision[0].step), (1, k), "{r:?}");
+    }
+    // A value out of range refuses that episode only; the connection goes on.
+    let mut bad = step(3);
+    bad.step[0].own[0] = 65.0;
+    let r = frame_answer(&mut c, &bad).await.response.unwrap();
+    assert_eq!(r.refused.len(), 1, "{r:?}");
+    assert!(r.refused[0].message.contains("outside"), "{r:?}");
+    // The same episode id again: a ticket grants one open, on any transport.
+    let r = frame_answer(&mut c, &open).await.response.unwrap();
+    assert_eq!(Code::from(r.refused[0].code), Code::AlreadyExists, "{r:?}");
+    // A frame announced over the message limit ends the connection before its body is read.
+    c.write_all(&(64u32 << 20).to_be_bytes()).await.unwrap();
+    c.flush().await.unwrap();
+    let (code, msg) = end_of(&mut c).await;
+    assert_eq!(code, Code::ResourceExhausted, "{msg}");
+    assert!(msg.contains("67108864 bytes"), "{msg}");
+    // Bytes that are not an ActRequest end it too.
+    let mut c = dial("actor-a1").await;
+    c.write_all(&[0, 0, 0, 3, 0xff, 0xff, 0xff]).await.unwrap();
+    c.flush().await.unwrap();
+    let (code, msg) = end_of(&mut c).await;
+    assert_eq!(code, Code::InvalidArgument, "{msg}");
+    assert!(msg.contains("not an ActRequest"), "{msg}");
+    // A server that does not speak it (the coordinator's: gRPC only) refuses the protocol in
+    // the handshake, which tells an actor to use the `Act` stream there.
+    let exp = private_campaign(&dir, 4, 0, "rule-based:Y");
+    let c = coordinator(
+        &dir,
+        &exp,
+        "127.0.0.1:0",
+        &["--tls-dir", &tls_dir(&pki, "coordinator")],
+    );
+    let none = act_wire::connect(&files("actor-a1"), &c.grpc, &Identity::Coordinator).await;
+    assert!(matches!(none, Ok(None)), "{:?}", none.map(|c| c.is_some()));
+    // gRPC on the learner's port is unchanged.
+    let info = LearnerClient::new(
+        tls(&pki, "coordinator")
+            .channel(&la.grpc, &Identity::learner("A"))
+            .unwrap(),
+    )
+    .info(v1::InfoRequest {})
+    .await
+    .unwrap()
+    .into_inner();
+    assert_eq!(info.fleet, "A");
+}
