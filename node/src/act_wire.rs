@@ -8,8 +8,6 @@
 use std::sync::Arc;
 
 use rustls::pki_types::ServerName;
-use rustls::pki_types::pem::PemObject;
-use rustls::pki_types::{CertificateDer, PrivateKeyDer};
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::net::TcpStream;
 
@@ -83,23 +81,11 @@ pub async fn write_frame<W: AsyncWrite + Unpin>(
 /// offered, and only [`ALPN`] is asked for (a learner that does not speak it refuses the
 /// handshake, and the actor uses the `Act` stream instead).
 pub fn client_config(files: &TlsFiles) -> Result<rustls::ClientConfig, String> {
-    // ring, as tonic's TLS in every skysep process (crate::https says why it is allowed).
-    #[allow(deprecated)]
-    let provider = Arc::new(rustls::crypto::ring::default_provider());
-    let mut roots = rustls::RootCertStore::empty();
-    for c in CertificateDer::pem_slice_iter(&files.ca_pem) {
-        roots
-            .add(c.map_err(|e| format!("ca.pem: {e}"))?)
-            .map_err(|e| format!("ca.pem: {e}"))?;
-    }
-    let certs = CertificateDer::pem_slice_iter(&files.cert_pem)
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| format!("cert.pem: {e}"))?;
-    let key = PrivateKeyDer::from_pem_slice(&files.key_pem).map_err(|e| format!("key.pem: {e}"))?;
-    let mut c = rustls::ClientConfig::builder_with_provider(provider)
+    let (certs, key) = crate::https::own_chain(files)?;
+    let mut c = rustls::ClientConfig::builder_with_provider(crate::https::ring_provider())
         .with_safe_default_protocol_versions()
         .map_err(|e| e.to_string())?
-        .with_root_certificates(roots)
+        .with_root_certificates(crate::https::ca_roots(files)?)
         .with_client_auth_cert(certs, key)
         .map_err(|e| format!("cert.pem/key.pem: {e}"))?;
     c.alpn_protocols = vec![ALPN.to_vec()];

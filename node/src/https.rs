@@ -35,18 +35,9 @@ pub fn grpc_server_config(files: &TlsFiles) -> Result<rustls::ServerConfig, Stri
 }
 
 fn config(files: &TlsFiles, client_optional: bool) -> Result<rustls::ServerConfig, String> {
-    // ring, as tonic's TLS in every skysep process (its lack of post-quantum key exchange is
-    // why rustls deprecates the constructor; the gRPC ports have the same provider).
-    #[allow(deprecated)]
-    let provider = Arc::new(rustls::crypto::ring::default_provider());
-    let mut roots = rustls::RootCertStore::empty();
-    for c in CertificateDer::pem_slice_iter(&files.ca_pem) {
-        roots
-            .add(c.map_err(|e| format!("ca.pem: {e}"))?)
-            .map_err(|e| format!("ca.pem: {e}"))?;
-    }
+    let provider = ring_provider();
     let verifier = rustls::server::WebPkiClientVerifier::builder_with_provider(
-        Arc::new(roots),
+        Arc::new(ca_roots(files)?),
         Arc::clone(&provider),
     );
     let verifier = if client_optional {
@@ -56,16 +47,97 @@ fn config(files: &TlsFiles, client_optional: bool) -> Result<rustls::ServerConfi
     }
     .build()
     .map_err(|e| format!("client verifier: {e}"))?;
-    let certs = CertificateDer::pem_slice_iter(&files.cert_pem)
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| format!("cert.pem: {e}"))?;
-    let key = PrivateKeyDer::from_pem_slice(&files.key_pem).map_err(|e| format!("key.pem: {e}"))?;
+    let (certs, key) = own_chain(files)?;
     rustls::ServerConfig::builder_with_provider(provider)
         .with_safe_default_protocol_versions()
         .map_err(|e| e.to_string())?
         .with_client_cert_verifier(verifier)
         .with_single_cert(certs, key)
         .map_err(|e| format!("cert.pem/key.pem: {e}"))
+}
+
+/// ring, as tonic's TLS in every skysep process (its lack of post-quantum key exchange is
+/// why rustls deprecates the constructor; the gRPC ports have the same provider).
+pub(crate) fn ring_provider() -> Arc<rustls::crypto::CryptoProvider> {
+    #[allow(deprecated)]
+    Arc::new(rustls::crypto::ring::default_provider())
+}
+
+/// The CA certificates of `files`, as rustls roots.
+pub(crate) fn ca_roots(files: &TlsFiles) -> Result<rustls::RootCertStore, String> {
+    let mut roots = rustls::RootCertStore::empty();
+    for c in CertificateDer::pem_slice_iter(&files.ca_pem) {
+        roots
+            .add(c.map_err(|e| format!("ca.pem: {e}"))?)
+            .map_err(|e| format!("ca.pem: {e}"))?;
+    }
+    Ok(roots)
+}
+
+/// This process's certificate chain and key.
+pub(crate) fn own_chain(
+    files: &TlsFiles,
+) -> Result<(Vec<CertificateDer<'static>>, PrivateKeyDer<'static>), String> {
+    let certs = CertificateDer::pem_slice_iter(&files.cert_pem)
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| format!("cert.pem: {e}"))?;
+    let key = PrivateKeyDer::from_pem_slice(&files.key_pem).map_err(|e| format!("key.pem: {e}"))?;
+    Ok((certs, key))
+}
+
+/// Accepts TCP connections on `tcp` until `shutdown` and hands each to `on_stream` after its
+/// TLS handshake, in its own task: at most [`HANDSHAKES`] handshakes at once (more wait in the
+/// kernel's backlog), each within [`HANDSHAKE_TIMEOUT`]. `what` names the port in logs.
+pub(crate) fn accept_tls<F, Fut>(
+    tcp: TcpListener,
+    acceptor: TlsAcceptor,
+    nodelay: bool,
+    what: &'static str,
+    shutdown: CancellationToken,
+    on_stream: F,
+) where
+    F: Fn(TlsStream<TcpStream>, SocketAddr) -> Fut + Clone + Send + 'static,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    let permits = Arc::new(Semaphore::new(HANDSHAKES));
+    tokio::spawn(async move {
+        loop {
+            let permit = tokio::select! {
+                p = Arc::clone(&permits).acquire_owned() => match p {
+                    Ok(p) => p,
+                    Err(_) => return,
+                },
+                _ = shutdown.cancelled() => return,
+            };
+            let (sock, peer) = tokio::select! {
+                r = tcp.accept() => match r {
+                    Ok(c) => c,
+                    Err(e) => {
+                        // Out of descriptors and the like: the open connections go on.
+                        tracing::debug!(error = %e, "{what}: accept failed");
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                        continue;
+                    }
+                },
+                _ = shutdown.cancelled() => return,
+            };
+            let _ = sock.set_nodelay(nodelay);
+            let (acceptor, on_stream) = (acceptor.clone(), on_stream.clone());
+            tokio::spawn(async move {
+                let stream =
+                    match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(sock)).await {
+                        Ok(Ok(s)) => s,
+                        Ok(Err(e)) => {
+                            tracing::info!(%peer, error = %e, "{what}: TLS handshake refused");
+                            return;
+                        }
+                        Err(_) => return,
+                    };
+                drop(permit);
+                on_stream(stream, peer).await;
+            });
+        }
+    });
 }
 
 /// Whom a finished handshake authenticated, if an operator.
@@ -118,39 +190,15 @@ pub async fn bind_operators(
         .map_err(|e| format!("bind {addr}: {e}"))?;
     let local = tcp.local_addr().map_err(|e| e.to_string())?;
     let (tx, rx) = mpsc::channel(HANDSHAKES);
-    let permits = Arc::new(Semaphore::new(HANDSHAKES));
-    tokio::spawn(async move {
-        loop {
-            let permit = tokio::select! {
-                p = Arc::clone(&permits).acquire_owned() => match p {
-                    Ok(p) => p,
-                    Err(_) => return,
-                },
-                _ = shutdown.cancelled() => return,
-            };
-            let (sock, peer) = tokio::select! {
-                r = tcp.accept() => match r {
-                    Ok(c) => c,
-                    Err(e) => {
-                        tracing::debug!(error = %e, "dashboard accept failed");
-                        continue;
-                    }
-                },
-                _ = shutdown.cancelled() => return,
-            };
-            let acceptor = acceptor.clone();
+    accept_tls(
+        tcp,
+        acceptor,
+        true,
+        "dashboard",
+        shutdown,
+        move |stream, peer| {
             let tx = tx.clone();
-            tokio::spawn(async move {
-                let _permit = permit;
-                let stream =
-                    match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(sock)).await {
-                        Ok(Ok(s)) => s,
-                        Ok(Err(e)) => {
-                            tracing::info!(%peer, error = %e, "dashboard: TLS handshake refused");
-                            return;
-                        }
-                        Err(_) => return,
-                    };
+            async move {
                 match operator_of(&stream) {
                     Ok(_) => {
                         let _ = tx.send((stream, peer)).await;
@@ -159,8 +207,8 @@ pub async fn bind_operators(
                         tracing::info!(%peer, %why, "dashboard: connection refused (operators only)");
                     }
                 }
-            });
-        }
-    });
+            }
+        },
+    );
     Ok(OperatorListener { rx, local })
 }

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use futures::future::BoxFuture;
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{Semaphore, mpsc};
+use tokio::sync::mpsc;
 use tokio_rustls::server::TlsStream;
 use tokio_util::sync::CancellationToken;
 use tonic::server::NamedService;
@@ -51,11 +51,8 @@ impl std::fmt::Debug for SideProtocol {
     }
 }
 
-/// TLS handshakes in progress at once on a server with a side protocol, at most; more
-/// connections wait in the kernel's backlog.
+/// Handshaken HTTP/2 connections waiting for tonic to take them.
 const HANDSHAKES: usize = 64;
-/// A handshake that takes longer is dropped.
-const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// How a server is guarded.
 #[derive(Debug)]
@@ -260,9 +257,10 @@ pub async fn serve_with_health<S: NamedService>(
     Ok(())
 }
 
-/// Accepts TLS connections on `listener` until `shutdown`, each handshake in its own task:
-/// those that negotiated `side`'s ALPN are authorized by its rule and served by it, the rest
-/// (HTTP/2) are handed to tonic through the returned stream.
+/// Accepts TLS connections on `listener` until `shutdown` (handshakes bounded as on the
+/// dashboard's port, [`crate::https::accept_tls`]): those that negotiated `side`'s ALPN are
+/// authorized by its rule and served by it, the rest (HTTP/2) are handed to tonic through the
+/// returned stream.
 fn accept_tls(
     listener: TcpListener,
     files: &TlsFiles,
@@ -278,50 +276,16 @@ fn accept_tls(
     config.alpn_protocols = vec![b"h2".to_vec(), side.alpn.to_vec()];
     let acceptor = tokio_rustls::TlsAcceptor::from(Arc::new(config));
     let (tx, rx) = mpsc::channel(HANDSHAKES);
-    let permits = Arc::new(Semaphore::new(HANDSHAKES));
     let side = Arc::new(side);
-    tokio::spawn(async move {
-        loop {
-            let permit = tokio::select! {
-                p = Arc::clone(&permits).acquire_owned() => match p {
-                    Ok(p) => p,
-                    Err(_) => return,
-                },
-                _ = shutdown.cancelled() => return,
-            };
-            let (sock, addr) = tokio::select! {
-                r = listener.accept() => match r {
-                    Ok(c) => c,
-                    Err(e) => {
-                        // Out of descriptors and the like: keep serving the open connections.
-                        tracing::debug!(error = %e, "accept failed");
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                        continue;
-                    }
-                },
-                _ = shutdown.cancelled() => return,
-            };
-            let _ = sock.set_nodelay(nodelay);
-            let (acceptor, tx, side, authz) = (
-                acceptor.clone(),
-                tx.clone(),
-                Arc::clone(&side),
-                authz.clone(),
-            );
-            tokio::spawn(async move {
-                let stream =
-                    match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(sock)).await {
-                        Ok(Ok(s)) => s,
-                        Ok(Err(e)) => {
-                            tracing::debug!(%addr, error = %e, "TLS handshake failed");
-                            return;
-                        }
-                        Err(_) => {
-                            tracing::debug!(%addr, "TLS handshake timed out");
-                            return;
-                        }
-                    };
-                drop(permit);
+    crate::https::accept_tls(
+        listener,
+        acceptor,
+        nodelay,
+        "gRPC port",
+        shutdown,
+        move |stream, _peer| {
+            let (tx, side, authz) = (tx.clone(), Arc::clone(&side), authz.clone());
+            async move {
                 let conn = stream.get_ref().1;
                 if conn.alpn_protocol() == Some(side.alpn) {
                     let (peer, open) = match authz.admit_certs(side.path, conn.peer_certificates())
@@ -334,8 +298,8 @@ fn accept_tls(
                 } else {
                     let _ = tx.send(Ok(stream)).await;
                 }
-            });
-        }
-    });
+            }
+        },
+    );
     Ok(tokio_stream::wrappers::ReceiverStream::new(rx))
 }
