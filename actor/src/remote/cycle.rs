@@ -335,7 +335,7 @@ mod tests {
             connect: Arc::new(|| {
                 let ch =
                     tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
-                Ok(crate::remote::Route {
+                Ok(crate::remote::episode::Route {
                     grpc: LearnerClient::new(ch),
                     connection: None,
                 })

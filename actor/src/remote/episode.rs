@@ -5,14 +5,16 @@ use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use skysep_proto::v1;
+use skysep_node::identity::Identity;
+use skysep_node::tls::TlsFiles;
+use skysep_proto::v1::{self, learner_client::LearnerClient};
 use skysep_sim::metrics::EpisodeRecord;
 use skysep_sim::policy::{ActionMode, Ppoa2cWeights};
 use skysep_sim::rollout::Episode;
 use skysep_sim::trajectory::Transitions;
 use tokio::sync::oneshot;
+use tonic::transport::Channel;
 
-use crate::remote::link::Route;
 use crate::remote::policy::DecisionSlot;
 
 /// Deadline of one `Act` round trip (open or step).
@@ -38,6 +40,15 @@ pub type LearnerKey = (String, String);
 /// owns its connection, so a round trip runs on the group's thread alone (no hand-off to
 /// the process's runtime and back).
 pub type Connector = Arc<dyn Fn() -> Result<Route, String> + Send + Sync>;
+
+/// How a group reaches one private learner.
+pub struct Route {
+    /// The gRPC client (the `Act` stream).
+    pub grpc: LearnerClient<Channel>,
+    /// Under TLS, what the Act connection needs: our certificates, the learner's address and
+    /// identity; `None` to use the `Act` stream only.
+    pub connection: Option<(Arc<TlsFiles>, String, Identity)>,
+}
 
 /// One private fleet of an episode handed to a group.
 pub struct PrivateFleet {

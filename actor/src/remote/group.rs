@@ -305,7 +305,7 @@ mod tests {
                 let ch = tonic::transport::Endpoint::from_shared(addr.clone())
                     .map_err(|e| e.to_string())?
                     .connect_lazy();
-                Ok(crate::remote::Route {
+                Ok(crate::remote::episode::Route {
                     grpc: skysep_proto::v1::learner_client::LearnerClient::new(ch),
                     connection: None,
                 })

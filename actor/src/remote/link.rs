@@ -3,23 +3,10 @@
 //! and the gRPC `Act` stream otherwise, and the handles of the group's episodes on it.
 
 use skysep_node::act_wire::{self, ActConnection};
-use skysep_node::identity::Identity;
-use skysep_node::tls::TlsFiles;
-use skysep_proto::v1::{self, learner_client::LearnerClient};
-use std::sync::Arc;
+use skysep_proto::v1;
 use tokio::sync::mpsc;
-use tonic::transport::Channel;
 
-use crate::remote::episode::{ACT_STEP_DEADLINE, Connector};
-
-/// How a group reaches one private learner.
-pub struct Route {
-    /// The gRPC client (the `Act` stream).
-    pub grpc: LearnerClient<Channel>,
-    /// Under TLS, what the Act connection needs: our certificates, the learner's address and
-    /// identity; `None` to use the `Act` stream only.
-    pub connection: Option<(Arc<TlsFiles>, String, Identity)>,
-}
+use crate::remote::episode::{ACT_STEP_DEADLINE, Connector, Route};
 
 /// An open way to ask one learner: one response per request, in order.
 pub(super) enum Stream {

@@ -30,8 +30,7 @@ mod policy;
 
 pub use episode::{
     ACT_STEP_DEADLINE, ActCounters, Connector, LearnerKey, LocalFleet, Outcome, PrivateEpisode,
-    PrivateFleet,
+    PrivateFleet, Route,
 };
 pub use group::Groups;
-pub use link::Route;
 pub use policy::{DecisionSlot, RemotePolicy};
