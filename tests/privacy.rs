@@ -266,10 +266,29 @@ async fn a_private_companys_weights_never_leave_its_learner() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_private_learner_killed_mid_episode_fails_its_episodes_and_the_campaign_stays_exact() {
-    let dir = tmpdir("privkill");
+    killed_mid_episode(false).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_private_learner_killed_mid_episode_on_the_act_connection_keeps_the_campaign_exact() {
+    killed_mid_episode(true).await;
+}
+
+/// A's private learner kill -9ed while an actor of 2 slots is mid-`Act`, then restarted on its
+/// checkpoint: every episode ends exactly once. Plaintext uses the `Act` stream; mutual TLS
+/// the Act connection (docs/privacy.md#the-act-connection).
+async fn killed_mid_episode(tls: bool) {
+    let dir = tmpdir(if tls { "privkilltls" } else { "privkill" });
     const EPISODES: u64 = 120;
     let exp = private_campaign(&dir, EPISODES, 0, "rule-based:Y");
-    let c = coordinator(&dir, &exp, "127.0.0.1:0", &[]);
+    let pki = tls.then(|| pki_dev(&dir, "A,B", "a1"));
+    let flags = |who: &str| match &pki {
+        Some(p) => vec![s("--tls-dir"), tls_dir(p, who)],
+        None => vec![],
+    };
+    let cflags = flags("coordinator");
+    let cflags: Vec<&str> = cflags.iter().map(String::as_str).collect();
+    let c = coordinator(&dir, &exp, "127.0.0.1:0", &cflags);
     let ck = dir.join("A.safetensors").display().to_string();
     // The first learner binds any free port; its restart takes the same one, in place.
     let la_args = |tag: &str, listen: &str| {
@@ -291,7 +310,10 @@ async fn a_private_learner_killed_mid_episode_fails_its_episodes_and_the_campaig
                 ck.clone(),
                 s("--checkpoint-every"),
                 s("5"),
-            ],
+            ]
+            .into_iter()
+            .chain(flags("learner-a"))
+            .collect::<Vec<_>>(),
             &dir,
             tag,
             true,
@@ -299,18 +321,34 @@ async fn a_private_learner_killed_mid_episode_fails_its_episodes_and_the_campaig
     };
     let mut la = la_args("la1", "127.0.0.1:0");
     let listen = la.grpc.trim_start_matches("http://").to_string();
-    // Under plaintext nobody is authenticated, so nobody gets a private learner's weights.
-    let e = learner_client(&la.grpc)
-        .await
-        .get_weights(v1::GetWeightsRequest {})
-        .await
-        .unwrap_err();
-    assert_eq!(e.code(), Code::PermissionDenied, "{}", e.message());
-    let _a1 = actor(&dir, "a1", &c.grpc, 2);
-    until(T, "some episodes", || async {
-        status(&c.grpc).await.is_some_and(|s| s.episodes_done >= 10)
-    })
-    .await;
+    let _a1 = if tls {
+        let mut args = vec![
+            s("--coordinator"),
+            c.grpc.clone(),
+            s("--id"),
+            s("a1"),
+            s("--slots"),
+            s("2"),
+        ];
+        args.extend(flags("actor-a1"));
+        let a1 = Proc::start("skysep-actor", &args, &dir, "a1", false);
+        until(T, "some episodes", || async { finished(&dir).len() >= 10 }).await;
+        a1
+    } else {
+        // Under plaintext nobody is authenticated, so nobody gets a private learner's weights.
+        let e = learner_client(&la.grpc)
+            .await
+            .get_weights(v1::GetWeightsRequest {})
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::PermissionDenied, "{}", e.message());
+        let a1 = actor(&dir, "a1", &c.grpc, 2);
+        until(T, "some episodes", || async {
+            status(&c.grpc).await.is_some_and(|s| s.episodes_done >= 10)
+        })
+        .await;
+        a1
+    };
     // Two slots keep two Act streams open nearly all the time: the kill lands mid-episode.
     la.kill9();
     let before = finished(&dir).len() as u64;
@@ -338,6 +376,12 @@ async fn a_private_learner_killed_mid_episode_fails_its_episodes_and_the_campaig
         log.contains("episode failed") && log.contains("Act"),
         "the actor failed the episodes it was deciding through A's learner: {log}"
     );
+    if tls {
+        assert!(
+            log.contains("Act connection"),
+            "under TLS the episodes were on the Act connection when it broke: {log}"
+        );
+    }
 }
 
 /// One Act request on `act` and its answer.
