@@ -130,7 +130,6 @@ mod tests {
     use super::*;
     use crate::service::settings::LearnerSettings;
     use crate::service::testing;
-    use skysep_sim::model::FEATURES;
     use tokio::io::AsyncWriteExt;
 
     /// Runs `act_frames` on one end of a pipe; the other end, and the task's outcome.
@@ -172,15 +171,7 @@ mod tests {
         let a = answer(&mut c).await.response.unwrap();
         assert_eq!(a.opened.len(), 1, "{a:?}");
         let step = |step: u32, rows: usize| v1::ActRequest {
-            step: vec![v1::ActStep {
-                handle: 5,
-                step,
-                features: FEATURES as u32,
-                own: vec![0.5; rows * FEATURES],
-                intruder_counts: vec![0; rows],
-                intruders: Vec::new(),
-                aircraft: (0..rows as u32).collect(),
-            }],
+            step: vec![testing::act_step(5, step, rows)],
             ..Default::default()
         };
         act_wire::write_frame(&mut c, &step(0, 2), &mut buf)

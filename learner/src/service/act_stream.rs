@@ -296,7 +296,6 @@ pub(super) struct ActStream {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use skysep_sim::model::FEATURES;
 
     use crate::service::settings::LearnerSettings;
     use crate::service::testing;
@@ -323,15 +322,7 @@ mod tests {
 
     /// Step `step` of handle 3 with `rows` aircraft, no intruders.
     fn step(step: u32, rows: usize) -> v1::ActStep {
-        v1::ActStep {
-            handle: 3,
-            step,
-            features: FEATURES as u32,
-            own: vec![0.5; rows * FEATURES],
-            intruder_counts: vec![0; rows],
-            intruders: Vec::new(),
-            aircraft: (0..rows as u32).collect(),
-        }
+        testing::act_step(3, step, rows)
     }
 
     #[tokio::test]

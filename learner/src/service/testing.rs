@@ -2,6 +2,8 @@
 //! listeners.
 
 use prometheus_client::registry::Registry;
+use skysep_proto::v1;
+use skysep_sim::model::FEATURES;
 use skysep_sim::model::NetSpec;
 use tokio_util::sync::CancellationToken;
 
@@ -31,4 +33,17 @@ pub(super) fn learner(settings: LearnerSettings) -> LearnerService {
     )
     .expect("learner");
     svc
+}
+
+/// Step `step` of episode `handle` with `rows` aircraft (ids 0..rows), no intruders.
+pub(super) fn act_step(handle: u32, step: u32, rows: usize) -> v1::ActStep {
+    v1::ActStep {
+        handle,
+        step,
+        features: FEATURES as u32,
+        own: vec![0.5; rows * FEATURES],
+        intruder_counts: vec![0; rows],
+        intruders: Vec::new(),
+        aircraft: (0..rows as u32).collect(),
+    }
 }
