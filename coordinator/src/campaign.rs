@@ -67,6 +67,8 @@ pub const FAIRNESS_WINDOW: usize = 100;
 pub struct LearnerView {
     /// Its address, for the actors.
     pub address: String,
+    /// Its Act socket on its host, for actors there ("" for none).
+    pub act_socket: String,
     /// Its registration generation.
     pub generation: u64,
     /// Its latest policy version the coordinator knows: of the weights it relays, or for a
@@ -283,9 +285,10 @@ impl Campaign {
         let mut fleets = Vec::with_capacity(self.slots);
         for (slot, &c) in who.iter().enumerate() {
             let co = &self.spec.fleets[c];
-            let (address, min_version, learner_generation) = if co.policy.is_learnable() {
+            let (address, act_socket, min_version, learner_generation) = if co.policy.is_learnable()
+            {
                 match learner(&co.name) {
-                    Some(l) => (l.address, l.weights_version, l.generation),
+                    Some(l) => (l.address, l.act_socket, l.weights_version, l.generation),
                     None => {
                         // Not ready: put the episode back and wait for a learner.
                         self.phase_mut(phase).retry.push_front(index);
@@ -293,7 +296,7 @@ impl Campaign {
                     }
                 }
             } else {
-                (String::new(), 0, 0)
+                (String::new(), String::new(), 0, 0)
             };
             fleets.push(v1::FleetAssignment {
                 slot: slot as u32,
@@ -306,6 +309,12 @@ impl Campaign {
                 ticket: None,
                 private_weights: co.is_private(),
                 progress_scale: scales.get(&co.name).copied().unwrap_or(0.0),
+                // Only a private fleet's actors ask its learner through Act.
+                act_socket: if co.is_private() {
+                    act_socket
+                } else {
+                    String::new()
+                },
             });
         }
         self.attempts += 1;
@@ -541,6 +550,7 @@ mod tests {
         move |f| {
             (f == "A").then(|| LearnerView {
                 address: "http://a".into(),
+                act_socket: String::new(),
                 generation,
                 weights_version: version,
             })

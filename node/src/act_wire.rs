@@ -3,15 +3,18 @@
 //! learner's gRPC port that negotiates the ALPN protocol [`ALPN`] carries length-prefixed
 //! protobuf messages: each a 4-byte big-endian length, then that many bytes. Same certificates,
 //! same authorization rule and the same messages as the `Act` stream; what it saves is
-//! HTTP/2's framing, flow control and per-message tasks on both sides.
+//! HTTP/2's framing, flow control and per-message tasks on both sides. A learner may also serve
+//! it on a Unix socket, which an actor on the same host dials instead of TCP: the same TLS on
+//! a cheaper kernel path.
 
 use std::sync::Arc;
 
 use rustls::pki_types::ServerName;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
-use tokio::net::TcpStream;
+use tokio::net::{TcpStream, UnixStream};
 
 use crate::identity::Identity;
+use crate::server::SideIo;
 use crate::tls::TlsFiles;
 
 /// The ALPN protocol name of the Act connection.
@@ -92,16 +95,41 @@ pub fn client_config(files: &TlsFiles) -> Result<rustls::ClientConfig, String> {
     Ok(c)
 }
 
-/// An actor's end of an Act connection.
-pub type ActConnection = tokio_rustls::client::TlsStream<TcpStream>;
+/// An actor's end of an Act connection, over TCP or the learner's Unix socket.
+pub type ActConnection = tokio_rustls::client::TlsStream<Box<dyn SideIo>>;
+
+/// The longest Unix socket path the kernel takes (`sun_path` is 108 bytes with its NUL).
+pub const MAX_SOCKET_PATH: usize = 107;
+
+/// Why a Unix socket path cannot be one: it must be absolute, at most [`MAX_SOCKET_PATH`]
+/// bytes and free of control characters. The coordinator checks what a learner advertises,
+/// and an actor what an assignment says, with this.
+pub fn check_socket_path(path: &str) -> Result<(), String> {
+    if !path.starts_with('/') {
+        return Err(format!("`{path}` is not an absolute path"));
+    }
+    if path.len() > MAX_SOCKET_PATH {
+        return Err(format!(
+            "{} bytes, over the {MAX_SOCKET_PATH} a Unix socket path may have",
+            path.len()
+        ));
+    }
+    if path.chars().any(char::is_control) {
+        return Err("a control character in the path".into());
+    }
+    Ok(())
+}
 
 /// Dials an Act connection to the learner at `addr` (`https://host:port`) whose certificate
 /// must be `server`'s; `None` when that learner does not speak it (it refused the ALPN
-/// protocol), so the caller uses the `Act` stream instead.
+/// protocol), so the caller uses the `Act` stream instead. With `socket` (the learner's Unix
+/// socket) it is tried first; where it cannot be reached or is not that learner's (another
+/// host, a learner since restarted), TCP is used.
 pub async fn connect(
     files: &TlsFiles,
     addr: &str,
     server: &Identity,
+    socket: Option<&str>,
 ) -> Result<Option<ActConnection>, String> {
     let hostport = addr
         .strip_prefix("https://")
@@ -112,12 +140,30 @@ pub async fn connect(
     let name =
         ServerName::try_from(name.clone()).map_err(|e| format!("server name `{name}`: {e}"))?;
     let connector = tokio_rustls::TlsConnector::from(Arc::new(client_config(files)?));
+    if let Some(path) = socket {
+        match UnixStream::connect(path).await {
+            Ok(u) => match connector
+                .connect(name.clone(), Box::new(u) as Box<dyn SideIo>)
+                .await
+            {
+                Ok(c) if c.get_ref().1.alpn_protocol() == Some(ALPN) => return Ok(Some(c)),
+                Ok(_) => tracing::debug!(path, "Act socket: no Act protocol; using TCP"),
+                Err(e) => {
+                    tracing::debug!(path, error = %e, "Act socket: handshake failed; using TCP")
+                }
+            },
+            Err(e) => tracing::debug!(path, error = %e, "Act socket unreachable; using TCP"),
+        }
+    }
     let tcp = TcpStream::connect(hostport)
         .await
         .map_err(|e| format!("connect {hostport}: {e}"))?;
     tcp.set_nodelay(true)
         .map_err(|e| format!("connect {hostport}: {e}"))?;
-    match connector.connect(name, tcp).await {
+    match connector
+        .connect(name, Box::new(tcp) as Box<dyn SideIo>)
+        .await
+    {
         Ok(c) if c.get_ref().1.alpn_protocol() == Some(ALPN) => Ok(Some(c)),
         Ok(_) => Ok(None),
         Err(e) => match e.get_ref().and_then(|e| e.downcast_ref::<rustls::Error>()) {
@@ -180,5 +226,18 @@ mod tests {
             read_frame(&mut b, 1000, &mut buf).await,
             Err(FrameError::Io(_))
         ));
+    }
+
+    #[test]
+    fn a_socket_path_must_be_absolute_short_enough_for_the_kernel_and_without_control_characters() {
+        assert!(check_socket_path("/run/skysep/act-A-0badf00d.sock").is_ok());
+        let longest = format!("/{}", "s".repeat(MAX_SOCKET_PATH - 1));
+        assert!(check_socket_path(&longest).is_ok());
+        let e = check_socket_path(&format!("{longest}s")).unwrap_err();
+        assert!(e.contains("108 bytes, over the 107"), "{e}");
+        let e = check_socket_path("act.sock").unwrap_err();
+        assert!(e.contains("not an absolute path"), "{e}");
+        let e = check_socket_path("/run/a\u{0}b").unwrap_err();
+        assert!(e.contains("control character"), "{e}");
     }
 }

@@ -9,6 +9,7 @@ use std::time::Duration;
 
 use rustls::pki_types::pem::PemObject;
 use rustls::pki_types::{CertificateDer, PrivateKeyDer};
+use tokio::io::{AsyncRead, AsyncWrite};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{Semaphore, mpsc};
 use tokio_rustls::TlsAcceptor;
@@ -19,9 +20,9 @@ use crate::identity::Identity;
 use crate::tls::{TlsFiles, identity_of_der};
 
 /// Handshakes in progress at once, at most; more connections wait in the kernel's backlog.
-const HANDSHAKES: usize = 64;
+pub(crate) const HANDSHAKES: usize = 64;
 /// A handshake that takes longer is dropped.
-const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+pub(crate) const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// The rustls server side: own certificate, and a client certificate from the CA required.
 pub fn server_config(files: &TlsFiles) -> Result<rustls::ServerConfig, String> {
@@ -85,18 +86,45 @@ pub(crate) fn own_chain(
     Ok((certs, key))
 }
 
-/// Accepts TCP connections on `tcp` until `shutdown` and hands each to `on_stream` after its
+/// Where [`accept_tls`] takes connections from.
+pub(crate) trait Listener: Send + Sync + 'static {
+    /// An accepted connection, before its handshake.
+    type Io: AsyncRead + AsyncWrite + Unpin + Send + 'static;
+    /// Whom it came from, for logs.
+    type Addr: std::fmt::Display + Send + 'static;
+    /// The next connection.
+    fn accept(&self) -> impl Future<Output = std::io::Result<(Self::Io, Self::Addr)>> + Send;
+}
+
+/// A TCP listener, and whether its accepted sockets turn Nagle off.
+pub(crate) struct Tcp {
+    pub(crate) listener: TcpListener,
+    pub(crate) nodelay: bool,
+}
+
+impl Listener for Tcp {
+    type Io = TcpStream;
+    type Addr = SocketAddr;
+
+    async fn accept(&self) -> std::io::Result<(TcpStream, SocketAddr)> {
+        let (sock, peer) = self.listener.accept().await?;
+        let _ = sock.set_nodelay(self.nodelay);
+        Ok((sock, peer))
+    }
+}
+
+/// Accepts connections on `listener` until `shutdown` and hands each to `on_stream` after its
 /// TLS handshake, in its own task: at most [`HANDSHAKES`] handshakes at once (more wait in the
 /// kernel's backlog), each within [`HANDSHAKE_TIMEOUT`]. `what` names the port in logs.
-pub(crate) fn accept_tls<F, Fut>(
-    tcp: TcpListener,
+pub(crate) fn accept_tls<L, F, Fut>(
+    listener: L,
     acceptor: TlsAcceptor,
-    nodelay: bool,
     what: &'static str,
     shutdown: CancellationToken,
     on_stream: F,
 ) where
-    F: Fn(TlsStream<TcpStream>, SocketAddr) -> Fut + Clone + Send + 'static,
+    L: Listener,
+    F: Fn(TlsStream<L::Io>, L::Addr) -> Fut + Clone + Send + 'static,
     Fut: std::future::Future<Output = ()> + Send + 'static,
 {
     let permits = Arc::new(Semaphore::new(HANDSHAKES));
@@ -110,7 +138,7 @@ pub(crate) fn accept_tls<F, Fut>(
                 _ = shutdown.cancelled() => return,
             };
             let (sock, peer) = tokio::select! {
-                r = tcp.accept() => match r {
+                r = listener.accept() => match r {
                     Ok(c) => c,
                     Err(e) => {
                         // Out of descriptors and the like: the open connections go on.
@@ -121,7 +149,6 @@ pub(crate) fn accept_tls<F, Fut>(
                 },
                 _ = shutdown.cancelled() => return,
             };
-            let _ = sock.set_nodelay(nodelay);
             let (acceptor, on_stream) = (acceptor.clone(), on_stream.clone());
             tokio::spawn(async move {
                 let stream =
@@ -191,9 +218,11 @@ pub async fn bind_operators(
     let local = tcp.local_addr().map_err(|e| e.to_string())?;
     let (tx, rx) = mpsc::channel(HANDSHAKES);
     accept_tls(
-        tcp,
+        Tcp {
+            listener: tcp,
+            nodelay: true,
+        },
         acceptor,
-        true,
         "dashboard",
         shutdown,
         move |stream, peer| {

@@ -2,14 +2,16 @@
 //! gRPC health and reflection beside it, mutual TLS and the authorization layer in front of
 //! it, bounded streams per connection, and a drain deadline at shutdown. A server may serve a
 //! protocol beside gRPC on the same TLS port, picked by ALPN ([`SideProtocol`]: the learner's
-//! Act connection); TLS then ends here rather than in tonic.
+//! Act connection), and that protocol alone on a Unix socket for clients on its host; TLS then
+//! ends here rather than in tonic.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
 use futures::future::BoxFuture;
-use tokio::net::{TcpListener, TcpStream};
+use tokio::io::{AsyncRead, AsyncWrite};
+use tokio::net::{TcpListener, TcpStream, UnixListener};
 use tokio::sync::mpsc;
 use tokio_rustls::server::TlsStream;
 use tokio_util::sync::CancellationToken;
@@ -21,11 +23,25 @@ use crate::authz::{AuthzLayer, CallLimits, Rules};
 use crate::identity::Peer;
 use crate::tls::{TlsFiles, Transport};
 
-/// Serves one connection of a [`SideProtocol`]: the stream after its handshake, and whom the
+/// A [`SideProtocol`] connection after its TLS handshake, over TCP or a Unix socket.
+pub trait SideIo: AsyncRead + AsyncWrite + Unpin + Send {}
+
+impl<T: AsyncRead + AsyncWrite + Unpin + Send> SideIo for T {}
+
+/// Which listener a [`SideProtocol`] connection came in on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SideListener {
+    /// The server's TCP port, beside gRPC.
+    Port,
+    /// The Unix socket ([`Guard::side_socket`]).
+    Socket,
+}
+
+/// Serves one connection of a [`SideProtocol`]: the stream after its handshake, whom the
 /// protocol's rule admitted (or the refusal, for the protocol to say in its own terms before
-/// it closes).
+/// it closes), and where it came in.
 pub type SideServe = Arc<
-    dyn Fn(TlsStream<TcpStream>, Result<Peer, tonic::Status>) -> BoxFuture<'static, ()>
+    dyn Fn(Box<dyn SideIo>, Result<Peer, tonic::Status>, SideListener) -> BoxFuture<'static, ()>
         + Send
         + Sync,
 >;
@@ -71,6 +87,9 @@ pub struct Guard {
     /// A protocol beside gRPC on the same port, chosen by ALPN (TLS only; ignored under
     /// plaintext).
     pub side: Option<SideProtocol>,
+    /// A Unix socket that serves `side` alone, over the same TLS, to clients on this host
+    /// (ignored without `side` or under plaintext).
+    pub side_socket: Option<UnixListener>,
 }
 
 /// Whether servers started from now on turn Nagle off on accepted sockets (the default). Only
@@ -100,6 +119,7 @@ impl Guard {
             calls: CallLimits::default(),
             health_listener: None,
             side: None,
+            side_socket: None,
         }
     }
 }
@@ -212,6 +232,7 @@ pub async fn serve_with_health<S: NamedService>(
             (Transport::Tls(files), Some(side)) => {
                 let incoming = accept_tls(
                     listener,
+                    guard.side_socket,
                     files,
                     nodelay,
                     side,
@@ -260,9 +281,10 @@ pub async fn serve_with_health<S: NamedService>(
 /// Accepts TLS connections on `listener` until `shutdown` (handshakes bounded as on the
 /// dashboard's port, [`crate::https::accept_tls`]): those that negotiated `side`'s ALPN are
 /// authorized by its rule and served by it, the rest (HTTP/2) are handed to tonic through the
-/// returned stream.
+/// returned stream. `socket`, if any, serves `side` alone.
 fn accept_tls(
     listener: TcpListener,
+    socket: Option<UnixListener>,
     files: &TlsFiles,
     nodelay: bool,
     side: SideProtocol,
@@ -273,28 +295,31 @@ fn accept_tls(
     String,
 > {
     let mut config = crate::https::grpc_server_config(files)?;
-    config.alpn_protocols = vec![b"h2".to_vec(), side.alpn.to_vec()];
+    config.alpn_protocols = vec![side.alpn.to_vec()];
+    let only_side = tokio_rustls::TlsAcceptor::from(Arc::new(config.clone()));
+    config.alpn_protocols.insert(0, b"h2".to_vec());
     let acceptor = tokio_rustls::TlsAcceptor::from(Arc::new(config));
-    let (tx, rx) = mpsc::channel(HANDSHAKES);
     let side = Arc::new(side);
+    if let Some(socket) = socket {
+        accept_side_socket(
+            socket,
+            only_side,
+            Arc::clone(&side),
+            authz.clone(),
+            shutdown.clone(),
+        );
+    }
+    let (tx, rx) = mpsc::channel(HANDSHAKES);
     crate::https::accept_tls(
-        listener,
+        crate::https::Tcp { listener, nodelay },
         acceptor,
-        nodelay,
         "gRPC port",
         shutdown,
         move |stream, _peer| {
             let (tx, side, authz) = (tx.clone(), Arc::clone(&side), authz.clone());
             async move {
-                let conn = stream.get_ref().1;
-                if conn.alpn_protocol() == Some(side.alpn) {
-                    let (peer, open) = match authz.admit_certs(side.path, conn.peer_certificates())
-                    {
-                        Ok((p, open)) => (Ok(p), open),
-                        Err(st) => (Err(st), None),
-                    };
-                    (side.serve)(stream, peer).await;
-                    drop(open);
+                if stream.get_ref().1.alpn_protocol() == Some(side.alpn) {
+                    serve_side(stream, &side, &authz, SideListener::Port).await;
                 } else {
                     let _ = tx.send(Ok(stream)).await;
                 }
@@ -302,4 +327,99 @@ fn accept_tls(
         },
     );
     Ok(tokio_stream::wrappers::ReceiverStream::new(rx))
+}
+
+/// Accepts `side`'s Unix socket until `shutdown`. Each connection gets a thread of its own,
+/// with a single-threaded runtime, from its TLS handshake on (at most
+/// [`crate::https::HANDSHAKES`] handshakes at once, each within
+/// [`crate::https::HANDSHAKE_TIMEOUT`]): the kernel wakes that thread when a request arrives,
+/// so it is not queued behind the server's other tasks (docs/privacy.md#the-act-socket).
+fn accept_side_socket(
+    socket: UnixListener,
+    acceptor: tokio_rustls::TlsAcceptor,
+    side: Arc<SideProtocol>,
+    authz: AuthzLayer,
+    shutdown: CancellationToken,
+) {
+    let permits = Arc::new(tokio::sync::Semaphore::new(crate::https::HANDSHAKES));
+    tokio::spawn(async move {
+        loop {
+            let permit = tokio::select! {
+                p = Arc::clone(&permits).acquire_owned() => match p {
+                    Ok(p) => p,
+                    Err(_) => return,
+                },
+                _ = shutdown.cancelled() => return,
+            };
+            let sock = tokio::select! {
+                r = socket.accept() => match r.and_then(|(s, _)| s.into_std()) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        tracing::debug!(error = %e, "Act socket: accept failed");
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                        continue;
+                    }
+                },
+                _ = shutdown.cancelled() => return,
+            };
+            let (acceptor, side, authz) = (acceptor.clone(), Arc::clone(&side), authz.clone());
+            let serve =
+                move || {
+                    let rt = match tokio::runtime::Builder::new_current_thread()
+                        .enable_all()
+                        .build()
+                    {
+                        Ok(rt) => rt,
+                        Err(e) => {
+                            tracing::warn!(error = %e, "Act socket: no runtime for a connection");
+                            return;
+                        }
+                    };
+                    rt.block_on(async move {
+                        let Ok(sock) = tokio::net::UnixStream::from_std(sock) else {
+                            return;
+                        };
+                        let handshake = acceptor.accept(sock);
+                        let stream =
+                            match tokio::time::timeout(crate::https::HANDSHAKE_TIMEOUT, handshake)
+                                .await
+                            {
+                                Ok(Ok(s)) => s,
+                                Ok(Err(e)) => {
+                                    tracing::info!(error = %e, "Act socket: TLS handshake refused");
+                                    return;
+                                }
+                                Err(_) => return,
+                            };
+                        drop(permit);
+                        // A client that asked for no protocol got none: it is not ours.
+                        if stream.get_ref().1.alpn_protocol() == Some(side.alpn) {
+                            serve_side(stream, &side, &authz, SideListener::Socket).await;
+                        }
+                    });
+                };
+            if let Err(e) = std::thread::Builder::new()
+                .name("act-socket".into())
+                .spawn(serve)
+            {
+                tracing::warn!(error = %e, "Act socket: no thread for a connection");
+            }
+        }
+    });
+}
+
+/// Serves one handshaken connection of `side`: admitted by its rule, and counted as an open
+/// call of its caller while it lasts.
+async fn serve_side<S: SideIo + 'static>(
+    stream: tokio_rustls::server::TlsStream<S>,
+    side: &SideProtocol,
+    authz: &AuthzLayer,
+    on: SideListener,
+) {
+    let (peer, open) = match authz.admit_certs(side.path, stream.get_ref().1.peer_certificates()) {
+        Ok((p, open)) => (Ok(p), open),
+        Err(st) => (Err(st), None),
+    };
+    (side.serve)(Box::new(stream), peer, on).await;
+    drop(open);
 }

@@ -233,9 +233,15 @@ impl Coordinator for CoordinatorService {
     ) -> Result<Response<v1::RegisterLearnerResponse>, Status> {
         let peer = peer_of(&req);
         let r = req.into_inner();
-        self.register(&peer, &r.fleet, &r.address, r.started_unix_ms)
-            .await
-            .map(Response::new)
+        self.register(
+            &peer,
+            &r.fleet,
+            &r.address,
+            r.started_unix_ms,
+            &r.act_socket,
+        )
+        .await
+        .map(Response::new)
     }
 
     type ActorSessionStream = SessionStream;

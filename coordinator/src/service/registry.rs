@@ -80,13 +80,15 @@ impl CoordinatorService {
         }
     }
 
-    /// Registers (or refreshes, or swaps) fleet `fleet`'s learner at `address`.
+    /// Registers (or refreshes, or swaps) fleet `fleet`'s learner at `address` (with its Act
+    /// socket `act_socket`, "" for none).
     pub(super) async fn register(
         &self,
         peer: &Peer,
         fleet: &str,
         address: &str,
         started_ms: u64,
+        act_socket: &str,
     ) -> Result<v1::RegisterLearnerResponse, Status> {
         // Only company F's learner may register (and so swap) F's learner.
         if let Peer::Verified(id) = peer
@@ -123,6 +125,10 @@ impl CoordinatorService {
             return Err(Status::invalid_argument(format!(
                 "address `{address}`: expected http://host:port"
             )));
+        }
+        if !act_socket.is_empty() {
+            skysep_node::act_wire::check_socket_path(act_socket)
+                .map_err(|e| Status::invalid_argument(format!("act_socket: {e}")))?;
         }
         {
             let mut s = self.inner.state.lock().map_err(lock_err)?;
@@ -196,6 +202,7 @@ impl CoordinatorService {
                 fleet.to_string(),
                 LearnerEntry {
                     address: address.to_string(),
+                    act_socket: act_socket.to_string(),
                     generation: g,
                     registered_ms: unix_ms(),
                     started_ms,
@@ -264,6 +271,7 @@ mod tests {
     fn a_superseded_registration_is_refused_naming_the_current_learner() {
         let owner = LearnerEntry {
             address: "https://10.0.0.2:50051".into(),
+            act_socket: String::new(),
             generation: 5,
             registered_ms: 1,
             started_ms: 2,

@@ -147,6 +147,7 @@ mod tests {
             "A".into(),
             LearnerEntry {
                 address: "http://127.0.0.1:1".into(),
+                act_socket: String::new(),
                 generation: 2,
                 registered_ms: 0,
                 started_ms: 0,

@@ -82,6 +82,7 @@ impl CoordinatorService {
             let l = learners.get(f)?;
             Some(LearnerView {
                 address: l.address.clone(),
+                act_socket: l.act_socket.clone(),
                 generation: l.generation,
                 weights_version: *versions.get(f)?,
             })

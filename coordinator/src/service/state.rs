@@ -46,6 +46,8 @@ pub(super) struct Follow {
 #[derive(Debug)]
 pub(super) struct LearnerEntry {
     pub(super) address: String,
+    /// Its Act socket on its host ("" for none).
+    pub(super) act_socket: String,
     pub(super) generation: u64,
     pub(super) registered_ms: u64,
     /// When the learner process started (0: not said).
