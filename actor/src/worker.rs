@@ -372,6 +372,10 @@ impl Job {
         }
         // Checked before any policy opens a stream: a bad weight refuses the whole episode.
         let scales = progress_scales(&a.fleets)?;
+        for fa in a.fleets.iter().filter(|fa| !fa.act_socket.is_empty()) {
+            skysep_node::act_wire::check_socket_path(&fa.act_socket)
+                .map_err(|e| anyhow::anyhow!("assignment: act_socket: {e}"))?;
+        }
         // Every slot goes into the episode's set-up (as a replay or the dashboard builds it
         // again); a private slot's policy is the learner's, reached through `remote`.
         let mut setup = EpisodeSetup::new(Arc::clone(&sc), self.rule).with_progress_scales(scales);
@@ -409,8 +413,12 @@ impl Job {
                 let (policy, slot) = RemotePolicy::new(open.seed);
                 private.push(PrivateFleet {
                     index: policies.len(),
-                    learner: (p.fleet.clone(), fa.learner_address.clone()),
-                    connect: self.connector(&p.fleet, &fa.learner_address),
+                    learner: (
+                        p.fleet.clone(),
+                        fa.learner_address.clone(),
+                        fa.act_socket.clone(),
+                    ),
+                    connect: self.connector(&p.fleet, &fa.learner_address, &fa.act_socket),
                     open,
                     slot,
                 });
@@ -609,9 +617,10 @@ impl Job {
 
     /// How a private rollout group connects to `fleet`'s learner at `addr` (on its own
     /// runtime, so not through the shared clients).
-    fn connector(&self, fleet: &str, addr: &str) -> crate::remote::Connector {
+    fn connector(&self, fleet: &str, addr: &str, socket: &str) -> crate::remote::Connector {
         let (transport, fleet, addr) =
             (self.transport.clone(), fleet.to_string(), addr.to_string());
+        let socket = (!socket.is_empty()).then(|| socket.to_string());
         let connection = !self.act_stream_only;
         Arc::new(move || {
             let id = Identity::learner(&fleet);
@@ -622,9 +631,12 @@ impl Job {
                 grpc: LearnerClient::new(ch)
                     .max_encoding_message_size(skysep_proto::MAX_MESSAGE_BYTES),
                 connection: match &transport {
-                    Transport::Tls(files) if connection => {
-                        Some((Arc::clone(files), addr.clone(), id))
-                    }
+                    Transport::Tls(files) if connection => Some(crate::remote::ActDial {
+                        files: Arc::clone(files),
+                        addr: addr.clone(),
+                        server: id,
+                        socket: socket.clone(),
+                    }),
                     _ => None,
                 },
             })

@@ -114,6 +114,11 @@ struct Args {
     /// speak TLS, such as Kubernetes' native gRPC probes).
     #[arg(long, env = "SKYSEP_HEALTH_LISTEN")]
     health_listen: Option<SocketAddr>,
+    /// Also serve the Act connection on a Unix socket in DIR (made if missing), for actors on
+    /// this host: the same mutual TLS on a cheaper path than TCP (docs/privacy.md#the-act-socket).
+    /// Actors elsewhere, or that cannot open it, use the gRPC port. TLS only.
+    #[arg(long, env = "SKYSEP_ACT_SOCKET_DIR", value_name = "DIR")]
+    act_socket_dir: Option<PathBuf>,
     /// Check the gRPC health of the learner at ADDR (e.g. http://127.0.0.1:50051) and exit:
     /// 0 if it is SERVING, 1 otherwise (for container health checks; under TLS it expects
     /// the identity of --tls-dir).
@@ -302,6 +307,7 @@ async fn main() -> anyhow::Result<()> {
             metrics: a.metrics_listen,
             transport,
             health: a.health_listen,
+            act_socket_dir: a.act_socket_dir.clone(),
         },
         shutdown.clone(),
     )

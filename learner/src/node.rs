@@ -3,6 +3,7 @@
 //! The `skysep-learner` binary and the embedded all-in-one run both start learners here.
 
 use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -30,6 +31,8 @@ pub struct LearnerNode {
     pub metrics_addr: Option<SocketAddr>,
     /// Plaintext health endpoint (`--health-listen`), as bound (port 0 picks one).
     pub health_addr: Option<SocketAddr>,
+    /// Its Act socket (`--act-socket-dir`), as bound.
+    pub act_socket: Option<PathBuf>,
     /// The service (for in-process callers).
     pub service: LearnerService,
     /// Finishes when the server has drained and the trainer has checkpointed.
@@ -52,6 +55,9 @@ pub struct NodeAddrs {
     pub transport: Transport,
     /// Plaintext gRPC health listener for probes (`--health-listen`).
     pub health: Option<SocketAddr>,
+    /// Directory of the Unix socket that serves the Act connection to actors on this host
+    /// (`--act-socket-dir`; TLS only, docs/privacy.md#the-act-socket).
+    pub act_socket_dir: Option<PathBuf>,
 }
 
 /// The rule table of company `fleet`'s learner (docs/security.md#authorization); a `private`
@@ -156,6 +162,18 @@ pub async fn start(
     let advertise = addrs
         .advertise
         .unwrap_or_else(|| format!("{scheme}://{addr}"));
+    // The Act socket carries the same TLS as the port, so there is none in plaintext.
+    let act_socket = match (&addrs.act_socket_dir, addrs.transport.is_tls()) {
+        (Some(dir), true) => Some(bind_act_socket(dir, &fleet)?),
+        (Some(_), false) => {
+            tracing::warn!(
+                "--act-socket-dir is ignored under --insecure (the Act connection needs TLS)"
+            );
+            None
+        }
+        (None, _) => None,
+    };
+    let act_socket_path = act_socket.as_ref().map(|(_, p)| p.clone());
     if let Some(c) = addrs.coordinator {
         if addrs.transport.is_tls() {
             service.require_tickets();
@@ -163,8 +181,14 @@ pub async fn start(
         tokio::spawn(keep_registered(
             addrs.transport.clone(),
             c,
-            fleet.clone(),
-            advertise,
+            Announce {
+                fleet: fleet.clone(),
+                address: advertise,
+                act_socket: act_socket_path
+                    .as_ref()
+                    .map(|p| p.display().to_string())
+                    .unwrap_or_default(),
+            },
             service.clone(),
             shutdown.clone(),
         ));
@@ -173,6 +197,7 @@ pub async fn start(
     guard.calls.per_identity = limits.calls_per_identity.max(1);
     guard.streams_per_connection = limits.streams_per_connection.max(1);
     guard.side = Some(service.act_side_protocol());
+    guard.side_socket = act_socket.map(|(l, _)| l);
     let mut health_addr = None;
     if let Some(h) = addrs.health {
         let (l, a) = skysep_node::server::bind(h).await?;
@@ -181,6 +206,7 @@ pub async fn start(
     }
     let sd = shutdown.clone();
     let failing = CancellationToken::new();
+    let socket_file = act_socket_path.clone();
     let server = tokio::spawn(skysep_node::server::serve_with_health::<
         LearnerServer<LearnerService>,
     >(listener, routes, sd.clone(), failing.clone(), guard));
@@ -208,9 +234,11 @@ pub async fn start(
             }
             sd.cancel();
         }
-        server
-            .await
-            .map_err(|e| anyhow::anyhow!("server task: {e}"))??;
+        let served = server.await;
+        if let Some(p) = &socket_file {
+            let _ = std::fs::remove_file(p);
+        }
+        served.map_err(|e| anyhow::anyhow!("server task: {e}"))??;
         match failure {
             Some(why) => Err(anyhow::anyhow!("learner {who}: training stopped: {why}")),
             None => Ok(()),
@@ -221,12 +249,57 @@ pub async fn start(
         addr,
         metrics_addr,
         health_addr,
+        act_socket: act_socket_path,
         service,
         done,
     })
 }
 
-/// Registers `fleet` at `advertise` with the coordinator every [`REGISTER_EVERY`], backing
+/// Binds this learner's Act socket in `dir` (made, readable by its owner only, if missing):
+/// `act-<fleet>-<random>.sock`, a new name per process, so that no actor mistakes a restarted
+/// or another host's learner for this one.
+fn bind_act_socket(dir: &Path, fleet: &str) -> anyhow::Result<(tokio::net::UnixListener, PathBuf)> {
+    use std::os::unix::fs::DirBuilderExt;
+    use std::os::unix::fs::PermissionsExt;
+    match std::fs::metadata(dir) {
+        Err(_) => std::fs::DirBuilder::new()
+            .recursive(true)
+            .mode(0o700)
+            .create(dir)
+            .map_err(|e| anyhow::anyhow!("--act-socket-dir {}: {e}", dir.display()))?,
+        // Who can write there can swap the socket for one of theirs: actors then fail its
+        // handshake and use TCP, so it costs speed, not privacy.
+        Ok(m) if m.permissions().mode() & 0o022 != 0 => tracing::warn!(
+            dir = %dir.display(),
+            "--act-socket-dir is writable by other users: any of them can turn actors off the Act socket (they then use TCP)"
+        ),
+        Ok(_) => {}
+    }
+    // Absolute, since actors get it through the coordinator.
+    let dir = std::path::absolute(dir)
+        .map_err(|e| anyhow::anyhow!("--act-socket-dir {}: {e}", dir.display()))?;
+    let path = dir.join(format!("act-{fleet}-{:08x}.sock", rand::random::<u32>()));
+    let shown = path.display().to_string();
+    skysep_node::act_wire::check_socket_path(&shown)
+        .map_err(|e| anyhow::anyhow!("--act-socket-dir: the socket {shown}: {e}"))?;
+    let l = tokio::net::UnixListener::bind(&path)
+        .map_err(|e| anyhow::anyhow!("--act-socket-dir: binding {shown}: {e}"))?;
+    tracing::info!(%fleet, socket = %shown, "Act connection also on a Unix socket");
+    Ok((l, path))
+}
+
+/// What a learner tells the coordinator about itself.
+#[derive(Debug, Clone)]
+pub struct Announce {
+    /// Its company.
+    pub fleet: String,
+    /// Where actors and the coordinator reach its gRPC port.
+    pub address: String,
+    /// Its Act socket ("" for none).
+    pub act_socket: String,
+}
+
+/// Registers `me` with the coordinator every [`REGISTER_EVERY`], backing
 /// off while it is unreachable, until `shutdown`, or until the coordinator answers that a
 /// learner started later owns the fleet (a swap): then it says so and stops registering, and
 /// `service` reports [`LearnerService::superseded`]. It keeps serving: actors finish the
@@ -234,11 +307,11 @@ pub async fn start(
 pub async fn keep_registered(
     transport: Transport,
     coordinator: String,
-    fleet: String,
-    advertise: String,
+    me: Announce,
     service: LearnerService,
     shutdown: CancellationToken,
 ) {
+    let fleet = me.fleet.clone();
     let started_unix_ms = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis() as u64);
@@ -249,9 +322,10 @@ pub async fn keep_registered(
             let mut c =
                 CoordinatorClient::new(transport.channel(&coordinator, &Identity::Coordinator)?);
             c.register_learner(request(skysep_proto::v1::RegisterLearnerRequest {
-                fleet: fleet.clone(),
-                address: advertise.clone(),
+                fleet: me.fleet.clone(),
+                address: me.address.clone(),
                 started_unix_ms,
+                act_socket: me.act_socket.clone(),
             }))
             .await
             .map_err(anyhow::Error::from)

@@ -48,6 +48,7 @@ async fn start(
         metrics: None,
         transport: skysep_node::tls::Transport::Insecure,
         health: None,
+        act_socket_dir: None,
     };
     node::start(trainer, settings, addrs, stop.clone())
         .await

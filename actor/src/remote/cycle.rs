@@ -154,7 +154,7 @@ impl Cycle {
                 None => continue,
                 Some(Ok(r)) => r,
                 Some(Err(why)) => {
-                    let (fleet, addr) = &self.keys[link];
+                    let (fleet, addr, _) = &self.keys[link];
                     let why = format!("learner {fleet} ({addr}): {why}");
                     self.links[link].stream = None;
                     for s in self.running.iter().flat_map(|r| &r.seats) {
@@ -180,7 +180,7 @@ impl Cycle {
             }
             for x in resp.refused {
                 if let Some((ri, si)) = seat(x.handle) {
-                    let (fleet, addr) = &self.keys[link];
+                    let (fleet, addr, _) = &self.keys[link];
                     let why = format!(
                         "learner {fleet} ({addr}): {:?}: {}",
                         tonic::Code::from(x.code),
@@ -331,7 +331,7 @@ mod tests {
         let (reply, rx) = oneshot::channel();
         let pf = PrivateFleet {
             index: 0,
-            learner: ("A".into(), "http://127.0.0.1:1".into()),
+            learner: ("A".into(), "http://127.0.0.1:1".into(), String::new()),
             connect: Arc::new(|| {
                 let ch =
                     tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();

@@ -33,8 +33,9 @@ pub struct ActCounters {
     pub requests: AtomicU64,
 }
 
-/// A private learner: its fleet and address.
-pub type LearnerKey = (String, String);
+/// A private learner: its fleet, address and Act socket. A learner restarted in place has a new
+/// socket, so its episodes get groups (and connections) of their own.
+pub type LearnerKey = (String, String, String);
 
 /// Makes a client of one private learner on the calling thread's runtime: each group
 /// owns its connection, so a round trip runs on the group's thread alone (no hand-off to
@@ -45,9 +46,20 @@ pub type Connector = Arc<dyn Fn() -> Result<Route, String> + Send + Sync>;
 pub struct Route {
     /// The gRPC client (the `Act` stream).
     pub grpc: LearnerClient<Channel>,
-    /// Under TLS, what the Act connection needs: our certificates, the learner's address and
-    /// identity; `None` to use the `Act` stream only.
-    pub connection: Option<(Arc<TlsFiles>, String, Identity)>,
+    /// Under TLS, what the Act connection needs; `None` to use the `Act` stream only.
+    pub connection: Option<ActDial>,
+}
+
+/// What dialling a learner's Act connection needs.
+pub struct ActDial {
+    /// Our certificates.
+    pub files: Arc<TlsFiles>,
+    /// The learner's gRPC address.
+    pub addr: String,
+    /// Whom its certificate must name.
+    pub server: Identity,
+    /// Its Unix socket, tried first (docs/privacy.md#the-act-socket).
+    pub socket: Option<String>,
 }
 
 /// One private fleet of an episode handed to a group.

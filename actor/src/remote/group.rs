@@ -265,7 +265,7 @@ mod tests {
 
     #[test]
     fn a_group_still_holding_episodes_stays_and_an_idle_one_is_forgotten_with_its_key() {
-        let key: Vec<LearnerKey> = vec![("A".into(), "https://a:1".into())];
+        let key: Vec<LearnerKey> = vec![("A".into(), "https://a:1".into(), String::new())];
         let (busy, idle) = (group(), group());
         busy.load.store(2, Ordering::Relaxed);
         let groups = Groups::default();

@@ -27,8 +27,9 @@ impl Stream {
     /// `connection` is dropped when it does not, so later opens go straight to the stream),
     /// else the `Act` stream.
     pub(super) async fn open(route: &mut Route) -> Result<Self, String> {
-        if let Some((files, addr, id)) = &route.connection {
-            let dial = act_wire::connect(files, addr, id);
+        if let Some(d) = &route.connection {
+            let addr = &d.addr;
+            let dial = act_wire::connect(&d.files, addr, &d.server, d.socket.as_deref());
             match tokio::time::timeout(ACT_STEP_DEADLINE, dial).await {
                 Ok(Ok(Some(conn))) => {
                     return Ok(Self::Connection {

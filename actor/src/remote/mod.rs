@@ -29,8 +29,8 @@ mod link;
 mod policy;
 
 pub use episode::{
-    ACT_STEP_DEADLINE, ActCounters, Connector, LearnerKey, LocalFleet, Outcome, PrivateEpisode,
-    PrivateFleet, Route,
+    ACT_STEP_DEADLINE, ActCounters, ActDial, Connector, LearnerKey, LocalFleet, Outcome,
+    PrivateEpisode, PrivateFleet, Route,
 };
 pub use group::Groups;
 pub use policy::{DecisionSlot, RemotePolicy};

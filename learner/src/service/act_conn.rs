@@ -8,11 +8,9 @@ use std::sync::Arc;
 
 use skysep_node::act_wire::{self, FrameError};
 use skysep_node::identity::Peer;
-use skysep_node::server::SideProtocol;
+use skysep_node::server::{SideIo, SideListener, SideProtocol};
 use skysep_proto::v1;
 use tokio::io::{AsyncWrite, AsyncWriteExt};
-use tokio::net::TcpStream;
-use tokio_rustls::server::TlsStream;
 use tonic::Status;
 
 use crate::service::state::LearnerService;
@@ -27,21 +25,28 @@ impl LearnerService {
         SideProtocol {
             alpn: act_wire::ALPN,
             path: act_wire::ACT_PATH,
-            serve: Arc::new(move |stream, peer| {
+            serve: Arc::new(move |stream, peer, on| {
                 let svc = svc.clone();
-                Box::pin(async move { svc.serve_act_connection(stream, peer).await })
+                Box::pin(async move { svc.serve_act_connection(stream, peer, on).await })
             }),
         }
     }
 
-    /// Serves one Act connection until the actor closes it or a status ends it.
+    /// Serves one Act connection (come in `on` the port or the Act socket) until the actor
+    /// closes it or a status ends it.
     pub async fn serve_act_connection(
         &self,
-        mut conn: TlsStream<TcpStream>,
+        mut conn: Box<dyn SideIo>,
         peer: Result<Peer, Status>,
+        on: SideListener,
     ) {
         let end = match peer {
-            Ok(peer) => self.act_frames(&mut conn, peer).await,
+            Ok(peer) => {
+                if on == SideListener::Socket {
+                    self.shared.metrics.act_socket_connections.inc();
+                }
+                self.act_frames(&mut conn, peer).await
+            }
             Err(st) => Some(st),
         };
         if let Some(st) = end {

@@ -21,6 +21,7 @@ pub struct LearnerMetrics {
     pub(super) act_steps: Histogram,
     pub(super) act_rows: Histogram,
     pub(super) act_streams: Counter,
+    pub(super) act_socket_connections: Counter,
 }
 
 impl LearnerMetrics {
@@ -46,6 +47,7 @@ impl LearnerMetrics {
                 1.0, 2.0, 13,
             )),
             act_streams: Counter::default(),
+            act_socket_connections: Counter::default(),
         }
     }
 
@@ -116,6 +118,11 @@ impl LearnerMetrics {
             "act_streams",
             "Act streams opened",
             self.act_streams.clone(),
+        );
+        sub.register(
+            "act_socket_connections",
+            "Act connections by authenticated actors over the Unix socket (docs/privacy.md#the-act-socket)",
+            self.act_socket_connections.clone(),
         );
     }
 }
