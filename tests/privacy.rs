@@ -270,13 +270,13 @@ async fn a_private_learner_killed_mid_episode_fails_its_episodes_and_the_campaig
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_private_learner_killed_mid_episode_on_the_act_connection_keeps_the_campaign_exact() {
+async fn a_private_learner_killed_mid_episode_on_the_act_socket_keeps_the_campaign_exact() {
     killed_mid_episode(true).await;
 }
 
 /// A's private learner kill -9ed while an actor of 2 slots is mid-`Act`, then restarted on its
 /// checkpoint: every episode ends exactly once. Plaintext uses the `Act` stream; mutual TLS
-/// the Act connection (docs/privacy.md#the-act-connection).
+/// the Act connection over the learner's Unix socket (docs/privacy.md#the-act-socket).
 async fn killed_mid_episode(tls: bool) {
     let dir = tmpdir(if tls { "privkilltls" } else { "privkill" });
     const EPISODES: u64 = 120;
@@ -290,6 +290,16 @@ async fn killed_mid_episode(tls: bool) {
     let cflags: Vec<&str> = cflags.iter().map(String::as_str).collect();
     let c = coordinator(&dir, &exp, "127.0.0.1:0", &cflags);
     let ck = dir.join("A.safetensors").display().to_string();
+    let sockets = dir.join("sockets");
+    let socket_flags = match tls {
+        true => vec![
+            s("--act-socket-dir"),
+            sockets.display().to_string(),
+            s("--metrics-listen"),
+            s("127.0.0.1:0"),
+        ],
+        false => vec![],
+    };
     // The first learner binds any free port; its restart takes the same one, in place.
     let la_args = |tag: &str, listen: &str| {
         Proc::start(
@@ -313,6 +323,7 @@ async fn killed_mid_episode(tls: bool) {
             ]
             .into_iter()
             .chain(flags("learner-a"))
+            .chain(socket_flags.clone())
             .collect::<Vec<_>>(),
             &dir,
             tag,
@@ -357,7 +368,7 @@ async fn killed_mid_episode(tls: bool) {
         "the run ended before the kill; it needs more episodes"
     );
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let _la2 = la_args("la2", &listen);
+    let la2 = la_args("la2", &listen);
     let (c, exit) = wait_exit_async(c).await;
     assert!(exit.is_some_and(|s| s.success()), "{}", c.log_text());
     let eps = finished(&dir);
@@ -381,6 +392,15 @@ async fn killed_mid_episode(tls: bool) {
             log.contains("Act connection"),
             "under TLS the episodes were on the Act connection when it broke: {log}"
         );
+        // The killed learner's socket stays behind, never reused: the restart has its own,
+        // and the actor's later episodes asked over it.
+        let names = std::fs::read_dir(&sockets).unwrap().count();
+        assert_eq!(names, 2, "one socket per learner process");
+        let over_socket = metric(
+            &scrape(&la2.metrics),
+            "skysep_learner_act_socket_connections_total",
+        );
+        assert!(over_socket.is_some_and(|n| n >= 1.0), "{over_socket:?}");
     }
 }
 
@@ -656,7 +676,7 @@ async fn the_act_connection_answers_only_actors_and_ends_a_hostile_frame_with_it
         let f = files(who);
         let addr = la.grpc.clone();
         async move {
-            act_wire::connect(&f, &addr, &Identity::learner("A"))
+            act_wire::connect(&f, &addr, &Identity::learner("A"), None)
                 .await
                 .unwrap()
                 .expect("the learner offers the Act connection")
@@ -755,7 +775,7 @@ async fn the_act_connection_answers_only_actors_and_ends_a_hostile_frame_with_it
         "127.0.0.1:0",
         &["--tls-dir", &tls_dir(&pki, "coordinator")],
     );
-    let none = act_wire::connect(&files("actor-a1"), &c.grpc, &Identity::Coordinator).await;
+    let none = act_wire::connect(&files("actor-a1"), &c.grpc, &Identity::Coordinator, None).await;
     assert!(matches!(none, Ok(None)), "{:?}", none.map(|c| c.is_some()));
     // gRPC on the learner's port is unchanged.
     let info = LearnerClient::new(
@@ -768,4 +788,107 @@ async fn the_act_connection_answers_only_actors_and_ends_a_hostile_frame_with_it
     .unwrap()
     .into_inner();
     assert_eq!(info.fleet, "A");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_act_socket_serves_only_act_to_actors_under_the_same_tls_and_goes_with_its_learner() {
+    use skysep_node::act_wire;
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tmpdir("actsock");
+    let pki = pki_dev(&dir, "A,B", "a1");
+    let sockets = dir.join("sockets");
+    let mut la = learner(
+        &dir,
+        "la",
+        "A",
+        None,
+        &[
+            "--tls-dir",
+            &tls_dir(&pki, "learner-a"),
+            "--private",
+            "--act-socket-dir",
+            sockets.to_str().unwrap(),
+            "--metrics-listen",
+            "127.0.0.1:0",
+        ],
+    );
+    // The directory is made for this user alone; the socket is named per process.
+    let mode = std::fs::metadata(&sockets).unwrap().permissions().mode();
+    assert_eq!(mode & 0o777, 0o700, "{mode:o}");
+    let found: Vec<PathBuf> = std::fs::read_dir(&sockets)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(found.len(), 1, "{found:?}");
+    let socket = found[0].to_str().unwrap().to_string();
+    let name = found[0].file_name().unwrap().to_str().unwrap();
+    assert!(
+        name.starts_with("act-A-") && name.ends_with(".sock"),
+        "{name}"
+    );
+    let files = |who: &str| TlsFiles::load(&pki.join(who)).unwrap();
+    // Nothing listens at this TCP address, so an answer can only come over the socket.
+    let nowhere = "https://127.0.0.1:9";
+    let dial = |who: &str, addr: &str, socket: Option<&str>| {
+        let (f, addr, socket) = (files(who), addr.to_string(), socket.map(str::to_string));
+        async move { act_wire::connect(&f, &addr, &Identity::learner("A"), socket.as_deref()).await }
+    };
+    let mut c = dial("actor-a1", nowhere, Some(&socket))
+        .await
+        .unwrap()
+        .expect("the socket speaks the Act connection");
+    let open = v1::ActRequest {
+        open: vec![v1::ActOpen {
+            handle: 1,
+            fleet: "A".into(),
+            episode_id: "sock-1".into(),
+            seed: 1,
+            sample: true,
+            ..Default::default()
+        }],
+        ..Default::default()
+    };
+    let r = frame_answer(&mut c, &open).await.response.unwrap();
+    assert_eq!(r.opened.len(), 1, "{r:?}");
+    let step = v1::ActRequest {
+        step: vec![v1::ActStep {
+            handle: 1,
+            step: 0,
+            features: 4,
+            own: vec![0.5, 0.3, 0.2, 0.0],
+            intruder_counts: vec![0],
+            intruders: vec![],
+            aircraft: vec![0],
+        }],
+        ..Default::default()
+    };
+    let r = frame_answer(&mut c, &step).await.response.unwrap();
+    assert_eq!(r.decision.len(), 1, "{r:?}");
+    let over_socket = |m: &str| metric(m, "skysep_learner_act_socket_connections_total");
+    assert_eq!(over_socket(&scrape(&la.metrics)), Some(1.0));
+    // The same rule as on the port: a verified identity it does not name is refused.
+    let mut c = dial("coordinator", nowhere, Some(&socket))
+        .await
+        .unwrap()
+        .unwrap();
+    let (code, msg) = end_of(&mut c).await;
+    assert_eq!(code, Code::PermissionDenied, "{msg}");
+    // gRPC is not served there: a client asking for HTTP/2 alone is refused in the handshake.
+    let mut h2 = skysep_node::act_wire::client_config(&files("actor-a1")).unwrap();
+    h2.alpn_protocols = vec![b"h2".to_vec()];
+    let unix = tokio::net::UnixStream::connect(&socket).await.unwrap();
+    let server = rustls::pki_types::ServerName::try_from("learner.a.skysep").unwrap();
+    let refused = tokio_rustls::TlsConnector::from(std::sync::Arc::new(h2))
+        .connect(server, unix)
+        .await;
+    assert!(refused.is_err(), "HTTP/2 over the Act socket was accepted");
+    // A socket this host does not have (the learner runs elsewhere): TCP is used.
+    let missing = sockets.join("act-A-00000000.sock");
+    let c = dial("actor-a1", &la.grpc, Some(missing.to_str().unwrap())).await;
+    assert!(matches!(c, Ok(Some(_))), "no fallback to TCP");
+    // Only the actor's connection over the socket counts: not the refused one, not TCP.
+    assert_eq!(over_socket(&scrape(&la.metrics)), Some(1.0));
+    // The socket goes with its learner.
+    assert!(la.term().success());
+    assert!(!found[0].exists(), "the socket outlived its learner");
 }

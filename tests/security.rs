@@ -78,6 +78,7 @@ async fn calls(coord: Channel, la: Channel, la_addr: &str, actor_id: &str) -> Ve
             fleet: "A".into(),
             address: la_addr.into(),
             started_unix_ms: 0,
+            ..Default::default()
         })
         .await;
     let hello = v1::ActorMessage {
@@ -283,6 +284,7 @@ async fn companies_train_over_mutual_tls_and_every_identity_gets_exactly_its_rig
             fleet: "A".into(),
             address: lb.grpc.replace("http://", "https://"),
             started_unix_ms: u64::MAX / 2,
+            ..Default::default()
         })
         .await
         .unwrap_err();

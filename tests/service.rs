@@ -308,6 +308,7 @@ async fn coordinator_refuses_bad_registrations_and_sessions() {
         fleet: fleet.into(),
         address: address.into(),
         started_unix_ms: 0,
+        ..Default::default()
     };
     let e = cc.register_learner(reg("Z", &la.grpc)).await.unwrap_err();
     assert_eq!(e.code(), Code::NotFound, "{e:?}");
@@ -319,6 +320,27 @@ async fn coordinator_refuses_bad_registrations_and_sessions() {
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    // An Act socket that no actor could dial is refused, naming the field, before the
+    // learner is dialled.
+    for (socket, says) in [
+        ("run/act.sock", "not an absolute path"),
+        (&*format!("/{}", "s".repeat(120)), "over the 107"),
+        ("/run/act\n.sock", "control character"),
+    ] {
+        let socket = socket.to_string();
+        let e = cc
+            .register_learner(v1::RegisterLearnerRequest {
+                act_socket: socket.clone(),
+                ..reg("A", &la.grpc)
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{socket:?}: {e:?}");
+        assert!(
+            e.message().starts_with("act_socket: ") && e.message().contains(says),
+            "{e:?}"
+        );
+    }
     // Learner A cannot pose as another ppoa2c fleet: make B learnable to check.
     let exp2 = campaign(&dir, 4, 0, "ppoa2c:X", "ppoa2c:Y");
     let c2 = coordinator(&tmpdir("coordbad2"), &exp2, "127.0.0.1:0", &[]);
@@ -453,6 +475,7 @@ async fn a_learner_restarted_at_the_same_address_gets_a_new_generation() {
         fleet: "A".into(),
         address: la.grpc.clone(),
         started_unix_ms,
+        ..Default::default()
     };
     let g = |r: tonic::Response<v1::RegisterLearnerResponse>| r.into_inner().generation;
     assert_eq!(g(cc.register_learner(reg(1_000)).await.unwrap()), 1);

@@ -56,6 +56,10 @@ pub struct BenchServiceArgs {
     /// connection (`skysep-actor --act-stream-only`): the transport before it.
     #[arg(long)]
     pub act_stream_only: bool,
+    /// The learners serve no Act socket, so the Act connection goes over TCP (as between
+    /// hosts) rather than the Unix socket actors on the learner's host use.
+    #[arg(long)]
+    pub act_tcp_only: bool,
 }
 
 const LOOPBACK: SocketAddr =
@@ -65,6 +69,8 @@ const LOOPBACK: SocketAddr =
 #[derive(Debug, Clone)]
 struct Sec {
     pki: Option<PathBuf>,
+    /// Where the learners put their Act sockets (TLS only; `None`: over TCP).
+    act_sockets: Option<PathBuf>,
 }
 
 impl Sec {
@@ -136,9 +142,13 @@ pub fn run(args: &BenchServiceArgs) -> anyhow::Result<()> {
     skysep_node::pki::dev(&pki, &["A".into(), "B".into()], &actors_ids, 1)?;
     let r = rt.block_on(async {
         for sec in [
-            Sec { pki: None },
+            Sec {
+                pki: None,
+                act_sockets: None,
+            },
             Sec {
                 pki: Some(pki.clone()),
+                act_sockets: (!args.act_tcp_only).then(|| pki.join("act")),
             },
         ] {
             if sec.pki.is_none() && !private_only {
@@ -179,8 +189,13 @@ pub fn run(args: &BenchServiceArgs) -> anyhow::Result<()> {
                     .map(|(s, p)| format!("{:.0} %", 100.0 * p / s))
                     .collect();
                 let (shared, private) = (median(shared), median(private));
+                let via = match (&sec.pki, &sec.act_sockets) {
+                    (None, _) => "",
+                    (Some(_), None) => ", Act over TCP",
+                    (Some(_), Some(_)) => ", Act over the learner's Unix socket",
+                };
                 println!(
-                    "service private [{}]: {n} actor process(es) x {act_slots} slots, {act_groups} private rollout thread(s) each: A private runs at {:.0} % of all shared (medians of {PRIVATE_ROUNDS} alternating legs: {private:.1} vs {shared:.1} episodes/s; leg by leg {}; target >= 50 %)",
+                    "service private [{}{via}]: {n} actor process(es) x {act_slots} slots, {act_groups} private rollout thread(s) each: A private runs at {:.0} % of all shared (medians of {PRIVATE_ROUNDS} alternating legs: {private:.1} vs {shared:.1} episodes/s; leg by leg {}; target >= 50 %)",
                     sec.name(),
                     100.0 * private / shared,
                     ratios.join(", ")
@@ -285,6 +300,7 @@ async fn start_learner(
             metrics: None,
             transport: sec.transport(&Identity::learner(fleet))?,
             health: None,
+            act_socket_dir: sec.act_sockets.clone(),
         },
         stop.clone(),
     )
@@ -388,6 +404,7 @@ async fn publish_latency(sec: &Sec, versions: u32, note: &str) -> anyhow::Result
             fleet: "A".into(),
             address: as_learner.url(&laddr)?,
             started_unix_ms: 1,
+            ..Default::default()
         })
         .await?;
     // Ten actor sessions that record when each version arrives, parsed as actors parse it.
@@ -732,53 +749,62 @@ async fn act_latency(sec: &Sec, steps: u32) -> anyhow::Result<()> {
         );
     }
     if let Transport::Tls(files) = &t {
-        // The same lone episode over the Act connection (what actors use under TLS).
-        let mut c = skysep_node::act_wire::connect(files, &addr, &Identity::learner("A"))
-            .await
-            .map_err(anyhow::Error::msg)?
-            .context("the learner did not offer the Act connection")?;
-        let open = v1::ActRequest {
-            open: vec![v1::ActOpen {
-                handle: 0,
-                fleet: "A".into(),
-                episode_id: "bench-act-connection".into(),
-                ticket: None,
-                seed: 0,
-                sample: true,
-                min_version: 0,
-            }],
-            ..Default::default()
-        };
-        let (mut out, mut inb) = (Vec::new(), Vec::new());
-        let mut lat = Vec::new();
-        for (k, r) in std::iter::once(open)
-            .chain((0..steps).map(step))
-            .enumerate()
-        {
-            let t0 = Instant::now();
-            skysep_node::act_wire::write_frame(&mut c, &r, &mut out).await?;
-            anyhow::ensure!(
-                skysep_node::act_wire::read_frame(
-                    &mut c,
-                    skysep_proto::MAX_MESSAGE_BYTES,
-                    &mut inb
-                )
-                .await?,
-                "the learner ended the Act connection"
-            );
-            let f = <v1::ActFrame as prost::Message>::decode(&inb[..])?;
-            anyhow::ensure!(f.response.is_some(), "Act connection ended: {:?}", f.end);
-            if k > 0 {
-                lat.push(t0.elapsed().as_secs_f64() * 1e6);
+        // The same lone episode over the Act connection (what actors use under TLS), over
+        // TCP and, where the learner has one, over its Unix socket.
+        let socket = l.act_socket.as_ref().map(|p| p.display().to_string());
+        let ways = [
+            Some((None, "TCP")),
+            socket.as_deref().map(|p| (Some(p), "Unix socket")),
+        ];
+        for (socket, via) in ways.into_iter().flatten() {
+            let mut c =
+                skysep_node::act_wire::connect(files, &addr, &Identity::learner("A"), socket)
+                    .await
+                    .map_err(anyhow::Error::msg)?
+                    .context("the learner did not offer the Act connection")?;
+            let open = v1::ActRequest {
+                open: vec![v1::ActOpen {
+                    handle: 0,
+                    fleet: "A".into(),
+                    episode_id: format!("bench-act-connection-{via}"),
+                    ticket: None,
+                    seed: 0,
+                    sample: true,
+                    min_version: 0,
+                }],
+                ..Default::default()
+            };
+            let (mut out, mut inb) = (Vec::new(), Vec::new());
+            let mut lat = Vec::new();
+            for (k, r) in std::iter::once(open)
+                .chain((0..steps).map(step))
+                .enumerate()
+            {
+                let t0 = Instant::now();
+                skysep_node::act_wire::write_frame(&mut c, &r, &mut out).await?;
+                anyhow::ensure!(
+                    skysep_node::act_wire::read_frame(
+                        &mut c,
+                        skysep_proto::MAX_MESSAGE_BYTES,
+                        &mut inb
+                    )
+                    .await?,
+                    "the learner ended the Act connection"
+                );
+                let f = <v1::ActFrame as prost::Message>::decode(&inb[..])?;
+                anyhow::ensure!(f.response.is_some(), "Act connection ended: {:?}", f.end);
+                if k > 0 {
+                    lat.push(t0.elapsed().as_secs_f64() * 1e6);
+                }
             }
+            lat.sort_by(f64::total_cmp);
+            println!(
+                "service act [tls, Act connection over {via}]: 1 episode, 10 aircraft per step: round trip median {:.0} µs, p90 {:.0} µs over {} steps",
+                lat[lat.len() / 2],
+                lat[lat.len() * 9 / 10],
+                lat.len()
+            );
         }
-        lat.sort_by(f64::total_cmp);
-        println!(
-            "service act [tls, Act connection]: 1 episode, 10 aircraft per step: round trip median {:.0} µs, p90 {:.0} µs over {} steps",
-            lat[lat.len() / 2],
-            lat[lat.len() * 9 / 10],
-            lat.len()
-        );
     }
     Ok(())
 }
@@ -859,7 +885,10 @@ pub fn dashboard(pages: u32, episodes: u64) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let sec = Sec { pki: None };
+        let sec = Sec {
+            pki: None,
+            act_sockets: None,
+        };
         for n in [1, 2] {
             let without = actors(&sec, n, 1, episodes, false, None, Some(0)).await?;
             let with = actors(&sec, n, 1, episodes, false, None, Some(pages.max(1))).await?;
