@@ -34,8 +34,8 @@ struct Args {
     #[arg(long, env = "SKYSEP_SLOTS")]
     slots: Option<u32>,
     /// Threads that step the episodes of each set of private learners, so one simulates
-    /// while another waits for its learner's decisions; 0: one per 32 slots, 1 to 4
-    /// (docs/privacy.md#speed).
+    /// while another waits for its learner's decisions; 0: one per 32 slots, 1 to 4. Two
+    /// suit an actor process that has its host's other core to itself (docs/privacy.md#speed).
     #[arg(long, env = "SKYSEP_ACT_GROUPS", default_value_t = worker::DEFAULT_ACT_GROUPS, value_parser = clap::value_parser!(u32).range(0..=64))]
     act_groups: u32,
     /// Ask private learners over the gRPC `Act` stream even where they offer the Act
