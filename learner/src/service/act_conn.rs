@@ -144,8 +144,19 @@ mod tests {
         tokio::io::DuplexStream,
         tokio::task::JoinHandle<Option<Status>>,
     ) {
+        serve_buffered(settings, 1 << 16)
+    }
+
+    /// [`serve`] on a pipe that holds `bytes` in each direction.
+    fn serve_buffered(
+        settings: LearnerSettings,
+        bytes: usize,
+    ) -> (
+        tokio::io::DuplexStream,
+        tokio::task::JoinHandle<Option<Status>>,
+    ) {
         let svc = testing::learner(settings);
-        let (ours, mut theirs) = tokio::io::duplex(1 << 16);
+        let (ours, mut theirs) = tokio::io::duplex(bytes);
         let task = tokio::spawn(async move { svc.act_frames(&mut theirs, Peer::Insecure).await });
         (ours, task)
     }
@@ -231,5 +242,51 @@ mod tests {
         let st = task.await.unwrap().expect("a status ends it");
         assert_eq!(st.code(), tonic::Code::DeadlineExceeded);
         assert!(st.message().contains("--stream-idle-s"), "{st:?}");
+    }
+
+    #[tokio::test]
+    async fn an_actor_that_stops_reading_is_dropped_after_the_idle_bound() {
+        let mut settings = LearnerSettings::default();
+        settings.limits.stream_idle = std::time::Duration::from_millis(50);
+        let fleet = settings.fleet.clone();
+        // Room for a few answers only: the learner's writes block once the actor stops reading.
+        let (mut c, task) = serve_buffered(settings, 256);
+        let mut buf = Vec::new();
+        let open = v1::ActRequest {
+            open: vec![v1::ActOpen {
+                handle: 1,
+                fleet,
+                episode_id: "e1".into(),
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        act_wire::write_frame(&mut c, &open, &mut buf)
+            .await
+            .unwrap();
+        let mut sent = 1;
+        for k in 0..200 {
+            let step = v1::ActRequest {
+                step: vec![testing::act_step(1, k, 8)],
+                ..Default::default()
+            };
+            // Once the learner has stopped taking requests its side of the pipe fills too.
+            let write = act_wire::write_frame(&mut c, &step, &mut buf);
+            match tokio::time::timeout(std::time::Duration::from_millis(200), write).await {
+                Ok(Ok(())) => sent += 1,
+                _ => break,
+            }
+        }
+        assert!(
+            sent < 200,
+            "the learner took {sent} requests without being read"
+        );
+        let end = tokio::time::timeout(std::time::Duration::from_secs(10), task)
+            .await
+            .expect("the learner dropped the connection instead of waiting on it");
+        assert!(
+            end.unwrap().is_none(),
+            "dropped, with no last frame to write"
+        );
     }
 }
