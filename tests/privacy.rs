@@ -657,6 +657,22 @@ async fn end_of(c: &mut (impl tokio::io::AsyncRead + Unpin)) -> (Code, String) {
     (Code::from(end.code), end.message)
 }
 
+/// Step `k` of episode handle 1, one aircraft with no intruders.
+fn one_aircraft_step(k: u32) -> v1::ActRequest {
+    v1::ActRequest {
+        step: vec![v1::ActStep {
+            handle: 1,
+            step: k,
+            features: 4,
+            own: vec![0.5, 0.3, 0.2, 0.0],
+            intruder_counts: vec![0],
+            intruders: vec![],
+            aircraft: vec![0],
+        }],
+        ..Default::default()
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_act_connection_answers_only_actors_and_ends_a_hostile_frame_with_its_status() {
     use rustls::pki_types::pem::PemObject;
@@ -728,18 +744,7 @@ async fn the_act_connection_answers_only_actors_and_ends_a_hostile_frame_with_it
     };
     let r = frame_answer(&mut c, &open).await.response.unwrap();
     assert_eq!(r.opened.len(), 1, "{r:?}");
-    let step = |k: u32| v1::ActRequest {
-        step: vec![v1::ActStep {
-            handle: 1,
-            step: k,
-            features: 4,
-            own: vec![0.5, 0.3, 0.2, 0.0],
-            intruder_counts: vec![0],
-            intruders: vec![],
-            aircraft: vec![0],
-        }],
-        ..Default::default()
-    };
+    let step = one_aircraft_step;
     for k in 0..3 {
         let r = frame_answer(&mut c, &step(k)).await.response.unwrap();
         assert_eq!((r.decision.len(), r.decision[0].step), (1, k), "{r:?}");
@@ -850,19 +855,10 @@ async fn the_act_socket_serves_only_act_to_actors_under_the_same_tls_and_goes_wi
     };
     let r = frame_answer(&mut c, &open).await.response.unwrap();
     assert_eq!(r.opened.len(), 1, "{r:?}");
-    let step = v1::ActRequest {
-        step: vec![v1::ActStep {
-            handle: 1,
-            step: 0,
-            features: 4,
-            own: vec![0.5, 0.3, 0.2, 0.0],
-            intruder_counts: vec![0],
-            intruders: vec![],
-            aircraft: vec![0],
-        }],
-        ..Default::default()
-    };
-    let r = frame_answer(&mut c, &step).await.response.unwrap();
+    let r = frame_answer(&mut c, &one_aircraft_step(0))
+        .await
+        .response
+        .unwrap();
     assert_eq!(r.decision.len(), 1, "{r:?}");
     let over_socket = |m: &str| metric(m, "skysep_learner_act_socket_connections_total");
     assert_eq!(over_socket(&scrape(&la.metrics)), Some(1.0));

@@ -11,7 +11,7 @@ use rustls::pki_types::pem::PemObject;
 use rustls::pki_types::{CertificateDer, PrivateKeyDer};
 use tokio::io::{AsyncRead, AsyncWrite};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{Semaphore, mpsc};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc};
 use tokio_rustls::TlsAcceptor;
 use tokio_rustls::server::TlsStream;
 use tokio_util::sync::CancellationToken;
@@ -20,9 +20,9 @@ use crate::identity::Identity;
 use crate::tls::{TlsFiles, identity_of_der};
 
 /// Handshakes in progress at once, at most; more connections wait in the kernel's backlog.
-pub(crate) const HANDSHAKES: usize = 64;
+const HANDSHAKES: usize = 64;
 /// A handshake that takes longer is dropped.
-pub(crate) const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// The rustls server side: own certificate, and a client certificate from the CA required.
 pub fn server_config(files: &TlsFiles) -> Result<rustls::ServerConfig, String> {
@@ -89,9 +89,9 @@ pub(crate) fn own_chain(
 /// Where [`accept_tls`] takes connections from.
 pub(crate) trait Listener: Send + Sync + 'static {
     /// An accepted connection, before its handshake.
-    type Io: AsyncRead + AsyncWrite + Unpin + Send + 'static;
+    type Io: Send + 'static;
     /// Whom it came from, for logs.
-    type Addr: std::fmt::Display + Send + 'static;
+    type Addr: std::fmt::Display + Send + Sync + 'static;
     /// The next connection.
     fn accept(&self) -> impl Future<Output = std::io::Result<(Self::Io, Self::Addr)>> + Send;
 }
@@ -113,19 +113,18 @@ impl Listener for Tcp {
     }
 }
 
-/// Accepts connections on `listener` until `shutdown` and hands each to `on_stream` after its
-/// TLS handshake, in its own task: at most [`HANDSHAKES`] handshakes at once (more wait in the
-/// kernel's backlog), each within [`HANDSHAKE_TIMEOUT`]. `what` names the port in logs.
-pub(crate) fn accept_tls<L, F, Fut>(
+/// Accepts connections on `listener` until `shutdown` and hands each to `on_conn` with a
+/// handshake permit, which the connection drops once its handshake is over: at most
+/// [`HANDSHAKES`] connections hold one at once, and more wait in the kernel's backlog. `what`
+/// names the listener in logs.
+pub(crate) fn accept_permitted<L, F>(
     listener: L,
-    acceptor: TlsAcceptor,
     what: &'static str,
     shutdown: CancellationToken,
-    on_stream: F,
+    mut on_conn: F,
 ) where
     L: Listener,
-    F: Fn(TlsStream<L::Io>, L::Addr) -> Fut + Clone + Send + 'static,
-    Fut: std::future::Future<Output = ()> + Send + 'static,
+    F: FnMut(L::Io, L::Addr, OwnedSemaphorePermit) + Send + 'static,
 {
     let permits = Arc::new(Semaphore::new(HANDSHAKES));
     tokio::spawn(async move {
@@ -149,21 +148,55 @@ pub(crate) fn accept_tls<L, F, Fut>(
                 },
                 _ = shutdown.cancelled() => return,
             };
-            let (acceptor, on_stream) = (acceptor.clone(), on_stream.clone());
-            tokio::spawn(async move {
-                let stream =
-                    match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(sock)).await {
-                        Ok(Ok(s)) => s,
-                        Ok(Err(e)) => {
-                            tracing::info!(%peer, error = %e, "{what}: TLS handshake refused");
-                            return;
-                        }
-                        Err(_) => return,
-                    };
-                drop(permit);
-                on_stream(stream, peer).await;
-            });
+            on_conn(sock, peer, permit);
         }
+    });
+}
+
+/// The TLS handshake of `sock` from `peer`, within [`HANDSHAKE_TIMEOUT`]; `None` (logged) if
+/// it failed or took too long.
+pub(crate) async fn handshake<IO>(
+    acceptor: &TlsAcceptor,
+    sock: IO,
+    what: &str,
+    peer: &impl std::fmt::Display,
+) -> Option<TlsStream<IO>>
+where
+    IO: AsyncRead + AsyncWrite + Unpin,
+{
+    match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(sock)).await {
+        Ok(Ok(s)) => Some(s),
+        Ok(Err(e)) => {
+            tracing::info!(%peer, error = %e, "{what}: TLS handshake refused");
+            None
+        }
+        Err(_) => None,
+    }
+}
+
+/// Accepts connections on `listener` until `shutdown` and hands each to `on_stream` after its
+/// TLS handshake, in its own task ([`accept_permitted`], [`handshake`]).
+pub(crate) fn accept_tls<L, F, Fut>(
+    listener: L,
+    acceptor: TlsAcceptor,
+    what: &'static str,
+    shutdown: CancellationToken,
+    on_stream: F,
+) where
+    L: Listener,
+    L::Io: AsyncRead + AsyncWrite + Unpin,
+    F: Fn(TlsStream<L::Io>, L::Addr) -> Fut + Clone + Send + 'static,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    accept_permitted(listener, what, shutdown, move |sock, peer, permit| {
+        let (acceptor, on_stream) = (acceptor.clone(), on_stream.clone());
+        tokio::spawn(async move {
+            let Some(stream) = handshake(&acceptor, sock, what, &peer).await else {
+                return;
+            };
+            drop(permit);
+            on_stream(stream, peer).await;
+        });
     });
 }
 

@@ -329,11 +329,22 @@ fn accept_tls(
     Ok(tokio_stream::wrappers::ReceiverStream::new(rx))
 }
 
-/// Accepts `side`'s Unix socket until `shutdown`. Each connection gets a thread of its own,
-/// with a single-threaded runtime, from its TLS handshake on (at most
-/// [`crate::https::HANDSHAKES`] handshakes at once, each within
-/// [`crate::https::HANDSHAKE_TIMEOUT`]): the kernel wakes that thread when a request arrives,
-/// so it is not queued behind the server's other tasks (docs/privacy.md#the-act-socket).
+/// The Act socket's connections leave the server's runtime before their handshake: they are
+/// served on threads of their own.
+impl crate::https::Listener for UnixListener {
+    type Io = std::os::unix::net::UnixStream;
+    type Addr = &'static str;
+
+    async fn accept(&self) -> std::io::Result<(Self::Io, &'static str)> {
+        let (sock, _) = UnixListener::accept(self).await?;
+        Ok((sock.into_std()?, "a local process"))
+    }
+}
+
+/// Accepts `side`'s Unix socket until `shutdown` (handshakes bounded as on the port). Each
+/// connection gets a thread of its own, with a single-threaded runtime, from its TLS handshake
+/// on: the kernel wakes that thread when a request arrives, so it is not queued behind the
+/// server's other tasks (docs/privacy.md#the-act-socket).
 fn accept_side_socket(
     socket: UnixListener,
     acceptor: tokio_rustls::TlsAcceptor,
@@ -341,69 +352,40 @@ fn accept_side_socket(
     authz: AuthzLayer,
     shutdown: CancellationToken,
 ) {
-    let permits = Arc::new(tokio::sync::Semaphore::new(crate::https::HANDSHAKES));
-    tokio::spawn(async move {
-        loop {
-            let permit = tokio::select! {
-                p = Arc::clone(&permits).acquire_owned() => match p {
-                    Ok(p) => p,
-                    Err(_) => return,
-                },
-                _ = shutdown.cancelled() => return,
-            };
-            let sock = tokio::select! {
-                r = socket.accept() => match r.and_then(|(s, _)| s.into_std()) {
-                    Ok(s) => s,
-                    Err(e) => {
-                        tracing::debug!(error = %e, "Act socket: accept failed");
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                        continue;
-                    }
-                },
-                _ = shutdown.cancelled() => return,
-            };
-            let (acceptor, side, authz) = (acceptor.clone(), Arc::clone(&side), authz.clone());
-            let serve =
-                move || {
-                    let rt = match tokio::runtime::Builder::new_current_thread()
-                        .enable_all()
-                        .build()
-                    {
-                        Ok(rt) => rt,
-                        Err(e) => {
-                            tracing::warn!(error = %e, "Act socket: no runtime for a connection");
-                            return;
-                        }
-                    };
-                    rt.block_on(async move {
-                        let Ok(sock) = tokio::net::UnixStream::from_std(sock) else {
-                            return;
-                        };
-                        let handshake = acceptor.accept(sock);
-                        let stream =
-                            match tokio::time::timeout(crate::https::HANDSHAKE_TIMEOUT, handshake)
-                                .await
-                            {
-                                Ok(Ok(s)) => s,
-                                Ok(Err(e)) => {
-                                    tracing::info!(error = %e, "Act socket: TLS handshake refused");
-                                    return;
-                                }
-                                Err(_) => return,
-                            };
-                        drop(permit);
-                        // A client that asked for no protocol got none: it is not ours.
-                        if stream.get_ref().1.alpn_protocol() == Some(side.alpn) {
-                            serve_side(stream, &side, &authz, SideListener::Socket).await;
-                        }
-                    });
-                };
-            if let Err(e) = std::thread::Builder::new()
-                .name("act-socket".into())
-                .spawn(serve)
+    const WHAT: &str = "Act socket";
+    crate::https::accept_permitted(socket, WHAT, shutdown, move |sock, peer, permit| {
+        let (acceptor, side, authz) = (acceptor.clone(), Arc::clone(&side), authz.clone());
+        let serve = move || {
+            let rt = match tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
             {
-                tracing::warn!(error = %e, "Act socket: no thread for a connection");
-            }
+                Ok(rt) => rt,
+                Err(e) => {
+                    tracing::warn!(error = %e, "{WHAT}: no runtime for a connection");
+                    return;
+                }
+            };
+            rt.block_on(async move {
+                let Ok(sock) = tokio::net::UnixStream::from_std(sock) else {
+                    return;
+                };
+                let Some(stream) = crate::https::handshake(&acceptor, sock, WHAT, &peer).await
+                else {
+                    return;
+                };
+                drop(permit);
+                // A client that asked for no protocol got none: it is not ours.
+                if stream.get_ref().1.alpn_protocol() == Some(side.alpn) {
+                    serve_side(stream, &side, &authz, SideListener::Socket).await;
+                }
+            });
+        };
+        if let Err(e) = std::thread::Builder::new()
+            .name("act-socket".into())
+            .spawn(serve)
+        {
+            tracing::warn!(error = %e, "{WHAT}: no thread for a connection");
         }
     });
 }
