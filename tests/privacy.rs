@@ -388,9 +388,12 @@ async fn killed_mid_episode(tls: bool) {
         "the actor failed the episodes it was deciding through A's learner: {log}"
     );
     if tls {
+        // Mid-episode the connection breaks; between episodes (a group with none open drops
+        // its connection) the dial fails. Both are the Act connection's, not the stream's.
+        let dial = format!("connect {listen}: ");
         assert!(
-            log.contains("Act connection"),
-            "under TLS the episodes were on the Act connection when it broke: {log}"
+            log.contains("Act connection") || log.contains(&dial),
+            "under TLS the episodes were on the Act connection, or dialling it, when it broke: {log}"
         );
         // The killed learner's socket stays behind, never reused: the restart has its own,
         // and the actor's later episodes asked over it.
