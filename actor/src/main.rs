@@ -7,6 +7,7 @@ use std::sync::Arc;
 
 use clap::Parser;
 use prometheus_client::metrics::counter::ConstCounter;
+use prometheus_client::metrics::gauge::ConstGauge;
 use skysep_actor::worker::{self, WorkerSettings, WorkerStats};
 use skysep_node::telemetry::{LogFormat, init_logs};
 use tokio_util::sync::CancellationToken;
@@ -34,8 +35,9 @@ struct Args {
     #[arg(long, env = "SKYSEP_SLOTS")]
     slots: Option<u32>,
     /// Threads that step the episodes of each set of private learners, so one simulates
-    /// while another waits for its learner's decisions; 0: one per 32 slots, 1 to 4. Two
-    /// suit an actor process that has its host's other core to itself (docs/privacy.md#speed).
+    /// while another waits for its learner's decisions; 0: one per 32 slots (1 to 4), plus
+    /// one more while the host has an idle core (up to one per core, four in all;
+    /// docs/privacy.md#speed).
     #[arg(long, env = "SKYSEP_ACT_GROUPS", default_value_t = worker::DEFAULT_ACT_GROUPS, value_parser = clap::value_parser!(u32).range(0..=64))]
     act_groups: u32,
     /// Ask private learners over the gRPC `Act` stream even where they offer the Act
@@ -101,6 +103,14 @@ impl prometheus_client::collector::Collector for StatsCollector {
             let m = enc.encode_descriptor(name, help, None, c.metric_type())?;
             c.encode(m)?;
         }
+        let g = ConstGauge::new(self.0.act.extra_threads.load(Ordering::Relaxed) as i64);
+        let m = enc.encode_descriptor(
+            "skysep_actor_act_extra_threads",
+            "Private rollout threads per set of learners beyond the slots' own, for spare cores",
+            None,
+            g.metric_type(),
+        )?;
+        g.encode(m)?;
         Ok(())
     }
 }

@@ -27,7 +27,9 @@ use skysep_sim::policy::{ActionMode, Policy, PolicySpec, Ppoa2cWeights, RulePara
 use skysep_sim::rollout::{Episode, Runner};
 use skysep_sim::setup::EpisodeSetup;
 
-use crate::remote::{ActCounters, Groups, LocalFleet, PrivateEpisode, PrivateFleet, RemotePolicy};
+use crate::remote::{
+    ActCounters, Groups, LocalFleet, PrivateEpisode, PrivateFleet, RemotePolicy, govern, spare,
+};
 use skysep_sim::Scenario;
 
 /// How an actor runs.
@@ -44,7 +46,8 @@ pub struct WorkerSettings {
     /// TLS (with this actor's identity; its id must be `actor_id`) or plaintext.
     pub transport: Transport,
     /// Threads stepping the episodes of each set of private learners; 0: [`act_groups_for`]
-    /// the slots (docs/privacy.md#speed).
+    /// the slots, plus one per spare core of the host while it has one
+    /// ([`crate::remote::spare`]; docs/privacy.md#speed).
     pub act_groups: u32,
     /// Act over the gRPC `Act` stream even where the learner offers the Act connection
     /// (docs/privacy.md#the-act-connection).
@@ -180,6 +183,16 @@ async fn session(
     });
     let learners: LearnerClients = Arc::default();
     let groups = Groups::default();
+    if settings.act_groups == 0 {
+        // Threads chosen from the slots: spare cores on the host may add some.
+        let cores = std::thread::available_parallelism().map_or(1, usize::from);
+        let slots = settings.slots as usize;
+        let max = spare::max_extra(act_groups_for(settings.slots) as usize, slots, cores);
+        if max > 0 {
+            let stop = session_end.clone();
+            tokio::spawn(govern(groups.clone(), max, stop, Arc::clone(&stats.act)));
+        }
+    }
     let failures: Arc<Mutex<Backoff>> = Arc::default();
     let mut running = tokio::task::JoinSet::new();
     let mut finished = false;

@@ -43,7 +43,7 @@ pub struct BenchServiceArgs {
     #[arg(long, default_value_t = 8)]
     pub act_slots: u32,
     /// Threads per actor process stepping the private episodes (`skysep-actor --act-groups`;
-    /// 0: one per 32 slots, 1 to 4).
+    /// 0: one per 32 slots, 1 to 4, plus the host's spare cores).
     #[arg(long, default_value_t = skysep_actor::worker::DEFAULT_ACT_GROUPS, value_parser = clap::value_parser!(u32).range(0..=64))]
     pub act_groups: u32,
     /// The learners' `Act` batching window (`skysep-learner --act-window-us`).
@@ -124,9 +124,14 @@ fn bench_actor(i: u32) -> String {
 pub fn run(args: &BenchServiceArgs) -> anyhow::Result<()> {
     let (episodes, versions, actor_episodes) = (args.episodes, args.versions, args.actor_episodes);
     let act_slots = args.act_slots.max(1);
-    let act_groups = match args.act_groups {
-        0 => skysep_actor::worker::act_groups_for(act_slots),
-        g => g,
+    // 0 goes to the actors as is: threads from the slots, plus spare cores.
+    let act_groups = args.act_groups;
+    let threads = match act_groups {
+        0 => format!(
+            "{} private rollout thread(s) each, + spare cores",
+            skysep_actor::worker::act_groups_for(act_slots)
+        ),
+        g => format!("{g} private rollout thread(s) each"),
     };
     let (act_window_us, private_only) = (args.act_window_us, args.private_only);
     ACT_WINDOW_US.store(act_window_us, Ordering::Relaxed);
@@ -195,7 +200,7 @@ pub fn run(args: &BenchServiceArgs) -> anyhow::Result<()> {
                     (Some(_), Some(_)) => ", Act over the learner's Unix socket",
                 };
                 println!(
-                    "service private [{}{via}]: {n} actor process(es) x {act_slots} slots, {act_groups} private rollout thread(s) each: A private runs at {:.0} % of all shared (medians of {PRIVATE_ROUNDS} alternating legs: {private:.1} vs {shared:.1} episodes/s; leg by leg {}; target >= 50 %)",
+                    "service private [{}{via}]: {n} actor process(es) x {act_slots} slots, {threads}: A private runs at {:.0} % of all shared (medians of {PRIVATE_ROUNDS} alternating legs: {private:.1} vs {shared:.1} episodes/s; leg by leg {}; target >= 50 %)",
                     sec.name(),
                     100.0 * private / shared,
                     ratios.join(", ")
@@ -647,6 +652,7 @@ async fn actors(
     }
     let with = match (journal, private_groups) {
         (true, _) => ", journal fsync'd per episode".to_string(),
+        (false, Some(0)) => ", A private (its learner decides through Act; rollout threads as the slots say, plus spare cores)".to_string(),
         (false, Some(g)) => format!(
             ", A private (its learner decides through Act; {g} rollout thread(s) step the slots' episodes)"
         ),

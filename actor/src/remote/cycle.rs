@@ -309,7 +309,7 @@ impl Cycle {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use skysep_proto::v1::learner_client::LearnerClient;
     use skysep_sim::policy::{ActionMode, Policy};
@@ -319,7 +319,9 @@ mod tests {
     use crate::remote::policy::RemotePolicy;
 
     /// A private episode of PPOA2C(X) (fleet 0, through the group) against Rule-based(Y).
-    fn private_episode(seed: u64) -> (PrivateEpisode, oneshot::Receiver<Outcome>) {
+    pub(in crate::remote) fn private_episode(
+        seed: u64,
+    ) -> (PrivateEpisode, oneshot::Receiver<Outcome>) {
         let sc = Arc::new(skysep_sim::Scenario::frisco());
         let configs = vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];
         let (remote, slot) = RemotePolicy::new(skysep_sim::seed::policy(seed, 0));

@@ -31,6 +31,9 @@ pub struct ActCounters {
     pub batch_rows: AtomicU64,
     /// Requests sent (each with one cycle's steps of a group's episodes).
     pub requests: AtomicU64,
+    /// Private rollout threads now run per set of learners beyond the slots' own, for the
+    /// host's spare cores (a gauge).
+    pub extra_threads: AtomicU64,
 }
 
 /// A private learner: its fleet, address and Act socket. A learner restarted in place has a new

@@ -14,6 +14,7 @@ use tokio_util::sync::CancellationToken;
 use crate::remote::cycle::Cycle;
 use crate::remote::episode::{ActCounters, LearnerKey, PrivateEpisode};
 use crate::remote::link::{Link, Stream};
+use crate::remote::spare;
 
 /// How long a group with no episodes waits for one before its thread ends.
 pub(super) const GROUP_IDLE: Duration = Duration::from_secs(10);
@@ -22,6 +23,9 @@ pub(super) const GROUP_IDLE: Duration = Duration::from_secs(10);
 #[derive(Clone, Default)]
 pub struct Groups {
     pub(super) inner: Arc<Mutex<HashMap<Vec<LearnerKey>, Vec<Group>>>>,
+    /// Threads per set of learners beyond the slots' own, while the host has spare cores
+    /// ([`govern`]).
+    extra: Arc<AtomicUsize>,
 }
 
 /// One group thread's entry point.
@@ -45,7 +49,8 @@ impl Groups {
         key.sort();
         let mut m = self.inner.lock().map_err(|_| "group registry poisoned")?;
         let groups = m.entry(key.clone()).or_default();
-        while groups.len() < per_key.max(1) {
+        let want = per_key.max(1) + self.extra.load(Ordering::Relaxed);
+        while groups.len() < want {
             let (tx, rx) = mpsc::unbounded_channel();
             // The group's own runtime: its connections' tasks run on its thread, polled
             // while it waits for answers.
@@ -67,13 +72,20 @@ impl Groups {
                 .map_err(|e| format!("starting a private rollout thread: {e}"))?;
             groups.push(g);
         }
-        let g = groups
-            .iter()
-            .min_by_key(|g| g.load.load(Ordering::Relaxed))
-            .ok_or("no private rollout group")?;
+        let g = pick(groups, want).ok_or("no private rollout group")?;
         g.load.fetch_add(1, Ordering::Relaxed);
         g.tx.send(e)
             .map_err(|_| "private rollout group stopped".to_string())
+    }
+
+    /// Private episodes running or waiting in the session's threads.
+    pub fn running(&self) -> usize {
+        self.inner.lock().map_or(0, |m| {
+            m.values()
+                .flatten()
+                .map(|g| g.load.load(Ordering::Relaxed))
+                .sum()
+        })
     }
 
     /// Forgets the group whose load is `load` (its thread is ending), under the lock, so no
@@ -92,6 +104,59 @@ impl Groups {
             }
         }
         true
+    }
+}
+
+/// The least loaded of the first `want` groups: threads past it (for spare cores that are
+/// gone) take no more episodes, and end once idle.
+fn pick(groups: &[Group], want: usize) -> Option<&Group> {
+    groups
+        .iter()
+        .take(want)
+        .min_by_key(|g| g.load.load(Ordering::Relaxed))
+}
+
+/// Adds a thread per set of private learners while the host has a spare core, up to `max`,
+/// and takes it away when the host is busy ([`spare`]), until `stop`; counted in
+/// `counters.extra_threads`. Nothing where the host's idle time cannot be read.
+pub async fn govern(
+    groups: Groups,
+    max: usize,
+    stop: CancellationToken,
+    counters: Arc<ActCounters>,
+) {
+    let Some(mut before) = spare::CpuTimes::read() else {
+        tracing::debug!("no /proc/stat: private rollout threads stay as the slots say");
+        return;
+    };
+    let mut s = spare::Spare::default();
+    let mut tick = tokio::time::interval(spare::WINDOW);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = stop.cancelled() => return,
+        }
+        let Some(now) = spare::CpuTimes::read() else {
+            return;
+        };
+        let Some(idle) = now.idle_cores_since(&before) else {
+            continue;
+        };
+        before = now;
+        let next = s.next(idle, max, groups.running() > 0);
+        if next.extra != s.extra {
+            tracing::debug!(
+                extra = next.extra,
+                idle_cores = idle,
+                "private rollout threads"
+            );
+            groups.extra.store(next.extra, Ordering::Relaxed);
+            counters
+                .extra_threads
+                .store(next.extra as u64, Ordering::Relaxed);
+        }
+        s = next;
     }
 }
 
@@ -286,6 +351,34 @@ mod tests {
             !groups.inner.lock().unwrap().contains_key(&key),
             "last group: key dropped"
         );
+    }
+
+    #[test]
+    fn a_spare_core_adds_a_thread_and_once_it_is_gone_new_episodes_skip_that_thread() {
+        let groups = Groups::default();
+        let (stop, counters) = (CancellationToken::new(), Arc::new(ActCounters::default()));
+        let threads = |g: &Groups| {
+            g.inner
+                .lock()
+                .unwrap()
+                .values()
+                .map(Vec::len)
+                .sum::<usize>()
+        };
+        let (e, _r0) = crate::remote::cycle::tests::private_episode(1);
+        groups.submit(e, 1, &stop, &counters).unwrap();
+        assert_eq!(threads(&groups), 1, "the slots' own thread");
+        groups.extra.store(1, Ordering::Relaxed);
+        let (e, _r1) = crate::remote::cycle::tests::private_episode(2);
+        groups.submit(e, 1, &stop, &counters).unwrap();
+        assert_eq!(threads(&groups), 2, "one more for the spare core");
+        stop.cancel();
+        // With the spare core gone, the busy first thread is still the one picked.
+        let (busy, idle) = (group(), group());
+        busy.load.store(5, Ordering::Relaxed);
+        let both = [busy.clone(), idle];
+        assert!(Arc::ptr_eq(&pick(&both, 1).unwrap().load, &busy.load));
+        assert!(!Arc::ptr_eq(&pick(&both, 2).unwrap().load, &busy.load));
     }
 
     #[test]

@@ -20,17 +20,19 @@
 //!
 //! Files: `episode` (what the worker hands over and gets back), `policy` (the private
 //! fleet's policy in the episode), `link` (one learner's connection or stream), `cycle` (one group's
-//! step of all its episodes), `group` (the threads).
+//! step of all its episodes), `group` (the threads), `spare` (how many, from the host's
+//! idle cores).
 
 mod cycle;
 mod episode;
 mod group;
 mod link;
 mod policy;
+pub mod spare;
 
 pub use episode::{
     ACT_STEP_DEADLINE, ActCounters, ActDial, Connector, LearnerKey, LocalFleet, Outcome,
     PrivateEpisode, PrivateFleet, Route,
 };
-pub use group::Groups;
+pub use group::{Groups, govern};
 pub use policy::{DecisionSlot, RemotePolicy};
