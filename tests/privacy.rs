@@ -188,6 +188,9 @@ async fn a_private_companys_weights_never_leave_its_learner() {
         "{a_m}"
     );
     assert!(metric(&a_m, "skysep_actor_act_steps").unwrap() > 0.0);
+    // 2 slots: at most one thread beyond the slots' own, however idle the host.
+    let extra = metric(&a_m, "skysep_actor_act_extra_threads");
+    assert!(extra.is_some_and(|x| x == 0.0 || x == 1.0), "{a_m}");
     drop(a1);
     // GetWeights and WatchWeights on A: refused with the trust layer's statuses to the
     // coordinator, the actor, B's operator and the platform operator...
@@ -388,8 +391,9 @@ async fn killed_mid_episode(tls: bool) {
         "the actor failed the episodes it was deciding through A's learner: {log}"
     );
     if tls {
-        // Mid-episode the connection breaks; between episodes (a group with none open drops
-        // its connection) the dial fails. Both are the Act connection's, not the stream's.
+        // Mid-episode, or within the half second a group with no episode keeps it, the
+        // connection breaks; later between episodes the dial fails. Both are the Act
+        // connection's, not the stream's.
         let dial = format!("connect {listen}: ");
         assert!(
             log.contains("Act connection") || log.contains(&dial),

@@ -19,6 +19,13 @@ use crate::remote::spare;
 /// How long a group with no episodes waits for one before its thread ends.
 pub(super) const GROUP_IDLE: Duration = Duration::from_secs(10);
 
+/// How long a group with no episodes keeps its streams. A group's episodes often end in the
+/// same cycle, and the next ones are a coordinator round trip away: a stream kept meanwhile
+/// saves a new connection's TLS handshake on both sides (docs/privacy.md#speed). Well below
+/// the learner's idle bound (`--stream-idle-s`, at least 1 s), so the learner never ends a
+/// kept stream.
+pub(super) const STREAM_LINGER: Duration = Duration::from_millis(500);
+
 /// The group threads of one session, by the private learners their episodes need.
 #[derive(Clone, Default)]
 pub struct Groups {
@@ -177,15 +184,18 @@ pub(super) fn run_group(
     let mut idle_since = Instant::now();
     loop {
         if c.running.is_empty() {
-            // Nothing open: the streams go (the learner forgets their episodes).
-            for l in &mut c.links {
-                l.stream = None;
-                l.closing.clear();
-            }
             // Waiting on the runtime keeps the idle connections answering keepalives.
             match rt.block_on(tokio::time::timeout(Duration::from_millis(100), rx.recv())) {
                 Ok(Some(e)) => c.add(e),
                 Err(_) => {
+                    if idle_since.elapsed() > STREAM_LINGER {
+                        // Nothing open for a while: the streams go (the learner forgets
+                        // their episodes).
+                        for l in &mut c.links {
+                            l.stream = None;
+                            l.closing.clear();
+                        }
+                    }
                     if stop.is_cancelled()
                         || (idle_since.elapsed() > GROUP_IDLE && registry.retire(&key, &load))
                     {
