@@ -309,54 +309,14 @@ impl Cycle {
 }
 
 #[cfg(test)]
-pub(super) mod tests {
+mod tests {
     use super::*;
-    use skysep_proto::v1::learner_client::LearnerClient;
     use skysep_sim::policy::{ActionMode, Policy};
     use skysep_sim::{Action, Env};
 
-    use crate::remote::episode::{LocalFleet, PrivateFleet};
+    use crate::remote::episode::LocalFleet;
     use crate::remote::policy::RemotePolicy;
-
-    /// A private episode of PPOA2C(X) (fleet 0, through the group) against Rule-based(Y).
-    pub(in crate::remote) fn private_episode(
-        seed: u64,
-    ) -> (PrivateEpisode, oneshot::Receiver<Outcome>) {
-        let sc = Arc::new(skysep_sim::Scenario::frisco());
-        let configs = vec![sc.config("X").unwrap(), sc.config("Y").unwrap()];
-        let (remote, slot) = RemotePolicy::new(skysep_sim::seed::policy(seed, 0));
-        let policies: Vec<Box<dyn Policy>> = vec![
-            Box::new(remote),
-            Box::new(skysep_sim::policy::RulePolicy::new(Default::default())),
-        ];
-        let episode = Episode::start(Env::new(sc, configs), policies, vec![true, false], 0, seed);
-        let (reply, rx) = oneshot::channel();
-        let pf = PrivateFleet {
-            index: 0,
-            learner: ("A".into(), "http://127.0.0.1:1".into(), String::new()),
-            connect: Arc::new(|| {
-                let ch =
-                    tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
-                Ok(crate::remote::episode::Route {
-                    grpc: LearnerClient::new(ch),
-                    connection: None,
-                })
-            }),
-            open: v1::ActOpen {
-                fleet: "A".into(),
-                seed: skysep_sim::seed::policy(seed, 0),
-                ..Default::default()
-            },
-            slot,
-        };
-        let e = PrivateEpisode {
-            episode,
-            private: vec![pf],
-            local: vec![],
-            reply,
-        };
-        (e, rx)
-    }
+    use crate::remote::testing::private_episode;
 
     /// What a well-behaved learner answers: every open opened at version 7, every step
     /// decided (action 1 for every aircraft).

@@ -375,11 +375,11 @@ mod tests {
                 .map(Vec::len)
                 .sum::<usize>()
         };
-        let (e, _r0) = crate::remote::cycle::tests::private_episode(1);
+        let (e, _r0) = crate::remote::testing::private_episode(1);
         groups.submit(e, 1, &stop, &counters).unwrap();
         assert_eq!(threads(&groups), 1, "the slots' own thread");
         groups.extra.store(1, Ordering::Relaxed);
-        let (e, _r1) = crate::remote::cycle::tests::private_episode(2);
+        let (e, _r1) = crate::remote::testing::private_episode(2);
         groups.submit(e, 1, &stop, &counters).unwrap();
         assert_eq!(threads(&groups), 2, "one more for the spare core");
         stop.cancel();

@@ -29,6 +29,8 @@ mod group;
 mod link;
 mod policy;
 pub mod spare;
+#[cfg(test)]
+mod testing;
 
 pub use episode::{
     ACT_STEP_DEADLINE, ActCounters, ActDial, Connector, LearnerKey, LocalFleet, Outcome,
