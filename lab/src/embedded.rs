@@ -13,6 +13,7 @@ use std::io::Write;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use anyhow::Context;
 use skysep_actor::worker::{self, WorkerSettings, WorkerStats};
 use skysep_coordinator::{CampaignSpec, Company, Pairing, Phase};
 use skysep_learner::node::{self as learner_node, NodeAddrs};
@@ -87,9 +88,13 @@ async fn run_async(
     };
     campaign.check(sc, "embedded run")?;
     let pki = skysep_node::pki::Ephemeral::new()?;
-    // The private learners' Act sockets, in a new directory of this user's alone, gone with
-    // the run (docs/privacy.md#the-act-socket).
-    let act_sockets = ActSockets::new()?;
+    // The private learners' Act sockets, in a new directory of a random name that only this
+    // user may open, gone with the run however it ends (docs/privacy.md#the-act-socket).
+    let act_sockets = tempfile::Builder::new()
+        .prefix("skysep-act-")
+        .permissions(std::os::unix::fs::PermissionsExt::from_mode(0o700))
+        .tempdir()
+        .context("making the Act sockets' directory")?;
     let http_token = match layout.dashboard {
         Some(_) => Some(skysep_node::telemetry::new_token().map_err(anyhow::Error::msg)?),
         None => None,
@@ -151,7 +156,11 @@ async fn run_async(
                 metrics: None,
                 transport: pki.transport(&Identity::learner(&name))?,
                 health: None,
-                act_socket_dir: Some(act_sockets.0.clone()),
+                // Only a private company's actors ask its learner through Act.
+                act_socket_dir: plan
+                    .private
+                    .contains(&name)
+                    .then(|| act_sockets.path().to_path_buf()),
             },
             shutdown.clone(),
         )
@@ -371,31 +380,4 @@ async fn validate(
         })
         .collect();
     check(v, finished, weights).await
-}
-
-/// The embedded run's Act socket directory, removed when the run ends however it ends.
-struct ActSockets(std::path::PathBuf);
-
-impl ActSockets {
-    /// Makes a directory of a name nobody could have taken before, readable by this user only.
-    fn new() -> anyhow::Result<Self> {
-        use anyhow::Context;
-        use std::os::unix::fs::DirBuilderExt;
-        let dir = std::env::temp_dir().join(format!(
-            "skysep-act-{}-{:08x}",
-            std::process::id(),
-            rand::random::<u32>()
-        ));
-        std::fs::DirBuilder::new()
-            .mode(0o700)
-            .create(&dir)
-            .with_context(|| format!("making {}", dir.display()))?;
-        Ok(Self(dir))
-    }
-}
-
-impl Drop for ActSockets {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
 }
