@@ -10,7 +10,8 @@
 //! - the fleet [`policy`]s (random, rule-based, PPOA2C inference) and the network contract
 //!   they share with the learner ([`model`]);
 //! - [`setup`] (one episode's fleets, built alike by everyone who flies or re-flies it),
-//!   [`rollout`] (whole episodes), [`stepper`] (episodes stepped by a caller, e.g. Python,
+//!   [`rollout`] (whole episodes), [`batch`] (many episodes in one thread, their learned
+//!   fleets decided by one forward), [`stepper`] (episodes stepped by a caller, e.g. Python,
 //!   with flat observation arrays), the columnar [`trajectory`] they record, the episode
 //!   [`metrics`], the [`track`] of an episode (what a replay draws), and every seed
 //!   derivation ([`seed`]).
@@ -21,6 +22,7 @@
 
 pub mod action;
 pub mod aircraft;
+pub mod batch;
 pub mod disturbance;
 pub mod dynamics;
 pub mod env;

@@ -253,6 +253,17 @@ impl Episode {
         self.stopped = !ok;
     }
 
+    /// This episode's record, with episode `episode` of `seed` begun in its place on the
+    /// same environment and policies (a lane of [`crate::batch::Lanes`] between episodes).
+    pub fn restart(&mut self, episode: u64, seed: u64) -> EpisodeRecord {
+        let (rec, _) = self.runner.end(&self.env, self.episode, self.seed);
+        self.runner.begin(&mut self.env, &mut self.policies, seed);
+        self.episode = episode;
+        self.seed = seed;
+        self.stopped = false;
+        rec
+    }
+
     /// The record, each fleet's recorded flights, and why a policy could not decide if one
     /// could not (then the episode is to be discarded).
     pub fn finish(mut self) -> (EpisodeRecord, Vec<Transitions>, Option<String>) {
@@ -263,11 +274,12 @@ impl Episode {
 }
 
 /// Runs episodes `0..episodes` of `setup` (episode `i` with seed
-/// [`crate::seed::eval_episode`]`(seed, i)`) on `threads` threads, each with its own
-/// environment and policies (a set-up that does not build stops the run and is returned);
-/// `done` sees each record as it arrives, on the caller's thread. Records come back in episode
-/// order, so the result does not depend on the thread count: what `skysep eval` and Python's
-/// `skysep.evaluate` run.
+/// [`crate::seed::eval_episode`]`(seed, i)`) on `threads` threads, each flying
+/// [`crate::batch::lanes_for`] episodes side by side with batched forwards of the learned
+/// fleets (a set-up that does not build stops the run and is returned); `done` sees each
+/// record as it arrives, on the caller's thread. Records come back in episode order and are
+/// those each episode gives alone, so the result depends neither on the thread count nor on
+/// the batching: what `skysep eval` and Python's `skysep.evaluate` run.
 pub fn evaluate(
     setup: &EpisodeSetup,
     episodes: u64,
@@ -275,36 +287,24 @@ pub fn evaluate(
     threads: usize,
     done: &mut dyn FnMut(&EpisodeRecord),
 ) -> Result<Vec<EpisodeRecord>, SetupError> {
-    let sets = (0..threads.max(1))
-        .map(|_| setup.build())
-        .collect::<Result<Vec<_>, _>>()?;
+    setup.build()?;
     let next = AtomicU64::new(0);
     let (tx, rx) = mpsc::channel::<EpisodeRecord>();
     let mut records: Vec<Option<EpisodeRecord>> = vec![None; episodes as usize];
-    let work = |(mut env, mut policies): (Env, Vec<Box<dyn Policy>>),
-                tx: mpsc::Sender<EpisodeRecord>| {
-        let mut runner = Runner::default();
-        loop {
-            let i = next.fetch_add(1, Ordering::Relaxed);
-            if i >= episodes {
-                break;
-            }
-            let rec = runner.run(
-                &mut env,
-                &mut policies,
-                i,
-                crate::seed::eval_episode(seed, i),
-            );
-            if tx.send(rec).is_err() {
-                break;
-            }
-        }
-    };
-    let work = &work;
+    let lanes = crate::batch::lanes_for(setup);
     std::thread::scope(|s| {
-        for set in sets {
-            let tx = tx.clone();
-            s.spawn(move || work(set, tx));
+        for _ in 0..threads.max(1) {
+            let (tx, next) = (tx.clone(), &next);
+            s.spawn(move || {
+                let mut todo = std::iter::from_fn(|| {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    (i < episodes).then(|| (i, crate::seed::eval_episode(seed, i)))
+                });
+                // The set-up built above, so it builds here too.
+                let _ = crate::batch::Lanes::new(setup.clone(), lanes).run(&mut todo, &mut |r| {
+                    let _ = tx.send(r);
+                });
+            });
         }
         drop(tx);
         for rec in rx {

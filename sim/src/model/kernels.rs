@@ -172,7 +172,11 @@ fn gemm_avx2(m: usize, k: usize, n: usize, a: &[f32], lda: usize, b: &[f32], c: 
     }
 }
 
-/// Rows `i..i + rows`, columns `j0..n` of `c`, one output row at a time.
+/// Rows `i..i + rows`, columns `j0..n` of `c`, one output row at a time, each element
+/// summed as the SIMD tiles sum it: from zero over `k` in order, then added to `c`. So an
+/// output row is the same bits whether it lands in a 4-row tile or in a remainder row,
+/// which makes a row's forward independent of the batch it shares (docs/safety.md#batched-inference).
+/// It also keeps the partial sums in registers instead of reloading `c` for every `p`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn columns<const FMA: bool>(
@@ -186,13 +190,34 @@ fn columns<const FMA: bool>(
     b: &[f32],
     c: &mut [f32],
 ) {
+    // 64 columns at a time: four (AVX-512) or eight (AVX2) independent accumulators, so
+    // the FMA chain over `k` is not latency-bound.
+    const NR: usize = 64;
     for r in i..i + rows {
-        let crow = &mut c[r * n + j0..(r + 1) * n];
-        for p in 0..k {
-            let ar = a[r * lda + p];
-            for (cq, bq) in crow.iter_mut().zip(&b[p * n + j0..(p + 1) * n]) {
-                *cq = madd::<FMA>(*cq, ar, *bq);
+        let mut j = j0;
+        while j + NR <= n {
+            let mut acc = [0f32; NR];
+            for p in 0..k {
+                let ar = a[r * lda + p];
+                let Some(brow) = b.get(p * n + j..p * n + j + NR) else {
+                    return;
+                };
+                let brow: &[f32; NR] = brow.try_into().unwrap_or(&[0.0; NR]);
+                for q in 0..NR {
+                    acc[q] = madd::<FMA>(acc[q], ar, brow[q]);
+                }
             }
+            for (cq, v) in c[r * n + j..r * n + j + NR].iter_mut().zip(&acc) {
+                *cq += v;
+            }
+            j += NR;
+        }
+        for q in j..n {
+            let mut acc = 0f32;
+            for p in 0..k {
+                acc = madd::<FMA>(acc, a[r * lda + p], b[p * n + q]);
+            }
+            c[r * n + q] += acc;
         }
     }
 }
@@ -279,6 +304,77 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    /// Every kernel this CPU can run, with its name.
+    #[allow(clippy::type_complexity)]
+    fn kernels() -> Vec<(
+        &'static str,
+        fn(usize, usize, usize, &[f32], usize, &[f32], &mut [f32]),
+    )> {
+        let mut v: Vec<(
+            &str,
+            fn(usize, usize, usize, &[f32], usize, &[f32], &mut [f32]),
+        )> = vec![("portable", gemm_kernel::<false>)];
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[allow(unsafe_code)]
+            fn avx512(
+                m: usize,
+                k: usize,
+                n: usize,
+                a: &[f32],
+                lda: usize,
+                b: &[f32],
+                c: &mut [f32],
+            ) {
+                // SAFETY: only listed when the CPU has AVX-512F.
+                unsafe { gemm_avx512(m, k, n, a, lda, b, c) }
+            }
+            #[allow(unsafe_code)]
+            fn avx2(m: usize, k: usize, n: usize, a: &[f32], lda: usize, b: &[f32], c: &mut [f32]) {
+                // SAFETY: only listed when the CPU has AVX2 and FMA.
+                unsafe { gemm_avx2(m, k, n, a, lda, b, c) }
+            }
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                v.push(("avx512", avx512));
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                v.push(("avx2", avx2));
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn a_rows_product_is_the_same_bits_whatever_rows_share_it() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        // The network's shapes (k = 4, 64, 128; n = 64, 128) and odd ones that leave column
+        // remainders; m = 1..9 puts each row in a 4-row tile or in a remainder row.
+        for (k, n) in [(4, 64), (64, 64), (128, 128), (4, 128), (7, 40), (33, 3)] {
+            let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let bias: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            for (name, kernel) in kernels() {
+                for m in 1..=9 {
+                    let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+                    let mut c: Vec<f32> = bias.iter().copied().cycle().take(m * n).collect();
+                    kernel(m, k, n, &a, k, &b, &mut c);
+                    for r in 0..m {
+                        let mut alone = bias.clone();
+                        kernel(1, k, n, &a[r * k..(r + 1) * k], k, &b, &mut alone);
+                        let got = &c[r * n..(r + 1) * n];
+                        assert!(
+                            got.iter()
+                                .zip(&alone)
+                                .all(|(x, y)| x.to_bits() == y.to_bits()),
+                            "{name}: k={k} n={n} m={m} row {r} differs from the row alone"
+                        );
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn dot_matches_a_plain_sum_at_every_length() {
