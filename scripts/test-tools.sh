@@ -1,23 +1,25 @@
 # Sourced by test.sh: the independent readers the tests check skysep's outputs with:
 # PyPI's tensorboard in .tools/ (git-ignored; its own event-file reader,
 # docs/observability.md#tensorboard), PyPI's kubernetes-validate (the Kubernetes API schemas,
-# offline, for the rendered manifests) in the same venv, and a headless Chromium (the dashboard
+# offline, for the rendered manifests) and scipy (the safety intervals' quantiles,
+# docs/safety.md) in the same venv, and a headless Chromium (the dashboard
 # test; Debian's package, installed with apt-get where it is missing). Exports
 # SKYSEP_TEST_PYTHON, SKYSEP_KUBERNETES_VALIDATE and SKYSEP_CHROMIUM. Idempotent; the first run
-# downloads ~65 MB (+ Chromium).
+# downloads ~100 MB (+ Chromium).
 _skysep_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 SKYSEP_TENSORBOARD_VERSION=2.20.0
 SKYSEP_KUBERNETES_VALIDATE_VERSION=1.37.0
+SKYSEP_SCIPY_VERSION=1.16.3
 _venv="$_skysep_root/.tools/venv"
-_stamp="$_skysep_root/.tools/installed-tensorboard-$SKYSEP_TENSORBOARD_VERSION-kubernetes-validate-$SKYSEP_KUBERNETES_VALIDATE_VERSION"
+_stamp="$_skysep_root/.tools/installed-tensorboard-$SKYSEP_TENSORBOARD_VERSION-kubernetes-validate-$SKYSEP_KUBERNETES_VALIDATE_VERSION-scipy-$SKYSEP_SCIPY_VERSION"
 if [ ! -f "$_stamp" ] || [ ! -x "$_venv/bin/python" ]; then
-  echo "skysep: installing tensorboard $SKYSEP_TENSORBOARD_VERSION and kubernetes-validate $SKYSEP_KUBERNETES_VALIDATE_VERSION into .tools/ (test readers) ..." >&2
+  echo "skysep: installing tensorboard $SKYSEP_TENSORBOARD_VERSION, kubernetes-validate $SKYSEP_KUBERNETES_VALIDATE_VERSION and scipy $SKYSEP_SCIPY_VERSION into .tools/ (test readers) ..." >&2
   py=$(command -v python3 || command -v python) || { echo "skysep: python3 is needed for the test readers" >&2; return 1 2>/dev/null || exit 1; }
   rm -rf "$_venv"
   "$py" -m venv "$_venv" >&2 \
     && "$_venv/bin/python" -m pip install --quiet --no-input --disable-pip-version-check "tensorboard==$SKYSEP_TENSORBOARD_VERSION" \
-      "kubernetes-validate==$SKYSEP_KUBERNETES_VALIDATE_VERSION" >&2 \
-    || { echo "skysep: installing tensorboard==$SKYSEP_TENSORBOARD_VERSION kubernetes-validate==$SKYSEP_KUBERNETES_VALIDATE_VERSION failed" >&2; return 1 2>/dev/null || exit 1; }
+      "kubernetes-validate==$SKYSEP_KUBERNETES_VALIDATE_VERSION" "scipy==$SKYSEP_SCIPY_VERSION" >&2 \
+    || { echo "skysep: installing tensorboard==$SKYSEP_TENSORBOARD_VERSION kubernetes-validate==$SKYSEP_KUBERNETES_VALIDATE_VERSION scipy==$SKYSEP_SCIPY_VERSION failed" >&2; return 1 2>/dev/null || exit 1; }
   touch "$_stamp"
 fi
 export SKYSEP_TEST_PYTHON="$_venv/bin/python"

@@ -77,6 +77,25 @@ pub enum Command {
     /// Scenario files.
     #[command(subcommand)]
     Scenario(ScenarioCommand),
+    /// How safe a policy combination is, with what confidence: Monte-Carlo campaigns of
+    /// millions of episodes with exact intervals, and their report (docs/safety.md).
+    #[command(subcommand)]
+    Safety(SafetyCommand),
+}
+
+/// `skysep safety ...`.
+#[derive(Subcommand, Debug)]
+pub enum SafetyCommand {
+    /// A plain Monte-Carlo campaign: N episodes on every core, constant memory, resumable;
+    /// NMACs per flight-hour and per episode with exact intervals, per bottleneck, company
+    /// pair and company, and every NMAC episode's seed (docs/safety.md#a-campaign).
+    Run(Box<skysep_lab::safety::RunArgs>),
+    /// Several campaigns side by side: a table and the rate against traffic with its
+    /// intervals and the 1e-6 per flight-hour line (docs/safety.md#the-report).
+    Report(skysep_lab::safety::report::ReportArgs),
+    /// The exact intervals of one count: Garwood's for events over an exposure, and
+    /// Clopper–Pearson's for events among trials (docs/safety.md#how-to-read-the-numbers).
+    Interval(skysep_lab::safety::IntervalArgs),
 }
 
 /// `skysep scenario ...`.

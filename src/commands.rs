@@ -346,3 +346,63 @@ pub fn run_export_bluesky(args: crate::cli::ExportBlueskyArgs) -> anyhow::Result
     );
     Ok(())
 }
+
+/// `skysep safety ...`.
+pub fn run_safety(cmd: crate::cli::SafetyCommand) -> anyhow::Result<()> {
+    use crate::cli::SafetyCommand;
+    use skysep_lab::safety;
+    match cmd {
+        SafetyCommand::Run(args) => {
+            let (out, table) = safety::run_campaign(&args)?;
+            println!("{table}");
+            let s = &out.state;
+            if out.ran == 0 {
+                println!(
+                    "{} already holds {} episodes (≥ --episodes {}): nothing to run",
+                    out.dir.display(),
+                    s.episodes_done,
+                    args.episodes
+                );
+            } else {
+                println!(
+                    "{} episodes in {:.1} s ({:.0} episodes/s){}; {} in all over {:.0} s",
+                    out.ran,
+                    out.ran_s,
+                    out.ran as f64 / out.ran_s.max(1e-9),
+                    if out.resumed { ", resumed" } else { "" },
+                    s.episodes_done,
+                    s.wall_s
+                );
+            }
+            println!(
+                "wrote {}/{{summary.json, table.md, nmac-episodes.csv, failures.jsonl, scenario.toml, state.json}}",
+                out.dir.display()
+            );
+            if s.tally.episodes_with_nmac > 0 {
+                println!(
+                    "replay a failure: skysep replay --run {} --seed SEED (seeds in nmac-episodes.csv)",
+                    out.dir.display()
+                );
+            }
+            Ok(())
+        }
+        SafetyCommand::Report(args) => {
+            let files = safety::report::run_report(&args)?;
+            let table = std::fs::read_to_string(&files[0])?;
+            println!("{table}");
+            println!(
+                "wrote {}",
+                files
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            Ok(())
+        }
+        SafetyCommand::Interval(args) => {
+            print!("{}", safety::interval_text(&args)?);
+            Ok(())
+        }
+    }
+}

@@ -50,5 +50,6 @@ fn main() -> anyhow::Result<()> {
         Command::Scenario(cli::ScenarioCommand::Generate(args)) => {
             commands::run_scenario_generate(args)
         }
+        Command::Safety(cmd) => commands::run_safety(cmd),
     }
 }

@@ -127,6 +127,8 @@ pub struct Progress {
     shared: bool,
     /// Seconds after `start` of the last periodic log line.
     last_log_s: AtomicU64,
+    /// What the work found so far (a running estimate), shown beside the count.
+    note: std::sync::Mutex<String>,
 }
 
 impl Progress {
@@ -150,6 +152,7 @@ impl Progress {
             label: label.to_string(),
             shared: false,
             last_log_s: AtomicU64::new(0),
+            note: std::sync::Mutex::new(String::new()),
         }
     }
 
@@ -178,12 +181,24 @@ impl Progress {
         } else if (self.total >= 10 && done.is_multiple_of(self.total / 10)) || self.log_due() {
             let el = self.start.elapsed().as_secs_f64();
             let eta = el / done as f64 * (self.total - done) as f64;
+            let note = self.note.lock().map(|n| n.clone()).unwrap_or_default();
             tracing::info!(
-                "{}: {done}/{} ({:.0}%), {el:.1} s elapsed, ETA {eta:.1} s",
+                "{}: {done}/{} ({:.0}%), {el:.1} s elapsed, ETA {eta:.1} s{}{note}",
                 self.label,
                 self.total,
-                100.0 * done as f64 / self.total as f64
+                100.0 * done as f64 / self.total as f64,
+                if note.is_empty() { "" } else { "; " },
             );
+        }
+    }
+
+    /// Shows `note` (what the work has found so far) beside the count from now on.
+    pub fn set_message(&self, note: &str) {
+        if let Some(b) = &self.bar {
+            b.set_message(format!("{} {note}", self.label));
+        }
+        if let Ok(mut n) = self.note.lock() {
+            *n = note.to_string();
         }
     }
 

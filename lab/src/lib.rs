@@ -2,7 +2,7 @@
 //! and writes its outputs: training (`train`, the synchronous loop; `embedded`, the services
 //! in one process) with checkpoint selection (`validation`), evaluation (`eval`), whole studies
 //! (`experiment`), PPO's warm start by cloning the rule-based policy (`imitate`), robustness and density sweeps, comparisons, replays and the BlueSky export,
-//! figures (`plot`), the benchmarks and the chaos harness. The CLI (`src/`) parses flags into
+//! safety campaigns (`safety`), figures (`plot`), the benchmarks and the chaos harness. The CLI (`src/`) parses flags into
 //! these requests, calls the job and prints what it returns.
 //!
 //! An application library: its errors are `anyhow` errors whose messages name the flag or the
@@ -26,5 +26,6 @@ pub mod plot;
 pub mod replay;
 pub mod request;
 pub mod robustness;
+pub mod safety;
 pub mod train;
 pub mod validation;

@@ -100,17 +100,45 @@ pub struct EvalSummary {
     pub rule_params: Option<RuleParams>,
 }
 
-/// The evaluation directory of a run directory (a train run's `eval/`, or itself).
+/// The evaluation directory of a run directory (a train run's `eval/`, or itself: an
+/// evaluation, or a safety campaign, whose records are its NMAC episodes').
 fn eval_dir(run: &Path) -> anyhow::Result<PathBuf> {
     for d in [run.join("eval"), run.to_path_buf()] {
-        if d.join("summary.json").is_file() && d.join("episodes.json").is_file() {
+        if d.join("summary.json").is_file()
+            && (d.join("episodes.json").is_file() || d.join(FAILURES).is_file())
+        {
             return Ok(d);
         }
     }
     bail!(
-        "--run {}: no evaluation records (summary.json and episodes.json) there or in its eval/",
+        "--run {}: no evaluation records (summary.json and episodes.json, or a safety campaign's {FAILURES}) there or in its eval/",
         run.display()
     )
+}
+
+/// A safety campaign's full records of its NMAC episodes (docs/safety.md#a-campaign).
+const FAILURES: &str = "failures.jsonl";
+
+/// A run's records: an evaluation's `episodes.json`, or a campaign's `failures.jsonl`.
+fn run_records(eval: &Path) -> anyhow::Result<Vec<EpisodeRecord>> {
+    let json = eval.join("episodes.json");
+    if json.is_file() {
+        return serde_json::from_slice(
+            &std::fs::read(&json)
+                .with_context(|| format!("--run: cannot read {}", json.display()))?,
+        )
+        .with_context(|| format!("--run: {}", json.display()));
+    }
+    let path = eval.join(FAILURES);
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("--run: cannot read {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .with_context(|| format!("--run: {} line {}", path.display(), i + 1))
+        })
+        .collect()
 }
 
 /// The scenario a run evaluated in: the first `scenario.toml` of the eval directory, the run
@@ -189,11 +217,7 @@ pub fn run_policies(run: &Path) -> anyhow::Result<RunPolicies> {
             .with_context(|| format!("--run: cannot read {}", eval.display()))?,
     )
     .with_context(|| format!("--run: {}/summary.json", eval.display()))?;
-    let records: Vec<EpisodeRecord> = serde_json::from_slice(
-        &std::fs::read(eval.join("episodes.json"))
-            .with_context(|| format!("--run: cannot read {}/episodes.json", eval.display()))?,
-    )
-    .with_context(|| format!("--run: {}/episodes.json", eval.display()))?;
+    let records = run_records(&eval)?;
     let sc = run_scenario(run, &eval)?;
     let policies = sc
         .fleets

@@ -40,7 +40,7 @@ impl ScenarioArgs {
 #[derive(Args, Debug, Clone, PartialEq, Default)]
 pub struct DisturbanceArgs {
     /// σ of every broadcast position's error per axis, metres.
-    #[arg(long, value_name = "M")]
+    #[arg(long, allow_negative_numbers = true, value_name = "M")]
     pub position_noise_m: Option<f64>,
     /// Age of what aircraft observe of each other, decision steps.
     #[arg(long, value_name = "STEPS")]
@@ -49,14 +49,14 @@ pub struct DisturbanceArgs {
     #[arg(long, value_name = "STEPS")]
     pub command_delay_steps: Option<u32>,
     /// Half-width of the per-route along-track wind drawn per episode, m/s.
-    #[arg(long, value_name = "MPS")]
+    #[arg(long, allow_negative_numbers = true, value_name = "MPS")]
     pub wind_mps: Option<f64>,
     /// Aircraft extrapolate delayed reports along the route by speed × age (dead reckoning).
     #[arg(long)]
     pub dead_reckoning: bool,
     /// Detect NMACs only at episode times that are multiples of this many seconds (as a
     /// simulator that samples positions does); default: exactly, at any moment.
-    #[arg(long, value_name = "S")]
+    #[arg(long, allow_negative_numbers = true, value_name = "S")]
     pub detection_sample_s: Option<f64>,
     /// Which bottleneck an NMAC counts for: the nearest to where it happened, or the first
     /// the pair's routes share (docs/scenario.md#separation-and-nmacs); default: the scenario's.

@@ -1,0 +1,252 @@
+//! `skysep safety`: how safe a policy combination is, with what confidence, and where it
+//! fails (docs/safety.md). `run` is a plain Monte-Carlo campaign of any number of episodes
+//! on every core in constant memory, resumable, that reports NMACs per flight-hour and per
+//! episode with exact intervals per bottleneck, company pair and company, and lists every
+//! NMAC episode's seed for `skysep replay`; `interval` is its interval arithmetic on its
+//! own; `report` puts several campaigns in one table and figure.
+
+pub mod campaign;
+pub mod interval;
+pub mod report;
+pub mod tally;
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use clap::Args;
+use serde::{Deserialize, Serialize};
+use skysep_sim::policy::{PolicyKind, RuleParams};
+use skysep_sim::setup::EpisodeSetup;
+
+use crate::load::{load_toml, load_weights};
+use crate::request::{ActionArg, DisturbanceArgs, FleetArgs, ScenarioArgs};
+use tally::Estimate;
+
+/// `skysep safety run`.
+#[derive(Args, Debug, Clone)]
+pub struct RunArgs {
+    /// The scenario file (the built-in Frisco layout when absent).
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// Each company's policy (default: rule-based on the company's own configuration).
+    #[command(flatten)]
+    pub fleets: FleetArgs,
+    /// The scenario's traffic times this (docs/dense.md#the-density-study); 1 flies it as is.
+    #[arg(long, default_value_t = 1)]
+    pub traffic: u32,
+    /// Disturbances on top of the scenario's.
+    #[command(flatten)]
+    pub disturbance: DisturbanceArgs,
+    /// Episodes in all; a campaign resumed in its directory runs the ones it lacks.
+    #[arg(long, default_value_t = 100_000, allow_negative_numbers = true)]
+    pub episodes: u64,
+    /// Base seed: episode i flies the seed `skysep eval --seed` gives its episode i.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Episodes each thread flies side by side, its learned fleets' aircraft of all of them
+    /// decided in one forward (default: 32 where a company flies ppoa2c, else 1; 1 decides
+    /// each episode alone). The counts are the same for any value.
+    #[arg(long)]
+    pub lanes: Option<usize>,
+    /// Rule-based thresholds as a TOML file.
+    #[arg(long, value_name = "FILE")]
+    pub rule_params: Option<PathBuf>,
+    /// How ppoa2c policies pick actions.
+    #[arg(long, value_enum, default_value_t = ActionArg::Greedy)]
+    pub ppo_actions: ActionArg,
+    /// Confidence level of the intervals.
+    #[arg(long, default_value_t = 0.95)]
+    pub confidence: f64,
+    /// Full records kept of the first this many NMAC episodes (for `skysep replay --run`);
+    /// every NMAC episode's seed is listed whatever this is.
+    #[arg(long, default_value_t = 10_000)]
+    pub keep_failures: u64,
+    /// How often the campaign's progress is saved (what a killed run resumes from), seconds.
+    #[arg(long, default_value_t = 5.0, value_name = "S")]
+    pub save_every_s: f64,
+    /// Campaign directory (default: runs/safety/<policies>-x<traffic>-s<seed>); an existing
+    /// campaign of the same settings there is resumed or extended.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+}
+
+/// `skysep safety interval`.
+#[derive(Args, Debug, Clone)]
+pub struct IntervalArgs {
+    /// Events observed (e.g. NMACs).
+    #[arg(long)]
+    pub events: u64,
+    /// Exposure they were observed over (flight-hours, episodes); the rate is events / it.
+    #[arg(long, default_value_t = 1.0)]
+    pub exposure: f64,
+    /// Trials, for the Clopper–Pearson interval of events / trials as well.
+    #[arg(long)]
+    pub trials: Option<u64>,
+    /// Confidence level.
+    #[arg(long, default_value_t = 0.95)]
+    pub confidence: f64,
+}
+
+/// What `summary.json` of a campaign directory records: what ran (the fields `skysep replay
+/// --run` reads, as an evaluation's) and its estimate.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CampaignSummary {
+    /// Always `safety`.
+    pub kind: String,
+    /// The scenario's name.
+    pub scenario: String,
+    /// Policy spec per company.
+    pub policies: std::collections::BTreeMap<String, String>,
+    /// `greedy` or `sample`.
+    pub ppoa2c_actions: String,
+    /// Base seed.
+    pub seed: u64,
+    /// Rule-based thresholds.
+    pub rule_params: RuleParams,
+    /// Traffic multiple of the scenario file.
+    pub traffic: u32,
+    /// Disturbance levels flown, as the scenario records them.
+    pub disturbance: skysep_sim::disturbance::Disturbance,
+    /// Worker threads of the last call.
+    pub threads: usize,
+    /// Seconds spent running, over all calls.
+    pub wall_s: f64,
+    /// The result.
+    pub estimate: Estimate,
+}
+
+/// `skysep safety run`: the campaign, then its `summary.json` and `table.md`.
+pub fn run_campaign(args: &RunArgs) -> anyhow::Result<(campaign::Outcome, String)> {
+    if args.episodes == 0 {
+        bail!("--episodes: must be at least 1");
+    }
+    if !(args.confidence > 0.0 && args.confidence < 1.0) {
+        bail!(
+            "--confidence: must be strictly between 0 and 1, got {}",
+            args.confidence
+        );
+    }
+    if !(args.save_every_s.is_finite() && args.save_every_s >= 0.0) {
+        bail!(
+            "--save-every-s: must be a number ≥ 0, got {}",
+            args.save_every_s
+        );
+    }
+    if args.traffic == 0 {
+        bail!("--traffic: must be at least 1");
+    }
+    let mut sc = args.scenario.load()?;
+    if args.traffic > 1 {
+        if !sc.traffic_multiples().is_empty() {
+            bail!(
+                "--traffic: the scenario already mixes traffic multiples ([traffic] multiples); give one or the other"
+            );
+        }
+        sc = std::sync::Arc::new(
+            sc.with_traffic_times(args.traffic)
+                .map_err(|e| anyhow::anyhow!("--traffic {}: {e}", args.traffic))?,
+        );
+    }
+    let sc = args.disturbance.apply(sc)?;
+    let (policies, _) = args
+        .fleets
+        .resolve_with_configs(&sc, PolicyKind::RuleBased)?;
+    let threads = crate::eval::threads(args.threads)?;
+    let rule = load_toml::<RuleParams>(&args.rule_params, "--rule-params")?;
+    let mode = args.ppo_actions.into();
+    let mut setup = EpisodeSetup::new(std::sync::Arc::clone(&sc), rule);
+    for p in &policies {
+        setup = setup.slot(p.clone(), load_weights(p, "policy")?, mode);
+    }
+    setup.build()?;
+    let lanes = match args.lanes {
+        Some(0) => bail!("--lanes: must be at least 1"),
+        Some(l) => l,
+        None => skysep_sim::batch::lanes_for(&setup),
+    };
+    let identity = campaign::identity(&sc, &policies, mode, rule, args.seed, args.traffic)?;
+    let combo: Vec<String> = policies
+        .iter()
+        .map(|p| p.label().replace(':', ""))
+        .collect();
+    let dir = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from("runs/safety").join(format!(
+            "{}-x{}-s{}",
+            combo.join("+"),
+            args.traffic,
+            args.seed
+        ))
+    });
+    let plan = campaign::Plan {
+        setup,
+        policies: policies.clone(),
+        episodes: args.episodes,
+        threads,
+        lanes,
+        keep_failures: args.keep_failures,
+        confidence: args.confidence,
+        state_every: std::time::Duration::from_secs_f64(args.save_every_s),
+        identity: identity.clone(),
+    };
+    tracing::info!(
+        scenario = %sc.name, episodes = args.episodes, threads, dir = %dir.display(),
+        "safety campaign of {}",
+        policies.iter().map(|p| p.to_string()).collect::<Vec<_>>().join(" + ")
+    );
+    let out = campaign::run(&plan, &dir, "safety")?;
+    let summary = CampaignSummary {
+        kind: "safety".into(),
+        scenario: sc.name.clone(),
+        policies: identity.policies.clone(),
+        ppoa2c_actions: identity.ppoa2c_actions.clone(),
+        seed: args.seed,
+        rule_params: rule,
+        traffic: args.traffic,
+        disturbance: sc.disturbance,
+        threads,
+        wall_s: out.state.wall_s,
+        estimate: out.estimate.clone(),
+    };
+    campaign::write_atomic(
+        &dir.join("summary.json"),
+        &serde_json::to_vec_pretty(&summary)?,
+    )?;
+    // What `skysep replay --run` re-simulates in.
+    std::fs::write(dir.join("scenario.toml"), sc.to_toml())
+        .with_context(|| format!("writing {}/scenario.toml", dir.display()))?;
+    let table = report::run_table(&summary);
+    std::fs::write(dir.join("table.md"), &table)
+        .with_context(|| format!("writing {}/table.md", dir.display()))?;
+    Ok((out, table))
+}
+
+/// `skysep safety interval`: the exact intervals of one count, as text.
+pub fn interval_text(args: &IntervalArgs) -> anyhow::Result<String> {
+    if !(args.exposure.is_finite() && args.exposure > 0.0) {
+        bail!("--exposure: must be a number > 0, got {}", args.exposure);
+    }
+    let p = interval::poisson(args.events, args.confidence)
+        .map_err(|e| anyhow::anyhow!("--{e}"))?
+        .per(args.exposure);
+    let mut s = format!(
+        "poisson {} {} {:.17e} {:.17e}\n",
+        args.events, args.exposure, p.lo, p.hi
+    );
+    if let Some(n) = args.trials {
+        let b =
+            interval::clopper_pearson(args.events, n, args.confidence).map_err(|e| match e {
+                interval::IntervalError::Proportion { .. } => {
+                    anyhow::anyhow!("--trials: {e} (at most --trials events)")
+                }
+                e => anyhow::anyhow!("--{e}"),
+            })?;
+        s.push_str(&format!(
+            "clopper-pearson {} {n} {:.17e} {:.17e}\n",
+            args.events, b.lo, b.hi
+        ));
+    }
+    Ok(s)
+}
