@@ -144,19 +144,21 @@ impl Files {
         Ok(())
     }
 
-    /// Writes the state (after syncing what it points into) if it is due or `last`;
-    /// whether it wrote.
-    fn checkpoint(&mut self, dir: &Path, state: &State, last: bool) -> anyhow::Result<bool> {
+    /// Writes the state (after syncing what it points into) if it is due or `last`.
+    fn checkpoint(&mut self, dir: &Path, state: &State, last: bool) -> anyhow::Result<()> {
         if !last && self.last_state.elapsed() < self.every {
-            return Ok(false);
+            return Ok(());
         }
         self.csv.sync_data()?;
         self.failures.sync_data()?;
         write_state(dir, state)?;
         self.last_state = Instant::now();
-        Ok(true)
+        Ok(())
     }
 }
+
+/// How often the running estimate beside the progress is refreshed.
+const NOTE_EVERY: Duration = Duration::from_secs(1);
 
 /// Header of `nmac-episodes.csv`.
 const CSV_HEADER: &str = "episode,seed,nmacs,first_nmac_t_s,pairs,bottlenecks\n";
@@ -184,16 +186,19 @@ pub fn run(plan: &Plan, dir: &Path, progress_label: &str) -> anyhow::Result<Outc
         let progress = Progress::new(progress_label, todo);
         let mut failed: Option<anyhow::Error> = None;
         let stop = AtomicBool::new(false);
+        let mut last_note = Instant::now();
         drive(plan, start_ep, &stop, &mut |r, last| {
             let res = match r {
                 Some(r) => files.record(r, &mut state, &sc, plan.keep_failures),
                 None => {
                     state.wall_s = wall_before + started.elapsed().as_secs_f64();
-                    files.checkpoint(dir, &state, last).map(|wrote| {
-                        if wrote && let Ok(e) = Estimate::of(&state.tally, &sc, plan.confidence) {
-                            progress.set_message(&running_note(&e));
-                        }
-                    })
+                    if last_note.elapsed() >= NOTE_EVERY
+                        && let Ok(e) = Estimate::of(&state.tally, &sc, plan.confidence)
+                    {
+                        progress.set_message(&running_note(&e));
+                        last_note = Instant::now();
+                    }
+                    files.checkpoint(dir, &state, last)
                 }
             };
             if r.is_some() {
@@ -223,8 +228,10 @@ pub fn run(plan: &Plan, dir: &Path, progress_label: &str) -> anyhow::Result<Outc
 /// The running estimate a progress bar shows.
 fn running_note(e: &Estimate) -> String {
     format!(
-        "NMACs {} · {:.3e}/fh [{:.2e}, {:.2e}]",
-        e.rate.events, e.rate.per_flight_hour, e.rate.interval.lo, e.rate.interval.hi
+        "NMACs {} · {}/fh {}",
+        e.rate.events,
+        super::report::sci(e.rate.per_flight_hour),
+        super::report::interval_cell(&e.rate.interval)
     )
 }
 

@@ -1,7 +1,8 @@
 //! What a safety campaign shows a person: one campaign's tables (`table.md` in its
 //! directory), and `skysep safety report`, several campaigns side by side as a table and a
 //! figure of the NMAC rate per flight-hour against traffic with its intervals and the
-//! 1e-6 per flight-hour line (docs/safety.md#the-report).
+//! 1e-6 per flight-hour line, and of each campaign's rate per bottleneck
+//! (docs/safety.md#the-report).
 
 use std::path::{Path, PathBuf};
 
@@ -28,20 +29,46 @@ pub struct ReportArgs {
     pub out: PathBuf,
 }
 
-/// A rate as the tables print it: `k / h fh = r [lo, hi]`.
+/// A rate or probability in three significant digits, `0` for none: `2.57e-2`.
+pub fn sci(x: f64) -> String {
+    if x == 0.0 {
+        "0".into()
+    } else {
+        format!("{x:.2e}")
+    }
+}
+
+/// An interval as the tables print it: `[lo, hi]`.
+pub fn interval_cell(i: &super::interval::Interval) -> String {
+    format!("[{}, {}]", sci(i.lo), sci(i.hi))
+}
+
+/// A rate's cells: events, per flight-hour, interval.
 fn rate_cells(r: &Rate) -> [String; 3] {
     [
         r.events.to_string(),
-        format!("{:.3e}", r.per_flight_hour),
-        format!("[{:.2e}, {:.2e}]", r.interval.lo, r.interval.hi),
+        sci(r.per_flight_hour),
+        interval_cell(&r.interval),
     ]
 }
 
-/// The combination as one label: `A: spec + B: spec`.
+/// The combination as one label, `A: spec + B: spec`, each weights file by its name only
+/// (`summary.json` has the paths).
 pub fn combo_label(s: &CampaignSummary) -> String {
     s.policies
         .iter()
-        .map(|(f, p)| format!("{f}: {p}"))
+        .map(|(f, p)| {
+            let short = match p.split_once('@') {
+                Some((kind, path)) => {
+                    let name = Path::new(path)
+                        .file_stem()
+                        .map_or(path.into(), |n| n.to_string_lossy());
+                    format!("{kind}@{name}")
+                }
+                None => p.clone(),
+            };
+            format!("{f}: {short}")
+        })
         .collect::<Vec<_>>()
         .join(" + ")
 }
@@ -63,16 +90,14 @@ pub fn run_table(s: &CampaignSummary) -> String {
     ));
     let [k, r, ci] = rate_cells(&e.rate);
     t.push_str(&format!(
-        "| {} | {:.0} | {k} | {r} | {ci} | {:.3e} | [{:.2e}, {:.2e}] | {} ({:.3e}) | [{:.2e}, {:.2e}] | {:.0} s |\n\n",
+        "| {} | {:.0} | {k} | {r} | {ci} | {} | {} | {} ({}) | {} | {:.0} s |\n\n",
         e.episodes,
         e.flight_hours,
-        e.per_episode,
-        e.per_episode_interval.lo,
-        e.per_episode_interval.hi,
+        sci(e.per_episode),
+        interval_cell(&e.per_episode_interval),
         e.episodes_with_nmac,
-        e.episode_nmac_fraction,
-        e.episode_nmac_fraction_interval.lo,
-        e.episode_nmac_fraction_interval.hi,
+        sci(e.episode_nmac_fraction),
+        interval_cell(&e.episode_nmac_fraction_interval),
         s.wall_s
     ));
     for (title, rows) in [
@@ -130,7 +155,9 @@ pub fn run_report(args: &ReportArgs) -> anyhow::Result<Vec<PathBuf>> {
     std::fs::write(&table, comparison_table(&runs))?;
     let png = args.out.join("rate.png");
     rate_figure(&runs, &png)?;
-    Ok(vec![table, png])
+    let bpng = args.out.join("bottlenecks.png");
+    bottleneck_figure(&runs, &bpng)?;
+    Ok(vec![table, png, bpng])
 }
 
 /// Several campaigns, one row each.
@@ -142,14 +169,14 @@ pub fn comparison_table(runs: &[(PathBuf, CampaignSummary)]) -> String {
         let e = &s.estimate;
         let [k, r, ci] = rate_cells(&e.rate);
         t.push_str(&format!(
-            "| {} | {} | {}× | {} | {} | {:.0} | {k} | {r} | {ci} | {:.3e} | {:.0} s | `{}` |\n",
+            "| {} | {} | {}× | {} | {} | {:.0} | {k} | {r} | {ci} | {} | {:.0} s | `{}` |\n",
             combo_label(s),
             s.scenario,
             s.traffic,
             disturbance_label(&s.disturbance),
             e.episodes,
             e.flight_hours,
-            e.per_episode,
+            sci(e.per_episode),
             s.wall_s,
             dir.display()
         ));
@@ -178,87 +205,176 @@ fn disturbance_label(d: &skysep_sim::disturbance::Disturbance) -> String {
     }
 }
 
-/// The rate against traffic, one series per policy combination (and disturbance), on a log
-/// axis; a campaign without NMACs shows its upper end as a downward triangle.
+/// One series of a figure: its label and its points `(x, rate)`.
+type Series<'a> = (String, Vec<(f64, &'a Rate)>);
+
+/// The rate against traffic, one series per policy combination (and disturbance).
 fn rate_figure(runs: &[(PathBuf, CampaignSummary)], path: &Path) -> anyhow::Result<()> {
-    register_font();
-    let mut series: Vec<(String, Vec<&CampaignSummary>)> = Vec::new();
+    let mut series: Vec<Series> = Vec::new();
     for (_, s) in runs {
         let key = format!("{} ({})", combo_label(s), disturbance_label(&s.disturbance));
+        let pt = (f64::from(s.traffic), &s.estimate.rate);
         match series.iter_mut().find(|(k, _)| *k == key) {
-            Some((_, v)) => v.push(s),
-            None => series.push((key, vec![s])),
+            Some((_, v)) => v.push(pt),
+            None => series.push((key, vec![pt])),
         }
     }
     for (_, v) in &mut series {
-        v.sort_by_key(|s| s.traffic);
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
     }
-    let his = runs.iter().map(|(_, s)| s.estimate.rate.interval.hi);
-    let los = runs
+    let xmax = runs.iter().map(|(_, s)| s.traffic).max().unwrap_or(1);
+    let labels: Vec<String> = (0..=xmax).map(|m| format!("{m}×")).collect();
+    interval_figure(
+        path,
+        "NMACs per flight-hour against traffic (exact 95 % intervals)",
+        "traffic (× the scenario's)",
+        &labels,
+        &series,
+        true,
+    )
+}
+
+/// Each campaign's rate at each bottleneck (and `none`), one series per campaign.
+fn bottleneck_figure(runs: &[(PathBuf, CampaignSummary)], path: &Path) -> anyhow::Result<()> {
+    let names: Vec<String> = runs
+        .first()
+        .map(|(_, s)| {
+            s.estimate
+                .bottlenecks
+                .iter()
+                .map(|b| b.name.clone())
+                .collect()
+        })
+        .unwrap_or_default();
+    let series: Vec<Series> = runs
         .iter()
-        .map(|(_, s)| s.estimate.rate.interval.lo)
-        .filter(|&x| x > 0.0);
-    let ymax = his.fold(REFERENCE_NMAC_PER_FH, f64::max) * 3.0;
-    let ymin = los
-        .chain(runs.iter().map(|(_, s)| s.estimate.rate.interval.hi))
+        .map(|(_, s)| {
+            let label = format!(
+                "{} at {}× ({})",
+                combo_label(s),
+                s.traffic,
+                disturbance_label(&s.disturbance)
+            );
+            let pts = s
+                .estimate
+                .bottlenecks
+                .iter()
+                .enumerate()
+                .map(|(i, b)| (i as f64 + 1.0, b))
+                .collect();
+            (label, pts)
+        })
+        .collect();
+    let mut labels = vec![String::new()];
+    labels.extend(names);
+    interval_figure(
+        path,
+        "NMACs per flight-hour by bottleneck (exact 95 % intervals)",
+        "bottleneck nearest the NMAC",
+        &labels,
+        &series,
+        false,
+    )
+}
+
+/// Rates with their intervals on a log axis over integer x positions named by `labels`
+/// (position i is `labels[i]`), with the 1e-6 per flight-hour line; a rate of no events is
+/// drawn as a downward triangle at its upper end. `join` draws each series' line.
+fn interval_figure(
+    path: &Path,
+    caption: &str,
+    x_desc: &str,
+    labels: &[String],
+    series: &[Series],
+    join: bool,
+) -> anyhow::Result<()> {
+    register_font();
+    let rates = || series.iter().flat_map(|(_, v)| v.iter().map(|p| p.1));
+    let ymax = rates()
+        .map(|r| r.interval.hi)
+        .fold(REFERENCE_NMAC_PER_FH, f64::max)
+        * 3.0;
+    let ymin = rates()
+        .flat_map(|r| [r.interval.lo, r.interval.hi])
+        .filter(|&x| x > 0.0)
         .fold(REFERENCE_NMAC_PER_FH, f64::min)
         / 3.0;
-    let xmax = runs.iter().map(|(_, s)| s.traffic).max().unwrap_or(1) as f64;
-    let root = BitMapBackend::new(path, (1100, 700)).into_drawing_area();
+    let xmax = labels.len().saturating_sub(1).max(1) as f64;
+    // The legend goes below the chart, where it hides no point.
+    let legend_h = 16 + 22 * (series.len() as u32 + 1);
+    let root = BitMapBackend::new(path, (1100, 640 + legend_h)).into_drawing_area();
     root.fill(&WHITE)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            "NMACs per flight-hour against traffic (exact 95 % intervals)",
-            ("sans-serif", 24),
-        )
+    let (top, bottom) = root.split_vertically(640);
+    let mut chart = ChartBuilder::on(&top)
+        .caption(caption, ("sans-serif", 24))
         .margin(16)
         .x_label_area_size(44)
         .y_label_area_size(80)
         .build_cartesian_2d(0.5..xmax + 0.5, (ymin..ymax).log_scale())?;
     chart
         .configure_mesh()
-        .x_desc("traffic (× the scenario's)")
+        .x_desc(x_desc)
         .y_desc("NMACs per flight-hour")
-        .x_labels(xmax as usize + 1)
-        .x_label_formatter(&|v| format!("{v:.0}"))
+        .x_labels(labels.len() + 1)
+        .x_label_formatter(&|v| {
+            let i = v.round();
+            if (v - i).abs() < 1e-6 && i >= 1.0 {
+                labels.get(i as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
         .y_label_formatter(&|v| format!("{v:.0e}"))
         .label_style(("sans-serif", 15))
         .draw()?;
-    chart
-        .draw_series(LineSeries::new(
-            [
-                (0.5, REFERENCE_NMAC_PER_FH),
-                (xmax + 0.5, REFERENCE_NMAC_PER_FH),
-            ],
-            BLACK.stroke_width(1),
-        ))?
-        .label("1e-6 NMACs per flight-hour (~1e-7 MACs at 10:1)")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(1)));
+    chart.draw_series(LineSeries::new(
+        [
+            (0.5, REFERENCE_NMAC_PER_FH),
+            (xmax + 0.5, REFERENCE_NMAC_PER_FH),
+        ],
+        BLACK.stroke_width(1),
+    ))?;
+    let entry = |k: usize, color: RGBColor, text: &str| -> anyhow::Result<()> {
+        let y = 12 + 22 * k as i32;
+        bottom.draw(&PathElement::new(
+            vec![(100, y), (130, y)],
+            color.stroke_width(3),
+        ))?;
+        bottom.draw(&Text::new(
+            text.to_string(),
+            (140, y - 8),
+            ("sans-serif", 15).into_font(),
+        ))?;
+        Ok(())
+    };
+    entry(
+        0,
+        BLACK,
+        "1e-6 NMACs per flight-hour (~1e-7 MACs at the usual 10:1); a triangle: no NMAC, drawn at the interval's upper end",
+    )?;
     let n = series.len().max(1) as f64;
     for (k, (label, pts)) in series.iter().enumerate() {
         let c = COLORS[k % COLORS.len()];
         // Spread the series a little along x so their bars do not hide each other.
-        let dx = 0.12 * (k as f64 - (n - 1.0) / 2.0);
-        let xy: Vec<(f64, &CampaignSummary)> =
-            pts.iter().map(|s| (s.traffic as f64 + dx, *s)).collect();
-        let seen: Vec<(f64, f64)> = xy
+        let dx = 0.5 / n * (k as f64 - (n - 1.0) / 2.0);
+        let seen: Vec<(f64, f64)> = pts
             .iter()
-            .filter(|(_, s)| s.estimate.rate.events > 0)
-            .map(|(x, s)| (*x, s.estimate.rate.per_flight_hour))
+            .filter(|(_, r)| r.events > 0)
+            .map(|(x, r)| (x + dx, r.per_flight_hour))
             .collect();
-        chart
-            .draw_series(LineSeries::new(seen.iter().copied(), c.stroke_width(2)))?
-            .label(label.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
-        for (x, s) in &xy {
-            let r = &s.estimate.rate;
+        if join {
+            chart.draw_series(LineSeries::new(seen.iter().copied(), c.stroke_width(2)))?;
+        }
+        entry(k + 1, c, label)?;
+        for (x, r) in pts {
+            let x = x + dx;
             let lo = if r.interval.lo > 0.0 {
                 r.interval.lo
             } else {
                 ymin
             };
             chart.draw_series(std::iter::once(ErrorBar::new_vertical(
-                *x,
+                x,
                 lo,
                 r.per_flight_hour.max(lo),
                 r.interval.hi,
@@ -267,26 +383,91 @@ fn rate_figure(runs: &[(PathBuf, CampaignSummary)], path: &Path) -> anyhow::Resu
             )))?;
             if r.events > 0 {
                 chart.draw_series(std::iter::once(Circle::new(
-                    (*x, r.per_flight_hour),
+                    (x, r.per_flight_hour),
                     5,
                     c.filled(),
                 )))?;
             } else {
                 chart.draw_series(std::iter::once(TriangleMarker::new(
-                    (*x, r.interval.hi),
+                    (x, r.interval.hi),
                     7,
                     c.filled(),
                 )))?;
             }
         }
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()?;
     root.present()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: super::super::RunArgs,
+    }
+
+    fn campaign(dir: &Path, extra: &[&str]) -> PathBuf {
+        let out = dir.display().to_string();
+        let mut v = vec!["t", "--episodes", "40", "--threads", "1", "--out", &out];
+        v.extend_from_slice(extra);
+        super::super::run_campaign(&Cli::parse_from(v).args).unwrap();
+        dir.to_path_buf()
+    }
+
+    #[test]
+    fn a_report_has_a_row_per_campaign_and_both_figures() {
+        let root = tempfile::tempdir().unwrap();
+        let runs = vec![
+            campaign(&root.path().join("rule"), &[]),
+            campaign(&root.path().join("rand"), &["--a", "random:X"]),
+            campaign(
+                &root.path().join("rand2"),
+                &["--a", "random:X", "--traffic", "2"],
+            ),
+        ];
+        let out = root.path().join("report");
+        let files = run_report(&ReportArgs {
+            run: runs,
+            out: out.clone(),
+        })
+        .unwrap();
+        let table = std::fs::read_to_string(&files[0]).unwrap();
+        let rows: Vec<&str> = table.lines().skip(2).collect();
+        assert_eq!(rows.len(), 3, "{table}");
+        assert!(
+            rows[0].starts_with("| A: rule-based:X + B: rule-based:Y | frisco | 1× | none | 40 |"),
+            "{table}"
+        );
+        assert!(
+            rows[2].contains("A: random:X + B: rule-based:Y | frisco | 2×"),
+            "{table}"
+        );
+        for png in &files[1..] {
+            let bytes = std::fs::read(png).unwrap();
+            assert!(bytes.starts_with(b"\x89PNG"), "{}", png.display());
+        }
+        // A campaign's own table splits its NMACs by bottleneck, pair and company, and the
+        // splits add up to the whole.
+        let s = load_summary(&root.path().join("rand")).unwrap();
+        let e = &s.estimate;
+        assert!(e.rate.events > 0);
+        assert_eq!(
+            e.bottlenecks.iter().map(|b| b.events).sum::<u64>(),
+            e.rate.events
+        );
+        assert_eq!(e.pairs.iter().map(|b| b.events).sum::<u64>(), e.rate.events);
+        let own = std::fs::read_to_string(root.path().join("rand/table.md")).unwrap();
+        assert!(
+            own.contains("Per bottleneck") && own.contains("| IN |"),
+            "{own}"
+        );
+        // Not a campaign: refused naming the directory.
+        let e = load_summary(root.path()).err().unwrap().to_string();
+        assert!(e.contains("--run"), "{e}");
+    }
 }
