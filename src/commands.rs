@@ -10,6 +10,12 @@ use skysep_lab::{bench, experiment, job};
 
 use crate::cli::{BenchSimArgs, ExperimentArgs};
 
+/// The files a command wrote, on one line.
+fn print_wrote(files: &[PathBuf]) {
+    let names: Vec<String> = files.iter().map(|p| p.display().to_string()).collect();
+    println!("wrote {}", names.join(", "));
+}
+
 /// `skysep eval`.
 pub fn run_eval(args: EvalRequest) -> anyhow::Result<()> {
     let done = job::eval_job(&args, false)?;
@@ -24,14 +30,7 @@ pub fn run_eval(args: EvalRequest) -> anyhow::Result<()> {
         done.episodes as f64 / done.wall_s,
         done.threads
     );
-    println!(
-        "wrote {}",
-        done.files
-            .iter()
-            .map(|p| p.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
+    print_wrote(&done.files);
     Ok(())
 }
 
@@ -104,14 +103,7 @@ pub fn run_experiment(args: ExperimentArgs) -> anyhow::Result<()> {
     if let Ok(t) = std::fs::read_to_string(out.join("table.md")) {
         println!("{t}");
     }
-    println!(
-        "wrote {}",
-        files
-            .iter()
-            .map(|p| p.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
+    print_wrote(&files);
     Ok(())
 }
 
@@ -390,14 +382,7 @@ pub fn run_safety(cmd: crate::cli::SafetyCommand) -> anyhow::Result<()> {
             let files = safety::report::run_report(&args)?;
             let table = std::fs::read_to_string(&files[0])?;
             println!("{table}");
-            println!(
-                "wrote {}",
-                files
-                    .iter()
-                    .map(|p| p.display().to_string())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            );
+            print_wrote(&files);
             Ok(())
         }
         SafetyCommand::Interval(args) => {
