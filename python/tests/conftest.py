@@ -14,7 +14,8 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 DATA = pathlib.Path(__file__).resolve().parent / "data"
 #: Weights trained by ./run.sh (seed 0, the shipped settings) for fleet A (configuration X) and
-#: B (Y) on docs/experiments/frisco-steady.toml; docs/python.md says how they were made.
+#: B (Y) on docs/experiments/frisco-steady.toml, by the build before 2026-12-25 (today's
+#: ./run.sh gives docs/results/safety/weights/); docs/python.md says how they were made.
 WEIGHTS_A = DATA / "ppoa2c-steady-s0-A.safetensors"
 WEIGHTS_B = DATA / "ppoa2c-steady-s0-B.safetensors"
 STEADY = ROOT / "docs" / "experiments" / "frisco-steady.toml"
