@@ -16,7 +16,7 @@ run() { "$B" safety run "${SC[@]}" "$@"; }
 for w in $which; do
   case $w in
     rule)
-      run --traffic 1 --episodes 1000000 --out "$OUT/rule-x1"
+      run --traffic 1 --episodes 1500000 --out "$OUT/rule-x1"
       run --traffic 2 --episodes 200000 --out "$OUT/rule-x2"
       run --traffic 5 --episodes 50000 --out "$OUT/rule-x5" ;;
     ppo)
