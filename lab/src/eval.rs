@@ -9,9 +9,9 @@ use std::time::Instant;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use skysep_sim::Scenario;
+use skysep_sim::batch::evaluate;
 use skysep_sim::metrics::{EpisodeRecord, Summary, pair_names};
 use skysep_sim::policy::{ActionMode, Ppoa2cWeights, RuleParams};
-use skysep_sim::rollout::evaluate;
 use skysep_sim::scenario::AircraftConfig;
 use skysep_sim::setup::EpisodeSetup;
 
@@ -93,7 +93,7 @@ pub fn plan_for(
 
 /// Runs the plan's episodes on `threads` workers (policies must build: see
 /// [`EvalPlan::check`]). Records come back in episode order, so the result does not depend on
-/// the thread count ([`skysep_sim::rollout::evaluate`]).
+/// the thread count ([`skysep_sim::batch::evaluate`]).
 pub fn run(plan: &EvalPlan, progress: &Progress) -> Vec<EpisodeRecord> {
     let records = evaluate(
         &plan.setup(),

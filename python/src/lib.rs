@@ -810,7 +810,7 @@ fn evaluate_json(
         fl.mode,
     );
     let records = py
-        .detach(|| skysep_sim::rollout::evaluate(&setup, episodes, seed, threads, &mut |_| {}))
+        .detach(|| skysep_sim::batch::evaluate(&setup, episodes, seed, threads, &mut |_| {}))
         .map_err(|e| value_error(format!("fleets: {e}")))?;
     let summary = Summary::of(&sc, &records);
     let meta = serde_json::json!({

@@ -3,12 +3,13 @@
 //! network, a matrix–matrix product instead of one small one per episode
 //! (docs/safety.md#batched-inference).
 //!
-//! The decisions are bit for bit those of each episode flown alone ([`Runner::run`]): a
+//! The decisions are bit for bit those of each episode flown alone (`rollout::Runner::run`): a
 //! row's forward does not depend on the rows it shares a product with
 //! (`model::kernels`), and each lane draws its sampled actions from its own episode's
 //! policy seed in its aircraft's order, as the policy alone would.
 
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, mpsc};
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -18,8 +19,6 @@ use crate::model::ACTIONS;
 use crate::policy::ppoa2c::Workspace;
 use crate::policy::{ActionMode, Policy, Ppoa2cWeights, choose};
 use crate::rollout::Episode;
-#[cfg(doc)]
-use crate::rollout::Runner;
 use crate::setup::{EpisodeSetup, SetupError};
 use crate::{Action, Env};
 
@@ -208,6 +207,49 @@ impl Lanes {
             row += n;
         }
     }
+}
+
+/// Runs episodes `0..episodes` of `setup` (episode `i` with seed
+/// [`crate::seed::eval_episode`]`(seed, i)`) on `threads` threads, each flying
+/// [`lanes_for`] episodes side by side with batched forwards of the learned
+/// fleets (a set-up that does not build stops the run and is returned); `done` sees each
+/// record as it arrives, on the caller's thread. Records come back in episode order and are
+/// those each episode gives alone, so the result depends neither on the thread count nor on
+/// the batching: what `skysep eval` and Python's `skysep.evaluate` run.
+pub fn evaluate(
+    setup: &EpisodeSetup,
+    episodes: u64,
+    seed: u64,
+    threads: usize,
+    done: &mut dyn FnMut(&EpisodeRecord),
+) -> Result<Vec<EpisodeRecord>, SetupError> {
+    setup.build()?;
+    let next = AtomicU64::new(0);
+    let (tx, rx) = mpsc::channel::<EpisodeRecord>();
+    let mut records: Vec<Option<EpisodeRecord>> = vec![None; episodes as usize];
+    let lanes = lanes_for(setup);
+    std::thread::scope(|s| {
+        for _ in 0..threads.max(1) {
+            let (tx, next) = (tx.clone(), &next);
+            s.spawn(move || {
+                let mut todo = std::iter::from_fn(|| {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    (i < episodes).then(|| (i, crate::seed::eval_episode(seed, i)))
+                });
+                // The set-up built above, so it builds here too.
+                let _ = Lanes::new(setup.clone(), lanes).run(&mut todo, &mut |r| {
+                    let _ = tx.send(r);
+                });
+            });
+        }
+        drop(tx);
+        for rec in rx {
+            done(&rec);
+            let i = rec.episode as usize;
+            records[i] = Some(rec);
+        }
+    });
+    Ok(records.into_iter().flatten().collect())
 }
 
 /// The draws of fleet `f`'s policy in the episode of `seed`, as [`crate::policy::Ppoa2cPolicy`]

@@ -1,12 +1,8 @@
 //! Running whole episodes: fleet policies decide, the simulator steps, records come out.
 
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc;
-
 use crate::metrics::EpisodeRecord;
 use crate::policy::Policy;
 use crate::reward::RewardTerms;
-use crate::setup::{EpisodeSetup, SetupError};
 use crate::track::{Track, TrackRecorder};
 use crate::trajectory::Transitions;
 use crate::{Action, Env};
@@ -271,49 +267,6 @@ impl Episode {
         let (rec, flights) = self.runner.end(&self.env, self.episode, self.seed);
         (rec, flights, failure)
     }
-}
-
-/// Runs episodes `0..episodes` of `setup` (episode `i` with seed
-/// [`crate::seed::eval_episode`]`(seed, i)`) on `threads` threads, each flying
-/// [`crate::batch::lanes_for`] episodes side by side with batched forwards of the learned
-/// fleets (a set-up that does not build stops the run and is returned); `done` sees each
-/// record as it arrives, on the caller's thread. Records come back in episode order and are
-/// those each episode gives alone, so the result depends neither on the thread count nor on
-/// the batching: what `skysep eval` and Python's `skysep.evaluate` run.
-pub fn evaluate(
-    setup: &EpisodeSetup,
-    episodes: u64,
-    seed: u64,
-    threads: usize,
-    done: &mut dyn FnMut(&EpisodeRecord),
-) -> Result<Vec<EpisodeRecord>, SetupError> {
-    setup.build()?;
-    let next = AtomicU64::new(0);
-    let (tx, rx) = mpsc::channel::<EpisodeRecord>();
-    let mut records: Vec<Option<EpisodeRecord>> = vec![None; episodes as usize];
-    let lanes = crate::batch::lanes_for(setup);
-    std::thread::scope(|s| {
-        for _ in 0..threads.max(1) {
-            let (tx, next) = (tx.clone(), &next);
-            s.spawn(move || {
-                let mut todo = std::iter::from_fn(|| {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    (i < episodes).then(|| (i, crate::seed::eval_episode(seed, i)))
-                });
-                // The set-up built above, so it builds here too.
-                let _ = crate::batch::Lanes::new(setup.clone(), lanes).run(&mut todo, &mut |r| {
-                    let _ = tx.send(r);
-                });
-            });
-        }
-        drop(tx);
-        for rec in rx {
-            done(&rec);
-            let i = rec.episode as usize;
-            records[i] = Some(rec);
-        }
-    });
-    Ok(records.into_iter().flatten().collect())
 }
 
 #[cfg(test)]

@@ -230,8 +230,8 @@ fn running_note(e: &Estimate) -> String {
     format!(
         "NMACs {} · {}/fh {}",
         e.rate.events,
-        super::report::sci(e.rate.per_flight_hour),
-        super::report::interval_cell(&e.rate.interval)
+        super::interval::sci(e.rate.per_flight_hour),
+        super::interval::interval_cell(&e.rate.interval)
     )
 }
 

@@ -95,6 +95,20 @@ pub fn clopper_pearson(x: u64, n: u64, confidence: f64) -> Result<Interval, Inte
     Ok(Interval { lo, hi })
 }
 
+/// A rate or probability in three significant digits, `0` for none: `2.57e-2`.
+pub fn sci(x: f64) -> String {
+    if x == 0.0 {
+        "0".into()
+    } else {
+        format!("{x:.2e}")
+    }
+}
+
+/// An interval as the tables print it: `[lo, hi]`.
+pub fn interval_cell(i: &Interval) -> String {
+    format!("[{}, {}]", sci(i.lo), sci(i.hi))
+}
+
 /// The `p` quantile of Gamma(shape, 1): the `x` with `P(shape, x) = p`.
 fn gamma_quantile(shape: f64, p: f64) -> f64 {
     // An upper bracket: the mean plus many standard deviations, doubled until it holds.

@@ -8,19 +8,19 @@
 pub mod campaign;
 pub mod interval;
 pub mod report;
+pub mod summary;
 pub mod tally;
 
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use clap::Args;
-use serde::{Deserialize, Serialize};
 use skysep_sim::policy::{PolicyKind, RuleParams};
 use skysep_sim::setup::EpisodeSetup;
 
 use crate::load::{load_toml, load_weights};
 use crate::request::{ActionArg, DisturbanceArgs, FleetArgs, ScenarioArgs};
-use tally::Estimate;
+pub use summary::CampaignSummary;
 
 /// `skysep safety run`.
 #[derive(Args, Debug, Clone)]
@@ -88,34 +88,6 @@ pub struct IntervalArgs {
     /// Confidence level.
     #[arg(long, default_value_t = 0.95)]
     pub confidence: f64,
-}
-
-/// What `summary.json` of a campaign directory records: what ran (the fields `skysep replay
-/// --run` reads, as an evaluation's) and its estimate.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct CampaignSummary {
-    /// Always `safety`.
-    pub kind: String,
-    /// The scenario's name.
-    pub scenario: String,
-    /// Policy spec per company.
-    pub policies: std::collections::BTreeMap<String, String>,
-    /// `greedy` or `sample`.
-    pub ppoa2c_actions: String,
-    /// Base seed.
-    pub seed: u64,
-    /// Rule-based thresholds.
-    pub rule_params: RuleParams,
-    /// Traffic multiple of the scenario file.
-    pub traffic: u32,
-    /// Disturbance levels flown, as the scenario records them.
-    pub disturbance: skysep_sim::disturbance::Disturbance,
-    /// Worker threads of the last call.
-    pub threads: usize,
-    /// Seconds spent running, over all calls.
-    pub wall_s: f64,
-    /// The result.
-    pub estimate: Estimate,
 }
 
 /// `skysep safety run`: the campaign, then its `summary.json` and `table.md`.
@@ -249,4 +221,78 @@ pub fn interval_text(args: &IntervalArgs) -> anyhow::Result<String> {
         ));
     }
     Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::report::{ReportArgs, load_summary, run_report};
+    use super::*;
+    use clap::Parser;
+    use std::path::Path;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: RunArgs,
+    }
+
+    fn campaign(dir: &Path, extra: &[&str]) -> PathBuf {
+        let out = dir.display().to_string();
+        let mut v = vec!["t", "--episodes", "40", "--threads", "1", "--out", &out];
+        v.extend_from_slice(extra);
+        run_campaign(&Cli::parse_from(v).args).unwrap();
+        dir.to_path_buf()
+    }
+
+    #[test]
+    fn a_report_has_a_row_per_campaign_and_both_figures() {
+        let root = tempfile::tempdir().unwrap();
+        let runs = vec![
+            campaign(&root.path().join("rule"), &[]),
+            campaign(&root.path().join("rand"), &["--a", "random:X"]),
+            campaign(
+                &root.path().join("rand2"),
+                &["--a", "random:X", "--traffic", "2"],
+            ),
+        ];
+        let out = root.path().join("report");
+        let files = run_report(&ReportArgs {
+            run: runs,
+            out: out.clone(),
+        })
+        .unwrap();
+        let table = std::fs::read_to_string(&files[0]).unwrap();
+        let rows: Vec<&str> = table.lines().skip(2).collect();
+        assert_eq!(rows.len(), 3, "{table}");
+        assert!(
+            rows[0].starts_with("| A: rule-based:X + B: rule-based:Y | frisco | 1× | none | 40 |"),
+            "{table}"
+        );
+        assert!(
+            rows[2].contains("A: random:X + B: rule-based:Y | frisco | 2×"),
+            "{table}"
+        );
+        for png in &files[1..] {
+            let bytes = std::fs::read(png).unwrap();
+            assert!(bytes.starts_with(b"\x89PNG"), "{}", png.display());
+        }
+        // A campaign's own table splits its NMACs by bottleneck, pair and company, and the
+        // splits add up to the whole.
+        let s = load_summary(&root.path().join("rand")).unwrap();
+        let e = &s.estimate;
+        assert!(e.rate.events > 0);
+        assert_eq!(
+            e.bottlenecks.iter().map(|b| b.events).sum::<u64>(),
+            e.rate.events
+        );
+        assert_eq!(e.pairs.iter().map(|b| b.events).sum::<u64>(), e.rate.events);
+        let own = std::fs::read_to_string(root.path().join("rand/table.md")).unwrap();
+        assert!(
+            own.contains("Per bottleneck") && own.contains("| IN |"),
+            "{own}"
+        );
+        // Not a campaign: refused naming the directory.
+        let e = load_summary(root.path()).err().unwrap().to_string();
+        assert!(e.contains("--run"), "{e}");
+    }
 }

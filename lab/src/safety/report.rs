@@ -10,7 +10,8 @@ use anyhow::{Context, bail};
 use clap::Args;
 use plotters::prelude::*;
 
-use super::CampaignSummary;
+use super::interval::interval_cell;
+use super::summary::CampaignSummary;
 use super::tally::Rate;
 use crate::plot::{COLORS, register_font};
 
@@ -29,25 +30,11 @@ pub struct ReportArgs {
     pub out: PathBuf,
 }
 
-/// A rate or probability in three significant digits, `0` for none: `2.57e-2`.
-pub fn sci(x: f64) -> String {
-    if x == 0.0 {
-        "0".into()
-    } else {
-        format!("{x:.2e}")
-    }
-}
-
-/// An interval as the tables print it: `[lo, hi]`.
-pub fn interval_cell(i: &super::interval::Interval) -> String {
-    format!("[{}, {}]", sci(i.lo), sci(i.hi))
-}
-
 /// A rate's cells: events, per flight-hour, interval.
 fn rate_cells(r: &Rate) -> [String; 3] {
     [
         r.events.to_string(),
-        sci(r.per_flight_hour),
+        super::interval::sci(r.per_flight_hour),
         interval_cell(&r.interval),
     ]
 }
@@ -93,10 +80,10 @@ pub fn run_table(s: &CampaignSummary) -> String {
         "| {} | {:.0} | {k} | {r} | {ci} | {} | {} | {} ({}) | {} | {:.0} s |\n\n",
         e.episodes,
         e.flight_hours,
-        sci(e.per_episode),
+        super::interval::sci(e.per_episode),
         interval_cell(&e.per_episode_interval),
         e.episodes_with_nmac,
-        sci(e.episode_nmac_fraction),
+        super::interval::sci(e.episode_nmac_fraction),
         interval_cell(&e.episode_nmac_fraction_interval),
         s.wall_s
     ));
@@ -176,7 +163,7 @@ pub fn comparison_table(runs: &[(PathBuf, CampaignSummary)]) -> String {
             disturbance_label(&s.disturbance),
             e.episodes,
             e.flight_hours,
-            sci(e.per_episode),
+            super::interval::sci(e.per_episode),
             s.wall_s,
             dir.display()
         ));
@@ -398,76 +385,4 @@ fn interval_figure(
     }
     root.present()?;
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use clap::Parser;
-
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: super::super::RunArgs,
-    }
-
-    fn campaign(dir: &Path, extra: &[&str]) -> PathBuf {
-        let out = dir.display().to_string();
-        let mut v = vec!["t", "--episodes", "40", "--threads", "1", "--out", &out];
-        v.extend_from_slice(extra);
-        super::super::run_campaign(&Cli::parse_from(v).args).unwrap();
-        dir.to_path_buf()
-    }
-
-    #[test]
-    fn a_report_has_a_row_per_campaign_and_both_figures() {
-        let root = tempfile::tempdir().unwrap();
-        let runs = vec![
-            campaign(&root.path().join("rule"), &[]),
-            campaign(&root.path().join("rand"), &["--a", "random:X"]),
-            campaign(
-                &root.path().join("rand2"),
-                &["--a", "random:X", "--traffic", "2"],
-            ),
-        ];
-        let out = root.path().join("report");
-        let files = run_report(&ReportArgs {
-            run: runs,
-            out: out.clone(),
-        })
-        .unwrap();
-        let table = std::fs::read_to_string(&files[0]).unwrap();
-        let rows: Vec<&str> = table.lines().skip(2).collect();
-        assert_eq!(rows.len(), 3, "{table}");
-        assert!(
-            rows[0].starts_with("| A: rule-based:X + B: rule-based:Y | frisco | 1× | none | 40 |"),
-            "{table}"
-        );
-        assert!(
-            rows[2].contains("A: random:X + B: rule-based:Y | frisco | 2×"),
-            "{table}"
-        );
-        for png in &files[1..] {
-            let bytes = std::fs::read(png).unwrap();
-            assert!(bytes.starts_with(b"\x89PNG"), "{}", png.display());
-        }
-        // A campaign's own table splits its NMACs by bottleneck, pair and company, and the
-        // splits add up to the whole.
-        let s = load_summary(&root.path().join("rand")).unwrap();
-        let e = &s.estimate;
-        assert!(e.rate.events > 0);
-        assert_eq!(
-            e.bottlenecks.iter().map(|b| b.events).sum::<u64>(),
-            e.rate.events
-        );
-        assert_eq!(e.pairs.iter().map(|b| b.events).sum::<u64>(), e.rate.events);
-        let own = std::fs::read_to_string(root.path().join("rand/table.md")).unwrap();
-        assert!(
-            own.contains("Per bottleneck") && own.contains("| IN |"),
-            "{own}"
-        );
-        // Not a campaign: refused naming the directory.
-        let e = load_summary(root.path()).err().unwrap().to_string();
-        assert!(e.contains("--run"), "{e}");
-    }
 }
