@@ -386,17 +386,31 @@ async fn killed_mid_episode(tls: bool) {
         "every episode index exactly once ({before} done before the kill)"
     );
     let log = std::fs::read_to_string(dir.join("a1.log")).unwrap();
+    // The kill fails the episodes in flight at A's learner: those it was deciding (Act), or,
+    // where the kill lands after their last step, their push, which the restarted learner
+    // refuses (their tickets name the killed generation). Which one depends on where in the
+    // episodes the kill lands.
+    let failed: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("episode failed"))
+        .collect();
     assert!(
-        log.contains("episode failed") && log.contains("Act"),
-        "the actor failed the episodes it was deciding through A's learner: {log}"
+        failed
+            .iter()
+            .any(|l| l.contains("Act") || l.contains("learner A")),
+        "the actor failed the episodes it had in flight through A's learner: {log}"
     );
     if tls {
         // Mid-episode, or within the half second a group with no episode keeps it, the
         // connection breaks; later between episodes the dial fails. Both are the Act
         // connection's, not the stream's.
         let dial = format!("connect {listen}: ");
+        let act: Vec<&&str> = failed.iter().filter(|l| l.contains("Act")).collect();
         assert!(
-            log.contains("Act connection") || log.contains(&dial),
+            act.is_empty()
+                || act
+                    .iter()
+                    .any(|l| l.contains("Act connection") || l.contains(&dial)),
             "under TLS the episodes were on the Act connection, or dialling it, when it broke: {log}"
         );
         // The killed learner's socket stays behind, never reused: the restart has its own,
