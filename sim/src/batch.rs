@@ -9,7 +9,7 @@
 //! policy seed in its aircraft's order, as the policy alone would.
 
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, mpsc};
+use std::sync::{Arc, Mutex, PoisonError, mpsc};
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -55,10 +55,10 @@ impl Policy for Decided {
 
     fn act(&mut self, _env: &Env, ids: &[usize], out: &mut [Action]) {
         // The batch decided for exactly these aircraft, from this environment, this step.
-        if let Ok(a) = self.actions.lock() {
-            for (o, &d) in out.iter_mut().zip(a.iter()).take(ids.len()) {
-                *o = d;
-            }
+        // Only this thread ever holds the lock, so a poisoned one still holds the decisions.
+        let a = self.actions.lock().unwrap_or_else(PoisonError::into_inner);
+        for (o, &d) in out.iter_mut().zip(a.iter()).take(ids.len()) {
+            *o = d;
         }
     }
 }
@@ -192,9 +192,7 @@ impl Lanes {
         for (k, lane) in lanes.iter().enumerate() {
             let Some((ep, _)) = lane else { continue };
             let n = ep.env().fleet_active(f).len();
-            let Ok(mut out) = l.decided[k].lock() else {
-                continue;
-            };
+            let mut out = l.decided[k].lock().unwrap_or_else(PoisonError::into_inner);
             out.clear();
             for r in row..row + n {
                 let (a, _) = choose(
