@@ -14,6 +14,7 @@ use std::sync::{Arc, Mutex, PoisonError, mpsc};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::draws::Draws;
 use crate::metrics::EpisodeRecord;
 use crate::model::ACTIONS;
 use crate::policy::ppoa2c::Workspace;
@@ -72,6 +73,28 @@ struct Learned {
     rngs: Vec<ChaCha8Rng>,
 }
 
+/// An episode to fly: its index, its seed, and draws to fly in place of the seed's own.
+#[derive(Debug, Clone)]
+pub struct Planned {
+    /// Episode index (the record's `episode`).
+    pub index: u64,
+    /// Episode seed: its noise and the policies' draws, and its launch slots and winds
+    /// unless `draws` replaces them.
+    pub seed: u64,
+    /// Launch slots and winds in place of the seed's ([`Env::reset_with`]).
+    pub draws: Option<Arc<Draws>>,
+}
+
+/// A flown episode: its record and how near it came to an NMAC.
+#[derive(Debug, Clone)]
+pub struct Flown {
+    /// The episode's record.
+    pub record: EpisodeRecord,
+    /// The least distance between two active aircraft at any decision step, metres; 0 when
+    /// the episode had an NMAC (infinite when not measured).
+    pub closest_m: f64,
+}
+
 /// Episodes stepped side by side with batched forwards of the learned fleets.
 pub struct Lanes {
     setup: EpisodeSetup,
@@ -102,6 +125,23 @@ impl Lanes {
         episodes: &mut dyn Iterator<Item = (u64, u64)>,
         done: &mut dyn FnMut(EpisodeRecord),
     ) -> Result<(), SetupError> {
+        let mut planned = episodes.map(|(index, seed)| Planned {
+            index,
+            seed,
+            draws: None,
+        });
+        self.run_planned(&mut planned, false, &mut |f| done(f.record))
+    }
+
+    /// Flies every planned episode to its end, each with its draws where it has them, and
+    /// hands each to `done` as it ends; with `closest`, measures how near each came to an
+    /// NMAC (else [`Flown::closest_m`] is infinite).
+    pub fn run_planned(
+        &mut self,
+        episodes: &mut dyn Iterator<Item = Planned>,
+        closest: bool,
+        done: &mut dyn FnMut(Flown),
+    ) -> Result<(), SetupError> {
         let nf = self.setup.slots.len();
         let mut learned: Vec<Learned> = (0..nf)
             .filter_map(|f| {
@@ -116,9 +156,9 @@ impl Lanes {
                 })
             })
             .collect();
-        let mut lanes: Vec<Option<(Episode, u64)>> = Vec::with_capacity(self.lanes);
+        let mut lanes: Vec<Option<(Episode, f64)>> = Vec::with_capacity(self.lanes);
         for _ in 0..self.lanes {
-            let Some((i, seed)) = episodes.next() else {
+            let Some(p) = episodes.next() else {
                 break;
             };
             let (env, mut policies) = self.setup.build()?;
@@ -128,33 +168,46 @@ impl Lanes {
                     actions: Arc::clone(&slot),
                 });
                 l.decided.push(slot);
-                l.rngs.push(rng(seed, l.fleet));
+                l.rngs.push(rng(p.seed, l.fleet));
             }
-            lanes.push(Some((
-                Episode::start(env, policies, Vec::new(), i, seed),
-                seed,
-            )));
+            let ep = Episode::start_drawn(
+                env,
+                policies,
+                Vec::new(),
+                p.index,
+                p.seed,
+                p.draws.as_deref(),
+            );
+            lanes.push(Some((ep, f64::INFINITY)));
         }
+        let flown = |rec: EpisodeRecord, c: f64| Flown {
+            closest_m: if rec.nmac_total > 0 { 0.0 } else { c },
+            record: rec,
+        };
         while lanes.iter().any(Option::is_some) {
             for l in &mut learned {
                 self.decide(l, &lanes);
             }
             for (k, lane) in lanes.iter_mut().enumerate() {
-                let Some((ep, _)) = lane else { continue };
+                let Some((ep, near)) = lane else { continue };
                 ep.step();
+                if closest {
+                    *near = near.min(ep.env().closest_pair_m());
+                }
                 if !ep.is_done() {
                     continue;
                 }
                 match episodes.next() {
-                    Some((i, seed)) => {
-                        done(ep.restart(i, seed));
+                    Some(p) => {
+                        let rec = ep.restart_drawn(p.index, p.seed, p.draws.as_deref());
+                        done(flown(rec, std::mem::replace(near, f64::INFINITY)));
                         for l in &mut learned {
-                            l.rngs[k] = rng(seed, l.fleet);
+                            l.rngs[k] = rng(p.seed, l.fleet);
                         }
                     }
                     None => {
-                        if let Some((ep, _)) = lane.take() {
-                            done(ep.finish().0);
+                        if let Some((ep, near)) = lane.take() {
+                            done(flown(ep.finish().0, near));
                         }
                     }
                 }
@@ -165,7 +218,7 @@ impl Lanes {
 
     /// One forward of `l`'s network over its aircraft in every open lane, then each lane's
     /// actions from its own draws.
-    fn decide(&mut self, l: &mut Learned, lanes: &[Option<(Episode, u64)>]) {
+    fn decide(&mut self, l: &mut Learned, lanes: &[Option<(Episode, f64)>]) {
         let f = l.fleet;
         let open = || lanes.iter().flatten().map(|(ep, _)| ep.env());
         self.own.clear();
@@ -347,5 +400,67 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn an_episode_flown_with_its_seeds_own_draws_is_that_seeds_episode() {
+        let mut s = setup(["rule-based:X", "ppoa2c:Y"], ActionMode::Sample);
+        let mut sc = (*s.scenario).clone();
+        sc.disturbance.wind_mps = 3.0;
+        sc.disturbance.position_noise_m = 5.0;
+        s.scenario = Arc::new(sc);
+        let plan: Vec<Planned> = (0..6)
+            .map(|i| {
+                let seed = crate::seed::eval_episode(2, i);
+                Planned {
+                    index: i,
+                    seed,
+                    draws: (i % 2 == 0).then(|| Arc::new(Draws::of_seed(&s.scenario, seed))),
+                }
+            })
+            .collect();
+        let (mut env, mut pol) = s.build().unwrap();
+        let mut got = Vec::new();
+        Lanes::new(s.clone(), 4)
+            .run_planned(&mut plan.iter().cloned(), true, &mut |f| got.push(f))
+            .unwrap();
+        got.sort_by_key(|f| f.record.episode);
+        for (f, p) in got.iter().zip(&plan) {
+            let alone = Runner::default().run(&mut env, &mut pol, p.index, p.seed);
+            assert_eq!(f.record, alone, "episode {}", p.index);
+            assert!(
+                f.closest_m.is_finite() && f.closest_m >= 0.0,
+                "{}",
+                f.closest_m
+            );
+            assert_eq!(f.closest_m == 0.0, alone.nmac_total > 0);
+        }
+    }
+
+    #[test]
+    fn other_draws_change_the_episode_and_are_flown_as_given() {
+        let s = setup(["rule-based:X", "rule-based:Y"], ActionMode::Greedy);
+        let seed = crate::seed::eval_episode(0, 0);
+        let own = Draws::of_seed(&s.scenario, seed);
+        let mut other = own.clone();
+        other.slots[0] = vec![0, 1, 2, 3, 4];
+        let fly = |d: &Draws| {
+            let mut got = Vec::new();
+            let p = Planned {
+                index: 0,
+                seed,
+                draws: Some(Arc::new(d.clone())),
+            };
+            Lanes::new(s.clone(), 1)
+                .run_planned(&mut std::iter::once(p), true, &mut |f| got.push(f))
+                .unwrap();
+            got.pop().unwrap()
+        };
+        let (a, b) = (fly(&own), fly(&other));
+        assert_ne!(a.record, b.record);
+        // Five aircraft launched in consecutive slots follow each other at the launch
+        // interval: the closest pair is no farther apart than that spacing.
+        let sp = s.scenario.spawn.interval_s * s.scenario.spawn.initial_speed_mps;
+        assert!(b.closest_m <= sp * 1.01, "{} > {sp}", b.closest_m);
     }
 }

@@ -13,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::Action;
 pub use crate::aircraft::{AircraftState, Outcome, Status};
 use crate::disturbance::episode::{DisturbanceState, Report};
+use crate::draws::{Draws, launch_slots};
 use crate::dynamics::{MotionInput, StepMotion, integrate};
 use crate::geometry::Vec2;
 use crate::neighbours::{CUT_MARGIN, Grid, Neighbours};
@@ -263,25 +264,52 @@ impl Env {
     /// Starts a new episode whose spawn times are drawn from `seed` (and under a traffic
     /// mix, its traffic: the aircraft, launch slots and horizon then change with the seed).
     pub fn reset(&mut self, seed: u64) {
+        self.reset_drawn(seed, None);
+    }
+
+    /// Starts the episode of `seed` with `draws`' launch slots and winds in place of the
+    /// seed's own (the rest of what the seed decides, such as position noise, is kept):
+    /// `reset_with(seed, &Draws::of_seed(sc, seed))` is `reset(seed)`.
+    ///
+    /// # Panics
+    /// If `draws` do not fit the scenario ([`Draws::validate`] them first), or the scenario
+    /// mixes traffic multiples (whose seeds pick the scenario): caller bugs.
+    pub fn reset_with(&mut self, seed: u64, draws: &Draws) {
+        assert!(self.mixed.is_none(), "explicit draws under a traffic mix");
+        if let Err(e) = draws.validate(&self.sc) {
+            panic!("draws that do not fit the scenario: {e}");
+        }
+        self.reset_drawn(seed, Some(draws));
+    }
+
+    fn reset_drawn(&mut self, seed: u64, draws: Option<&Draws>) {
         self.fly_traffic_of(seed);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let spawn = self.sc.spawn;
         let mut i = 0;
+        let mut group = 0;
         for fleet in &self.sc.fleets {
             for _ in &fleet.routes {
-                let n = fleet.aircraft_per_route as usize;
-                let mut ks: Vec<usize> =
-                    rand::seq::index::sample(&mut rng, spawn.slots as usize, n).into_vec();
-                // Aircraft indices along a route follow spawn order.
-                ks.sort_unstable();
-                for k in ks {
-                    self.ac[i].spawn_s = spawn.base_s + spawn.interval_s * k as f64;
+                let own;
+                let ks = match draws {
+                    Some(d) => &d.slots[group],
+                    None => {
+                        own = launch_slots(&mut rng, spawn.slots, fleet.aircraft_per_route);
+                        &own
+                    }
+                };
+                for &k in ks {
+                    self.ac[i].spawn_s = spawn.base_s + spawn.interval_s * f64::from(k);
                     i += 1;
                 }
+                group += 1;
             }
         }
         if let Some(d) = &mut self.dist {
             d.reset(seed);
+            if let Some(dr) = draws {
+                d.set_winds(&dr.wind_mps);
+            }
         }
         for a in &mut self.ac {
             a.status = Status::Pending;
@@ -826,6 +854,20 @@ impl Env {
     /// The scenario.
     pub fn scenario(&self) -> &Arc<Scenario> {
         &self.sc
+    }
+
+    /// Distance of the closest two active aircraft now (true positions), metres; infinite
+    /// with fewer than two. Every pair is measured: for the occasional caller that scores how
+    /// near an episode came to an NMAC, not for every step of every evaluation.
+    pub fn closest_pair_m(&self) -> f64 {
+        let mut best = f64::INFINITY;
+        for (k, &i) in self.alive.iter().enumerate() {
+            let p = self.ac[i].pos;
+            for &j in &self.alive[k + 1..] {
+                best = best.min((self.ac[j].pos - p).norm2());
+            }
+        }
+        best.sqrt()
     }
 
     /// Along-track wind on route `r` this episode, m/s (0 without a wind disturbance).

@@ -5,7 +5,7 @@
 //!   [`Scenario`]; [`layout`] generates city layouts as scenario files);
 //! - the simulator: [`geometry`] of the routes, [`dynamics`] of one step, [`separation`]
 //!   (continuous NMAC detection), [`observation`] (front intruders, normalised features),
-//!   [`neighbours`] (who is near whom, on a grid), [`reward`] (facts to terms), [`disturbance`] (noise, delays and wind, off by default),
+//!   [`neighbours`] (who is near whom, on a grid), [`reward`] (facts to terms), [`disturbance`] (noise, delays and wind, off by default), the [`draws`] an episode's seed makes,
 //!   and [`env`], which steps all of them together;
 //! - the fleet [`policy`]s (random, rule-based, PPOA2C inference) and the network contract
 //!   they share with the learner ([`model`]);
@@ -24,6 +24,7 @@ pub mod action;
 pub mod aircraft;
 pub mod batch;
 pub mod disturbance;
+pub mod draws;
 pub mod dynamics;
 pub mod env;
 pub mod geometry;

@@ -1,5 +1,6 @@
 //! Running whole episodes: fleet policies decide, the simulator steps, records come out.
 
+use crate::draws::Draws;
 use crate::metrics::EpisodeRecord;
 use crate::policy::Policy;
 use crate::reward::RewardTerms;
@@ -81,7 +82,7 @@ impl Runner {
         seed: u64,
         observe: &mut dyn FnMut(&Env, &[Action]),
     ) -> (EpisodeRecord, Vec<Transitions>) {
-        self.begin(env, policies, seed);
+        self.begin(env, policies, seed, None);
         while !env.is_over() {
             if !self.step(env, policies, record, observe) {
                 break;
@@ -94,9 +95,18 @@ impl Runner {
     }
 
     /// Resets `env` and `policies` for an episode of `seed` and clears the buffers.
-    fn begin(&mut self, env: &mut Env, policies: &mut [Box<dyn Policy>], seed: u64) {
+    fn begin(
+        &mut self,
+        env: &mut Env,
+        policies: &mut [Box<dyn Policy>],
+        seed: u64,
+        draws: Option<&Draws>,
+    ) {
         // First: under a traffic mix the reset sets how many aircraft the episode has.
-        env.reset(seed);
+        match draws {
+            Some(d) => env.reset_with(seed, d),
+            None => env.reset(seed),
+        }
         let nf = env.scenario().fleets.len();
         let n = env.aircraft().len();
         self.actions.clear();
@@ -206,14 +216,26 @@ impl Episode {
     /// Resets `env` and `policies` for episode `episode` of `seed`, recording the fleets
     /// `record` marks (as [`Runner::run_recording`]).
     pub fn start(
+        env: Env,
+        policies: Vec<Box<dyn Policy>>,
+        record: Vec<bool>,
+        episode: u64,
+        seed: u64,
+    ) -> Self {
+        Self::start_drawn(env, policies, record, episode, seed, None)
+    }
+
+    /// [`Episode::start`] with `draws` in place of the seed's own ([`Env::reset_with`]).
+    pub fn start_drawn(
         mut env: Env,
         mut policies: Vec<Box<dyn Policy>>,
         record: Vec<bool>,
         episode: u64,
         seed: u64,
+        draws: Option<&Draws>,
     ) -> Self {
         let mut runner = Runner::default();
-        runner.begin(&mut env, &mut policies, seed);
+        runner.begin(&mut env, &mut policies, seed, draws);
         Self {
             runner,
             env,
@@ -252,8 +274,19 @@ impl Episode {
     /// This episode's record, with episode `episode` of `seed` begun in its place on the
     /// same environment and policies (a lane of [`crate::batch::Lanes`] between episodes).
     pub fn restart(&mut self, episode: u64, seed: u64) -> EpisodeRecord {
+        self.restart_drawn(episode, seed, None)
+    }
+
+    /// [`Episode::restart`] with `draws` in place of the seed's own ([`Env::reset_with`]).
+    pub fn restart_drawn(
+        &mut self,
+        episode: u64,
+        seed: u64,
+        draws: Option<&Draws>,
+    ) -> EpisodeRecord {
         let (rec, _) = self.runner.end(&self.env, self.episode, self.seed);
-        self.runner.begin(&mut self.env, &mut self.policies, seed);
+        self.runner
+            .begin(&mut self.env, &mut self.policies, seed, draws);
         self.episode = episode;
         self.seed = seed;
         self.stopped = false;

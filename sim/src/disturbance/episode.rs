@@ -60,16 +60,15 @@ impl DisturbanceState {
     /// Starts an episode: its own random stream, fresh winds, no commands in flight.
     pub(crate) fn reset(&mut self, episode_seed: u64) {
         self.rng = ChaCha8Rng::seed_from_u64(crate::seed::disturbance(episode_seed));
-        let w = self.levels.wind_mps;
-        for x in &mut self.route_wind {
-            *x = if w > 0.0 {
-                self.rng.random_range(-w..=w)
-            } else {
-                0.0
-            };
-        }
+        crate::draws::route_winds(&mut self.rng, self.levels.wind_mps, &mut self.route_wind);
         self.commands.fill(Action::Hold);
         self.first_seen.fill(u32::MAX);
+    }
+
+    /// Replaces this episode's winds (drawn by [`Self::reset`], whose stream goes on to the
+    /// noise as if they had been kept).
+    pub(crate) fn set_winds(&mut self, winds: &[f64]) {
+        self.route_wind.copy_from_slice(winds);
     }
 
     /// Along-track wind on route `r` this episode, m/s.
