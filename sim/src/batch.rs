@@ -303,6 +303,46 @@ pub fn evaluate(
     Ok(records.into_iter().flatten().collect())
 }
 
+/// Flies every episode of `plan` on `threads` threads of `lanes` lanes each, measuring how
+/// near each came to an NMAC, and returns them in episode index order (so the result does
+/// not depend on the threads or lanes); `tick` is called, on a worker thread, as each ends.
+pub fn fly(
+    setup: &EpisodeSetup,
+    plan: &[Planned],
+    threads: usize,
+    lanes: usize,
+    tick: &(dyn Fn() + Sync),
+) -> Result<Vec<Flown>, SetupError> {
+    setup.build()?;
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let mut out: Vec<Flown> = std::thread::scope(|s| {
+        let workers: Vec<_> = (0..threads.max(1))
+            .map(|_| {
+                let next = &next;
+                s.spawn(move || {
+                    let mut todo = std::iter::from_fn(|| {
+                        plan.get(next.fetch_add(1, Ordering::Relaxed)).cloned()
+                    });
+                    let mut got = Vec::new();
+                    // The set-up built above, so it builds here too.
+                    let _ =
+                        Lanes::new(setup.clone(), lanes).run_planned(&mut todo, true, &mut |f| {
+                            tick();
+                            got.push(f);
+                        });
+                    got
+                })
+            })
+            .collect();
+        workers
+            .into_iter()
+            .flat_map(|w| w.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+            .collect()
+    });
+    out.sort_by_key(|f| f.record.episode);
+    Ok(out)
+}
+
 /// The draws of fleet `f`'s policy in the episode of `seed`, as [`crate::policy::Ppoa2cPolicy`]
 /// is reset to.
 fn rng(seed: u64, f: usize) -> ChaCha8Rng {

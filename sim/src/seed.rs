@@ -30,6 +30,11 @@ const DEMO_STREAM: u64 = 0xDE30_0000_0000_0005;
 const IMITATION_ORDER_STREAM: u64 = 0x1A17_0000_0000_0006;
 /// Stream of an episode's draw from its scenario's traffic mix.
 const TRAFFIC_STREAM: u64 = 0x7AF1_0000_0000_0007;
+/// Stream of a rare-event estimate's episodes, disjoint from evaluation's: a stage's
+/// episodes are independent of plain Monte Carlo's of the same base seed.
+const RARE_STREAM: u64 = 0x5A4E_0000_0000_0008;
+/// Stream of a rare-event estimate's proposal draws.
+const PROPOSAL_STREAM: u64 = 0x960F_0000_0000_0009;
 /// Mixed into an episode seed for the company-to-slot draw.
 const PAIRING_MIX: u64 = 0x9A1E_D0C5_0000_0001;
 
@@ -41,6 +46,18 @@ pub fn traffic_draw(seed: u64) -> u64 {
 /// Seed of evaluation episode `i` of a run with base seed `base`.
 pub fn eval_episode(base: u64, i: u64) -> u64 {
     derive(derive(base, EVAL_STREAM), i)
+}
+
+/// Seed of episode `i` of stage `stage` of a rare-event estimate with base seed `base`
+/// (its noise and its policies' draws; the proposal draws its launch slots and winds).
+pub fn rare_episode(base: u64, stage: u64, i: u64) -> u64 {
+    derive(derive(derive(base, RARE_STREAM), stage), i)
+}
+
+/// Seed of the proposal's draws in stage `stage` of a rare-event estimate with base seed
+/// `base`.
+pub fn proposal(base: u64, stage: u64) -> u64 {
+    derive(derive(base, PROPOSAL_STREAM), stage)
 }
 
 /// Seed of training episode `i` of a run with base seed `base`.

@@ -7,6 +7,7 @@
 
 pub mod campaign;
 pub mod interval;
+pub mod proposal;
 pub mod report;
 pub mod summary;
 pub mod tally;
