@@ -90,6 +90,15 @@ pub enum SafetyCommand {
     /// NMACs per flight-hour and per episode with exact intervals, per bottleneck, company
     /// pair and company, and every NMAC episode's seed (docs/safety.md#a-campaign).
     Run(Box<skysep_lab::safety::RunArgs>),
+    /// The NMAC rate of a policy too safe for plain Monte Carlo: importance sampling over the
+    /// episodes' launch slots and winds, its proposal fitted by the cross-entropy method; an
+    /// unbiased estimate with its interval and effective sample size
+    /// (docs/safety.md#rare-event-estimation).
+    Rare(Box<skysep_lab::safety::rare::RareArgs>),
+    /// The most likely distinct failures a rare-event run found: ranked by estimated
+    /// probability, each with its replay, BlueSky `.scn` and the steps where separation was
+    /// lost (docs/safety.md#stress-testing).
+    Stress(skysep_lab::safety::stress::StressArgs),
     /// Several campaigns side by side: a table and the rate against traffic with its
     /// intervals and the 1e-6 per flight-hour line (docs/safety.md#the-report).
     Report(skysep_lab::safety::report::ReportArgs),

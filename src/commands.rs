@@ -378,6 +378,28 @@ pub fn run_safety(cmd: crate::cli::SafetyCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        SafetyCommand::Rare(args) => {
+            let (s, dir) = safety::rare::run_rare(&args)?;
+            println!("{}", safety::rare::table(&s));
+            println!(
+                "{} episodes in {:.1} s ({:.0} episodes/s)",
+                s.stages.iter().map(|x| x.episodes).sum::<u64>() + s.episodes,
+                s.wall_s,
+                s.episodes_per_s
+            );
+            println!(
+                "wrote {}/{{rare.json, table.md, proposal.json, failures.jsonl, scenario.toml}}",
+                dir.display()
+            );
+            Ok(())
+        }
+        SafetyCommand::Stress(args) => {
+            let (top, dir) = safety::stress::run_stress(&args)?;
+            let s = safety::rare::load(&args.run)?;
+            println!("{}", safety::stress::table(&s, &top));
+            println!("wrote {}/{{stress.md, stress.json, rank*/}}", dir.display());
+            Ok(())
+        }
         SafetyCommand::Report(args) => {
             let files = safety::report::run_report(&args)?;
             let table = std::fs::read_to_string(&files[0])?;

@@ -37,6 +37,10 @@ pub struct EpisodeArgs {
     /// The run's first evaluation episode that has an NMAC.
     #[arg(long, conflicts_with = "seed")]
     pub first_nmac: bool,
+    /// The run's K-th listed failure (0-based), for a `skysep safety rare` run: its episode
+    /// re-flown with the launch slots and winds its proposal drew, and checked.
+    #[arg(long, value_name = "K", conflicts_with_all = ["episode", "first_nmac", "seed"])]
+    pub failure: Option<u64>,
     /// Episode seed: the run's evaluation episode with this seed, or (without --run) a new
     /// episode with the policies given by --a/--b/--fleet.
     #[arg(long)]
@@ -237,8 +241,70 @@ pub fn run_policies(run: &Path) -> anyhow::Result<RunPolicies> {
     })
 }
 
+/// Re-flies failure `k` of the rare-event run in `run` with its draws, checked against its
+/// listing.
+pub fn replay_failure(run: &Path, k: u64) -> anyhow::Result<Replayed> {
+    let summary = crate::safety::rare::load(run)?;
+    let sc = run_scenario(run, run)?;
+    if summary.policies.len() != sc.fleets.len() {
+        bail!(
+            "--run: rare.json names {} policies for {} fleets",
+            summary.policies.len(),
+            sc.fleets.len()
+        );
+    }
+    let policies = sc
+        .fleets
+        .iter()
+        .zip(&summary.policies)
+        .map(|(f, spec)| run_policy(run, &f.name, spec))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let f = crate::safety::rare::failure(run, k)?;
+    f.draws
+        .validate(&sc)
+        .map_err(|e| anyhow::anyhow!("--failure {k}: {e}"))?;
+    let mode = match summary.ppoa2c_actions.as_str() {
+        "sample" => ActionMode::Sample,
+        _ => ActionMode::Greedy,
+    };
+    let mut setup = EpisodeSetup::new(Arc::clone(&sc), summary.rule_params);
+    for p in &policies {
+        setup = setup.slot(p.clone(), load_weights(p, "checkpoint")?, mode);
+    }
+    let (mut env, mut built) = setup.build()?;
+    let (record, track) = Runner::default().run_tracked_drawn(
+        &mut env,
+        &mut built,
+        f.episode,
+        f.seed,
+        Some(&f.draws),
+    );
+    let first = record.nmac_events.first().map(|e| e.t_s);
+    if record.nmac_total != f.nmacs || first != Some(f.first_t_s) {
+        bail!(
+            "--failure {k}: re-flown, the episode has {} NMACs (first at {first:?} s), the run listed {} (first at {} s): its checkpoints or the simulator changed since",
+            record.nmac_total,
+            f.nmacs,
+            f.first_t_s
+        );
+    }
+    Ok(Replayed {
+        scenario: sc,
+        policies,
+        record,
+        track,
+        source: Some((run.to_path_buf(), f.episode)),
+    })
+}
+
 /// Re-simulates the episode `args` names.
 pub fn replay_episode(args: &EpisodeArgs) -> anyhow::Result<Replayed> {
+    if let Some(k) = args.failure {
+        let Some(run) = &args.run else {
+            bail!("--failure: picks from a rare-event run's failures.jsonl, so it needs --run");
+        };
+        return replay_failure(run, k);
+    }
     let Some(run) = &args.run else {
         let Some(seed) = args.seed else {
             bail!("--seed: needed without --run (which episode to simulate)");
@@ -594,6 +660,7 @@ mod tests {
             run: None,
             episode: None,
             first_nmac: false,
+            failure: None,
             seed: Some(seed),
             scenario: ScenarioArgs { scenario: None },
             fleets: FleetArgs {

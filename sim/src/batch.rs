@@ -90,7 +90,8 @@ pub struct Planned {
 pub struct Flown {
     /// The episode's record.
     pub record: EpisodeRecord,
-    /// The least distance between two active aircraft at any decision step, metres; 0 when
+    /// The least distance between two active aircraft of different routes at any decision
+    /// step ([`Env::closest_pair_m`]), metres; 0 when
     /// the episode had an NMAC (infinite when not measured).
     pub closest_m: f64,
 }
@@ -474,6 +475,14 @@ mod tests {
                 f.closest_m
             );
             assert_eq!(f.closest_m == 0.0, alone.nmac_total > 0);
+            // Below d_NMAC at a step's end is an NMAC that step's continuous detection saw.
+            if alone.nmac_total == 0 {
+                assert!(
+                    f.closest_m >= s.scenario.separation.nmac_m,
+                    "{}",
+                    f.closest_m
+                );
+            }
         }
     }
 
@@ -498,9 +507,6 @@ mod tests {
         };
         let (a, b) = (fly(&own), fly(&other));
         assert_ne!(a.record, b.record);
-        // Five aircraft launched in consecutive slots follow each other at the launch
-        // interval: the closest pair is no farther apart than that spacing.
-        let sp = s.scenario.spawn.interval_s * s.scenario.spawn.initial_speed_mps;
-        assert!(b.closest_m <= sp * 1.01, "{} > {sp}", b.closest_m);
+        assert!(a.closest_m.is_finite() && b.closest_m.is_finite());
     }
 }

@@ -856,15 +856,20 @@ impl Env {
         &self.sc
     }
 
-    /// Distance of the closest two active aircraft now (true positions), metres; infinite
-    /// with fewer than two. Every pair is measured: for the occasional caller that scores how
-    /// near an episode came to an NMAC, not for every step of every evaluation.
+    /// Distance of the closest two active aircraft of different routes now (true
+    /// positions), metres; infinite without such a pair. Aircraft of one route are left out:
+    /// each launches a fixed spacing behind the one before, so they would make every
+    /// episode's closest pair that spacing. Every pair is measured: for the occasional caller
+    /// that scores how near an episode came to an NMAC, not for every step of every
+    /// evaluation.
     pub fn closest_pair_m(&self) -> f64 {
         let mut best = f64::INFINITY;
         for (k, &i) in self.alive.iter().enumerate() {
-            let p = self.ac[i].pos;
+            let (p, r) = (self.ac[i].pos, self.ac[i].route);
             for &j in &self.alive[k + 1..] {
-                best = best.min((self.ac[j].pos - p).norm2());
+                if self.ac[j].route != r {
+                    best = best.min((self.ac[j].pos - p).norm2());
+                }
             }
         }
         best.sqrt()

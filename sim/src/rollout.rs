@@ -51,7 +51,7 @@ impl Runner {
         episode: u64,
         seed: u64,
     ) -> (EpisodeRecord, Vec<Transitions>) {
-        self.run_inner(env, policies, record, episode, seed, &mut |_, _| {})
+        self.run_inner(env, policies, record, episode, seed, None, &mut |_, _| {})
     }
 
     /// [`Runner::run`], also recording what happened at every decision step as a
@@ -63,10 +63,29 @@ impl Runner {
         episode: u64,
         seed: u64,
     ) -> (EpisodeRecord, Track) {
+        self.run_tracked_drawn(env, policies, episode, seed, None)
+    }
+
+    /// [`Runner::run_tracked`] with `draws` in place of the seed's own ([`Env::reset_with`]):
+    /// the replay of an episode a proposal or a search chose.
+    pub fn run_tracked_drawn(
+        &mut self,
+        env: &mut Env,
+        policies: &mut [Box<dyn Policy>],
+        episode: u64,
+        seed: u64,
+        draws: Option<&Draws>,
+    ) -> (EpisodeRecord, Track) {
         let mut rec = TrackRecorder::new(env);
-        let (record, _) = self.run_inner(env, policies, &[], episode, seed, &mut |env, actions| {
-            rec.frame(env, actions)
-        });
+        let (record, _) = self.run_inner(
+            env,
+            policies,
+            &[],
+            episode,
+            seed,
+            draws,
+            &mut |env, actions| rec.frame(env, actions),
+        );
         (record, rec.finish(env))
     }
 
@@ -80,9 +99,10 @@ impl Runner {
         record: &[bool],
         episode: u64,
         seed: u64,
+        draws: Option<&Draws>,
         observe: &mut dyn FnMut(&Env, &[Action]),
     ) -> (EpisodeRecord, Vec<Transitions>) {
-        self.begin(env, policies, seed, None);
+        self.begin(env, policies, seed, draws);
         while !env.is_over() {
             if !self.step(env, policies, record, observe) {
                 break;

@@ -8,7 +8,9 @@
 pub mod campaign;
 pub mod interval;
 pub mod proposal;
+pub mod rare;
 pub mod report;
+pub mod stress;
 pub mod summary;
 pub mod tally;
 
@@ -23,9 +25,10 @@ use crate::load::{load_toml, load_weights};
 use crate::request::{ActionArg, DisturbanceArgs, FleetArgs, ScenarioArgs};
 pub use summary::CampaignSummary;
 
-/// `skysep safety run`.
+/// What a campaign flies: the scenario, policies, traffic, disturbances, seeds and cores
+/// (shared by `skysep safety run`, `rare` and `stress`).
 #[derive(Args, Debug, Clone)]
-pub struct RunArgs {
+pub struct FlyArgs {
     /// The scenario file (the built-in Frisco layout when absent).
     #[command(flatten)]
     pub scenario: ScenarioArgs,
@@ -38,10 +41,7 @@ pub struct RunArgs {
     /// Disturbances on top of the scenario's.
     #[command(flatten)]
     pub disturbance: DisturbanceArgs,
-    /// Episodes in all; a campaign resumed in its directory runs the ones it lacks.
-    #[arg(long, default_value_t = 100_000, allow_negative_numbers = true)]
-    pub episodes: u64,
-    /// Base seed: episode i flies the seed `skysep eval --seed` gives its episode i.
+    /// Base seed (in `run`, episode i flies the seed `skysep eval --seed` gives its episode i).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Worker threads (default: all cores).
@@ -61,6 +61,17 @@ pub struct RunArgs {
     /// Confidence level of the intervals.
     #[arg(long, default_value_t = 0.95)]
     pub confidence: f64,
+}
+
+/// `skysep safety run`.
+#[derive(Args, Debug, Clone)]
+pub struct RunArgs {
+    /// What the campaign flies.
+    #[command(flatten)]
+    pub fly: FlyArgs,
+    /// Episodes in all; a campaign resumed in its directory runs the ones it lacks.
+    #[arg(long, default_value_t = 100_000, allow_negative_numbers = true)]
+    pub episodes: u64,
     /// Full records kept of the first this many NMAC episodes (for `skysep replay --run`);
     /// every NMAC episode's seed is listed whatever this is.
     #[arg(long, default_value_t = 10_000)]
@@ -72,6 +83,90 @@ pub struct RunArgs {
     /// campaign of the same settings there is resumed or extended.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+}
+
+/// A campaign's flying, checked and built from [`FlyArgs`].
+pub struct Flying {
+    /// The scenario flown (traffic and disturbances applied).
+    pub sc: std::sync::Arc<skysep_sim::Scenario>,
+    /// Each company's policy.
+    pub policies: Vec<skysep_sim::policy::PolicySpec>,
+    /// How every episode is set up.
+    pub setup: EpisodeSetup,
+    /// Worker threads.
+    pub threads: usize,
+    /// Lanes per thread.
+    pub lanes: usize,
+    /// How ppoa2c policies pick actions.
+    pub mode: skysep_sim::policy::ActionMode,
+    /// Rule-based thresholds.
+    pub rule: RuleParams,
+}
+
+impl Flying {
+    /// `label`-safe name of the policy combination, e.g. `rule-basedX+rule-basedY`.
+    pub fn combo(&self) -> String {
+        let v: Vec<String> = self
+            .policies
+            .iter()
+            .map(|p| p.label().replace(':', ""))
+            .collect();
+        v.join("+")
+    }
+}
+
+impl FlyArgs {
+    /// Checks every flag and builds the set-up (a policy that does not load is an error
+    /// naming its flag).
+    pub fn build(&self) -> anyhow::Result<Flying> {
+        if !(self.confidence > 0.0 && self.confidence < 1.0) {
+            bail!(
+                "--confidence: must be strictly between 0 and 1, got {}",
+                self.confidence
+            );
+        }
+        if self.traffic == 0 {
+            bail!("--traffic: must be at least 1");
+        }
+        let mut sc = self.scenario.load()?;
+        if self.traffic > 1 {
+            if !sc.traffic_multiples().is_empty() {
+                bail!(
+                    "--traffic: the scenario already mixes traffic multiples ([traffic] multiples); give one or the other"
+                );
+            }
+            sc = std::sync::Arc::new(
+                sc.with_traffic_times(self.traffic)
+                    .map_err(|e| anyhow::anyhow!("--traffic {}: {e}", self.traffic))?,
+            );
+        }
+        let sc = self.disturbance.apply(sc)?;
+        let (policies, _) = self
+            .fleets
+            .resolve_with_configs(&sc, PolicyKind::RuleBased)?;
+        let threads = crate::eval::threads(self.threads)?;
+        let rule = load_toml::<RuleParams>(&self.rule_params, "--rule-params")?;
+        let mode = self.ppo_actions.into();
+        let mut setup = EpisodeSetup::new(std::sync::Arc::clone(&sc), rule);
+        for p in &policies {
+            setup = setup.slot(p.clone(), load_weights(p, "policy")?, mode);
+        }
+        setup.build()?;
+        let lanes = match self.lanes {
+            Some(0) => bail!("--lanes: must be at least 1"),
+            Some(l) => l,
+            None => skysep_sim::batch::lanes_for(&setup),
+        };
+        Ok(Flying {
+            sc,
+            policies,
+            setup,
+            threads,
+            lanes,
+            mode,
+            rule,
+        })
+    }
 }
 
 /// `skysep safety interval`.
@@ -96,62 +191,27 @@ pub fn run_campaign(args: &RunArgs) -> anyhow::Result<(campaign::Outcome, String
     if args.episodes == 0 {
         bail!("--episodes: must be at least 1");
     }
-    if !(args.confidence > 0.0 && args.confidence < 1.0) {
-        bail!(
-            "--confidence: must be strictly between 0 and 1, got {}",
-            args.confidence
-        );
-    }
     if !(args.save_every_s.is_finite() && args.save_every_s >= 0.0) {
         bail!(
             "--save-every-s: must be a number ≥ 0, got {}",
             args.save_every_s
         );
     }
-    if args.traffic == 0 {
-        bail!("--traffic: must be at least 1");
-    }
-    let mut sc = args.scenario.load()?;
-    if args.traffic > 1 {
-        if !sc.traffic_multiples().is_empty() {
-            bail!(
-                "--traffic: the scenario already mixes traffic multiples ([traffic] multiples); give one or the other"
-            );
-        }
-        sc = std::sync::Arc::new(
-            sc.with_traffic_times(args.traffic)
-                .map_err(|e| anyhow::anyhow!("--traffic {}: {e}", args.traffic))?,
-        );
-    }
-    let sc = args.disturbance.apply(sc)?;
-    let (policies, _) = args
-        .fleets
-        .resolve_with_configs(&sc, PolicyKind::RuleBased)?;
-    let threads = crate::eval::threads(args.threads)?;
-    let rule = load_toml::<RuleParams>(&args.rule_params, "--rule-params")?;
-    let mode = args.ppo_actions.into();
-    let mut setup = EpisodeSetup::new(std::sync::Arc::clone(&sc), rule);
-    for p in &policies {
-        setup = setup.slot(p.clone(), load_weights(p, "policy")?, mode);
-    }
-    setup.build()?;
-    let lanes = match args.lanes {
-        Some(0) => bail!("--lanes: must be at least 1"),
-        Some(l) => l,
-        None => skysep_sim::batch::lanes_for(&setup),
-    };
-    let identity = campaign::identity(&sc, &policies, mode, rule, args.seed, args.traffic)?;
-    let combo: Vec<String> = policies
-        .iter()
-        .map(|p| p.label().replace(':', ""))
-        .collect();
+    let fly = &args.fly;
+    let flying = fly.build()?;
+    let combo = flying.combo();
+    let Flying {
+        sc,
+        policies,
+        setup,
+        threads,
+        lanes,
+        mode,
+        rule,
+    } = flying;
+    let identity = campaign::identity(&sc, &policies, mode, rule, fly.seed, fly.traffic)?;
     let dir = args.out.clone().unwrap_or_else(|| {
-        PathBuf::from("runs/safety").join(format!(
-            "{}-x{}-s{}",
-            combo.join("+"),
-            args.traffic,
-            args.seed
-        ))
+        PathBuf::from("runs/safety").join(format!("{}-x{}-s{}", combo, fly.traffic, fly.seed))
     });
     let plan = campaign::Plan {
         setup,
@@ -160,7 +220,7 @@ pub fn run_campaign(args: &RunArgs) -> anyhow::Result<(campaign::Outcome, String
         threads,
         lanes,
         keep_failures: args.keep_failures,
-        confidence: args.confidence,
+        confidence: fly.confidence,
         state_every: std::time::Duration::from_secs_f64(args.save_every_s),
         identity: identity.clone(),
     };
@@ -175,9 +235,9 @@ pub fn run_campaign(args: &RunArgs) -> anyhow::Result<(campaign::Outcome, String
         scenario: sc.name.clone(),
         policies: identity.policies.clone(),
         ppoa2c_actions: identity.ppoa2c_actions.clone(),
-        seed: args.seed,
+        seed: fly.seed,
         rule_params: rule,
-        traffic: args.traffic,
+        traffic: fly.traffic,
         disturbance: sc.disturbance,
         threads,
         wall_s: out.state.wall_s,

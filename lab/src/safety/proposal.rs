@@ -191,56 +191,27 @@ impl WindLaw {
     }
 }
 
-/// A proposal over an episode's draws: the nominal law with weight `mix`, a fitted one with
-/// the rest.
+/// One product law over an episode's draws: a slot law per launch group, a wind law per
+/// route.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Proposal {
-    /// The fitted part's law per launch group.
+pub struct Component {
+    /// Per launch group.
     pub slots: Vec<SlotLaw>,
-    /// The fitted part's law per route.
+    /// Per route.
     pub winds: Vec<WindLaw>,
-    /// Weight of the nominal law in the mixture, in (0, 1]; 1 is plain Monte Carlo.
-    pub mix: f64,
-    /// The nominal laws (uniform), kept to weigh draws.
-    nominal_slots: Vec<SlotLaw>,
-    nominal_winds: Vec<WindLaw>,
 }
 
-impl Proposal {
-    /// The nominal law of `sc`'s draws (every weight 1), with `bins` wind bins per route.
-    pub fn nominal(sc: &Scenario, bins: usize, mix: f64) -> Self {
-        let slots: Vec<SlotLaw> = groups(sc)
+impl Component {
+    /// Log-density of `d`.
+    pub fn log_density(&self, d: &Draws) -> f64 {
+        let s: f64 = self
+            .slots
             .iter()
-            .map(|g| SlotLaw::uniform(sc.spawn.slots as usize, g.aircraft as usize))
-            .collect();
-        let winds: Vec<WindLaw> = (0..sc.routes.len())
-            .map(|_| WindLaw::uniform(sc.disturbance.wind_mps, bins))
-            .collect();
-        Self {
-            nominal_slots: slots.clone(),
-            nominal_winds: winds.clone(),
-            slots,
-            winds,
-            mix,
-        }
-    }
-
-    /// Draws from the mixture.
-    pub fn sample(&self, rng: &mut ChaCha8Rng) -> Draws {
-        let (s, w) = if rng.random::<f64>() < self.mix {
-            (&self.nominal_slots, &self.nominal_winds)
-        } else {
-            (&self.slots, &self.winds)
-        };
-        Draws {
-            slots: s.iter().map(|l| l.sample(rng)).collect(),
-            wind_mps: w.iter().map(|l| l.sample(rng)).collect(),
-        }
-    }
-
-    fn log_density(slots: &[SlotLaw], winds: &[WindLaw], d: &Draws) -> f64 {
-        let s: f64 = slots.iter().zip(&d.slots).map(|(l, x)| l.log_prob(x)).sum();
-        let w: f64 = winds
+            .zip(&d.slots)
+            .map(|(l, x)| l.log_prob(x))
+            .sum();
+        let w: f64 = self
+            .winds
             .iter()
             .zip(&d.wind_mps)
             .map(|(l, &x)| l.log_density(x))
@@ -248,21 +219,15 @@ impl Proposal {
         s + w
     }
 
-    /// Log-likelihood of `d` under the nominal law (the same for every draw of a scenario:
-    /// its launch slots and winds are uniform).
-    pub fn nominal_log_likelihood(&self, d: &Draws) -> f64 {
-        Self::log_density(&self.nominal_slots, &self.nominal_winds, d)
+    fn sample(&self, rng: &mut ChaCha8Rng) -> Draws {
+        Draws {
+            slots: self.slots.iter().map(|l| l.sample(rng)).collect(),
+            wind_mps: self.winds.iter().map(|l| l.sample(rng)).collect(),
+        }
     }
 
-    /// The likelihood ratio `p(d) / q(d)` of nominal to proposal, at most `1 / mix`.
-    pub fn weight(&self, d: &Draws) -> f64 {
-        let lp = self.nominal_log_likelihood(d);
-        let lq = Self::log_density(&self.slots, &self.winds, d);
-        1.0 / (self.mix + (1.0 - self.mix) * (lq - lp).exp())
-    }
-
-    /// The cross-entropy update: the fitted part refitted to `elite` (draws with their
-    /// weights), smoothed by `smoothing` toward the fit. Unchanged without elite weight.
+    /// The weighted maximum-likelihood fit to `elite`, smoothed by `smoothing` toward this
+    /// law (the cross-entropy update of one product law). Unchanged without elite weight.
     pub fn fit(&self, elite: &[(&Draws, f64)], smoothing: f64) -> Self {
         let total: f64 = elite.iter().map(|e| e.1).sum();
         if !(total > 0.0 && total.is_finite()) {
@@ -298,6 +263,160 @@ impl Proposal {
             }
             let s: f64 = law.bins.iter().sum();
             law.bins.iter_mut().for_each(|b| *b /= s);
+        }
+        next
+    }
+}
+
+/// Expectation-maximisation rounds of a mixture fit.
+const EM_ROUNDS: usize = 25;
+
+/// A proposal over an episode's draws: the nominal law with weight `mix`, a fitted mixture
+/// of product laws with the rest. One component is the classic cross-entropy proposal; more
+/// capture failures that need draws to go together (one route's tailwind with another's
+/// headwind, two groups' slots in step), which a product law spreads over every
+/// combination.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Proposal {
+    /// The fitted mixture's components.
+    pub components: Vec<Component>,
+    /// Their shares, adding up to 1.
+    pub shares: Vec<f64>,
+    /// Weight of the nominal law in the mixture, in (0, 1]; 1 is plain Monte Carlo.
+    pub mix: f64,
+    /// The nominal law (uniform), kept to weigh draws.
+    nominal: Component,
+}
+
+/// `ln Σ exp(x)`.
+fn log_sum_exp(xs: &[f64]) -> f64 {
+    let m = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if m == f64::NEG_INFINITY {
+        return m;
+    }
+    m + xs.iter().map(|x| (x - m).exp()).sum::<f64>().ln()
+}
+
+impl Proposal {
+    /// The nominal law of `sc`'s draws (every weight 1), with `bins` wind bins per route.
+    pub fn nominal(sc: &Scenario, bins: usize, mix: f64) -> Self {
+        let nominal = Component {
+            slots: groups(sc)
+                .iter()
+                .map(|g| SlotLaw::uniform(sc.spawn.slots as usize, g.aircraft as usize))
+                .collect(),
+            winds: (0..sc.routes.len())
+                .map(|_| WindLaw::uniform(sc.disturbance.wind_mps, bins))
+                .collect(),
+        };
+        Self {
+            components: vec![nominal.clone()],
+            shares: vec![1.0],
+            mix,
+            nominal,
+        }
+    }
+
+    /// Draws from the mixture.
+    pub fn sample(&self, rng: &mut ChaCha8Rng) -> Draws {
+        if rng.random::<f64>() < self.mix {
+            return self.nominal.sample(rng);
+        }
+        let mut u = rng.random::<f64>();
+        let mut pick = self.components.len() - 1;
+        for (c, &s) in self.shares.iter().enumerate() {
+            if u < s {
+                pick = c;
+                break;
+            }
+            u -= s;
+        }
+        self.components[pick].sample(rng)
+    }
+
+    /// Log-density of `d` under the fitted mixture (without the nominal share).
+    fn fitted_log_density(&self, d: &Draws) -> f64 {
+        let terms: Vec<f64> = self
+            .components
+            .iter()
+            .zip(&self.shares)
+            .map(|(c, &s)| s.ln() + c.log_density(d))
+            .collect();
+        log_sum_exp(&terms)
+    }
+
+    /// Log-likelihood of `d` under the nominal law (the same for every draw of a scenario:
+    /// its launch slots and winds are uniform).
+    pub fn nominal_log_likelihood(&self, d: &Draws) -> f64 {
+        self.nominal.log_density(d)
+    }
+
+    /// The likelihood ratio `p(d) / q(d)` of nominal to proposal, at most `1 / mix`.
+    pub fn weight(&self, d: &Draws) -> f64 {
+        let lp = self.nominal_log_likelihood(d);
+        let lq = self.fitted_log_density(d);
+        1.0 / (self.mix + (1.0 - self.mix) * (lq - lp).exp())
+    }
+
+    /// The cross-entropy update with a mixture of `k` components: expectation-maximisation
+    /// on `elite` (draws with their weights), each component smoothed by `smoothing` toward
+    /// its predecessor. A proposal with another number of components starts its `k` from
+    /// elite draws spread over the elite, each a law leaning halfway toward its draw.
+    /// Unchanged without elite weight.
+    pub fn fit(&self, elite: &[(&Draws, f64)], smoothing: f64, k: usize) -> Self {
+        let total: f64 = elite.iter().map(|e| e.1).sum();
+        if !(total > 0.0 && total.is_finite()) || elite.is_empty() {
+            return self.clone();
+        }
+        let k = k.clamp(1, elite.len());
+        let prev: Vec<Component> = if self.components.len() == k {
+            self.components.clone()
+        } else if k == 1 {
+            vec![self.components[0].clone()]
+        } else {
+            let mut order: Vec<usize> = (0..elite.len()).collect();
+            order.sort_by(|&a, &b| elite[b].1.total_cmp(&elite[a].1));
+            (0..k)
+                .map(|c| {
+                    let d = elite[order[c * order.len() / k]].0;
+                    self.nominal.fit(&[(d, 1.0)], 0.5)
+                })
+                .collect()
+        };
+        let mut next = Self {
+            components: prev.clone(),
+            shares: vec![1.0 / k as f64; k],
+            ..self.clone()
+        };
+        let rounds = if k == 1 { 1 } else { EM_ROUNDS };
+        for _ in 0..rounds {
+            // E: each elite draw's responsibility of each component.
+            let resp: Vec<Vec<f64>> = elite
+                .iter()
+                .map(|(d, _)| {
+                    let l: Vec<f64> = next
+                        .components
+                        .iter()
+                        .zip(&next.shares)
+                        .map(|(c, &s)| s.ln() + c.log_density(d))
+                        .collect();
+                    let z = log_sum_exp(&l);
+                    l.iter().map(|x| (x - z).exp()).collect()
+                })
+                .collect();
+            // M: each component refitted to its share of the elite.
+            for c in 0..k {
+                let ew: Vec<(&Draws, f64)> = elite
+                    .iter()
+                    .zip(&resp)
+                    .map(|((d, w), r)| (*d, w * r[c]))
+                    .collect();
+                let wc: f64 = ew.iter().map(|e| e.1).sum();
+                next.shares[c] = (wc / total).max(1e-3);
+                next.components[c] = prev[c].fit(&ew, smoothing);
+            }
+            let s: f64 = next.shares.iter().sum();
+            next.shares.iter_mut().for_each(|x| *x /= s);
         }
         next
     }
@@ -417,31 +536,36 @@ mod tests {
             .map(|d| (d, nominal.weight(d)))
             .collect();
         assert!(!elite.is_empty());
-        let q = nominal.fit(&elite, 0.9);
-        assert_ne!(q, nominal);
-        let n = 40_000;
-        let (mut s, mut s2, mut hits, mut wsum) = (0.0, 0.0, 0u32, 0.0);
-        for _ in 0..n {
-            let d = q.sample(&mut rng);
-            let w = q.weight(&d);
-            assert!(w <= 1.0 / 0.2 + 1e-9, "a weight above 1/mix: {w}");
-            wsum += w;
-            if event(&d) {
-                hits += 1;
-                s += w;
-                s2 += w * w;
+        for k in [1, 3] {
+            let q = nominal.fit(&elite, 0.9, k);
+            assert_ne!(q, nominal);
+            let n = 40_000;
+            let (mut s, mut s2, mut hits, mut wsum) = (0.0, 0.0, 0u32, 0.0);
+            for _ in 0..n {
+                let d = q.sample(&mut rng);
+                let w = q.weight(&d);
+                assert!(w <= 1.0 / 0.2 + 1e-9, "a weight above 1/mix: {w}");
+                wsum += w;
+                if event(&d) {
+                    hits += 1;
+                    s += w;
+                    s2 += w * w;
+                }
             }
+            let mean = s / f64::from(n);
+            let se = ((s2 / f64::from(n) - mean * mean) / f64::from(n)).sqrt();
+            assert!(
+                (mean - exact).abs() < 4.0 * se,
+                "{k}: {mean} ± {se} vs {exact}"
+            );
+            // The proposal found the event far more often than the nominal law would.
+            assert!(f64::from(hits) / f64::from(n) > 10.0 * exact, "{hits}");
+            // Weights average to 1 (they are a density ratio).
+            assert!(
+                (wsum / f64::from(n) - 1.0).abs() < 0.05,
+                "{}",
+                wsum / f64::from(n)
+            );
         }
-        let mean = s / f64::from(n);
-        let se = ((s2 / f64::from(n) - mean * mean) / f64::from(n)).sqrt();
-        assert!((mean - exact).abs() < 4.0 * se, "{mean} ± {se} vs {exact}");
-        // The proposal found the event far more often than the nominal law would.
-        assert!(f64::from(hits) / f64::from(n) > 10.0 * exact, "{hits}");
-        // Weights average to 1 (they are a density ratio).
-        assert!(
-            (wsum / f64::from(n) - 1.0).abs() < 0.05,
-            "{}",
-            wsum / f64::from(n)
-        );
     }
 }
