@@ -304,14 +304,15 @@ pub fn evaluate(
     Ok(records.into_iter().flatten().collect())
 }
 
-/// Flies every episode of `plan` on `threads` threads of `lanes` lanes each, measuring how
-/// near each came to an NMAC, and returns them in episode index order (so the result does
+/// Flies every episode of `plan` on `threads` threads of `lanes` lanes each, with `closest`
+/// measuring how near each came to an NMAC, and returns them in episode index order (so the result does
 /// not depend on the threads or lanes); `tick` is called, on a worker thread, as each ends.
 pub fn fly(
     setup: &EpisodeSetup,
     plan: &[Planned],
     threads: usize,
     lanes: usize,
+    closest: bool,
     tick: &(dyn Fn() + Sync),
 ) -> Result<Vec<Flown>, SetupError> {
     setup.build()?;
@@ -326,11 +327,14 @@ pub fn fly(
                     });
                     let mut got = Vec::new();
                     // The set-up built above, so it builds here too.
-                    let _ =
-                        Lanes::new(setup.clone(), lanes).run_planned(&mut todo, true, &mut |f| {
+                    let _ = Lanes::new(setup.clone(), lanes).run_planned(
+                        &mut todo,
+                        closest,
+                        &mut |f| {
                             tick();
                             got.push(f);
-                        });
+                        },
+                    );
                     got
                 })
             })

@@ -51,7 +51,8 @@ impl Runner {
         episode: u64,
         seed: u64,
     ) -> (EpisodeRecord, Vec<Transitions>) {
-        self.run_inner(env, policies, record, episode, seed, None, &mut |_, _| {})
+        self.begin(env, policies, seed, None);
+        self.run_inner(env, policies, record, episode, seed, &mut |_, _| {})
     }
 
     /// [`Runner::run`], also recording what happened at every decision step as a
@@ -77,21 +78,16 @@ impl Runner {
         draws: Option<&Draws>,
     ) -> (EpisodeRecord, Track) {
         let mut rec = TrackRecorder::new(env);
-        let (record, _) = self.run_inner(
-            env,
-            policies,
-            &[],
-            episode,
-            seed,
-            draws,
-            &mut |env, actions| rec.frame(env, actions),
-        );
+        self.begin(env, policies, seed, draws);
+        let (record, _) = self.run_inner(env, policies, &[], episode, seed, &mut |env, actions| {
+            rec.frame(env, actions)
+        });
         (record, rec.finish(env))
     }
 
-    /// The episode loop; `observe` sees the environment and the actions decided at every
-    /// decision step, and once more after the last step (before anything is decided, with
-    /// the actions of the step before).
+    /// The loop of an episode [`Runner::begin`] started; `observe` sees the environment and
+    /// the actions decided at every decision step, and once more after the last step (before
+    /// anything is decided, with the actions of the step before).
     fn run_inner(
         &mut self,
         env: &mut Env,
@@ -99,10 +95,8 @@ impl Runner {
         record: &[bool],
         episode: u64,
         seed: u64,
-        draws: Option<&Draws>,
         observe: &mut dyn FnMut(&Env, &[Action]),
     ) -> (EpisodeRecord, Vec<Transitions>) {
-        self.begin(env, policies, seed, draws);
         while !env.is_over() {
             if !self.step(env, policies, record, observe) {
                 break;

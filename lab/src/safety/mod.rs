@@ -198,48 +198,39 @@ pub fn run_campaign(args: &RunArgs) -> anyhow::Result<(campaign::Outcome, String
         );
     }
     let fly = &args.fly;
-    let flying = fly.build()?;
-    let combo = flying.combo();
-    let Flying {
-        sc,
-        policies,
-        setup,
-        threads,
-        lanes,
-        mode,
-        rule,
-    } = flying;
-    let identity = campaign::identity(&sc, &policies, mode, rule, fly.seed, fly.traffic)?;
+    let f = fly.build()?;
+    let combo = f.combo();
+    let identity = campaign::identity(&f.sc, &f.policies, f.mode, f.rule, fly.seed, fly.traffic)?;
     let dir = args.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs/safety").join(format!("{}-x{}-s{}", combo, fly.traffic, fly.seed))
     });
     let plan = campaign::Plan {
-        setup,
-        policies: policies.clone(),
+        setup: f.setup.clone(),
+        policies: f.policies.clone(),
         episodes: args.episodes,
-        threads,
-        lanes,
+        threads: f.threads,
+        lanes: f.lanes,
         keep_failures: args.keep_failures,
         confidence: fly.confidence,
         state_every: std::time::Duration::from_secs_f64(args.save_every_s),
         identity: identity.clone(),
     };
     tracing::info!(
-        scenario = %sc.name, episodes = args.episodes, threads, dir = %dir.display(),
+        scenario = %f.sc.name, episodes = args.episodes, threads = f.threads, dir = %dir.display(),
         "safety campaign of {}",
-        policies.iter().map(|p| p.to_string()).collect::<Vec<_>>().join(" + ")
+        f.policies.iter().map(|p| p.to_string()).collect::<Vec<_>>().join(" + ")
     );
     let out = campaign::run(&plan, &dir, "safety")?;
     let summary = CampaignSummary {
         kind: "safety".into(),
-        scenario: sc.name.clone(),
+        scenario: f.sc.name.clone(),
         policies: identity.policies.clone(),
         ppoa2c_actions: identity.ppoa2c_actions.clone(),
         seed: fly.seed,
-        rule_params: rule,
+        rule_params: f.rule,
         traffic: fly.traffic,
-        disturbance: sc.disturbance,
-        threads,
+        disturbance: f.sc.disturbance,
+        threads: f.threads,
         wall_s: out.state.wall_s,
         estimate: out.estimate.clone(),
     };
@@ -248,7 +239,7 @@ pub fn run_campaign(args: &RunArgs) -> anyhow::Result<(campaign::Outcome, String
         &serde_json::to_vec_pretty(&summary)?,
     )?;
     // What `skysep replay --run` re-simulates in.
-    std::fs::write(dir.join("scenario.toml"), sc.to_toml())
+    std::fs::write(dir.join("scenario.toml"), f.sc.to_toml())
         .with_context(|| format!("writing {}/scenario.toml", dir.display()))?;
     let table = report::run_table(&summary);
     std::fs::write(dir.join("table.md"), &table)

@@ -26,6 +26,19 @@ use skysep_sim::draws::{Draws, groups};
 /// No fitted inclusion or bin probability goes below this (nor, for slots, above 1 − it).
 const FLOOR: f64 = 1e-3;
 
+/// An index drawn with the probabilities `probs` (adding up to 1; the last takes what
+/// rounding leaves).
+fn pick(probs: &[f64], rng: &mut ChaCha8Rng) -> usize {
+    let mut u = rng.random::<f64>();
+    for (i, &p) in probs.iter().enumerate() {
+        if u < p {
+            return i;
+        }
+        u -= p;
+    }
+    probs.len() - 1
+}
+
 /// The conditional Poisson law of one launch group's slot set.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SlotLaw {
@@ -177,15 +190,7 @@ impl WindLaw {
         if self.bins.is_empty() {
             return 0.0;
         }
-        let mut u = rng.random::<f64>();
-        let mut k = self.bins.len() - 1;
-        for (i, &p) in self.bins.iter().enumerate() {
-            if u < p {
-                k = i;
-                break;
-            }
-            u -= p;
-        }
+        let k = pick(&self.bins, rng);
         let width = 2.0 * self.level_mps / self.bins.len() as f64;
         (-self.level_mps + width * (k as f64 + rng.random::<f64>())).min(self.level_mps)
     }
@@ -322,16 +327,7 @@ impl Proposal {
         if rng.random::<f64>() < self.mix {
             return self.nominal.sample(rng);
         }
-        let mut u = rng.random::<f64>();
-        let mut pick = self.components.len() - 1;
-        for (c, &s) in self.shares.iter().enumerate() {
-            if u < s {
-                pick = c;
-                break;
-            }
-            u -= s;
-        }
-        self.components[pick].sample(rng)
+        self.components[pick(&self.shares, rng)].sample(rng)
     }
 
     /// Log-density of `d` under the fitted mixture (without the nominal share).
