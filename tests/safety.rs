@@ -1,6 +1,8 @@
 //! `skysep safety` as a user runs it: a campaign killed -9 and resumed counts what one
 //! uninterrupted run counts, its first episodes are `skysep eval`'s, its failures replay
-//! bit-exactly, its intervals are scipy's, and bad input is refused naming the field.
+//! bit-exactly, its intervals are scipy's, and bad input is refused naming the field; a
+//! rare-event run's failures replay from their draws, export to BlueSky and rank as stress
+//! tests.
 
 #![allow(clippy::unwrap_used)]
 
@@ -187,6 +189,97 @@ fn a_campaigns_first_episodes_are_skysep_evals_and_its_failures_replay_bit_exact
     ok(&skysep(&[
         "replay", "--run", &camp_s, "--seed", first_seed, "--no-gif", "--out", &out,
     ]));
+}
+
+#[test]
+fn a_rare_event_runs_failures_replay_from_their_draws_export_to_bluesky_and_rank_as_stress_tests() {
+    let dir = tmpdir("safety-rare");
+    let rare = dir.join("rare");
+    let rare_s = rare.display().to_string();
+    let o = ok(&skysep(&[
+        "safety",
+        "rare",
+        "--wind-mps",
+        "6",
+        "--stage-episodes",
+        "200",
+        "--max-stages",
+        "2",
+        "--episodes",
+        "400",
+        "--threads",
+        "2",
+        "--out",
+        &rare_s,
+    ]));
+    assert!(
+        o.contains("NMACs per flight-hour") && o.contains("effective sample size"),
+        "{o}"
+    );
+    let s: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(rare.join("rare.json")).unwrap()).unwrap();
+    assert!(
+        s["nmac_episodes"].as_u64().unwrap() > 0,
+        "6 m/s wind gives NMACs: {s}"
+    );
+    // Failure 0 re-flown from its seed and draws (replay checks it against its listing).
+    let out = dir.join("replay").display().to_string();
+    let r = ok(&skysep(&[
+        "replay",
+        "--run",
+        &rare_s,
+        "--failure",
+        "0",
+        "--no-gif",
+        "--out",
+        &out,
+    ]));
+    assert!(r.contains("NMAC at"), "{r}");
+    let scn = dir.join("f0.scn");
+    let scn_s = scn.display().to_string();
+    ok(&skysep(&[
+        "export",
+        "bluesky",
+        "--run",
+        &rare_s,
+        "--failure",
+        "0",
+        "--out",
+        &scn_s,
+    ]));
+    assert!(std::fs::read_to_string(&scn).unwrap().contains("CRE "));
+    let e = err(&skysep(&[
+        "replay",
+        "--run",
+        &rare_s,
+        "--failure",
+        "100000",
+    ]));
+    assert!(e.contains("--failure 100000"), "{e}");
+    let st = ok(&skysep(&[
+        "safety",
+        "stress",
+        "--run",
+        &rare_s,
+        "--top",
+        "2",
+        "--replays",
+        "false",
+    ]));
+    assert!(st.contains("| 1 |"), "{st}");
+    assert!(rare.join("stress/stress.md").is_file());
+    // A traffic mix is refused: its seeds pick the scenario, which the draws do not cover.
+    let mix = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("docs/experiments/dense-grid-4x4-steady-mix-nmac5.toml");
+    let e = err(&skysep(&[
+        "safety",
+        "rare",
+        "--scenario",
+        mix.to_str().unwrap(),
+        "--out",
+        &dir.join("m").display().to_string(),
+    ]));
+    assert!(e.contains("--scenario: a traffic mix"), "{e}");
 }
 
 #[test]

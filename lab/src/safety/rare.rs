@@ -98,6 +98,10 @@ pub struct Stage {
     pub level_m: f64,
     /// Episodes in the elite.
     pub elite: u64,
+    /// The least score of the stage: how near its nearest episode came, metres (0: an NMAC;
+    /// absent from runs before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_m: Option<f64>,
     /// Mean likelihood ratio of its episodes (1 in expectation).
     pub mean_weight: f64,
 }
@@ -284,9 +288,13 @@ fn plan(
         .unzip()
 }
 
-fn fly_all(f: &Flying, plan: &[Planned], label: &str) -> anyhow::Result<Vec<Flown>> {
+/// Flies `plan` with a progress bar; `closest` measures how near each episode came (what the
+/// search needs; the estimate does not pay for it).
+fn fly_all(f: &Flying, plan: &[Planned], closest: bool, label: &str) -> anyhow::Result<Vec<Flown>> {
     let progress = Progress::new(label, plan.len() as u64);
-    let out = fly(&f.setup, plan, f.threads, f.lanes, &|| progress.inc())?;
+    let out = fly(&f.setup, plan, f.threads, f.lanes, closest, &|| {
+        progress.inc()
+    })?;
     progress.finish();
     Ok(out)
 }
@@ -307,7 +315,7 @@ fn search(
     for t in 0..args.max_stages {
         let mut rng = ChaCha8Rng::seed_from_u64(skysep_sim::seed::proposal(base, t));
         let (planned, weights) = plan(&q, &mut rng, base, t, 0, args.stage_episodes);
-        let flown = fly_all(f, &planned, &format!("search stage {t}"))?;
+        let flown = fly_all(f, &planned, true, &format!("search stage {t}"))?;
         let mut scores: Vec<f64> = flown.iter().map(|x| x.closest_m).collect();
         scores.sort_by(f64::total_cmp);
         let k = ((args.elite * scores.len() as f64).ceil() as usize).clamp(1, scores.len());
@@ -336,6 +344,7 @@ fn search(
             nmac_episodes,
             level_m: level,
             elite: elite.len() as u64,
+            min_m: Some(scores[0]),
             mean_weight: weights.iter().sum::<f64>() / weights.len() as f64,
         };
         let quant = |p: f64| scores[((p * scores.len() as f64) as usize).min(scores.len() - 1)];
@@ -419,7 +428,7 @@ fn estimate(f: &Flying, args: &RareArgs, q: &Proposal) -> anyhow::Result<(Sums, 
         let n = CHUNK.min(args.episodes - from);
         let (planned, weights) = plan(q, &mut rng, base, FINAL_STAGE, from, n);
         let label = format!("estimate {}–{} of {}", from, from + n, args.episodes);
-        let flown = fly_all(f, &planned, &label)?;
+        let flown = fly_all(f, &planned, false, &label)?;
         for ((p, &w), x) in planned.iter().zip(&weights).zip(&flown) {
             let r = &x.record;
             let nm = f64::from(r.nmac_total);
@@ -578,7 +587,7 @@ pub fn table(s: &RareSummary) -> String {
         s.max_weight
     ));
     t.push_str(&format!(
-        "\nSearch ({}): | stage | level (m) | NMAC episodes | of |\n|---|---:|---:|---:|\n",
+        "\nSearch ({}):\n\n| stage | level (m) | nearest (m) | NMAC episodes | of |\n|---|---:|---:|---:|---:|\n",
         if s.reached_nmac {
             "reached NMACs"
         } else {
@@ -587,8 +596,12 @@ pub fn table(s: &RareSummary) -> String {
     ));
     for st in &s.stages {
         t.push_str(&format!(
-            "| {} | {:.1} | {} | {} |\n",
-            st.stage, st.level_m, st.nmac_episodes, st.episodes
+            "| {} | {:.1} | {} | {} | {} |\n",
+            st.stage,
+            st.level_m,
+            st.min_m.map_or_else(|| "–".into(), |m| format!("{m:.1}")),
+            st.nmac_episodes,
+            st.episodes
         ));
     }
     t.push_str("\nPer bottleneck, NMACs per episode: ");

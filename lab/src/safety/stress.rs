@@ -50,6 +50,23 @@ pub struct Launch {
     pub slot: u32,
 }
 
+/// What makes two failures the same: their first NMAC's bottleneck and its two aircraft's
+/// launches (the lesser first).
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+struct ModeKey {
+    bottleneck: String,
+    launches: (Launch, Launch),
+}
+
+/// A mode's episodes so far: their weights' sum and sum of squares, their count, and the
+/// first's index in failures.jsonl (its representative).
+struct ModeSums {
+    w: f64,
+    w2: f64,
+    episodes: u64,
+    first: usize,
+}
+
 /// A distinct failure: a mode, its estimated probability and its representative episode.
 #[derive(Debug, Clone, Serialize)]
 pub struct Mode {
@@ -125,21 +142,28 @@ pub fn run_stress(args: &StressArgs) -> anyhow::Result<(Vec<Mode>, PathBuf)> {
     }
     let nominal = Proposal::nominal(&sc, 1, 1.0);
     let m = summary.episodes as f64;
-    // Mode → (Σw, Σw², members, first member).
-    let mut modes: BTreeMap<(String, Launch, Launch), (f64, f64, u64, usize)> = BTreeMap::new();
+    let mut modes: BTreeMap<ModeKey, ModeSums> = BTreeMap::new();
     for (k, f) in failures.iter().enumerate() {
         let (a, b) = f.first_aircraft;
         let (Some(la), Some(lb)) = (launch(&sc, f, a), launch(&sc, f, b)) else {
             bail!("--run: failure {k} names aircraft the scenario's launch groups do not have");
         };
-        let key = (f.first_bottleneck.clone(), la.min(lb), la.max(lb));
-        let e = modes.entry(key).or_insert((0.0, 0.0, 0, k));
-        e.0 += f.weight;
-        e.1 += f.weight * f.weight;
-        e.2 += 1;
+        let key = ModeKey {
+            bottleneck: f.first_bottleneck.clone(),
+            launches: (la.min(lb), la.max(lb)),
+        };
+        let e = modes.entry(key).or_insert(ModeSums {
+            w: 0.0,
+            w2: 0.0,
+            episodes: 0,
+            first: k,
+        });
+        e.w += f.weight;
+        e.w2 += f.weight * f.weight;
+        e.episodes += 1;
     }
     let mut ranked: Vec<_> = modes.into_iter().collect();
-    ranked.sort_by(|x, y| y.1.0.total_cmp(&x.1.0).then(x.0.cmp(&y.0)));
+    ranked.sort_by(|x, y| y.1.w.total_cmp(&x.1.w).then(x.0.cmp(&y.0)));
     let out = args.out.clone().unwrap_or_else(|| args.run.join("stress"));
     std::fs::create_dir_all(&out).with_context(|| format!("--out: creating {}", out.display()))?;
     let gs = groups(&sc);
@@ -149,21 +173,20 @@ pub fn run_stress(args: &StressArgs) -> anyhow::Result<(Vec<Mode>, PathBuf)> {
             .map_or_else(|| "?".to_string(), |r| r.name.clone())
     };
     let mut top = Vec::new();
-    for (rank, ((bottleneck, la, lb), (sw, sw2, n, k))) in
-        ranked.into_iter().take(args.top).enumerate()
-    {
-        let f = &failures[k];
-        let p = sw / m;
-        let se = ((sw2 / m - p * p).max(0.0) / m).sqrt();
+    for (rank, (key, sums)) in ranked.into_iter().take(args.top).enumerate() {
+        let (la, lb) = key.launches;
+        let f = &failures[sums.first];
+        let p = sums.w / m;
+        let se = ((sums.w2 / m - p * p).max(0.0) / m).sqrt();
         let mut mode = Mode {
             rank: rank + 1,
-            bottleneck,
+            bottleneck: key.bottleneck,
             routes: (route_name(&la), route_name(&lb)),
             launches: (la, lb),
             per_episode: p,
             se,
-            episodes: n,
-            failure: k as u64,
+            episodes: sums.episodes,
+            failure: sums.first as u64,
             seed: f.seed,
             log_likelihood: nominal.nominal_log_likelihood(&f.draws),
             nmac_step: (f.first_t_s / sc.timing.dt_s).floor() as u32,
