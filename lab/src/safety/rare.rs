@@ -6,7 +6,7 @@
 //!    each episode's score is how near it came to an NMAC (0 for an NMAC). The level is the
 //!    `elite` quantile of the scores; the episodes at or below it, weighted by their
 //!    likelihood ratio, refit the proposal ([`Proposal::fit`]). Once at least an `elite`
-//!    fraction of a stage, or [`NMAC_ELITE`] episodes of the stages so far, have an NMAC,
+//!    fraction of a stage, or `--nmac-elite` episodes of the stages so far, have an NMAC,
 //!    the NMAC episodes so far themselves (weighted by ratio × NMACs, the zero-variance
 //!    proposal's shape) make the fit, for [`NMAC_FITS`] stages, and the search stops.
 //! 2. **The estimate**: `episodes` fresh episodes (seeds of their own stream) from the final
@@ -37,9 +37,6 @@ use crate::eval::Progress;
 
 /// The stage number of the estimate's own stream (search stages count from 0).
 const FINAL_STAGE: u64 = 1 << 20;
-/// NMAC episodes in a stage enough to fit the proposal to them directly (the last level),
-/// however few they are of the stage.
-const NMAC_ELITE: u64 = 20;
 /// Stages fitted to NMAC episodes before the search stops.
 const NMAC_FITS: u64 = 3;
 /// Episodes of the estimate flown and summed at a time (what memory holds).
@@ -70,6 +67,10 @@ pub struct RareArgs {
     /// Smoothing λ of each refit (1: the elite's fit alone).
     #[arg(long, default_value_t = 0.3)]
     pub smoothing: f64,
+    /// NMAC episodes, pooled over the stages so far, enough to fit the proposal to them
+    /// directly (the last level) however few they are of a stage.
+    #[arg(long, default_value_t = 20)]
+    pub nmac_elite: u64,
     /// Components of the fitted mixture (1: the classic product-form cross-entropy proposal).
     #[arg(long, default_value_t = 1)]
     pub components: usize,
@@ -256,6 +257,9 @@ fn check(args: &RareArgs) -> anyhow::Result<()> {
     if !(args.smoothing > 0.0 && args.smoothing <= 1.0) {
         bail!("--smoothing: must be in (0, 1], got {}", args.smoothing);
     }
+    if args.nmac_elite == 0 {
+        bail!("--nmac-elite: must be at least 1");
+    }
     if !(1..=64).contains(&args.components) {
         bail!("--components: must be 1 to 64, got {}", args.components);
     }
@@ -325,7 +329,7 @@ fn search(
                 pool.push((Arc::clone(d), w * f64::from(x.record.nmac_total)));
             }
         }
-        let reached = scores[k - 1] <= 0.0 || pool.len() as u64 >= NMAC_ELITE;
+        let reached = scores[k - 1] <= 0.0 || pool.len() as u64 >= args.nmac_elite;
         let level = if reached { 0.0 } else { scores[k - 1] };
         let elite: Vec<(&Draws, f64)> = if reached {
             pool.iter().map(|(d, w)| (d.as_ref(), *w)).collect()
@@ -712,7 +716,7 @@ mod tests {
     fn bad_settings_are_refused_naming_the_flag() {
         let root = tempfile::tempdir().unwrap();
         type Set = fn(&mut RareArgs);
-        let cases: [(&str, Set); 10] = [
+        let cases: [(&str, Set); 11] = [
             ("--elite", |a| a.elite = 0.0),
             ("--elite", |a| a.elite = 1.0),
             ("--mix", |a| a.mix = 0.0),
@@ -721,6 +725,7 @@ mod tests {
             ("--episodes", |a| a.episodes = 1),
             ("--stage-episodes", |a| a.stage_episodes = 3),
             ("--components", |a| a.components = 0),
+            ("--nmac-elite", |a| a.nmac_elite = 0),
             ("--wind-bins", |a| a.wind_bins = 0),
             ("--confidence", |a| a.fly.confidence = 1.0),
         ];
