@@ -36,6 +36,9 @@ pub struct StressArgs {
     /// Write replays (HTML, GIF) and BlueSky `.scn` files of the top failures.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub replays: bool,
+    /// Draw each replay as a GIF too (3–5 MB each on Frisco), shown on the page.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub gif: bool,
     /// Output directory (default: RUN/stress).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -194,7 +197,7 @@ pub fn run_stress(args: &StressArgs) -> anyhow::Result<(Vec<Mode>, PathBuf)> {
             files: Vec::new(),
         };
         if args.replays {
-            replay(&args.run, &sc, &out, &mut mode)?;
+            replay(&args.run, &sc, &out, args.gif, &mut mode)?;
         }
         top.push(mode);
     }
@@ -205,16 +208,20 @@ pub fn run_stress(args: &StressArgs) -> anyhow::Result<(Vec<Mode>, PathBuf)> {
     Ok((top, out))
 }
 
-/// Re-flies `mode`'s representative (checked against its listing) and writes its replay and
-/// `.scn` into `out/rank<k>/`.
-fn replay(run: &Path, sc: &Scenario, out: &Path, mode: &mut Mode) -> anyhow::Result<()> {
+/// Re-flies `mode`'s representative (checked against its listing) and writes its replay (with
+/// `gif`, as a GIF too) and `.scn` into `out/rank<k>/`.
+fn replay(run: &Path, sc: &Scenario, out: &Path, gif: bool, mode: &mut Mode) -> anyhow::Result<()> {
     let r = crate::replay::replay_failure(run, mode.failure)?;
     let dir = out.join(format!("rank{}", mode.rank));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let html = dir.join("replay.html");
     std::fs::write(&html, crate::replay::html(&r)?)?;
-    let gif = dir.join("replay.gif");
-    crate::replay::draw_gif(&r, 3, &gif)?;
+    mode.files = vec![html];
+    if gif {
+        let path = dir.join("replay.gif");
+        crate::replay::draw_gif(&r, 3, &path)?;
+        mode.files.push(path);
+    }
     let scn = dir.join("episode.scn");
     let opts = crate::bluesky::ExportOptions::default();
     std::fs::write(
@@ -230,7 +237,7 @@ fn replay(run: &Path, sc: &Scenario, out: &Path, mode: &mut Mode) -> anyhow::Res
             ((pa.x - pb.x).powi(2) + (pa.y - pb.y).powi(2) < lowc2).then_some(fr.step)
         });
     }
-    mode.files = vec![html, gif, scn];
+    mode.files.push(scn);
     Ok(())
 }
 
@@ -245,11 +252,11 @@ pub fn table(s: &RareSummary, top: &[Mode]) -> String {
         s.nmac_episodes,
         s.episodes
     );
-    t.push_str("| rank | bottleneck | aircraft (route, slot) | P per episode | ± s.e. | episodes | log-likelihood | LoWC step | NMAC step | replay |\n|---:|---|---|---:|---:|---:|---:|---:|---:|---|\n");
+    t.push_str("| rank | bottleneck | aircraft (route, slot) | P per episode | ± s.e. | episodes | log-likelihood | LoWC step | NMAC step | files | re-fly |\n|---:|---|---|---:|---:|---:|---:|---:|---:|---|---|\n");
     for m in top {
         let (a, b) = &m.launches;
         t.push_str(&format!(
-            "| {} | {} | {} {} / {} {} | {} | {} | {} | {:.2} | {} | {} | `skysep replay --run RUN --failure {}` |\n",
+            "| {} | {} | {} {} / {} {} | {} | {} | {} | {:.2} | {} | {} | {} | `skysep replay --run RUN --failure {}` |\n",
             m.rank,
             m.bottleneck,
             m.routes.0,
@@ -262,10 +269,42 @@ pub fn table(s: &RareSummary, top: &[Mode]) -> String {
             m.log_likelihood,
             m.lowc_step.map_or_else(|| "–".into(), |x| x.to_string()),
             m.nmac_step,
+            links(m),
             m.failure
         ));
     }
+    for m in top {
+        let gif = m.files.iter().any(|f| f.ends_with("replay.gif"));
+        if gif {
+            t.push_str(&format!(
+                "\n## {}. {} between {} slot {} and {} slot {}\n\n![rank {}](rank{}/replay.gif)\n",
+                m.rank,
+                m.bottleneck,
+                m.routes.0,
+                m.launches.0.slot,
+                m.routes.1,
+                m.launches.1.slot,
+                m.rank,
+                m.rank
+            ));
+        }
+    }
     t
+}
+
+/// Links to a mode's files, relative to the page.
+fn links(m: &Mode) -> String {
+    let v: Vec<String> = m
+        .files
+        .iter()
+        .filter_map(|f| f.file_name()?.to_str())
+        .map(|name| format!("[{name}](rank{}/{name})", m.rank))
+        .collect();
+    if v.is_empty() {
+        "–".into()
+    } else {
+        v.join(" · ")
+    }
 }
 
 #[cfg(test)]
@@ -305,6 +344,7 @@ mod tests {
             run: run.clone(),
             top: 3,
             replays: true,
+            gif: true,
             out: None,
         })
         .unwrap();
@@ -320,12 +360,21 @@ mod tests {
             if let Some(l) = m.lowc_step {
                 assert!(l <= m.nmac_step, "{l} > {}", m.nmac_step);
             }
+            assert_eq!(m.files.len(), 3);
             let gif = std::fs::read(&m.files[1]).unwrap();
             assert!(gif.starts_with(b"GIF89a"));
             let scn = std::fs::read_to_string(&m.files[2]).unwrap();
             assert!(scn.contains("CRE"), "{scn}");
         }
-        assert!(dir.join("stress.md").is_file());
+        let page = std::fs::read_to_string(dir.join("stress.md")).unwrap();
+        for m in &top {
+            let gif = format!("](rank{}/replay.gif)", m.rank);
+            assert!(
+                page.contains(&gif),
+                "rank {} is not on the page: {page}",
+                m.rank
+            );
+        }
         // A listing that does not match what its draws fly is refused.
         let path = run.join("failures.jsonl");
         let text = std::fs::read_to_string(&path).unwrap();
