@@ -192,13 +192,22 @@ fn build_and_run(
     mode: ActionMode,
     episode: u64,
     seed: u64,
+    draws: Option<&skysep_sim::draws::Draws>,
 ) -> anyhow::Result<(EpisodeRecord, Track)> {
     let mut setup = EpisodeSetup::new(Arc::clone(sc), rule);
     for p in policies {
         setup = setup.slot(p.clone(), load_weights(p, "checkpoint")?, mode);
     }
     let (mut env, mut built) = setup.build()?;
-    Ok(Runner::default().run_tracked(&mut env, &mut built, episode, seed))
+    Ok(Runner::default().run_tracked_drawn(&mut env, &mut built, episode, seed, draws))
+}
+
+/// How a run's `ppoa2c_actions` (`greedy` or `sample`) picks actions.
+fn action_mode(recorded: &str) -> ActionMode {
+    match recorded {
+        "sample" => ActionMode::Sample,
+        _ => ActionMode::Greedy,
+    }
 }
 
 /// What a run directory evaluated: its records, scenario and policies (checkpoints found).
@@ -263,22 +272,15 @@ pub fn replay_failure(run: &Path, k: u64) -> anyhow::Result<Replayed> {
     f.draws
         .validate(&sc)
         .map_err(|e| anyhow::anyhow!("--failure {k}: {e}"))?;
-    let mode = match summary.ppoa2c_actions.as_str() {
-        "sample" => ActionMode::Sample,
-        _ => ActionMode::Greedy,
-    };
-    let mut setup = EpisodeSetup::new(Arc::clone(&sc), summary.rule_params);
-    for p in &policies {
-        setup = setup.slot(p.clone(), load_weights(p, "checkpoint")?, mode);
-    }
-    let (mut env, mut built) = setup.build()?;
-    let (record, track) = Runner::default().run_tracked_drawn(
-        &mut env,
-        &mut built,
+    let (record, track) = build_and_run(
+        &sc,
+        &policies,
+        summary.rule_params,
+        action_mode(&summary.ppoa2c_actions),
         f.episode,
         f.seed,
         Some(&f.draws),
-    );
+    )?;
     let first = record.nmac_events.first().map(|e| e.t_s);
     if record.nmac_total != f.nmacs || first != Some(f.first_t_s) {
         bail!(
@@ -318,7 +320,7 @@ pub fn replay_episode(args: &EpisodeArgs) -> anyhow::Result<Replayed> {
             .resolve_with_configs(&sc, skysep_sim::policy::PolicyKind::RuleBased)?;
         let rule = load_toml::<RuleParams>(&args.rule_params, "--rule-params")?;
         let (record, track) =
-            build_and_run(&sc, &policies, rule, args.ppo_actions.into(), 0, seed)?;
+            build_and_run(&sc, &policies, rule, args.ppo_actions.into(), 0, seed, None)?;
         return Ok(Replayed {
             scenario: sc,
             policies,
@@ -356,10 +358,7 @@ pub fn replay_episode(args: &EpisodeArgs) -> anyhow::Result<Replayed> {
             )
         })?
     };
-    let mode = match summary.ppoa2c_actions.as_str() {
-        "sample" => ActionMode::Sample,
-        _ => ActionMode::Greedy,
-    };
+    let mode = action_mode(&summary.ppoa2c_actions);
     let (record, track) = build_and_run(
         &sc,
         &policies,
@@ -367,6 +366,7 @@ pub fn replay_episode(args: &EpisodeArgs) -> anyhow::Result<Replayed> {
         mode,
         wanted.episode,
         wanted.seed,
+        None,
     )?;
     // The seed is the run's base seed's derivation: check it is the one the run used.
     if skysep_sim::seed::eval_episode(summary.seed, wanted.episode) != wanted.seed {

@@ -631,18 +631,30 @@ pub fn load(dir: &Path) -> anyhow::Result<RareSummary> {
     serde_json::from_slice(&text).with_context(|| format!("--run: reading {}", p.display()))
 }
 
-/// Failure `k` (0-based) of `failures.jsonl` in `dir`.
-pub fn failure(dir: &Path, k: u64) -> anyhow::Result<Failure> {
+/// The failures `failures.jsonl` in `dir` lists, in order.
+pub fn failures(dir: &Path) -> anyhow::Result<Vec<Failure>> {
     let p = dir.join("failures.jsonl");
     let text = std::fs::read_to_string(&p)
         .with_context(|| format!("--run: cannot read {}", p.display()))?;
-    let n = text.lines().count();
-    let line = text
-        .lines()
-        .nth(k as usize)
-        .with_context(|| format!("--failure {k}: {} lists failures 0..{n}", p.display()))?;
-    serde_json::from_str(line)
-        .with_context(|| format!("--failure {k}: {} line {}", p.display(), k + 1))
+    text.lines()
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .with_context(|| format!("--run: {} line {}", p.display(), i + 1))
+        })
+        .collect()
+}
+
+/// Failure `k` (0-based) of `failures.jsonl` in `dir`.
+pub fn failure(dir: &Path, k: u64) -> anyhow::Result<Failure> {
+    let all = failures(dir)?;
+    let n = all.len();
+    all.into_iter().nth(k as usize).with_context(|| {
+        format!(
+            "--failure {k}: {} lists failures 0..{n}",
+            dir.join("failures.jsonl").display()
+        )
+    })
 }
 
 #[cfg(test)]

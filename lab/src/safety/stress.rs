@@ -126,21 +126,11 @@ pub fn run_stress(args: &StressArgs) -> anyhow::Result<(Vec<Mode>, PathBuf)> {
     let text = std::fs::read_to_string(&scp)
         .with_context(|| format!("--run: cannot read {}", scp.display()))?;
     let sc = Scenario::from_toml_str(&text, &scp.display().to_string())?;
-    let path = args.run.join("failures.jsonl");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("--run: cannot read {}", path.display()))?;
-    let failures: Vec<Failure> = text
-        .lines()
-        .enumerate()
-        .map(|(i, l)| {
-            serde_json::from_str(l)
-                .with_context(|| format!("--run: {} line {}", path.display(), i + 1))
-        })
-        .collect::<anyhow::Result<_>>()?;
+    let failures = super::rare::failures(&args.run)?;
     if failures.is_empty() {
         bail!(
             "--run: {} lists no NMAC episode: the estimate found no failure to rank",
-            path.display()
+            args.run.join("failures.jsonl").display()
         );
     }
     let nominal = Proposal::nominal(&sc, 1, 1.0);
